@@ -1,0 +1,81 @@
+"""Shared CLI plumbing: consoles, error reporting (exit 2), JSON output.
+
+Commands wrap their body in :func:`handle_errors`; library code raises
+:class:`~stlsynth.errors.StlsynthError` and never prints.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+import typer
+from rich.console import Console
+
+from stlsynth.errors import StlsynthError
+
+console = Console()
+err_console = Console(stderr=True)
+
+
+@dataclass
+class _State:
+    debug: bool = False
+
+
+STATE = _State()
+
+
+@contextmanager
+def handle_errors() -> Iterator[None]:
+    """Turn user-facing errors into a message on stderr and exit status 2.
+
+    Unexpected exceptions become a one-line internal-error message with exit status 1
+    (``--debug`` shows the traceback); Ctrl-C exits with 130.
+    """
+    try:
+        yield
+    except typer.Exit:
+        raise
+    except StlsynthError as exc:
+        if STATE.debug:
+            raise
+        err_console.print(f"[bold red]error:[/] {exc.render()}", highlight=False, markup=True,
+                          soft_wrap=True)
+        raise typer.Exit(exc.exit_code) from None
+    except KeyboardInterrupt:
+        err_console.print("[yellow]interrupted[/]")
+        raise typer.Exit(130) from None
+    except Exception as exc:  # noqa: BLE001 - last line of defence: never a raw traceback
+        if STATE.debug:
+            raise
+        err_console.print(f"[bold red]internal error:[/] {type(exc).__name__}: {exc}. "
+                          "This is a bug in stlsynth; rerun with --debug for the traceback "
+                          "and report it.", highlight=False, markup=False, soft_wrap=True)
+        raise typer.Exit(1) from None
+
+
+def _clean(obj: Any) -> Any:
+    """Make floats JSON-safe (NaN/inf become null or strings)."""
+    if isinstance(obj, float):
+        if math.isnan(obj):
+            return None
+        if math.isinf(obj):
+            return "inf" if obj > 0 else "-inf"
+        return obj
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def emit_json(obj: Any) -> None:
+    """Print ``obj`` as JSON on stdout (and nothing else)."""
+    sys.stdout.write(json.dumps(_clean(obj), indent=2) + "\n")
+    sys.stdout.flush()

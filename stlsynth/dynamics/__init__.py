@@ -1,0 +1,1 @@
+"""Dynamics plugins: the protocol (:mod:`.base`) and the name registry (:mod:`.registry`)."""

@@ -1,0 +1,75 @@
+"""The dynamics plugin protocol.
+
+A plugin is a class with a few class attributes (read without importing torch, so
+``stlsynth check`` stays fast) and two batched methods. Modules defining built-in plugins
+import torch lazily, inside the methods.
+
+Example (a double integrator)::
+
+    class DoubleIntegrator(Dynamics):
+        name = "double_integrator"
+        state_names = ("p", "v")
+        control_names = ("a",)
+        params = {"drag": ParamInfo(default=0.0, lo=0.0, hi=0.1)}
+        position_states = ("p",)
+
+        def bound(self, raw):            # raw [N, 1] -> a in [-1, 1]
+            return torch.tanh(raw)
+
+        def step(self, x, u, p, k):      # x [N, 2], u [N, 1] bounded, p {"drag": [N]}
+            ...
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
+
+if TYPE_CHECKING:
+    from torch import Tensor
+
+
+@dataclass(frozen=True)
+class ParamInfo:
+    """An uncertain model parameter: nominal ``default`` and default range ``[lo, hi]``."""
+
+    default: float
+    lo: float
+    hi: float
+    doc: str = ""
+
+
+class Dynamics:
+    """Abstract base of dynamics plugins.
+
+    Class attributes:
+        name: registry name.
+        state_names: names of the n states, in trajectory column order.
+        control_names: names of the m bounded controls (one raw controller output each).
+        params: uncertain parameters with defaults and default ranges.
+        position_states: states that are positions (plotting hint; 2 or 3 of them).
+    """
+
+    name: ClassVar[str] = ""
+    state_names: ClassVar[tuple[str, ...]] = ()
+    control_names: ClassVar[tuple[str, ...]] = ()
+    params: ClassVar[Mapping[str, ParamInfo]] = {}
+    position_states: ClassVar[tuple[str, ...]] = ()
+
+    @property
+    def n_states(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def n_controls(self) -> int:
+        return len(self.control_names)
+
+    def bound(self, raw: Tensor) -> Tensor:
+        """Fixed bounding layer: raw controller outputs ``[N, m]`` -> bounded controls ``[N, m]``."""
+        raise NotImplementedError
+
+    def step(self, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int) -> Tensor:
+        """One step: state ``[N, n]``, bounded control ``[N, m]``, params ``{name: [N]}``,
+        step index k -> next state ``[N, n]``."""
+        raise NotImplementedError

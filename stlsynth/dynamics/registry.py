@@ -1,0 +1,137 @@
+"""Find dynamics plugins by name.
+
+Forms accepted by :func:`lookup` (and by a spec's ``dynamics`` line):
+
+* a built-in name (``unicycle``, ``quadrotor``);
+* ``package.module:ClassName`` (imported);
+* ``path/to/file.py:ClassName`` (loaded from the file; relative paths resolve against
+  ``base_dir``, the spec file's folder, then the working directory);
+* a name registered by an installed package in the entry-point group ``stlsynth.dynamics``
+  (read lazily; never shadows a built-in).
+
+Importing this module imports no plugin and no torch.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import sys
+from functools import lru_cache
+from importlib.metadata import entry_points
+from pathlib import Path
+
+from stlsynth.dynamics.base import Dynamics
+from stlsynth.errors import UsageError, did_you_mean
+
+ENTRY_POINT_GROUP = "stlsynth.dynamics"
+
+_BUILTINS: dict[str, str] = {
+    "unicycle": "stlsynth.dynamics.unicycle:Unicycle",
+    "quadrotor": "stlsynth.dynamics.quadrotor:Quadrotor",
+}
+
+
+def register(name: str, entry_point: str) -> None:
+    """Register a built-in-style name for ``module:ClassName`` (imported on first lookup)."""
+    _BUILTINS[name] = entry_point
+    lookup.cache_clear()
+
+
+def _plugin_entry_points() -> dict[str, str]:
+    return {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)
+            if ep.name not in _BUILTINS}
+
+
+def available() -> dict[str, str]:
+    """Name -> ``module:ClassName`` of every built-in and entry-point plugin."""
+    return {**_BUILTINS, **_plugin_entry_points()}
+
+
+def _load_file(path: Path, attr: str, spec_text: str) -> object:
+    mod_name = f"stlsynth_user_dynamics_{abs(hash(str(path.resolve())))}"
+    if mod_name in sys.modules:
+        module = sys.modules[mod_name]
+    else:
+        spec = importlib.util.spec_from_file_location(mod_name, path)
+        if spec is None or spec.loader is None:
+            raise UsageError(f'Cannot load dynamics file "{path}" (from "{spec_text}"). '
+                             "Give a Python file as path/to/file.py:ClassName.")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[mod_name] = module
+        try:
+            spec.loader.exec_module(module)
+        except Exception as exc:
+            del sys.modules[mod_name]
+            raise UsageError(f'Importing dynamics file "{path}" failed: '
+                             f"{type(exc).__name__}: {exc}. Fix the file and try again.") from exc
+    return _get_attr(module, attr, spec_text)
+
+
+def _get_attr(module: object, attr: str, spec_text: str) -> object:
+    try:
+        return getattr(module, attr)
+    except AttributeError:
+        names = [n for n in dir(module) if not n.startswith("_")]
+        raise UsageError(f'"{spec_text}": the module has no attribute "{attr}".'
+                         f"{did_you_mean(attr, names)} Name a Dynamics subclass defined there."
+                         ) from None
+
+
+def _load_target(target: str, spec_text: str, base_dir: Path | None) -> object:
+    if ":" not in target:
+        raise UsageError(f'Bad dynamics target "{target}": use module:ClassName.')
+    where, attr = target.rsplit(":", 1)
+    if where.endswith(".py") or "/" in where or "\\" in where:
+        candidates = [Path(where)]
+        if base_dir is not None and not Path(where).is_absolute():
+            candidates.insert(0, base_dir / where)
+        for path in candidates:
+            if path.is_file():
+                return _load_file(path, attr, spec_text)
+        raise UsageError(f'Dynamics file "{where}" not found (from "{spec_text}"). '
+                         "Give the path relative to the spec file or the working directory.")
+    try:
+        module = importlib.import_module(where)
+    except ImportError as exc:
+        raise UsageError(f'Cannot import module "{where}" for dynamics "{spec_text}": {exc}. '
+                         "Check the module is installed or on PYTHONPATH.") from None
+    return _get_attr(module, attr, spec_text)
+
+
+@lru_cache(maxsize=64)
+def _lookup_cached(name: str, base_dir: str | None) -> type[Dynamics]:
+    base = Path(base_dir) if base_dir else None
+    if name in _BUILTINS:
+        obj = _load_target(_BUILTINS[name], name, base)
+    elif ":" in name:
+        obj = _load_target(name, name, base)
+    else:
+        plugins = _plugin_entry_points()
+        if name not in plugins:
+            names = sorted(available())
+            raise UsageError(f'Unknown dynamics "{name}".{did_you_mean(name, names)} '
+                             f"Available: {', '.join(names)}; or give package.module:ClassName "
+                             "or path/to/file.py:ClassName.")
+        obj = _load_target(plugins[name], name, base)
+    if not (isinstance(obj, type) and issubclass(obj, Dynamics)):
+        raise UsageError(f'"{name}" is not a stlsynth Dynamics subclass. Subclass '
+                         "stlsynth.dynamics.base.Dynamics and define state_names, "
+                         "control_names, params, bound and step.")
+    if not obj.state_names or not obj.control_names:
+        raise UsageError(f'Dynamics "{name}" declares no state_names or no control_names. '
+                         "Set both class attributes.")
+    return obj
+
+
+def lookup(name: str, base_dir: str | Path | None = None) -> type[Dynamics]:
+    """The plugin class for ``name`` (see module docstring); :class:`UsageError` if unknown."""
+    return _lookup_cached(name, str(base_dir) if base_dir is not None else None)
+
+
+lookup.cache_clear = _lookup_cached.cache_clear  # type: ignore[attr-defined]
+
+
+def make(name: str, base_dir: str | Path | None = None) -> Dynamics:
+    """An instance of the plugin named ``name``."""
+    return lookup(name, base_dir)()

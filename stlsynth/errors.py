@@ -1,0 +1,99 @@
+"""Errors a person can act on.
+
+Every fault caused by user input is an :class:`StlsynthError`. The CLI prints it as one
+paragraph (with ``file:line:col``, the source line and a caret for spec faults) and exits
+with status 2. Library code never prints.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True, slots=True)
+class SourcePos:
+    """A position in a spec source: 1-based line and column, plus the span end column."""
+
+    line: int
+    column: int
+    end_column: int | None = None
+
+    def __str__(self) -> str:
+        return f"{self.line}:{self.column}"
+
+
+class StlsynthError(Exception):
+    """Base class of every user-facing error (exit status 2 on the CLI)."""
+
+    exit_code = 2
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.message = message
+
+    def render(self, source: str | None = None, filename: str | None = None) -> str:
+        """The error as text for a person (no traceback)."""
+        return self.message
+
+
+@dataclass(frozen=True, slots=True)
+class Diagnostic:
+    """One located problem in a spec: where, what, and (optionally) how to fix it."""
+
+    pos: SourcePos | None
+    message: str
+
+    def render(self, source: str | None, filename: str | None) -> str:
+        where = filename or "<spec>"
+        if self.pos is None:
+            return f"{where}: {self.message}"
+        head = f"{where}:{self.pos.line}:{self.pos.column}: {self.message}"
+        lines = (source or "").splitlines()
+        if 1 <= self.pos.line <= len(lines):
+            text = lines[self.pos.line - 1]
+            width = 1
+            if self.pos.end_column is not None and self.pos.end_column > self.pos.column:
+                width = self.pos.end_column - self.pos.column
+            caret = " " * (self.pos.column - 1) + "^" * width
+            return f"{head}\n    {text}\n    {caret}"
+        return head
+
+
+class SpecError(StlsynthError):
+    """One or more located problems in a spec file (syntax or meaning), reported together."""
+
+    def __init__(self, diagnostics: Iterable[Diagnostic], source: str | None = None,
+                 filename: str | None = None):
+        self.diagnostics = tuple(diagnostics)
+        self.source = source
+        self.filename = filename
+        super().__init__(self.render())
+
+    def render(self, source: str | None = None, filename: str | None = None) -> str:
+        src = source if source is not None else self.source
+        name = filename if filename is not None else self.filename
+        return "\n".join(d.render(src, name) for d in self.diagnostics)
+
+
+class SpecSyntaxError(SpecError):
+    """The spec text does not follow the grammar."""
+
+
+class UsageError(StlsynthError):
+    """A bad option, file or value given to a command or library function."""
+
+
+class ModelFileError(StlsynthError):
+    """A model file that is missing, truncated, foreign or unsafe to load."""
+
+
+class TrainingError(StlsynthError):
+    """Training cannot go on (NaN/inf); the last good model was kept."""
+
+
+def did_you_mean(name: str, choices: Iterable[str]) -> str:
+    """A ' Did you mean "x"?' suffix (difflib), or '' when nothing is close."""
+    close = difflib.get_close_matches(name, list(choices), n=1, cutoff=0.6)
+    return f' Did you mean "{close[0]}"?' if close else ""
