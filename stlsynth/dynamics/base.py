@@ -48,7 +48,10 @@ class Dynamics:
         state_names: names of the n states, in trajectory column order.
         control_names: names of the m bounded controls (one raw controller output each).
         params: uncertain parameters with defaults and default ranges.
-        position_states: states that are positions (plotting hint; 2 or 3 of them).
+        position_states: states that are positions (plotting hint; 2 or 3 of them; the
+            first two or three states when empty).
+        default_hidden: hidden layer sizes of the default controller (the paper's nets).
+        doc: one line for ``stlsynth dynamics`` (the class docstring's first line if empty).
     """
 
     name: ClassVar[str] = ""
@@ -56,6 +59,29 @@ class Dynamics:
     control_names: ClassVar[tuple[str, ...]] = ()
     params: ClassVar[Mapping[str, ParamInfo]] = {}
     position_states: ClassVar[tuple[str, ...]] = ()
+    default_hidden: ClassVar[tuple[int, ...]] = (16,)
+    doc: ClassVar[str] = ""
+
+    @classmethod
+    def describe(cls) -> dict:
+        """Plain-data summary (states, controls, parameters) for listings and JSON."""
+        return {
+            "name": cls.name or cls.__name__,
+            "doc": cls.doc or (cls.__doc__ or "").strip().split("\n")[0],
+            "states": list(cls.state_names),
+            "controls": list(cls.control_names),
+            "params": {k: {"default": v.default, "lo": v.lo, "hi": v.hi, "doc": v.doc}
+                       for k, v in cls.params.items()},
+            "position_states": list(cls.plot_states()),
+            "default_hidden": list(cls.default_hidden),
+        }
+
+    @classmethod
+    def plot_states(cls) -> tuple[str, ...]:
+        """The 2 or 3 states drawn as positions (``position_states``, else the first ones)."""
+        if cls.position_states:
+            return tuple(cls.position_states)
+        return tuple(cls.state_names[: min(2, len(cls.state_names))])
 
     @property
     def n_states(self) -> int:
@@ -66,7 +92,7 @@ class Dynamics:
         return len(self.control_names)
 
     def bound(self, raw: Tensor) -> Tensor:
-        """Fixed bounding layer: raw controller outputs ``[N, m]`` -> bounded controls ``[N, m]``."""
+        """Fixed bounding layer: raw controller outputs ``[N, m]`` -> bounded ``[N, m]``."""
         raise NotImplementedError
 
     def step(self, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int) -> Tensor:

@@ -15,10 +15,10 @@ Importing this module imports no plugin and no torch.
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
 import importlib.util
 import sys
 from functools import lru_cache
-from importlib.metadata import entry_points
 from pathlib import Path
 
 from stlsynth.dynamics.base import Dynamics
@@ -39,7 +39,7 @@ def register(name: str, entry_point: str) -> None:
 
 
 def _plugin_entry_points() -> dict[str, str]:
-    return {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)
+    return {ep.name: ep.value for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)
             if ep.name not in _BUILTINS}
 
 
