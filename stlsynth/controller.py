@@ -1,0 +1,128 @@
+"""The time-varying neural controller ``pi_theta(x_k, k)`` (the paper's eq. 3).
+
+An MLP over ``[state, time]`` (time = the raw step index ``k`` times ``time_scale``; the
+authors feed ``k = 0..H-1`` unscaled) with ``m`` linear outputs: the raw actions that the
+dynamics plugin's fixed bounding layer maps to bounded controls.
+
+The forward pass has a functional form for per-sample gradients: ``params`` (names as in
+``named_parameters()``) may be unbatched (``weight [out, in]``) or batched per sample
+(``weight [N, out, in]``, ``bias [N, out]``), so a trainer can expand the parameters along
+the batch and get every sample's gradient from one backward pass.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from stlsynth.errors import UsageError
+
+ACTIVATIONS = {
+    "tanh": torch.tanh,
+    "relu": torch.relu,
+    "elu": nn.functional.elu,
+    "softplus": nn.functional.softplus,
+    "sigmoid": torch.sigmoid,
+    "gelu": nn.functional.gelu,
+}
+
+
+def _check_config(n_states: int, n_controls: int, hidden: Sequence[int], activation: str) -> None:
+    if activation not in ACTIVATIONS:
+        raise UsageError(f'Unknown activation "{activation}". Choose one of: '
+                         f"{', '.join(ACTIVATIONS)}.")
+    if n_states < 1 or n_controls < 1:
+        raise UsageError("A controller needs at least one state and one control.")
+    if any(int(h) != h or h < 1 for h in hidden):
+        raise UsageError(f"Hidden layer sizes must be positive integers, got {list(hidden)}. "
+                         "Give e.g. --hidden 5 or --hidden 16,16.")
+
+
+class Controller(nn.Module):
+    """``pi_theta``: ``(x [N, n], k) -> raw actions [N, m]``.
+
+    Args:
+        n_states: n, the state dimension.
+        n_controls: m, the number of raw outputs (the plugin's controls).
+        hidden: hidden layer sizes, e.g. ``(5,)`` (the paper's unicycle net [4,5,2,2]).
+        activation: one of :data:`ACTIVATIONS`.
+        time_scale: the time input is ``k * time_scale``.
+        generator: seeds the initialisation (uniform ``+-1/sqrt(fan_in)``, PyTorch's
+            default scale, or ``+-init_scale`` when given).
+        init_scale: half-width of the uniform initialisation of every weight and bias.
+        dtype: parameter dtype.
+    """
+
+    def __init__(self, n_states: int, n_controls: int, hidden: Sequence[int] = (16,),
+                 activation: str = "tanh", *, time_scale: float = 1.0,
+                 generator: torch.Generator | None = None, init_scale: float | None = None,
+                 dtype: torch.dtype = torch.float32):
+        super().__init__()
+        hidden = tuple(int(h) for h in hidden)
+        _check_config(n_states, n_controls, hidden, activation)
+        self.n_states, self.n_controls = n_states, n_controls
+        self.hidden, self.activation, self.time_scale = hidden, activation, float(time_scale)
+        self._act = ACTIVATIONS[activation]
+        sizes = (n_states + 1, *hidden, n_controls)
+        self.layers = nn.ModuleList(nn.Linear(a, b, dtype=dtype)
+                                    for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+        self.reset_parameters(generator, init_scale)
+
+    def reset_parameters(self, generator: torch.Generator | None = None,
+                         init_scale: float | None = None) -> None:
+        """Re-draw every weight and bias uniformly (seeded by ``generator``)."""
+        with torch.no_grad():
+            for layer in self.layers:
+                s = init_scale if init_scale is not None else layer.in_features ** -0.5
+                for p in (layer.weight, layer.bias):
+                    u = torch.rand(p.shape, generator=generator, dtype=torch.float64)
+                    p.copy_((2.0 * u - 1.0) * s)
+
+    def config(self) -> dict:
+        """Plain-data constructor arguments (stored in model files)."""
+        return {"n_states": self.n_states, "n_controls": self.n_controls,
+                "hidden": list(self.hidden), "activation": self.activation,
+                "time_scale": self.time_scale}
+
+    @classmethod
+    def from_config(cls, config: Mapping, dtype: torch.dtype = torch.float32) -> Controller:
+        """A controller built from :meth:`config` output (weights freshly initialised)."""
+        return cls(int(config["n_states"]), int(config["n_controls"]), tuple(config["hidden"]),
+                   str(config["activation"]), time_scale=float(config.get("time_scale", 1.0)),
+                   dtype=dtype)
+
+    def forward(self, x: Tensor, k: int | Tensor, params: Mapping[str, Tensor] | None = None
+                ) -> Tensor:
+        """Raw actions ``[N, m]`` for states ``x [N, n]`` at step ``k`` (int or ``[N]``).
+
+        ``params`` overrides the module's parameters (names as in ``named_parameters()``);
+        each may be unbatched or batched per sample (leading dimension N).
+        """
+        n = x.shape[0]
+        if isinstance(k, Tensor) and k.dim() > 0:
+            t = (k.to(x.dtype) * self.time_scale).reshape(n, 1)
+        else:
+            t = x.new_full((n, 1), float(k) * self.time_scale)
+        h = torch.cat((x, t), dim=1)
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            if params is None:
+                w, b = layer.weight, layer.bias
+            else:
+                w = params.get(f"layers.{i}.weight", layer.weight)
+                b = params.get(f"layers.{i}.bias", layer.bias)
+            if w.dim() == 3:
+                h = torch.baddbmm(b.unsqueeze(2), w, h.unsqueeze(2)).squeeze(2)
+            else:
+                h = torch.addmm(b, h, w.t())
+            if i < last:
+                h = self._act(h)
+        return h
+
+    def expanded_params(self, n: int) -> dict[str, Tensor]:
+        """Every parameter repeated along a new leading batch dim ``[n, *shape]``, as
+        independent leaves with ``requires_grad`` (for per-sample gradients)."""
+        return {name: p.detach().unsqueeze(0).expand(n, *p.shape).clone().requires_grad_()
+                for name, p in self.named_parameters()}
