@@ -1,0 +1,80 @@
+"""Batched closed-loop rollout: ``x_{k+1} = f(x_k, bound(pi_theta(x_k, k)), params)``.
+
+:func:`rollout` is differentiable end to end (training); :func:`simulate_chunks` samples
+and simulates many scenarios without gradients, a chunk at a time, in bounded memory (risk).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from stlsynth.controller import Controller
+from stlsynth.dynamics.base import Dynamics
+from stlsynth.errors import UsageError
+from stlsynth.sampling import sample_scenarios
+from stlsynth.spec.model import Spec
+
+#: Default scenarios per chunk in :func:`simulate_chunks` (one sampling block).
+CHUNK = 2**16
+
+
+def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapping[str, Tensor],
+            horizon: int, controller_params: Mapping[str, Tensor] | None = None) -> Tensor:
+    """Closed-loop trajectories ``[N, H+1, n]`` from ``x0 [N, n]`` with ``params {name: [N]}``.
+
+    ``controller_params`` is passed to the controller's functional form (unbatched or
+    batched per sample), so gradients flow to it; otherwise to the module's parameters.
+    """
+    if x0.dim() != 2 or x0.shape[1] != dynamics.n_states:
+        raise UsageError(f"Initial states must be [N, {dynamics.n_states}] for dynamics "
+                         f'"{dynamics.name}", got {list(x0.shape)}.')
+    if controller.n_states != dynamics.n_states or controller.n_controls != dynamics.n_controls:
+        raise UsageError(f"The controller maps {controller.n_states} states to "
+                         f"{controller.n_controls} controls but dynamics \"{dynamics.name}\" has "
+                         f"{dynamics.n_states} states and {dynamics.n_controls} controls. "
+                         "Use a controller built for this dynamics.")
+    xs = [x0]
+    x = x0
+    for k in range(horizon):
+        raw = controller(x, k, controller_params)
+        x = dynamics.step(x, dynamics.bound(raw), params, k)
+        xs.append(x)
+    return torch.stack(xs, dim=1)
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """Scenarios ``start .. stop-1``: ``x0 [M, n]``, ``params {name: [M]}``,
+    trajectories ``traj [M, H+1, n]``."""
+
+    start: int
+    stop: int
+    x0: Tensor
+    params: dict[str, Tensor]
+    traj: Tensor
+
+
+def simulate_chunks(spec: Spec, dynamics: Dynamics, controller: Controller, n: int,
+                    seed: int = 0, chunk_size: int = CHUNK,
+                    device: torch.device | str | None = None, dtype: torch.dtype | None = None,
+                    start: int = 0) -> Iterator[Chunk]:
+    """Sample and simulate scenarios ``start .. start+n-1`` (seeded, chunk-size independent),
+    yielding one :class:`Chunk` at a time, without gradients.
+
+    ``device``/``dtype`` default to the controller's; the controller is not moved.
+    """
+    if n < 0 or chunk_size < 1:
+        raise UsageError(f"Need n >= 0 and chunk_size >= 1, got n={n}, chunk_size={chunk_size}.")
+    ref = next(controller.parameters())
+    device = ref.device if device is None else torch.device(device)
+    dtype = ref.dtype if dtype is None else dtype
+    with torch.no_grad():
+        for a in range(start, start + n, chunk_size):
+            b = min(a + chunk_size, start + n)
+            x0, params = sample_scenarios(spec, dynamics, a, b, seed=seed, dtype=dtype,
+                                          device=device)
+            yield Chunk(a, b, x0, params, rollout(dynamics, controller, x0, params, spec.horizon))
