@@ -1,0 +1,149 @@
+"""The model file: round trip, atomic write, and refusal of missing/truncated/foreign/hostile
+files with nothing executed."""
+
+from __future__ import annotations
+
+import os
+import pickle
+from pathlib import Path
+
+import pytest
+import torch
+from handmade_specs import unicycle_spec
+
+from stlsynth import modelfile
+from stlsynth.controller import Controller
+from stlsynth.dynamics.unicycle import Unicycle
+from stlsynth.errors import ModelFileError, UsageError
+from stlsynth.modelfile import FORMAT, load_model, save_model
+
+SPEC = unicycle_spec()
+
+
+@pytest.fixture(autouse=True)
+def _spec_double(monkeypatch):
+    """Re-checking stored spec text is the front end's job; here the text maps to SPEC."""
+    monkeypatch.setattr(modelfile, "_recheck_spec", lambda text, filename, base_dir: SPEC)
+
+
+def _ctrl(seed=0):
+    return Controller(3, 2, (5,), generator=torch.Generator().manual_seed(seed))
+
+
+def _save(tmp_path, **kw):
+    return save_model(tmp_path / "m.pt", spec=SPEC, controller=_ctrl(), seed=3,
+                      options={"rho": 0.3, "hidden": [5]}, metrics={"E_rob": 0.61}, **kw)
+
+
+def test_round_trip(tmp_path):
+    path = _save(tmp_path, extra={"history": [1.0, 2.0]})
+    m = load_model(path)
+    assert isinstance(m.dynamics, Unicycle) and m.spec is SPEC
+    x = torch.randn(4, 3)
+    assert torch.equal(m.controller(x, 2), _ctrl()(x, 2))
+    assert m.options == {"rho": 0.3, "hidden": [5]} and m.seed == 3
+    assert m.metrics == {"E_rob": 0.61} and m.extra == {"history": [1.0, 2.0]}
+    assert set(m.versions) == {"stlsynth", "torch", "python", "numpy"}
+    assert m.cbf is None and m.path == path and m.created
+    raw = torch.load(path, weights_only=True)
+    assert raw["format"] == FORMAT and raw["spec_text"] == SPEC.source
+    assert [p.name for p in tmp_path.iterdir()] == ["m.pt"]  # no temporary file left behind
+
+
+def test_atomic_write_keeps_old_file_on_failure(tmp_path, monkeypatch):
+    path = _save(tmp_path)
+    before = path.read_bytes()
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", boom)
+    with pytest.raises(OSError, match="disk full"):
+        _save(tmp_path)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["m.pt"]
+
+
+def test_non_plain_fields_are_rejected_at_save(tmp_path):
+    with pytest.raises(TypeError, match="options"):
+        save_model(tmp_path / "m.pt", spec=SPEC, controller=_ctrl(), options={"f": object()})
+    with pytest.raises(UsageError, match="does not exist"):
+        save_model(tmp_path / "nope" / "m.pt", spec=SPEC, controller=_ctrl())
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ModelFileError, match="not found"):
+        load_model(tmp_path / "absent.pt")
+
+
+def test_truncated_file(tmp_path):
+    path = _save(tmp_path)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ModelFileError, match="truncated"):
+        load_model(path)
+    path.write_bytes(b"")
+    with pytest.raises(ModelFileError):
+        load_model(path)
+
+
+def test_foreign_files(tmp_path):
+    p = tmp_path / "sd.pt"
+    torch.save(_ctrl().state_dict(), p)
+    with pytest.raises(ModelFileError, match="plain state_dict"):
+        load_model(p)
+    torch.save({"format": "other-tool", "w": torch.zeros(2)}, p)
+    with pytest.raises(ModelFileError, match='"other-tool" file'):
+        load_model(p)
+    torch.save([1, 2, 3], p)
+    with pytest.raises(ModelFileError, match="no format tag"):
+        load_model(p)
+    p.write_text("not a model at all\n")
+    with pytest.raises(ModelFileError):
+        load_model(p)
+
+
+def test_wrong_version_and_missing_keys(tmp_path):
+    path = _save(tmp_path)
+    data = torch.load(path, weights_only=True)
+    torch.save({**data, "format_version": 99}, path)
+    with pytest.raises(ModelFileError, match="version 99"):
+        load_model(path)
+    del data["controller_state"]
+    torch.save(data, path)
+    with pytest.raises(ModelFileError, match="lacks controller_state"):
+        load_model(path)
+
+
+def test_damaged_weights(tmp_path):
+    path = _save(tmp_path)
+    data = torch.load(path, weights_only=True)
+    data["controller_state"]["layers.0.weight"] = torch.zeros(3, 3)
+    torch.save(data, path)
+    with pytest.raises(ModelFileError, match="do not fit"):
+        load_model(path)
+
+
+class _Evil:
+    """Unpickling this would create a file (proof that code ran)."""
+
+    def __init__(self, target: Path):
+        self.target = target
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.target}",))
+
+
+@pytest.mark.parametrize("writer", ["torch", "pickle"])
+def test_hostile_pickle_is_refused_and_not_executed(tmp_path, writer):
+    marker = tmp_path / "PWNED"
+    path = tmp_path / "evil.pt"
+    payload = {"format": FORMAT, "format_version": 1, "x": _Evil(marker)}
+    if writer == "torch":
+        torch.save(payload, path)
+    else:
+        with open(path, "wb") as fh:
+            pickle.dump(payload, fh)
+    with pytest.raises(ModelFileError, match="nothing in it was executed"):
+        load_model(path)
+    assert not marker.exists()
