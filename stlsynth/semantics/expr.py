@@ -1,0 +1,155 @@
+"""Arithmetic expressions (AST) lowered to torch functions over state tensors.
+
+``lower_expr(expr, states, consts)`` compiles once into a closure ``fn(X[..., n]) -> [...]``
+that works for any float dtype and device. Constant sub-expressions are folded at lowering
+time, so ``2/3*((x-2)^2 + ...)`` costs one multiply by a Python float per evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+
+import torch
+
+from stlsynth.errors import UsageError, did_you_mean
+from stlsynth.spec import ast
+
+ExprFn = Callable[[torch.Tensor], torch.Tensor]
+_Lowered = float | Callable[[torch.Tensor], torch.Tensor]
+
+_UNARY_TORCH = {"exp": torch.exp, "log": torch.log, "sqrt": torch.sqrt, "sin": torch.sin,
+                "cos": torch.cos, "tan": torch.tan, "tanh": torch.tanh, "abs": torch.abs}
+_UNARY_MATH = {"exp": math.exp, "log": math.log, "sqrt": math.sqrt, "sin": math.sin,
+               "cos": math.cos, "tan": math.tan, "tanh": math.tanh, "abs": abs}
+
+
+def lower_expr(expr: ast.Expr, states: Sequence[str],
+               consts: Mapping[str, float] | None = None) -> ExprFn:
+    """Compile an expression into ``fn(X[..., n]) -> [...]``.
+
+    Args:
+        expr: an AST expression over state names, constants and numbers.
+        states: state names; ``X[..., i]`` is ``states[i]``.
+        consts: named constants (the built-ins ``pi`` and ``e`` are always known).
+
+    Raises:
+        UsageError: an unknown name or function, a wrong arity, or a constant
+            sub-expression with no value (``log(-1)``, ``1/0``).
+    """
+    index = {s: i for i, s in enumerate(states)}
+    table = {**ast.BUILTIN_CONSTANTS, **dict(consts or {})}
+    lowered = _Lowering(index, table).run(expr)
+    if isinstance(lowered, float):
+        value = lowered
+
+        def constant(X: torch.Tensor) -> torch.Tensor:
+            return X.new_full(X.shape[:-1], value)
+
+        return constant
+    return lowered
+
+
+class _Lowering:
+    def __init__(self, index: dict[str, int], consts: dict[str, float]):
+        self.index, self.consts = index, consts
+
+    def run(self, e: ast.Expr) -> _Lowered:
+        if isinstance(e, ast.Num):
+            return float(e.value)
+        if isinstance(e, ast.Name):
+            return self._name(e.id)
+        if isinstance(e, ast.Neg):
+            f = self.run(e.arg)
+            if isinstance(f, float):
+                return -f
+            return lambda X: -f(X)
+        if isinstance(e, ast.BinOp):
+            return self._binop(e.op, self.run(e.left), self.run(e.right))
+        if isinstance(e, ast.Call):
+            return self._call(e)
+        raise UsageError(f"Cannot lower expression node {type(e).__name__}.")
+
+    def _name(self, name: str) -> _Lowered:
+        if name in self.index:
+            i = self.index[name]
+            return lambda X: X[..., i]
+        if name in self.consts:
+            return float(self.consts[name])
+        known = [*self.index, *self.consts]
+        raise UsageError(f'Unknown name "{name}" in an expression.{did_you_mean(name, known)}'
+                         f" Known states: {', '.join(self.index) or 'none'}; constants: "
+                         f"{', '.join(self.consts)}.")
+
+    def _binop(self, op: str, l: _Lowered, r: _Lowered) -> _Lowered:
+        if isinstance(l, float) and isinstance(r, float):
+            return _const(lambda: _FOLD[op](l, r), f"{l} {op} {r}")
+        if op == "^" and isinstance(r, float):
+            if r == 2.0:
+                return lambda X: torch.square(l(X))
+            if r == 1.0:
+                return l
+            return lambda X: l(X) ** r
+        if isinstance(l, float):
+            return {"+": lambda X: l + r(X), "-": lambda X: l - r(X),
+                    "*": lambda X: l * r(X), "/": lambda X: l / r(X),
+                    "^": lambda X: torch.pow(l, r(X))}[op]
+        if isinstance(r, float):
+            return {"+": lambda X: l(X) + r, "-": lambda X: l(X) - r,
+                    "*": lambda X: l(X) * r, "/": lambda X: l(X) / r}[op]
+        return {"+": lambda X: l(X) + r(X), "-": lambda X: l(X) - r(X),
+                "*": lambda X: l(X) * r(X), "/": lambda X: l(X) / r(X),
+                "^": lambda X: torch.pow(l(X), r(X))}[op]
+
+    def _call(self, e: ast.Call) -> _Lowered:
+        if e.func not in ast.FUNCTIONS:
+            raise UsageError(f'Unknown function "{e.func}".{did_you_mean(e.func, ast.FUNCTIONS)}'
+                             f" Known functions: {', '.join(ast.FUNCTIONS)}.")
+        arity = ast.FUNCTIONS[e.func]
+        if (arity is None and not e.args) or (arity is not None and len(e.args) != arity):
+            want = "one or more arguments" if arity is None else f"{arity} argument(s)"
+            raise UsageError(f"{e.func}() takes {want}, got {len(e.args)}.")
+        args = [self.run(a) for a in e.args]
+        if e.func in _UNARY_TORCH:
+            (f,) = args
+            if isinstance(f, float):
+                return _const(lambda: _UNARY_MATH[e.func](f), f"{e.func}({f})")
+            tf = _UNARY_TORCH[e.func]
+            return lambda X: tf(f(X))
+        return _minmax(e.func, args)
+
+
+def _minmax(func: str, args: list[_Lowered]) -> _Lowered:
+    consts = [a for a in args if isinstance(a, float)]
+    fns = [a for a in args if not isinstance(a, float)]
+    c = (min if func == "min" else max)(consts) if consts else None
+    if not fns:
+        return c
+    pair = torch.minimum if func == "min" else torch.maximum
+
+    def tensors(X: torch.Tensor) -> torch.Tensor:
+        out = fns[0](X)
+        for f in fns[1:]:
+            out = pair(out, f(X))
+        return out
+
+    if c is None:
+        return tensors if len(fns) > 1 else fns[0]
+    if func == "min":
+        return lambda X: torch.clamp(tensors(X), max=c)
+    return lambda X: torch.clamp(tensors(X), min=c)
+
+
+_FOLD = {"+": lambda a, b: a + b, "-": lambda a, b: a - b, "*": lambda a, b: a * b,
+         "/": lambda a, b: a / b, "^": lambda a, b: a ** b}
+
+
+def _const(compute: Callable[[], float], text: str) -> float:
+    try:
+        value = compute()
+    except (ZeroDivisionError, ValueError, OverflowError) as exc:
+        raise UsageError(f"The constant sub-expression {text} has no real value ({exc}); "
+                         "fix the expression.") from None
+    if isinstance(value, complex):
+        raise UsageError(f"The constant sub-expression {text} is not real; fix the expression.")
+    return float(value)

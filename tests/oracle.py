@@ -1,0 +1,124 @@
+"""A slow, obviously-correct oracle of the exact STL robustness: plain Python, no torch.
+
+Straight from the definitions, on the AST as the user wrote it: lists, loops, ``math``.
+Negation is pushed to the predicates by carrying a polarity (``neg``), which is what the
+quantitative semantics of a negated formula means here: ``!in(R)`` is R's outside barrier
+when one is declared (else minus the inside barrier), ``!(e1 >= e2)`` is ``e2 - e1``, and the
+operators swap with their duals. It shares no code with ``stlsynth.semantics``.
+"""
+
+from __future__ import annotations
+
+import math
+
+from stlsynth.spec import ast
+
+INF = math.inf
+
+
+def eval_expr(e, state: dict[str, float], consts: dict[str, float]) -> float:
+    """Value of an AST expression at one state (a dict name -> float)."""
+    if isinstance(e, ast.Num):
+        return float(e.value)
+    if isinstance(e, ast.Name):
+        if e.id in state:
+            return state[e.id]
+        return {**ast.BUILTIN_CONSTANTS, **consts}[e.id]
+    if isinstance(e, ast.Neg):
+        return -eval_expr(e.arg, state, consts)
+    if isinstance(e, ast.BinOp):
+        a, b = eval_expr(e.left, state, consts), eval_expr(e.right, state, consts)
+        if e.op == "+":
+            return a + b
+        if e.op == "-":
+            return a - b
+        if e.op == "*":
+            return a * b
+        if e.op == "/":
+            return a / b
+        return a ** b
+    args = [eval_expr(a, state, consts) for a in e.args]
+    if e.func == "min":
+        return min(args)
+    if e.func == "max":
+        return max(args)
+    fn = {"exp": math.exp, "log": math.log, "sqrt": math.sqrt, "sin": math.sin,
+          "cos": math.cos, "tan": math.tan, "tanh": math.tanh, "abs": abs}[e.func]
+    return fn(args[0])
+
+
+def robustness(f, trace: list[list[float]], t: int, states: tuple[str, ...],
+               regions: dict, consts: dict | None = None, neg: bool = False) -> float:
+    """Robustness of formula ``f`` (negated when ``neg``) at step ``t`` of ``trace``.
+
+    ``trace[k]`` is the list of state values at step k; ``regions`` maps a name to an
+    object with ``inside`` and ``outside`` (None or an expression) barriers.
+    """
+    consts = consts or {}
+
+    def rob(g, k: int, n: bool) -> float:
+        return robustness(g, trace, k, states, regions, consts, n)
+
+    def at(e, k: int) -> float:
+        return eval_expr(e, dict(zip(states, trace[k], strict=True)), consts)
+
+    if isinstance(f, ast.BoolConst):
+        truth = f.value != neg
+        return INF if truth else -INF
+    if isinstance(f, ast.Compare):
+        margin = at(f.left, t) - at(f.right, t)
+        if f.op in ("<", "<="):
+            margin = -margin
+        return -margin if neg else margin
+    if isinstance(f, ast.InRegion):
+        region = regions[f.region]
+        if not neg:
+            return at(region.inside, t)
+        if region.outside is not None:
+            return at(region.outside, t)
+        return -at(region.inside, t)
+    if isinstance(f, ast.Not):
+        return rob(f.arg, t, not neg)
+    if isinstance(f, ast.And):
+        values = [rob(g, t, neg) for g in f.args]
+        return max(values) if neg else min(values)
+    if isinstance(f, ast.Or):
+        values = [rob(g, t, neg) for g in f.args]
+        return min(values) if neg else max(values)
+    if isinstance(f, ast.Implies):
+        return rob(ast.Or((ast.Not(f.left), f.right)), t, neg)
+    if isinstance(f, ast.Always):
+        values = [rob(f.arg, t + k, neg) for k in range(f.a, f.b + 1)]
+        return max(values) if neg else min(values)
+    if isinstance(f, ast.Eventually):
+        values = [rob(f.arg, t + k, neg) for k in range(f.a, f.b + 1)]
+        return min(values) if neg else max(values)
+    if isinstance(f, ast.Until):
+        # right at some t+k, k in [a, b], and left at every step t .. t+k-1
+        best = INF if neg else -INF
+        for k in range(f.a, f.b + 1):
+            r = rob(f.right, t + k, neg)
+            lefts = [rob(f.left, t + j, neg) for j in range(0, k)]
+            if neg:  # !(l U r): for every k, !r at t+k or !l somewhere before
+                value = max([r, *lefts])
+                best = min(best, value)
+            else:
+                value = min([r, *lefts])
+                best = max(best, value)
+        return best
+    raise TypeError(f"not a formula: {f!r}")
+
+
+def horizon(f) -> int:
+    """The last step (relative) the formula looks at, straight from the definitions."""
+    if isinstance(f, ast.BoolConst | ast.Compare | ast.InRegion):
+        return 0
+    if isinstance(f, ast.Not):
+        return horizon(f.arg)
+    if isinstance(f, ast.And | ast.Or):
+        return max(horizon(g) for g in f.args)
+    if isinstance(f, ast.Implies):
+        return max(horizon(f.left), horizon(f.right))
+    if isinstance(f, ast.Always | ast.Eventually):
+        return f.b + horizon(f.arg)
+    return max(f.b + horizon(f.right), f.b - 1 + horizon(f.left) if f.b > 0 else 0)
