@@ -1,0 +1,607 @@
+"""SpecFile -> checked :class:`~stlsynth.spec.model.Spec`, reporting every fault at once.
+
+Rules (see docs/spec-language.md): names are declared before they are used (constants,
+regions and named formulas; state names come from the dynamics plugin or ``signals``);
+intervals are non-empty and fit the horizon; initial sets cover every state exactly once;
+parameters belong to the plugin. Each fault becomes a located
+:class:`~stlsynth.errors.Diagnostic`; all of them are raised together as one
+:class:`~stlsynth.errors.SpecError`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from types import MappingProxyType
+
+from stlsynth.errors import Diagnostic, SourcePos, SpecError, UsageError, did_you_mean
+from stlsynth.spec import ast
+from stlsynth.spec.model import BallSet, BoxSet, ParamRange, Region, Reward, Spec
+
+#: Words the formula syntax owns; a state, constant, region or formula may not take them.
+RESERVED = frozenset({"F", "G", "U", "in", "true", "false"})
+WEIGHT_FORMS = ("squared", "softmax")
+
+_MATH = {"exp": math.exp, "log": math.log, "sqrt": math.sqrt, "sin": math.sin,
+         "cos": math.cos, "tan": math.tan, "tanh": math.tanh, "abs": abs,
+         "min": min, "max": max}
+_SINGLE = {ast.DynamicsDecl: "dynamics", ast.SignalsDecl: "signals", ast.HorizonDecl: "horizon",
+           ast.RewardDecl: "reward", ast.WeightsDecl: "weights", ast.SpecDecl: "spec"}
+
+
+def needed_steps(formula: ast.Formula) -> int:
+    """The last step (from 0) that ``formula`` looks at; references must be inlined.
+
+    Predicates need 0; ``F/G[a,b] phi`` need ``b + need(phi)``; ``l U[a,b] r`` needs
+    ``b + max(need(l), need(r))``; Boolean operators take the maximum.
+    """
+    match formula:
+        case ast.BoolConst() | ast.Compare() | ast.InRegion():
+            return 0
+        case ast.Not(arg=arg):
+            return needed_steps(arg)
+        case ast.And(args=args) | ast.Or(args=args):
+            return max(needed_steps(a) for a in args)
+        case ast.Implies(left=left, right=right):
+            return max(needed_steps(left), needed_steps(right))
+        case ast.Eventually(b=b, arg=arg) | ast.Always(b=b, arg=arg):
+            return b + needed_steps(arg)
+        case ast.Until(b=b, left=left, right=right):
+            return b + max(needed_steps(left), needed_steps(right))
+    raise TypeError(f"needed_steps: not an inlined formula: {formula!r}")
+
+
+def _line(pos: SourcePos | None) -> str:
+    return f"line {pos.line}" if pos is not None else "another line"
+
+
+def _listing(names) -> str:
+    names = list(names)
+    return ", ".join(names) if names else "none"
+
+
+class _EvalError(Exception):
+    def __init__(self, pos: SourcePos | None, message: str):
+        super().__init__(message)
+        self.pos = pos
+        self.message = message
+
+
+class _Checker:
+    def __init__(self, specfile: ast.SpecFile, base_dir: Path | None):
+        self.specfile = specfile
+        self.base_dir = base_dir
+        self.diags: list[Diagnostic] = []
+        self.states: tuple[str, ...] = ()
+        self.states_known = True
+        self.plugin_params: Mapping | None = None
+        self.dynamics_name: str | None = None
+        self.consts: dict[str, float] = dict(ast.BUILTIN_CONSTANTS)
+        self.const_pos: dict[str, SourcePos | None] = {}
+        self.regions: dict[str, Region] = {}
+        self.region_pos: dict[str, SourcePos | None] = {}
+        self.formulas: dict[str, ast.Formula] = {}
+        self.formula_pos: dict[str, SourcePos | None] = {}
+        self.current_formula: str | None = None
+        # every name declared anywhere, for "declared later" messages
+        self.later: dict[str, tuple[str, SourcePos | None]] = {}
+        for d in specfile.decls:
+            if isinstance(d, ast.ConstDecl):
+                self.later.setdefault(d.name, ("constant", d.pos))
+            elif isinstance(d, ast.RegionDecl):
+                self.later.setdefault(d.name, ("region", d.pos))
+            elif isinstance(d, ast.FormulaDecl):
+                self.later.setdefault(d.name, ("formula", d.pos))
+
+    def err(self, pos: SourcePos | None, message: str) -> None:
+        self.diags.append(Diagnostic(pos, message))
+
+    # ------------------------------------------------------------------ names
+    def _state_list(self) -> str:
+        consts = [c for c in self.consts if c not in ast.BUILTIN_CONSTANTS]
+        return (f"States: {_listing(self.states)}; constants: "
+                f"{_listing(list(ast.BUILTIN_CONSTANTS) + consts)}.")
+
+    def _declared_later(self, name: str, kind: str) -> str | None:
+        if name in self.later and self.later[name][0] == kind:
+            where = _line(self.later[name][1])
+            return (f'{kind.capitalize()} "{name}" is used before it is declared ({where}). '
+                    "Move its declaration above this line.")
+        return None
+
+    def _unknown_name(self, node: ast.Name) -> None:
+        name = node.id
+        if not self.states_known:
+            return  # the dynamics failed to load; its error already explains
+        if name in self.regions:
+            self.err(node.pos, f'"{name}" is a region, not a value. Use it in a formula as '
+                               f'"in({name})", or write its barrier expression here.')
+            return
+        if name in self.formulas:
+            self.err(node.pos, f'"{name}" is a named formula, not a value; formulas cannot '
+                               "appear inside arithmetic.")
+            return
+        later = self._declared_later(name, "constant")
+        if later:
+            self.err(node.pos, later)
+            return
+        known = list(self.states) + list(self.consts)
+        self.err(node.pos, f'Unknown name "{name}".{did_you_mean(name, known)} '
+                           f"{self._state_list()}")
+
+    def check_name_free(self, name: str, pos: SourcePos | None, kind: str) -> bool:
+        """A new constant, region or formula name: not reserved, not taken."""
+        if name in RESERVED:
+            self.err(pos, f'"{name}" is a reserved word of the formula syntax and cannot name '
+                          f"a {kind}. Choose another name.")
+            return False
+        if kind != "region" and name in self.states:
+            self.err(pos, f'"{name}" is already a state name; choose another name for the {kind}.')
+            return False
+        if kind != "region" and name in ast.BUILTIN_CONSTANTS:
+            self.err(pos, f'"{name}" is a built-in constant; choose another name for the {kind}.')
+            return False
+        # regions have their own namespace; constants and formulas share one
+        for other, table in (("constant", self.const_pos), ("region", self.region_pos),
+                             ("formula", self.formula_pos)):
+            if name in table and (other == "region") == (kind == "region"):
+                self.err(pos, f'Duplicate name "{name}": a {other} of that name is declared at '
+                              f"{_line(table[name])}. Rename one of them.")
+                return False
+        return True
+
+    # ------------------------------------------------------------------ expressions
+    def check_expr(self, expr: ast.Expr, allow_states: bool = True) -> None:
+        """Report unknown names and functions and wrong arities in ``expr``."""
+        match expr:
+            case ast.Num():
+                pass
+            case ast.Name(id=name):
+                if name in self.consts:
+                    return
+                if name in self.states:
+                    if not allow_states:
+                        self.err(expr.pos, f'A constant value cannot depend on the state '
+                                           f'"{name}"; use numbers and constants here.')
+                    return
+                self._unknown_name(expr)
+            case ast.Neg(arg=arg):
+                self.check_expr(arg, allow_states)
+            case ast.BinOp(left=left, right=right):
+                self.check_expr(left, allow_states)
+                self.check_expr(right, allow_states)
+            case ast.Call(func=func, args=args):
+                if func not in ast.FUNCTIONS:
+                    self.err(expr.pos, f'Unknown function "{func}".'
+                                       f"{did_you_mean(func, ast.FUNCTIONS)} Functions: "
+                                       f"{', '.join(ast.FUNCTIONS)}.")
+                else:
+                    arity = ast.FUNCTIONS[func]
+                    if arity is not None and len(args) != arity:
+                        self.err(expr.pos, f'"{func}" takes {arity} argument'
+                                           f'{"s" if arity != 1 else ""}, got {len(args)}.')
+                    elif arity is None and not args:
+                        self.err(expr.pos, f'"{func}" needs at least one argument.')
+                for a in args:
+                    self.check_expr(a, allow_states)
+
+    def _eval(self, expr: ast.Expr) -> float:
+        match expr:
+            case ast.Num(value=v):
+                return v
+            case ast.Name(id=name):
+                return self.consts[name]
+            case ast.Neg(arg=arg):
+                return -self._eval(arg)
+            case ast.BinOp(op=op, left=left, right=right):
+                a, b = self._eval(left), self._eval(right)
+                try:
+                    if op == "+":
+                        return a + b
+                    if op == "-":
+                        return a - b
+                    if op == "*":
+                        return a * b
+                    if op == "/":
+                        return a / b
+                    value = a ** b
+                    if isinstance(value, complex):
+                        raise ValueError("a negative number to a fractional power")
+                    return float(value)
+                except ZeroDivisionError:
+                    raise _EvalError(expr.pos, "Division by zero in a constant expression."
+                                     ) from None
+                except (OverflowError, ValueError) as exc:
+                    raise _EvalError(expr.pos, f"Cannot evaluate this constant expression "
+                                               f"({exc}).") from None
+            case ast.Call(func=func, args=args):
+                values = [self._eval(a) for a in args]
+                try:
+                    return float(_MATH[func](*values))
+                except (OverflowError, ValueError) as exc:
+                    raise _EvalError(expr.pos, f'Cannot evaluate "{func}" here ({exc}).'
+                                     ) from None
+        raise TypeError(f"not an expression: {expr!r}")
+
+    def value(self, expr: ast.Expr) -> float | None:
+        """The number a constant expression (numbers and constants only) stands for."""
+        before = len(self.diags)
+        self.check_expr(expr, allow_states=False)
+        if len(self.diags) > before or not self.states_known and self._mentions_unknown(expr):
+            return None
+        try:
+            result = self._eval(expr)
+        except _EvalError as exc:
+            self.err(exc.pos, exc.message)
+            return None
+        if not math.isfinite(result):
+            self.err(expr.pos, "This constant expression is not a finite number.")
+            return None
+        return result
+
+    def _mentions_unknown(self, expr: ast.Expr) -> bool:
+        match expr:
+            case ast.Name(id=name):
+                return name not in self.consts
+            case ast.Neg(arg=arg):
+                return self._mentions_unknown(arg)
+            case ast.BinOp(left=left, right=right):
+                return self._mentions_unknown(left) or self._mentions_unknown(right)
+            case ast.Call(args=args):
+                return any(self._mentions_unknown(a) for a in args)
+        return False
+
+    # ------------------------------------------------------------------ formulas
+    def formula(self, phi: ast.Formula) -> ast.Formula:
+        """Check ``phi`` and return it with references inlined."""
+        match phi:
+            case ast.BoolConst():
+                return phi
+            case ast.Compare(left=left, right=right):
+                self.check_expr(left)
+                self.check_expr(right)
+                return phi
+            case ast.InRegion(region=name):
+                if name not in self.regions:
+                    later = self._declared_later(name, "region")
+                    if later:
+                        self.err(phi.pos, later)
+                    else:
+                        self.err(phi.pos, f'Unknown region "{name}".'
+                                          f"{did_you_mean(name, self.regions)} Regions: "
+                                          f"{_listing(self.regions)}.")
+                return phi
+            case ast.Ref(name=name):
+                return self._ref(phi)
+            case ast.Not(arg=arg):
+                return dataclasses.replace(phi, arg=self.formula(arg))
+            case ast.And(args=args) | ast.Or(args=args):
+                return dataclasses.replace(phi, args=tuple(self.formula(a) for a in args))
+            case ast.Implies(left=left, right=right):
+                return dataclasses.replace(phi, left=self.formula(left),
+                                           right=self.formula(right))
+            case ast.Eventually(a=a, b=b, arg=arg) | ast.Always(a=a, b=b, arg=arg):
+                self._window(phi, a, b)
+                return dataclasses.replace(phi, arg=self.formula(arg))
+            case ast.Until(a=a, b=b, left=left, right=right):
+                self._window(phi, a, b)
+                return dataclasses.replace(phi, left=self.formula(left),
+                                           right=self.formula(right))
+        raise TypeError(f"not a formula: {phi!r}")
+
+    def _window(self, phi, a: int, b: int) -> None:
+        if a > b:
+            self.err(phi.pos, f"Empty interval [{a}, {b}]: the first bound must not exceed the "
+                              f"second. Write [{b}, {a}]?")
+
+    def _ref(self, ref: ast.Ref) -> ast.Formula:
+        name = ref.name
+        if name in self.formulas:
+            return self.formulas[name]
+        if name == self.current_formula:
+            self.err(ref.pos, f'Formula "{name}" refers to itself; named formulas cannot be '
+                              "recursive.")
+        elif (later := self._declared_later(name, "formula")) is not None:
+            self.err(ref.pos, later)
+        elif name in self.states or name in self.consts:
+            kind = "state" if name in self.states else "constant"
+            self.err(ref.pos, f'"{name}" is a {kind}, not a formula. Compare it with a '
+                              f'number, e.g. "{name} > 0".')
+        elif name in self.regions:
+            self.err(ref.pos, f'"{name}" is a region; write "in({name})" for "the state is '
+                              f'in {name}".')
+        elif self.states_known or self.formulas:
+            self.err(ref.pos, f'Unknown formula "{name}".{did_you_mean(name, self.formulas)} '
+                              f"Named formulas: {_listing(self.formulas)}.")
+        return ast.BoolConst(True, pos=ref.pos)
+
+    # ------------------------------------------------------------------ declarations
+    def run(self, source: str, filename: str | None) -> Spec:
+        decls = self.specfile.decls
+        first: dict[type, ast.Decl] = {}
+        for d in decls:
+            kind = type(d)
+            if kind in _SINGLE:
+                if kind in first:
+                    self.err(d.pos, f'Duplicate "{_SINGLE[kind]}" declaration; the first is at '
+                                    f"{_line(first[kind].pos)}. Keep one.")
+                else:
+                    first[kind] = d
+        dyn = first.get(ast.DynamicsDecl)
+        sig = first.get(ast.SignalsDecl)
+        self._states(dyn, sig)
+        if dyn is not None:
+            sig = None  # both declared (reported): check the rest as a control problem
+        horizon = self._horizon(first.get(ast.HorizonDecl))
+
+        init: list = []
+        covered: dict[str, SourcePos | None] = {}
+        params: list[ParamRange] = []
+        fixed: dict[str, float] = {}
+        param_seen: dict[str, SourcePos | None] = {}
+        reward = None
+        weights = "squared"
+        formula = None
+        first_init_pos = None
+        for d in decls:
+            match d:
+                case ast.ConstDecl():
+                    self._const(d)
+                case ast.InitBox() | ast.InitBall():
+                    first_init_pos = first_init_pos or d.pos
+                    if sig is not None:
+                        self.err(d.pos, 'A "signals" spec monitors recorded traces and has no '
+                                        'initial set; remove this "init" line (or declare '
+                                        '"dynamics" instead of "signals").')
+                        continue
+                    item = self._init(d, covered)
+                    if item is not None:
+                        init.append(item)
+                case ast.ParamDecl():
+                    if sig is not None:
+                        self.err(d.pos, 'A "signals" spec has no dynamics parameters; remove '
+                                        'this "param" line (or declare "dynamics").')
+                        continue
+                    self._param(d, params, fixed, param_seen)
+                case ast.RegionDecl():
+                    self._region(d)
+                case ast.RewardDecl() if d is first.get(ast.RewardDecl):
+                    reward = self._reward(d, horizon)
+                case ast.WeightsDecl() if d is first.get(ast.WeightsDecl):
+                    if d.form not in WEIGHT_FORMS:
+                        self.err(d.pos, f'Unknown weights form "{d.form}".'
+                                        f"{did_you_mean(d.form, WEIGHT_FORMS)} Use squared "
+                                        "(the paper's eq. 5, beta^2) or softmax (eq. 6).")
+                    else:
+                        weights = d.form
+                case ast.FormulaDecl():
+                    if self.check_name_free(d.name, d.pos, "formula"):
+                        self.current_formula = d.name
+                        body = self.formula(d.formula)
+                        self.current_formula = None
+                        self.formulas[d.name] = body
+                        self.formula_pos[d.name] = d.pos
+                case ast.SpecDecl() if d is first.get(ast.SpecDecl):
+                    formula = self.formula(d.formula)
+                    self._fits(d, formula, horizon)
+
+        if dyn is not None and self.states_known:
+            missing = [s for s in self.states if s not in covered]
+            if missing and first_init_pos is None:
+                self.err(None, f'Missing "init": give an initial set for the states '
+                               f'{", ".join(missing)}, e.g. "init '
+                               + ", ".join(f"{s} in [0, 1]" for s in missing) + '".')
+            elif missing:
+                self.err(first_init_pos, f"No initial set for the state"
+                                         f"{'s' if len(missing) > 1 else ''} "
+                                         f"{', '.join(missing)}: add "
+                                         + " / ".join(f'"{s} in [lo, hi]"' for s in missing)
+                                         + ' (or "= value") to an init line.')
+        if formula is None:
+            self.err(None, 'Missing "spec": state the formula to satisfy, e.g. '
+                           '"spec G[0, 10] x > 0".')
+        if self.diags:
+            order = sorted(range(len(self.diags)), key=lambda i: (
+                self.diags[i].pos is None, self.diags[i].pos.line if self.diags[i].pos else 0,
+                self.diags[i].pos.column if self.diags[i].pos else 0, i))
+            raise SpecError([self.diags[i] for i in order], source, filename)
+        return Spec(
+            source=source, filename=filename, dynamics=self.dynamics_name, states=self.states,
+            horizon=horizon, needed_steps=needed_steps(formula), formula=formula,
+            consts=MappingProxyType(dict(self.consts)),
+            regions=MappingProxyType(dict(self.regions)), init=tuple(init),
+            params=tuple(params), fixed_params=MappingProxyType(fixed), reward=reward,
+            weights=weights)
+
+    def _states(self, dyn, sig) -> None:
+        if dyn is not None and sig is not None:
+            later = max(dyn, sig, key=lambda d: (d.pos.line, d.pos.column) if d.pos else (0, 0))
+            self.err(later.pos, 'A spec declares either "dynamics" (a control problem) or '
+                                '"signals" (monitoring recorded traces), not both. Remove one.')
+        if dyn is not None:
+            try:
+                from stlsynth.dynamics.registry import lookup
+                cls = lookup(dyn.name, self.base_dir)
+            except UsageError as exc:
+                self.err(dyn.pos, exc.message)
+                self.states_known = False
+                return
+            self.dynamics_name = dyn.name
+            self.states = tuple(cls.state_names)
+            self.plugin_params = dict(cls.params)
+            bad = [s for s in self.states if s in RESERVED]
+            if bad:
+                self.err(dyn.pos, f'Dynamics "{dyn.name}" names a state {", ".join(bad)}, a '
+                                  "reserved word of the formula syntax; rename it in the plugin.")
+        elif sig is not None:
+            seen: set[str] = set()
+            for name in sig.names:
+                if name in RESERVED:
+                    self.err(sig.pos, f'"{name}" is a reserved word of the formula syntax and '
+                                      "cannot name a signal. Choose another name.")
+                elif name in seen:
+                    self.err(sig.pos, f'Signal "{name}" is listed twice.')
+                elif name in ast.BUILTIN_CONSTANTS:
+                    self.err(sig.pos, f'"{name}" is a built-in constant and cannot name a signal.')
+                seen.add(name)
+            self.states = tuple(dict.fromkeys(sig.names))
+        else:
+            self.err(None, 'Missing "dynamics NAME" (a control problem, e.g. "dynamics '
+                           'unicycle") or "signals a, b, ..." (monitoring recorded traces).')
+            self.states_known = False
+
+    def _horizon(self, decl) -> int:
+        if decl is None:
+            self.err(None, 'Missing "horizon": say how many steps a trajectory has, e.g. '
+                           '"horizon 20" (steps 0..20).')
+            return 0
+        if decl.steps < 1:
+            self.err(decl.pos, "The horizon must be at least 1 step.")
+        return decl.steps
+
+    def _const(self, d: ast.ConstDecl) -> None:
+        if not self.check_name_free(d.name, d.pos, "constant"):
+            return
+        value = self.value(d.value)
+        self.const_pos[d.name] = d.pos
+        self.consts[d.name] = value if value is not None else 0.0
+
+    def _state_name(self, name: str, pos, what: str) -> bool:
+        if name in self.states:
+            return True
+        self.err(pos, f'Unknown state "{name}" in {what}.{did_you_mean(name, self.states)} '
+                      f"States of {self.dynamics_name}: {_listing(self.states)}.")
+        return False
+
+    def _cover(self, name: str, pos, covered: dict) -> None:
+        if name in covered:
+            self.err(pos, f'State "{name}" already has an initial set ({_line(covered[name])}); '
+                          "give each state exactly one.")
+        else:
+            covered[name] = pos
+
+    def _init(self, d, covered: dict):
+        if not self.states_known:
+            return None
+        if isinstance(d, ast.InitBox):
+            names, los, his, ok = [], [], [], True
+            for item in d.intervals:
+                if not self._state_name(item.name, item.pos, "init"):
+                    ok = False
+                    continue
+                self._cover(item.name, item.pos, covered)
+                lo = self.value(item.lo)
+                hi = lo if item.fixed else self.value(item.hi)
+                if lo is None or hi is None:
+                    ok = False
+                    continue
+                if lo > hi:
+                    self.err(item.pos, f'Empty initial interval for "{item.name}": '
+                                       f"{lo!r} > {hi!r}. Write [low, high].")
+                    ok = False
+                names.append(item.name)
+                los.append(lo)
+                his.append(hi)
+            return BoxSet(tuple(names), tuple(los), tuple(his)) if ok else None
+        ok = True
+        for name in d.names:
+            if not self._state_name(name, d.pos, "init"):
+                ok = False
+            else:
+                self._cover(name, d.pos, covered)
+        if len(d.center) != len(d.names):
+            self.err(d.pos, f"The {'sphere' if d.surface else 'ball'} is over {len(d.names)} "
+                            f"state{'s' if len(d.names) != 1 else ''} but its centre has "
+                            f"{len(d.center)} coordinate{'s' if len(d.center) != 1 else ''}; "
+                            "give one per state.")
+            ok = False
+        center = [self.value(c) for c in d.center]
+        radius = self.value(d.radius)
+        if radius is not None and radius <= 0:
+            self.err(d.radius.pos or d.pos, f"The radius must be positive, got {radius!r}.")
+            ok = False
+        if not ok or radius is None or any(c is None for c in center):
+            return None
+        return BallSet(tuple(d.names), tuple(center), radius, surface=d.surface)
+
+    def _param(self, d: ast.ParamDecl, params: list, fixed: dict, seen: dict) -> None:
+        item = d.interval
+        if not self.states_known:
+            return
+        known = self.plugin_params or {}
+        if item.name not in known:
+            if known:
+                listing = f"Its parameters: {', '.join(known)}."
+            else:
+                listing = "It has no parameters."
+            self.err(d.pos, f'Dynamics "{self.dynamics_name}" has no parameter "{item.name}".'
+                            f"{did_you_mean(item.name, known)} {listing}")
+            return
+        if item.name in seen:
+            self.err(d.pos, f'Parameter "{item.name}" is declared twice (first at '
+                            f"{_line(seen[item.name])}); keep one.")
+            return
+        seen[item.name] = d.pos
+        lo = self.value(item.lo)
+        hi = lo if item.fixed else self.value(item.hi)
+        if lo is None or hi is None:
+            return
+        if item.fixed:
+            fixed[item.name] = lo
+        elif lo > hi:
+            self.err(d.pos, f'Empty range for parameter "{item.name}": {lo!r} > {hi!r}. '
+                            "Write [low, high].")
+        else:
+            params.append(ParamRange(item.name, lo, hi))
+
+    def _region(self, d: ast.RegionDecl) -> None:
+        if not self.check_name_free(d.name, d.pos, "region"):
+            return
+        self.check_expr(d.inside)
+        if d.outside is not None:
+            self.check_expr(d.outside)
+        self.regions[d.name] = Region(d.name, d.inside, d.outside)
+        self.region_pos[d.name] = d.pos
+
+    def _reward(self, d: ast.RewardDecl, horizon: int):
+        self.check_expr(d.expr)
+        discount = 1.0
+        if d.discount is not None:
+            value = self.value(d.discount)
+            if value is not None and not 0 < value <= 1:
+                self.err(d.discount.pos or d.pos, f"The discount must lie in (0, 1], got "
+                                                  f"{value!r}.")
+            discount = value if value is not None else 1.0
+        start, end = d.window if d.window is not None else (0, horizon)
+        if start > end:
+            self.err(d.pos, f"Empty reward window [{start}, {end}]: the first step must not "
+                            "exceed the last.")
+        elif horizon >= 1 and end > horizon:
+            self.err(d.pos, f"The reward window [{start}, {end}] lies outside the horizon "
+                            f"[0, {horizon}]; use steps between 0 and {horizon}.")
+        return Reward(d.expr, discount, start, end)
+
+    def _fits(self, d: ast.SpecDecl, formula: ast.Formula, horizon: int) -> None:
+        need = needed_steps(formula)
+        if horizon >= 1 and need > horizon:
+            self.err(d.formula.pos or d.pos,
+                     f"The formula looks at steps up to {need} but the horizon is {horizon}. "
+                     f'Raise it to "horizon {need}" or shorten the intervals.')
+
+
+def check_spec(specfile: ast.SpecFile, source: str = "", filename: str | None = None,
+               base_dir: str | Path | None = None) -> Spec:
+    """Validate a parsed spec and build the :class:`~stlsynth.spec.model.Spec`.
+
+    Args:
+        specfile: the parsed file.
+        source, filename: the text and its name, for error rendering and ``Spec.source``.
+        base_dir: where relative ``dynamics path/file.py:Name`` resolve (the spec's folder).
+
+    Raises:
+        SpecError: every fault found, each with its position.
+    """
+    base = Path(base_dir) if base_dir is not None else None
+    return _Checker(specfile, base).run(source, filename)

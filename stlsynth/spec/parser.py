@@ -1,0 +1,413 @@
+"""Spec text -> :class:`~stlsynth.spec.ast.SpecFile` (Lark LALR, positions on every node).
+
+Syntax faults become one :class:`~stlsynth.errors.SpecSyntaxError` with located
+diagnostics; Lark's own exceptions never reach the user.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+from functools import lru_cache
+
+from lark import Lark, Token, Transformer, v_args
+from lark.exceptions import UnexpectedCharacters, UnexpectedInput, UnexpectedToken, VisitError
+
+from stlsynth.errors import Diagnostic, SourcePos, SpecSyntaxError
+from stlsynth.spec import ast
+from stlsynth.spec.printer import format_expr, format_formula
+
+_FORMULA_TYPES = (ast.BoolConst, ast.Compare, ast.InRegion, ast.Ref, ast.Not, ast.And, ast.Or,
+                  ast.Implies, ast.Eventually, ast.Always, ast.Until)
+_EXPR_TYPES = (ast.Num, ast.Name, ast.Neg, ast.BinOp, ast.Call)
+_INT = re.compile(r"\d+")
+
+
+@lru_cache(maxsize=1)
+def _lark() -> Lark:
+    return Lark.open_from_package("stlsynth.spec", "grammar.lark", parser="lalr",
+                                  propagate_positions=True, maybe_placeholders=True)
+
+
+def _meta_pos(meta) -> SourcePos | None:
+    if getattr(meta, "empty", True):
+        return None
+    end = meta.end_column if meta.end_line == meta.line else None
+    return SourcePos(meta.line, meta.column, end)
+
+
+def _tok_pos(tok: Token) -> SourcePos:
+    end = tok.end_column if tok.end_line == tok.line else None
+    return SourcePos(tok.line, tok.column, end)
+
+
+@v_args(meta=True)
+class _ToAst(Transformer):
+    """Parse tree -> AST. Kind faults (a formula where arithmetic belongs, a fractional
+    interval bound, ...) are collected in ``self.errors`` and parsing goes on."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.errors: list[Diagnostic] = []
+        self._parenthesized: dict[int, object] = {}  # id -> node (kept alive)
+        self._bad: dict[int, object] = {}  # placeholders standing for faulty nodes
+
+    # ----------------------------------------------------------------- helpers
+    def _err(self, pos: SourcePos | None, message: str) -> None:
+        self.errors.append(Diagnostic(pos, message))
+
+    def _placeholder(self, node):
+        self._bad[id(node)] = node
+        return node
+
+    def _poisoned(self, node) -> bool:
+        """Whether ``node`` contains a placeholder left by an earlier error (no cascades)."""
+        if id(node) in self._bad:
+            return True
+        for f in dataclasses.fields(node):
+            value = getattr(node, f.name)
+            items = value if isinstance(value, tuple) else (value,)
+            if any(dataclasses.is_dataclass(v) and self._poisoned(v) for v in items):
+                return True
+        return False
+
+    def formula(self, node, where: str):
+        """``node`` as a formula (a bare name is a reference to a named formula)."""
+        if isinstance(node, ast.Name):
+            return ast.Ref(node.id, pos=node.pos)
+        if isinstance(node, _FORMULA_TYPES):
+            return node
+        if self._poisoned(node):
+            return self._placeholder(ast.BoolConst(True, pos=node.pos))
+        text = format_expr(node)
+        self._err(node.pos, f'{where} must be a formula, but "{text}" is an arithmetic '
+                            f'expression. Compare it with a number, e.g. "{text} >= 0".')
+        return self._placeholder(ast.BoolConst(True, pos=node.pos))
+
+    def expr(self, node, where: str):
+        """``node`` as an arithmetic expression."""
+        if isinstance(node, _EXPR_TYPES):
+            return node
+        if self._poisoned(node):
+            return self._placeholder(ast.Num(0.0, pos=node.pos))
+        text = format_formula(node)
+        hint = ""
+        if isinstance(node, ast.Compare) and ("region" in where or "reward" in where):
+            big, small = ((node.left, node.right) if node.op in (">", ">=")
+                          else (node.right, node.left))
+            margin = (format_expr(big) if small == ast.Num(0.0)
+                      else format_expr(ast.BinOp("-", big, small)))
+            hint = (" A region or reward is a plain expression (a region's barrier is >= 0 "
+                    f'inside): write e.g. "{margin}" instead of a comparison.')
+        self._err(node.pos, f'{where} must be an arithmetic expression, but "{text}" is a '
+                            f"formula.{hint}")
+        return self._placeholder(ast.Num(0.0, pos=node.pos))
+
+    def _int(self, tok: Token, what: str) -> int:
+        if not _INT.fullmatch(str(tok)):
+            self._err(_tok_pos(tok), f'{what} must be a whole number of steps (an integer '
+                                     f'literal such as 10), not "{tok}".')
+            return 0
+        return int(str(tok))
+
+    # ----------------------------------------------------------------- declarations
+    def start(self, meta, children):
+        return ast.SpecFile(tuple(children))
+
+    def dynamics(self, meta, children):
+        (tok,) = children
+        name = json.loads(str(tok)) if tok.type == "ESCAPED_STRING" else str(tok)
+        return ast.DynamicsDecl(name, pos=_meta_pos(meta))
+
+    def signals(self, meta, children):
+        return ast.SignalsDecl(tuple(str(t) for t in children), pos=_meta_pos(meta))
+
+    def horizon(self, meta, children):
+        return ast.HorizonDecl(self._int(children[0], "The horizon"), pos=_meta_pos(meta))
+
+    def const(self, meta, children):
+        name, value = children
+        return ast.ConstDecl(str(name), self.expr(value, "A constant's value"),
+                             pos=_meta_pos(meta))
+
+    def box_range(self, meta, children):
+        name, lo, hi = children
+        return ast.Interval(str(name), self.expr(lo, "An interval bound"),
+                            self.expr(hi, "An interval bound"), pos=_meta_pos(meta))
+
+    def box_fixed(self, meta, children):
+        name, value = children
+        value = self.expr(value, "A fixed initial value")
+        return ast.Interval(str(name), value, value, fixed=True, pos=_meta_pos(meta))
+
+    def init_box(self, meta, children):
+        return ast.InitBox(tuple(children), pos=_meta_pos(meta))
+
+    def init_ball(self, meta, children):
+        kind, *rest = children
+        if str(kind) not in ("ball", "sphere"):
+            self._err(_tok_pos(kind), f'"init {kind}(...)" is not an initial set: write '
+                                      '"init ball(x, y) center [cx, cy] radius r" (uniform in '
+                                      'the ball) or "init sphere(...)" (uniform on its surface).')
+        names = tuple(str(t) for t in rest if isinstance(t, Token))
+        values = [c for c in rest if not isinstance(c, Token)]
+        center = tuple(self.expr(c, "A ball centre coordinate") for c in values[:-1])
+        radius = self.expr(values[-1], "A ball radius")
+        return ast.InitBall(names, center, radius, surface=str(kind) == "sphere",
+                            pos=_meta_pos(meta))
+
+    def param_range(self, meta, children):
+        name, lo, hi = children
+        item = ast.Interval(str(name), self.expr(lo, "A parameter bound"),
+                            self.expr(hi, "A parameter bound"), pos=_meta_pos(meta))
+        return ast.ParamDecl(item, pos=_meta_pos(meta))
+
+    def param_fixed(self, meta, children):
+        name, value = children
+        value = self.expr(value, "A parameter value")
+        item = ast.Interval(str(name), value, value, fixed=True, pos=_meta_pos(meta))
+        return ast.ParamDecl(item, pos=_meta_pos(meta))
+
+    def region(self, meta, children):
+        name, inside, _kw, outside = children
+        inside = self.expr(inside, "A region's inside barrier")
+        if outside is not None:
+            outside = self.expr(outside, "A region's outside barrier")
+        return ast.RegionDecl(str(name), inside, outside, pos=_meta_pos(meta))
+
+    def reward(self, meta, children):
+        expr, _kw1, discount, _kw2, window = children
+        expr = self.expr(expr, "The reward")
+        if discount is not None:
+            discount = self.expr(discount, "The discount")
+        return ast.RewardDecl(expr, discount, window, pos=_meta_pos(meta))
+
+    def weights(self, meta, children):
+        return ast.WeightsDecl(str(children[0]), pos=_meta_pos(meta))
+
+    def formula_decl(self, meta, children):
+        name, body = children
+        return ast.FormulaDecl(str(name), self.formula(body, "A named formula"),
+                               pos=_meta_pos(meta))
+
+    def spec_decl(self, meta, children):
+        return ast.SpecDecl(self.formula(children[0], "The spec"), pos=_meta_pos(meta))
+
+    def window(self, meta, children):
+        a, b = children
+        return (self._int(a, "An interval bound"), self._int(b, "An interval bound"))
+
+    # ----------------------------------------------------------------- formulas
+    def implies(self, meta, children):
+        left, right = children
+        return ast.Implies(self.formula(left, 'The left side of "->"'),
+                           self.formula(right, 'The right side of "->"'), pos=_meta_pos(meta))
+
+    def or_chain(self, meta, children):
+        return ast.Or(tuple(self.formula(c, 'An operand of "|"') for c in children),
+                      pos=_meta_pos(meta))
+
+    def and_chain(self, meta, children):
+        return ast.And(tuple(self.formula(c, 'An operand of "&"') for c in children),
+                       pos=_meta_pos(meta))
+
+    def until(self, meta, children):
+        left, (a, b), right = children
+        return ast.Until(a, b, self.formula(left, 'The left side of "U"'),
+                         self.formula(right, 'The right side of "U"'), pos=_meta_pos(meta))
+
+    def not_(self, meta, children):
+        return ast.Not(self.formula(children[0], 'The operand of "!"'), pos=_meta_pos(meta))
+
+    def eventually(self, meta, children):
+        (a, b), arg = children
+        return ast.Eventually(a, b, self.formula(arg, 'The operand of "F"'), pos=_meta_pos(meta))
+
+    def always(self, meta, children):
+        (a, b), arg = children
+        return ast.Always(a, b, self.formula(arg, 'The operand of "G"'), pos=_meta_pos(meta))
+
+    def compare(self, meta, children):
+        left, op, right = children
+        return ast.Compare(str(op), self.expr(left, "A comparison operand"),
+                           self.expr(right, "A comparison operand"), pos=_meta_pos(meta))
+
+    def true(self, meta, children):
+        return ast.BoolConst(True, pos=_meta_pos(meta))
+
+    def false(self, meta, children):
+        return ast.BoolConst(False, pos=_meta_pos(meta))
+
+    def in_region(self, meta, children):
+        return ast.InRegion(str(children[0]), pos=_meta_pos(meta))
+
+    def paren(self, meta, children):
+        (node,) = children
+        self._parenthesized[id(node)] = node
+        return node
+
+    # ----------------------------------------------------------------- arithmetic
+    def _binop(self, op, meta, children):
+        left, right = children
+        return ast.BinOp(op, self.expr(left, f'An operand of "{op}"'),
+                         self.expr(right, f'An operand of "{op}"'), pos=_meta_pos(meta))
+
+    def add(self, meta, children):
+        return self._binop("+", meta, children)
+
+    def sub(self, meta, children):
+        return self._binop("-", meta, children)
+
+    def mul(self, meta, children):
+        return self._binop("*", meta, children)
+
+    def div(self, meta, children):
+        return self._binop("/", meta, children)
+
+    def pow(self, meta, children):
+        return self._binop("^", meta, children)
+
+    def neg(self, meta, children):
+        arg = self.expr(children[0], 'The operand of unary "-"')
+        if isinstance(arg, ast.Num) and id(arg) not in self._parenthesized:
+            return ast.Num(-arg.value, pos=_meta_pos(meta))  # "-2" is the literal -2
+        return ast.Neg(arg, pos=_meta_pos(meta))
+
+    def number(self, meta, children):
+        (tok,) = children
+        value = float(str(tok))
+        if not math.isfinite(value):
+            self._err(_tok_pos(tok), f'The number "{tok}" is too large for a 64-bit float.')
+            value = 0.0
+        return ast.Num(value, pos=_tok_pos(tok))
+
+    def name(self, meta, children):
+        (tok,) = children
+        return ast.Name(str(tok), pos=_tok_pos(tok))
+
+    def call(self, meta, children):
+        func, *args = children
+        return ast.Call(str(func), tuple(self.expr(a, f'An argument of "{func}"') for a in args),
+                        pos=_meta_pos(meta))
+
+
+# --------------------------------------------------------------------------- syntax errors
+
+_DECL_KEYWORDS = {"DYNAMICS", "SIGNALS", "HORIZON", "CONST", "INIT", "PARAM", "REGION",
+                  "REWARD", "WEIGHTS", "FORMULA", "SPEC"}
+_ARITH_OPS = {"PLUS", "MINUS", "STAR", "SLASH", "CIRCUMFLEX"}
+_WORDS = {"NAME": "a name", "NUMBER": "a number", "DYN_TARGET": "a dynamics name",
+          "ESCAPED_STRING": "a quoted string", "CMP": "a comparison (< <= > >=)",
+          "$END": "the end of the file"}
+_HINTS = {
+    "and": 'Write "&" for and.', "or": 'Write "|" for or.', "not": 'Write "!" for not.',
+    "implies": 'Write "->" for implies.', "==": "There is no equality; compare with < <= > >=.",
+    "=": "There is no equality in formulas; compare with < <= > >=.",
+}
+
+
+def _terminal_word(name: str) -> str:
+    if name in _WORDS:
+        return _WORDS[name]
+    for term in _lark().terminals:
+        if term.name == name:
+            return f'"{term.pattern.value}"' if term.pattern.type == "str" else name.lower()
+    return name.lower()
+
+
+def _expected_words(expected: set[str]) -> list[str]:
+    names = set(expected)
+    if _ARITH_OPS <= names:  # after a complete operand: LALR merges every continuation
+        return ["an operator (+ - * / ^, < <= > >=, & | -> U), a closing bracket or "
+                "a new declaration"]
+    if {"NAME", "NUMBER", "LPAR"} <= names:
+        return ["an operand (a name, a number, \"(\", \"-\", \"!\", F, G, in(...), true "
+                "or false)"]
+    words = []
+    decl = _DECL_KEYWORDS <= names
+    names -= _DECL_KEYWORDS
+    end = "$END" in names
+    names.discard("$END")
+    words.extend(sorted(_terminal_word(n) for n in names))
+    if decl:
+        words.append("a new declaration (dynamics, signals, horizon, const, init, param, "
+                     "region, reward, weights, formula, spec)")
+    if end:
+        words.append(_WORDS["$END"])
+    return words
+
+
+def _syntax_message(exc: UnexpectedInput) -> tuple[SourcePos, str]:
+    if isinstance(exc, UnexpectedToken):
+        tok = exc.token
+        if tok.type == "$END":
+            found, value = "end of file", ""
+        else:
+            value = str(tok)
+            found = f'"{value}"'
+            if re.fullmatch(r"[A-Za-z_]\w*", value) and tok.type != "NAME":
+                found = f'keyword "{value}"'
+        words = _expected_words(set(exc.expected))
+        pos = (SourcePos(tok.line, tok.column, tok.end_column)
+               if tok.line is not None and tok.type != "$END" else None)
+    elif isinstance(exc, UnexpectedCharacters):
+        value = exc.char
+        found = f'the character "{exc.char}"'
+        words = _expected_words(set(exc.allowed or ()))
+        pos = SourcePos(exc.line, exc.column, exc.column + 1)
+    else:  # UnexpectedEOF and other input faults
+        value, found, words, pos = "", "end of file", _expected_words(
+            set(getattr(exc, "expected", ()) or ())), None
+    if pos is None:
+        line = getattr(exc, "line", None)
+        column = getattr(exc, "column", None)
+        pos = SourcePos(line, column) if isinstance(line, int) and line > 0 else SourcePos(1, 1)
+    if not words:
+        expected = ""
+    elif len(words) == 1:
+        expected = f"; expected {words[0]}"
+    else:
+        expected = f"; expected {', '.join(words[:-1])} or {words[-1]}"
+    message = f"syntax error: unexpected {found}{expected}."
+    hint = _HINTS.get(value)
+    if hint is None and found.startswith("keyword") and "NAME" in getattr(exc, "expected", ()):
+        hint = f'"{value}" is a keyword here and cannot be used as a name.'
+    return pos, f"{message} {hint}" if hint else message
+
+
+def parse_spec(text: str, filename: str | None = None) -> ast.SpecFile:
+    """Parse spec source text into a :class:`~stlsynth.spec.ast.SpecFile`.
+
+    Raises:
+        SpecSyntaxError: the text does not follow the grammar (all kind faults together;
+            a grammar fault stops at the first).
+    """
+    try:
+        tree = _lark().parse(text)
+    except UnexpectedInput as exc:
+        pos, message = _syntax_message(exc)
+        raise SpecSyntaxError([Diagnostic(pos, message)], text, filename) from None
+    builder = _ToAst()
+    try:
+        result = builder.transform(tree)
+    except VisitError as exc:  # an internal fault inside a transformer method
+        raise exc.orig_exc from None
+    if builder.errors:
+        errors = sorted(builder.errors, key=lambda d: (d.pos.line, d.pos.column) if d.pos
+                        else (0, 0))
+        raise SpecSyntaxError(errors, text, filename)
+    return result
+
+
+def parse_formula(text: str) -> ast.Formula:
+    """Parse a lone formula (as written after ``spec``), for tests and tools."""
+    specfile = parse_spec(f"spec {text}")
+    return specfile.decls[0].formula
+
+
+def parse_expr(text: str) -> ast.Expr:
+    """Parse a lone arithmetic expression (as written after ``const c =``)."""
+    specfile = parse_spec(f"const _ = {text}")
+    return specfile.decls[0].value

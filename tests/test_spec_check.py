@@ -1,0 +1,321 @@
+"""Checker: the shipped specs, the Spec it builds, and golden error messages."""
+# ruff: noqa: E501  (golden messages are compared line by line, as the user sees them)
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from stlsynth.errors import SpecError, UsageError
+from stlsynth.spec import (
+    ast,
+    format_formula,
+    load_spec,
+    needed_steps,
+    parse_formula,
+    spec_from_text,
+)
+from stlsynth.spec.model import BallSet, BoxSet, ParamRange
+
+ROOT = Path(__file__).resolve().parents[1]
+
+PLUGIN = '''
+from stlsynth.dynamics.base import Dynamics, ParamInfo
+
+class Plant(Dynamics):
+    name = "plant"
+    state_names = ("p", "v")
+    control_names = ("a",)
+    params = {"drag": ParamInfo(0.0, 0.0, 0.1), "mass": ParamInfo(1.0, 0.5, 2.0)}
+    position_states = ("p",)
+'''
+
+
+def check_error(text: str, tmp_path: Path | None = None) -> str:
+    base = tmp_path
+    with pytest.raises(SpecError) as info:
+        spec_from_text(text, "t.stl", base)
+    return info.value.render()
+
+
+def golden(text: str) -> str:
+    return textwrap.dedent(text).strip("\n")
+
+
+# ----------------------------------------------------------------------------- success
+
+def test_unicycle_spec_states_the_paper_problem():
+    spec = load_spec(ROOT / "specs" / "unicycle.stl")
+    assert spec.dynamics == "unicycle" and spec.states == ("x", "y", "theta")
+    assert spec.horizon == 20 and spec.needed_steps == 20
+    assert spec.init == (BoxSet(("x", "y", "theta"), (0.6, 0.6, 2 * math.pi / 5),
+                                (1.4, 1.4, 3 * math.pi / 5)),)
+    assert spec.params == (ParamRange("delta", -0.01, 0.01),)
+    assert (spec.reward.discount, spec.reward.start, spec.reward.end) == (0.9, 1, 20)
+    assert spec.weights == "squared"
+    assert format_formula(spec.formula) == \
+        "(F[1, 10] in(E1) | F[1, 10] in(E2)) & G[1, 20] !in(E3)"
+    assert sorted(spec.regions) == ["E1", "E2", "E3"]
+    assert spec.regions["E3"].outside is not None and spec.regions["E1"].outside is None
+    assert spec.consts["pi"] == math.pi
+
+
+def test_quadrotor_spec_states_the_paper_problem():
+    spec = load_spec(ROOT / "specs" / "quadrotor.stl")
+    assert spec.states == ("x", "y", "z", "vx", "vy", "vz")
+    assert spec.init == (BallSet(("x", "y", "z", "vx", "vy", "vz"),
+                                 (0.025, 0.025, 0, 0, 0, 0), 0.0125),)
+    assert spec.weights == "softmax" and spec.needed_steps == 20
+    assert spec.params == (ParamRange("delta", -0.01, 0.01),)
+    assert spec.consts["r2"] == 0.00023438
+
+
+def test_named_formulas_are_inlined():
+    spec = spec_from_text("signals x\nhorizon 5\nformula up = x > 0\nformula both = up & "
+                          "F[0,2] up\nspec G[0,3] both")
+    assert spec.formula == parse_formula("G[0,3] (x > 0 & F[0,2] x > 0)")
+    assert spec.needed_steps == 5 and spec.dynamics is None and spec.init == ()
+
+
+def test_defaults_and_fixed_values(tmp_path):
+    (tmp_path / "plant.py").write_text(PLUGIN)
+    spec = spec_from_text("dynamics plant.py:Plant\nhorizon 4\nconst v0 = 2*3\n"
+                          "init p in [0, 1], v = v0\nparam mass = 1.5\nreward p\n"
+                          "spec F[0,4] p > 1", "t.stl", tmp_path)
+    assert spec.states == ("p", "v")
+    assert spec.init == (BoxSet(("p", "v"), (0.0, 6.0), (1.0, 6.0)),)
+    assert dict(spec.fixed_params) == {"mass": 1.5} and spec.params == ()
+    assert (spec.reward.discount, spec.reward.start, spec.reward.end) == (1.0, 0, 4)
+    assert spec.weights == "squared" and spec.consts["v0"] == 6.0
+
+
+@pytest.mark.parametrize("text, need", [
+    ("x > 0", 0), ("F[2,7] x > 0", 7), ("G[1,3] F[0,4] x > 0", 7),
+    ("x > 0 U[1,4] F[0,2] x > 0", 6), ("F[0,1] x > 0 | G[0,9] x > 0", 9),
+    ("F[0,3] x > 0 -> G[0,2] x > 0", 3), ("!F[0,5] true", 5),
+])
+def test_needed_steps(text, need):
+    assert needed_steps(parse_formula(text)) == need
+
+
+def test_check_does_not_import_torch():
+    code = ("import sys; from stlsynth.spec import load_spec; "
+            f"load_spec({str(ROOT / 'specs' / 'unicycle.stl')!r}); "
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ----------------------------------------------------------------------------- golden errors
+
+def test_golden_unicycle_faults():
+    text = """\
+dynamics unicycle
+horizon 20
+init x in [1.4, 0.6], y in [0.6, 1.4], thta in [0, 1]
+param dlta in [-0.01, 0.01]
+region E1 = 1 - (xx-2)^2
+reward exp(x, y) discount 1.5 over [1, 25]
+weights sqared
+formula a = F[5,2] in(E2) | b
+formula b = x
+spec a & G[1,30] !in(E1) & foo(x) > 0
+spec true
+"""
+    assert check_error(text) == golden('''
+        t.stl:3:1: No initial set for the state theta: add "theta in [lo, hi]" (or "= value") to an init line.
+            init x in [1.4, 0.6], y in [0.6, 1.4], thta in [0, 1]
+            ^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^
+        t.stl:3:6: Empty initial interval for "x": 1.4 > 0.6. Write [low, high].
+            init x in [1.4, 0.6], y in [0.6, 1.4], thta in [0, 1]
+                 ^^^^^^^^^^^^^^^
+        t.stl:3:40: Unknown state "thta" in init. Did you mean "theta"? States of unicycle: x, y, theta.
+            init x in [1.4, 0.6], y in [0.6, 1.4], thta in [0, 1]
+                                                   ^^^^^^^^^^^^^^
+        t.stl:4:1: Dynamics "unicycle" has no parameter "dlta". Did you mean "delta"? Its parameters: delta.
+            param dlta in [-0.01, 0.01]
+            ^^^^^^^^^^^^^^^^^^^^^^^^^^^
+        t.stl:5:18: Unknown name "xx". Did you mean "x"? States: x, y, theta; constants: pi, e.
+            region E1 = 1 - (xx-2)^2
+                             ^^
+        t.stl:6:1: The reward window [1, 25] lies outside the horizon [0, 20]; use steps between 0 and 20.
+            reward exp(x, y) discount 1.5 over [1, 25]
+            ^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^
+        t.stl:6:8: "exp" takes 1 argument, got 2.
+            reward exp(x, y) discount 1.5 over [1, 25]
+                   ^^^^^^^^^
+        t.stl:6:27: The discount must lie in (0, 1], got 1.5.
+            reward exp(x, y) discount 1.5 over [1, 25]
+                                      ^^^
+        t.stl:7:1: Unknown weights form "sqared". Did you mean "squared"? Use squared (the paper's eq. 5, beta^2) or softmax (eq. 6).
+            weights sqared
+            ^^^^^^^^^^^^^^
+        t.stl:8:13: Empty interval [5, 2]: the first bound must not exceed the second. Write [2, 5]?
+            formula a = F[5,2] in(E2) | b
+                        ^^^^^^^^^^^^^
+        t.stl:8:20: Unknown region "E2". Regions: E1.
+            formula a = F[5,2] in(E2) | b
+                               ^^^^^^
+        t.stl:8:29: Formula "b" is used before it is declared (line 9). Move its declaration above this line.
+            formula a = F[5,2] in(E2) | b
+                                        ^
+        t.stl:9:13: "x" is a state, not a formula. Compare it with a number, e.g. "x > 0".
+            formula b = x
+                        ^
+        t.stl:10:6: The formula looks at steps up to 30 but the horizon is 20. Raise it to "horizon 30" or shorten the intervals.
+            spec a & G[1,30] !in(E1) & foo(x) > 0
+                 ^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^
+        t.stl:10:28: Unknown function "foo". Functions: exp, log, sqrt, sin, cos, tan, tanh, abs, min, max.
+            spec a & G[1,30] !in(E1) & foo(x) > 0
+                                       ^^^^^^
+        t.stl:11:1: Duplicate "spec" declaration; the first is at line 10. Keep one.
+            spec true
+            ^^^^^^^^^
+        ''')
+
+
+def test_golden_missing_declarations():
+    assert check_error("# nothing but a comment\n") == golden('''
+        t.stl: Missing "dynamics NAME" (a control problem, e.g. "dynamics unicycle") or "signals a, b, ..." (monitoring recorded traces).
+        t.stl: Missing "horizon": say how many steps a trajectory has, e.g. "horizon 20" (steps 0..20).
+        t.stl: Missing "spec": state the formula to satisfy, e.g. "spec G[0, 10] x > 0".
+        ''')
+
+
+def test_golden_unknown_dynamics():
+    msg = check_error("dynamics unicycel\nhorizon 5\nspec x > 0")
+    assert msg.splitlines()[0].startswith(
+        't.stl:1:1: Unknown dynamics "unicycel". Did you mean "unicycle"? Available: ')
+    assert msg.splitlines()[1:] == ["    dynamics unicycel", "    " + "^" * 17]
+    assert msg.count("t.stl:") == 1  # no cascade of unknown state names
+
+
+def test_golden_missing_init_and_ball_faults():
+    text = "dynamics unicycle\nhorizon 5\nspec x > 0\n"
+    assert check_error(text) == golden('''
+        t.stl: Missing "init": give an initial set for the states x, y, theta, e.g. "init x in [0, 1], y in [0, 1], theta in [0, 1]".
+        ''')
+    text = ("dynamics unicycle\nhorizon 5\ninit ball(x, y) center [0, 0, 1] radius -1\n"
+            "init theta = 0, x = 1\nspec x > 0\n")
+    assert check_error(text) == golden('''
+        t.stl:3:1: The ball is over 2 states but its centre has 3 coordinates; give one per state.
+            init ball(x, y) center [0, 0, 1] radius -1
+            ^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^
+        t.stl:3:41: The radius must be positive, got -1.0.
+            init ball(x, y) center [0, 0, 1] radius -1
+                                                    ^^
+        t.stl:4:17: State "x" already has an initial set (line 3); give each state exactly one.
+            init theta = 0, x = 1
+                            ^^^^^
+        ''')
+
+
+def test_golden_signals_spec_faults():
+    text = ("signals a, b, a, F\nhorizon 3\ninit a in [0, 1]\nparam k = 1\n"
+            "const c = a + 1\nconst pi = 3\nregion R = a\nregion R = b\nformula R = in(R)\n"
+            "spec R & c > 0 & in(Q) & G[0,3] log(-1) > d\n")
+    assert check_error(text) == golden('''
+        t.stl:1:1: Signal "a" is listed twice.
+            signals a, b, a, F
+            ^^^^^^^^^^^^^^^^^^
+        t.stl:1:1: "F" is a reserved word of the formula syntax and cannot name a signal. Choose another name.
+            signals a, b, a, F
+            ^^^^^^^^^^^^^^^^^^
+        t.stl:3:1: A "signals" spec monitors recorded traces and has no initial set; remove this "init" line (or declare "dynamics" instead of "signals").
+            init a in [0, 1]
+            ^^^^^^^^^^^^^^^^
+        t.stl:4:1: A "signals" spec has no dynamics parameters; remove this "param" line (or declare "dynamics").
+            param k = 1
+            ^^^^^^^^^^^
+        t.stl:5:11: A constant value cannot depend on the state "a"; use numbers and constants here.
+            const c = a + 1
+                      ^
+        t.stl:6:1: "pi" is a built-in constant; choose another name for the constant.
+            const pi = 3
+            ^^^^^^^^^^^^
+        t.stl:8:1: Duplicate name "R": a region of that name is declared at line 7. Rename one of them.
+            region R = b
+            ^^^^^^^^^^^^
+        t.stl:10:18: Unknown region "Q". Regions: R.
+            spec R & c > 0 & in(Q) & G[0,3] log(-1) > d
+                             ^^^^^
+        t.stl:10:43: Unknown name "d". States: a, b, F; constants: pi, e, c.
+            spec R & c > 0 & in(Q) & G[0,3] log(-1) > d
+                                                      ^
+        ''')
+
+
+def test_golden_names_used_before_declaration():
+    text = "signals x\nhorizon 3\nregion A = x - k\nconst k = 1\nspec in(B) & x > k\n" \
+           "region B = x\n"
+    assert check_error(text) == golden('''
+        t.stl:3:16: Constant "k" is used before it is declared (line 4). Move its declaration above this line.
+            region A = x - k
+                           ^
+        t.stl:5:6: Region "B" is used before it is declared (line 6). Move its declaration above this line.
+            spec in(B) & x > k
+                 ^^^^^
+        ''')
+
+
+def test_golden_recursive_formula_and_const_math():
+    text = "signals x\nhorizon 3\nconst z = 1/0\nconst w = sqrt(0 - 1)\n" \
+           "formula A = F[0,1] A\nspec A | B\n"
+    assert check_error(text) == golden('''
+        t.stl:3:11: Division by zero in a constant expression.
+            const z = 1/0
+                      ^^^
+        t.stl:4:11: Cannot evaluate "sqrt" here (math domain error).
+            const w = sqrt(0 - 1)
+                      ^^^^^^^^^^^
+        t.stl:5:20: Formula "A" refers to itself; named formulas cannot be recursive.
+            formula A = F[0,1] A
+                               ^
+        t.stl:6:10: Unknown formula "B". Named formulas: A.
+            spec A | B
+                     ^
+        ''')
+
+
+def test_golden_dynamics_and_signals_together(tmp_path):
+    (tmp_path / "plant.py").write_text(PLUGIN)
+    text = ("dynamics plant.py:Plant\nsignals a\nhorizon 3\ninit p in [0, 1], v = 0\n"
+            "param drag in [0.1, 0]\nparam mass = 1\nparam mass = 2\nspec p > 0\n")
+    assert check_error(text, tmp_path) == golden('''
+        t.stl:2:1: A spec declares either "dynamics" (a control problem) or "signals" (monitoring recorded traces), not both. Remove one.
+            signals a
+            ^^^^^^^^^
+        t.stl:5:1: Empty range for parameter "drag": 0.1 > 0.0. Write [low, high].
+            param drag in [0.1, 0]
+            ^^^^^^^^^^^^^^^^^^^^^^
+        t.stl:7:1: Parameter "mass" is declared twice (first at line 6); keep one.
+            param mass = 2
+            ^^^^^^^^^^^^^^
+        ''')
+
+
+def test_plugin_file_errors_are_located(tmp_path):
+    msg = check_error("dynamics nothere.py:Plant\nhorizon 3\nspec true", tmp_path)
+    assert msg.startswith('t.stl:1:1: Dynamics file "nothere.py" not found')
+
+
+def test_load_spec_file_errors(tmp_path):
+    with pytest.raises(UsageError, match="not found"):
+        load_spec(tmp_path / "missing.stl")
+    with pytest.raises(UsageError, match="is a folder"):
+        load_spec(tmp_path)
+    (tmp_path / "bin.stl").write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(UsageError, match="not UTF-8"):
+        load_spec(tmp_path / "bin.stl")
+
+
+def test_spec_keeps_source_and_filename(tmp_path):
+    path = tmp_path / "m.stl"
+    path.write_text("signals x\nhorizon 1\nspec x > 0\n")
+    spec = load_spec(path)
+    assert spec.source == path.read_text() and spec.filename == str(path)
+    assert spec.formula == ast.Compare(">", ast.Name("x"), ast.Num(0))
