@@ -1,0 +1,116 @@
+"""Robustness of recorded trajectories (what ``stlsynth eval`` computes).
+
+    >>> res = evaluate_traces("specs/monitor_example.stl", "specs/monitor_example.csv")
+    >>> res.satisfied, res.n, res.robustness[:2]
+
+Exact robustness is the classic min/max semantics at step 0; ``satisfied`` counts
+``robustness >= 0`` (the convention of ``simulate`` and ``risk``). With ``smooth`` (or a
+model) the smooth CBF value of the paper's Algorithm 1 is reported too; it never exceeds
+the exact robustness.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from stlsynth.errors import UsageError
+from stlsynth.spec import format_formula, load_spec
+from stlsynth.spec.model import Spec
+from stlsynth.traces import read_traces
+
+CHUNK = 1 << 16  # trajectories per evaluation chunk (bounds peak memory)
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Per-trace values (float64 ``[N]``), trace labels and the satisfied count."""
+
+    spec: Spec
+    ids: tuple[str, ...]
+    robustness: np.ndarray
+    smooth: np.ndarray | None
+    satisfied: int
+    smooth_source: str | None = None
+
+    @property
+    def n(self) -> int:
+        return int(self.robustness.shape[0])
+
+    def to_json(self) -> dict:
+        """``{"robustness": [...], "satisfied": k, "n": N}`` (+ ``"smooth"``, ``"ids"``)."""
+        out = {"robustness": self.robustness.tolist(), "satisfied": self.satisfied,
+               "n": self.n, "ids": list(self.ids)}
+        if self.smooth is not None:
+            out["smooth"] = self.smooth.tolist()
+            out["smooth_parameters"] = self.smooth_source
+        return out
+
+
+def _chunked(fn, data: np.ndarray) -> np.ndarray:
+    import torch
+
+    out = []
+    with torch.no_grad():
+        for start in range(0, data.shape[0], CHUNK):
+            chunk = torch.from_numpy(np.ascontiguousarray(data[start:start + CHUNK]))
+            out.append(fn(chunk).detach().double().numpy())
+    return np.concatenate(out)
+
+
+def _model_cbf(spec: Spec, model_path: str | Path):
+    from stlsynth.modelfile import load_model
+
+    model = load_model(model_path)
+    if model.cbf is None:
+        raise UsageError(f'Model file "{model_path}" stores no CBF parameters; evaluate with '
+                         "--smooth alone for the default ones.")
+    if model.spec.formula != spec.formula or model.spec.states != spec.states:
+        raise UsageError(f'Model file "{model_path}" was trained for the formula '
+                         f'"{format_formula(model.spec.formula)}" over states '
+                         f"{', '.join(model.spec.states)}, not this spec's "
+                         f'"{format_formula(spec.formula)}" over {", ".join(spec.states)}. '
+                         "Give the spec the model was trained on.")
+    return model.cbf
+
+
+def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = None,
+             smooth: bool = False, model_path: str | Path | None = None) -> EvalResult:
+    """Exact (and optionally smooth) robustness of ``traces`` float ``[N, steps, n]``.
+
+    Args:
+        spec: the checked spec.
+        traces: trajectories, states in ``spec.states`` order, at least
+            ``spec.needed_steps + 1`` steps.
+        ids: a label per trace (default ``0..N-1``).
+        smooth: also compute the smooth CBF with default parameters (beta ones, lambda
+            from the seeded draw).
+        model_path: take the smooth CBF's parameters from this trained model (implies
+            ``smooth``).
+    """
+    from stlsynth.semantics.exact import exact_robustness
+
+    data = np.asarray(traces, dtype=np.float64)
+    rob = _chunked(exact_robustness(spec), data)
+    smooth_values, source = None, None
+    if smooth or model_path is not None:
+        from stlsynth.semantics.smooth import SmoothCBF
+
+        if model_path is not None:
+            cbf, source = _model_cbf(spec, model_path), f"model {model_path}"
+        else:
+            cbf, source = SmoothCBF(spec), "default (beta = 1, lambda from seed 0)"
+        cbf = cbf.double().eval()
+        smooth_values = _chunked(cbf, data)
+    labels = ids if ids is not None else tuple(str(i) for i in range(data.shape[0]))
+    return EvalResult(spec, labels, rob, smooth_values, int((rob >= 0).sum()), source)
+
+
+def evaluate_traces(spec_path: str | Path, traces_path: str | Path, *, smooth: bool = False,
+                    model_path: str | Path | None = None) -> EvalResult:
+    """Load a spec and a trace file (.npy or .csv) and evaluate them (see :func:`evaluate`)."""
+    spec = load_spec(spec_path)
+    traces = read_traces(traces_path, spec)
+    return evaluate(spec, traces.data, ids=traces.ids, smooth=smooth, model_path=model_path)

@@ -1,0 +1,69 @@
+"""A checked spec as plain data, for ``stlsynth check`` (table or ``--json``). No torch."""
+
+from __future__ import annotations
+
+from stlsynth.spec.model import BallSet, BoxSet, Spec
+from stlsynth.spec.printer import format_expr, format_formula, format_number
+
+
+def describe_init(item: BoxSet | BallSet) -> str:
+    """``x in [0.6, 1.4], y = 0`` or ``ball(x, y) center [0, 0] radius 0.5``."""
+    if isinstance(item, BoxSet):
+        return ", ".join(
+            f"{n} = {format_number(lo)}" if lo == hi
+            else f"{n} in [{format_number(lo)}, {format_number(hi)}]"
+            for n, lo, hi in zip(item.names, item.lo, item.hi, strict=True))
+    kind = "sphere" if item.surface else "ball"
+    center = ", ".join(format_number(c) for c in item.center)
+    return f"{kind}({', '.join(item.names)}) center [{center}] radius {format_number(item.radius)}"
+
+
+def spec_summary(spec: Spec) -> dict:
+    """Everything ``stlsynth check`` reports, as JSON-ready data.
+
+    Keys: file, dynamics, states, controls, horizon, needed_steps, formula, regions, init,
+    params, fixed_params, default_params (plugin parameters the spec leaves at their
+    nominal value), reward, weights, cbf_layout ([{name, size, description}]), n_beta,
+    n_cbf_params.
+    """
+    from stlsynth.semantics.layout import cbf_layout
+
+    controls: list[str] = []
+    defaults: dict[str, float] = {}
+    if spec.dynamics is not None:
+        from pathlib import Path
+
+        from stlsynth.dynamics.registry import lookup
+
+        base = Path(spec.filename).parent if spec.filename else None
+        cls = lookup(spec.dynamics, base)
+        controls = list(cls.control_names)
+        named = {p.name for p in spec.params} | set(spec.fixed_params)
+        defaults = {k: v.default for k, v in cls.params.items() if k not in named}
+    layout = [{"name": n, "size": s, "description": d} for n, s, d in cbf_layout(spec)]
+    reward = None
+    if spec.reward is not None:
+        r = spec.reward
+        reward = {"expr": format_expr(r.expr), "discount": r.discount, "start": r.start,
+                  "end": r.end}
+    return {
+        "file": spec.filename,
+        "dynamics": spec.dynamics,
+        "states": list(spec.states),
+        "controls": controls,
+        "horizon": spec.horizon,
+        "needed_steps": spec.needed_steps,
+        "formula": format_formula(spec.formula),
+        "regions": [{"name": r.name, "inside": format_expr(r.inside),
+                     "outside": None if r.outside is None else format_expr(r.outside)}
+                    for r in spec.regions.values()],
+        "init": [describe_init(i) for i in spec.init],
+        "params": [{"name": p.name, "lo": p.lo, "hi": p.hi} for p in spec.params],
+        "fixed_params": dict(spec.fixed_params),
+        "default_params": defaults,
+        "reward": reward,
+        "weights": spec.weights,
+        "cbf_layout": layout,
+        "n_beta": sum(e["size"] for e in layout if e["name"].startswith("beta")),
+        "n_cbf_params": sum(e["size"] for e in layout),
+    }
