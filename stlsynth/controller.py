@@ -40,6 +40,18 @@ def _check_config(n_states: int, n_controls: int, hidden: Sequence[int], activat
                          "Give e.g. --hidden 5 or --hidden 16,16.")
 
 
+def parse_hidden(text: str) -> tuple[int, ...]:
+    """``"5"`` or ``"16,16"`` (CLI form) -> hidden sizes; :class:`UsageError` if malformed."""
+    try:
+        sizes = tuple(int(t) for t in text.replace(" ", "").split(",") if t)
+    except ValueError:
+        sizes = ()
+    if not sizes or any(h < 1 for h in sizes):
+        raise UsageError(f'Bad hidden layer sizes "{text}": give positive integers separated by '
+                         "commas, e.g. 5 or 16,16.")
+    return sizes
+
+
 class Controller(nn.Module):
     """``pi_theta``: ``(x [N, n], k) -> raw actions [N, m]``.
 

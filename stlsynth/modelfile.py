@@ -175,10 +175,9 @@ def _read(path: Path, map_location: Any) -> dict:
 
 def _recheck_spec(text: str, filename: str | None, base_dir: Path | None) -> Spec:
     """The stored spec text, parsed and checked again (H1's front end)."""
-    from stlsynth.spec import check_spec, parse_spec
+    from stlsynth.spec import spec_from_text
 
-    return check_spec(parse_spec(text, filename=filename), text, filename=filename,
-                      base_dir=base_dir)
+    return spec_from_text(text, filename, base_dir)
 
 
 def _build_cbf(spec: Spec, config: Mapping) -> Any:

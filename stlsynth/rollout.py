@@ -22,6 +22,26 @@ from stlsynth.spec.model import Spec
 CHUNK = 2**16
 
 
+def resolve_device(device: torch.device | str | None) -> torch.device:
+    """``"cpu"``, ``"cuda"``, ``"cuda:1"``... checked against what this machine has."""
+    if device is None:
+        return torch.device("cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise UsageError(f'Unknown device "{device}". Use cpu, cuda or cuda:N.') from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise UsageError(f'Device "{device}" asked for, but CUDA is not available here '
+                             "(no GPU, or a CPU-only torch build). Use --device cpu.")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise UsageError(f'Device "{device}" does not exist: this machine has '
+                             f"{torch.cuda.device_count()} CUDA device(s).")
+    elif dev.type != "cpu":
+        raise UsageError(f'Device "{device}" is not supported. Use cpu, cuda or cuda:N.')
+    return dev
+
+
 def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapping[str, Tensor],
             horizon: int, controller_params: Mapping[str, Tensor] | None = None) -> Tensor:
     """Closed-loop trajectories ``[N, H+1, n]`` from ``x0 [N, n]`` with ``params {name: [N]}``.

@@ -36,7 +36,7 @@ class Quadrotor(Dynamics):
                                  doc="model error: (1+delta) multiplies every state")}
     position_states = ("x", "y", "z")
     default_hidden = (10,)
-    doc = "quadrotor (x, y, z, vx, vy, vz), tilt/thrust inputs, exact ZOH with T = 0.05"
+    doc = "tilt and thrust inputs; exact zero-order hold, T = 0.05"
 
     def bound(self, raw: Tensor) -> Tensor:
         """Raw ``[N, 3]`` -> ``(u1, u2, u3)`` ``[N, 3]``."""

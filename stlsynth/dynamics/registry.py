@@ -135,3 +135,19 @@ lookup.cache_clear = _lookup_cached.cache_clear  # type: ignore[attr-defined]
 def make(name: str, base_dir: str | Path | None = None) -> Dynamics:
     """An instance of the plugin named ``name``."""
     return lookup(name, base_dir)()
+
+
+def describe_all(base_dir: str | Path | None = None) -> list[dict]:
+    """:meth:`Dynamics.describe` of every available plugin (sorted by name), each with its
+    ``target``; a plugin that cannot be loaded gets an ``error`` entry instead."""
+    out = []
+    for name, target in sorted(available().items()):
+        try:
+            info = lookup(name, base_dir).describe()
+            info["name"] = name
+        except UsageError as exc:
+            info = {"name": name, "error": exc.message}
+        info["target"] = target
+        out.append(info)
+    return out
+

@@ -49,7 +49,7 @@ class Unicycle(Dynamics):
                                  doc="model error: (1+delta) multiplies every state")}
     position_states = ("x", "y")
     default_hidden = (5,)
-    doc = "unicycle (x, y, theta), v in [0,1], w in [-0.5,0.5], exact step-1 discretisation"
+    doc = "v in [0, 1], w in [-0.5, 0.5]; exact step-1 discretisation"
 
     def bound(self, raw: Tensor) -> Tensor:
         """Raw ``[N, 2]`` -> ``[N, 2]`` = ``(sigmoid(0.5 a1), 0.5 tanh(0.5 a2))``."""

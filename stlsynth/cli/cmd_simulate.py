@@ -1,0 +1,103 @@
+"""``stlsynth simulate`` and ``stlsynth dynamics``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from stlsynth.cli.app import app
+from stlsynth.cli.common import console, emit_json, handle_errors
+
+
+@app.command()
+def simulate(
+    target: Annotated[Path, typer.Argument(help="A model file (.pt) or a spec file (.stl); a "
+                                           "spec runs a freshly initialised controller.")],
+    n: Annotated[int, typer.Option("--n", help="Number of trajectories.")] = 500,
+    seed: Annotated[int, typer.Option(help="Scenario seed (and controller seed for a spec).")]
+    = 0,
+    plot: Annotated[Path | None, typer.Option(help="Write a figure (.png/.pdf/.svg).")] = None,
+    save: Annotated[Path | None, typer.Option(help="Write trajectories (.npy [N, H+1, n] or "
+                                              ".csv), readable by stlsynth eval.")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
+    hidden: Annotated[str | None, typer.Option(help="Hidden sizes of the fresh controller "
+                                               "(spec only), e.g. 5 or 16,16.")] = None,
+    activation: Annotated[str, typer.Option(help="Activation of the fresh controller "
+                                            "(spec only).")] = "tanh",
+) -> None:
+    """Simulate a trained model (or a spec with an untrained controller) in closed loop."""
+    with handle_errors():
+        from stlsynth.controller import parse_hidden
+        from stlsynth.plots.common import check_plot_path
+        from stlsynth.simulate import check_save_path, save_trajectories
+        from stlsynth.simulate import simulate as run
+
+        if plot is not None:
+            check_plot_path(plot)
+        if save is not None:
+            check_save_path(save)
+        res = run(target, n=n, seed=seed, device=device,
+                  hidden=parse_hidden(hidden) if hidden else None, activation=activation)
+        s = dict(res.summary)
+        if save is not None:
+            s["saved"] = str(save_trajectories(res, save))
+        if plot is not None:
+            from stlsynth.plots.trajectories import plot_trajectories
+
+            s["plot"] = str(plot_trajectories(res, plot))
+        if json_out:
+            emit_json(s)
+            return
+        _print_summary(s)
+
+
+def _print_summary(s: dict) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"simulate: {s['source']['kind']} {s['source'].get('path') or ''}".strip(),
+              show_header=False)
+    t.add_column(style="bold")
+    t.add_column()
+    t.add_row("dynamics", str(s["dynamics"]))
+    t.add_row("trajectories", f"{s['n']} (seed {s['seed']}, horizon {s['horizon']})")
+    t.add_row("satisfied", f"{s['satisfied_fraction']:.2%} ({s['violations']} violating)")
+    t.add_row("robustness mean / min", f"{s['robustness_mean']:.4f} / {s['robustness_min']:.4f}")
+    if s["performance_mean"] is not None:
+        a, b = s["reward_window"]
+        t.add_row("performance mean", f"{s['performance_mean']:.4f} (reward over steps {a}..{b})")
+    for key in ("saved", "plot"):
+        if key in s:
+            t.add_row(key, s[key])
+    console.print(t)
+
+
+@app.command()
+def dynamics(
+    json_out: Annotated[bool, typer.Option("--json", help="Print the list as JSON.")] = False,
+) -> None:
+    """List the dynamics plugins: states, controls, uncertain parameters."""
+    with handle_errors():
+        from stlsynth.dynamics.registry import describe_all
+
+        infos = describe_all()
+        if json_out:
+            emit_json(infos)
+            return
+        from rich.table import Table
+
+        t = Table(title="dynamics plugins")
+        for col in ("name", "states", "controls", "parameters [lo, hi] (default)",
+                    "default hidden", "description"):
+            t.add_column(col)
+        for d in infos:
+            if "error" in d:
+                t.add_row(d["name"], "-", "-", "-", "-", f"[red]cannot load:[/] {d['error']}")
+                continue
+            params = ", ".join(f"{k} [{v['lo']:g}, {v['hi']:g}] ({v['default']:g})"
+                               for k, v in d["params"].items()) or "-"
+            t.add_row(d["name"], ", ".join(d["states"]), ", ".join(d["controls"]), params,
+                      str(d["default_hidden"]), d["doc"])
+        console.print(t)

@@ -1,0 +1,51 @@
+"""Shared figure plumbing: headless figures, saving with clear errors, the colour scheme."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from stlsynth.errors import UsageError
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+#: Colour scheme shared by every stlsynth figure.
+SATISFIED_CMAP = "Greens"      # satisfying trajectories, darker = better performance
+VIOLATED = "#d62728"           # violating trajectories
+INIT = "#1f3b73"               # the initial set
+REGION_COLORS = ("#1f77b4", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
+PERFORMANCE = "#1f77b4"        # performance curves (training plots)
+ROBUSTNESS = "#2ca02c"         # robustness curves
+SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def new_figure(width: float = 7.0, height: float = 6.0) -> Figure:
+    """A figure with an Agg canvas (no GUI, no pyplot state)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def check_plot_path(path: str | Path) -> Path:
+    """The path if a figure can be written there; :class:`UsageError` otherwise."""
+    p = Path(path)
+    if p.suffix.lower() not in SUFFIXES:
+        raise UsageError(f'Cannot write a plot to "{p}": use a file name ending in '
+                         f"{', '.join(SUFFIXES)}.")
+    if not p.parent.is_dir():
+        raise UsageError(f'Cannot write a plot to "{p}": folder "{p.parent}" does not exist.')
+    return p
+
+
+def save_figure(fig: Figure, path: str | Path, dpi: int = 130) -> Path:
+    """Write ``fig`` to ``path`` (png/pdf/svg by suffix)."""
+    p = check_plot_path(path)
+    try:
+        fig.savefig(p, dpi=dpi)
+    except OSError as exc:
+        raise UsageError(f'Cannot write plot "{p}": {exc.strerror or exc}.') from None
+    return p

@@ -1,0 +1,303 @@
+"""The paper's Fig. 3 / Fig. 4: closed-loop trajectories over the spec's regions.
+
+Regions are drawn as barrier level sets evaluated from the spec (solid: ``inside = 0``,
+dashed: ``outside = 0`` where declared), over a grid of the plugin's position states (other
+states held at the mean initial state). Satisfying trajectories are green, darker for
+higher performance; violating ones red; the initial set dark blue. With three position
+states: a 3-D view (regions as level surfaces, found along rays from each region's
+deepest grid point, so star-shaped regions are drawn exactly) plus the X-Y, Y-Z and X-Z
+projections (the shadow of each region: max of ``inside`` over the hidden axis).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from stlsynth.plots.common import (
+    INIT,
+    REGION_COLORS,
+    SATISFIED_CMAP,
+    VIOLATED,
+    check_plot_path,
+    new_figure,
+    save_figure,
+)
+from stlsynth.spec.model import BallSet, BoxSet
+
+if TYPE_CHECKING:
+    from stlsynth.simulate import SimulationResult
+
+
+class _Scene:
+    """What every panel needs: positions, colours, barrier functions, the plotting box."""
+
+    def __init__(self, result: SimulationResult, max_traj: int | None):
+        import matplotlib
+
+        spec = result.spec
+        self.spec = spec
+        self.pos_names = result.dynamics.plot_states()
+        self.idx = [spec.state_index[s] for s in self.pos_names]
+        n = result.trajectories.shape[0]
+        keep = np.arange(n) if max_traj is None or max_traj >= n else \
+            np.linspace(0, n - 1, max_traj).round().astype(int)
+        self.traj = result.trajectories[keep][..., self.idx].astype(np.float64)
+        self.sat = result.satisfied[keep]
+        self.x0 = result.x0[..., self.idx]
+        self.ref = result.x0.mean(axis=0).astype(np.float64)
+        base = matplotlib.colormaps[SATISFIED_CMAP]
+        cmap = matplotlib.colors.ListedColormap(base(np.linspace(0.35, 1.0, 256)))
+        perf = result.performance[keep] if result.performance is not None else None
+        self.norm = None
+        if perf is not None and self.sat.any():
+            lo, hi = float(perf[self.sat].min()), float(perf[self.sat].max())
+            self.norm = matplotlib.colors.Normalize(lo, hi if hi > lo else lo + 1e-9)
+            shade = np.clip(self.norm(perf), 0, 1)
+        else:
+            shade = np.full(len(keep), 0.55)
+        self.cmap = cmap
+        self.colors = [cmap(s) if ok else VIOLATED for s, ok in zip(shade, self.sat, strict=True)]
+        self.regions = self._lower_regions()
+        self.grids: tuple | None = None
+        self.lo, self.hi = self._extent()
+
+    def _lower_regions(self) -> list[tuple[str, object, object | None]]:
+        from stlsynth.semantics.expr import lower_expr
+
+        consts = dict(self.spec.consts)
+        out = []
+        for name, reg in self.spec.regions.items():
+            inside = lower_expr(reg.inside, self.spec.states, consts)
+            outside = (lower_expr(reg.outside, self.spec.states, consts)
+                       if reg.outside is not None else None)
+            out.append((name, inside, outside))
+        return out
+
+    def eval(self, fn, pts: np.ndarray) -> np.ndarray:
+        """Barrier ``fn`` at position points ``pts [..., d]`` (other states at ``ref``)."""
+        import torch
+
+        full = np.broadcast_to(self.ref, (*pts.shape[:-1], self.ref.shape[0])).copy()
+        full[..., self.idx] = pts
+        with torch.no_grad():
+            return fn(torch.from_numpy(full)).numpy()
+
+    def _extent(self) -> tuple[np.ndarray, np.ndarray]:
+        pts = np.concatenate((self.traj.reshape(-1, len(self.idx)), self.x0))
+        lo, hi = pts.min(0), pts.max(0)
+        span = np.maximum(hi - lo, 0.25 * (hi - lo).max() + 1e-9)
+        mid = (lo + hi) / 2
+        g = 81 if len(self.idx) <= 2 else 41
+        axes = [np.linspace(m - 4 * s, m + 4 * s, g) for m, s in zip(mid, span, strict=True)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+        for _, inside, _ in self.regions:
+            hit = grid[self.eval(inside, grid) >= 0]
+            if len(hit):
+                lo, hi = np.minimum(lo, hit.min(0)), np.maximum(hi, hit.max(0))
+        pad = 0.08 * np.maximum(hi - lo, 1e-9)
+        return lo - pad, hi + pad
+
+
+def _region_grids(scene: _Scene) -> tuple[list[np.ndarray], list[tuple]]:
+    """Axes and barrier values of every region on one grid over the position box (cached)."""
+    if scene.grids is None:
+        d = len(scene.idx)
+        g = 240 if d <= 2 else 96
+        axes = [np.linspace(scene.lo[i], scene.hi[i], g) for i in range(d)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+        vals = [(scene.eval(inside, grid),
+                 scene.eval(outside, grid) if outside is not None else None)
+                for _, inside, outside in scene.regions]
+        scene.grids = (axes, vals)
+    return scene.grids
+
+
+def _contours_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
+    """Region level sets on the plane of position dims ``dims`` (shadow over the rest)."""
+    axes, vals = _region_grids(scene)
+    hidden = tuple(i for i in range(len(axes)) if i not in dims)
+    a, b = axes[dims[0]], axes[dims[1]]
+    for k, ((name, _, _), (vin, vout)) in enumerate(zip(scene.regions, vals, strict=True)):
+        color = REGION_COLORS[k % len(REGION_COLORS)]
+        vin = vin.max(axis=hidden) if hidden else vin
+        if dims[0] > dims[1]:
+            vin = vin.T
+        if (vin >= 0).any():
+            ax.contourf(a, b, vin.T, levels=[0, np.inf], colors=[color], alpha=0.15)
+            ax.contour(a, b, vin.T, levels=[0], colors=[color], linewidths=1.5)
+            j = np.unravel_index(np.argmax(vin), vin.shape)
+            ax.text(a[j[0]], b[j[1]], name, color=color, ha="center", va="center",
+                    fontsize=10, fontweight="bold")
+        if vout is not None:
+            vout = vout.min(axis=hidden) if hidden else vout
+            if dims[0] > dims[1]:
+                vout = vout.T
+            if (vout < 0).any() and (vout >= 0).any():
+                ax.contour(a, b, vout.T, levels=[0], colors=[color], linewidths=1.0,
+                           linestyles="dashed")
+
+
+def _init_outline_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
+    from matplotlib.patches import Circle, Rectangle
+
+    names = [scene.pos_names[i] for i in dims]
+    for s in scene.spec.init:
+        if isinstance(s, BoxSet) and all(n in s.names for n in names):
+            i, j = (s.names.index(n) for n in names)
+            ax.add_patch(Rectangle((s.lo[i], s.lo[j]), s.hi[i] - s.lo[i], s.hi[j] - s.lo[j],
+                                   fill=False, edgecolor=INIT, linewidth=1.2, zorder=4))
+        elif isinstance(s, BallSet) and all(n in s.names for n in names):
+            i, j = (s.names.index(n) for n in names)
+            ax.add_patch(Circle((s.center[i], s.center[j]), s.radius, fill=False,
+                                edgecolor=INIT, linewidth=1.2, zorder=4))
+    ax.scatter(scene.x0[:, dims[0]], scene.x0[:, dims[1]], s=3, color=INIT, zorder=5,
+               linewidths=0)
+
+
+def _panel_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
+    from matplotlib.collections import LineCollection
+
+    _contours_2d(ax, scene, dims)
+    order = np.argsort(~scene.sat, kind="stable")  # violating ones drawn last, on top
+    segs = [scene.traj[i][:, list(dims)] for i in order]
+    ax.add_collection(LineCollection(segs, colors=[scene.colors[i] for i in order],
+                                     linewidths=0.8, alpha=0.85, zorder=3))
+    _init_outline_2d(ax, scene, dims)
+    ax.set_xlim(scene.lo[dims[0]], scene.hi[dims[0]])
+    ax.set_ylim(scene.lo[dims[1]], scene.hi[dims[1]])
+    ax.set_xlabel(scene.pos_names[dims[0]])
+    ax.set_ylabel(scene.pos_names[dims[1]])
+    ax.set_aspect("equal", adjustable="box")
+
+
+def _level_surface(scene: _Scene, fn, n_theta: int = 18, n_phi: int = 36):
+    """Points ``[n_theta, n_phi, 3]`` on ``fn = 0`` along rays from ``fn``'s grid maximum."""
+    axes = [np.linspace(scene.lo[i], scene.hi[i], 41) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+    v = scene.eval(fn, grid)
+    if not (v >= 0).any():
+        return None
+    c = grid[np.unravel_index(np.argmax(v), v.shape)]
+    th, ph = np.meshgrid(np.linspace(0, np.pi, n_theta), np.linspace(0, 2 * np.pi, n_phi),
+                         indexing="ij")
+    dirs = np.stack((np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)), -1)
+    dirs = dirs * (scene.hi - scene.lo)  # scale rays to the box so flat boxes work too
+    r = np.linspace(0, 1.5, 121)
+    vals = scene.eval(fn, c + r[:, None, None, None] * dirs)  # [R, th, ph]
+    below = vals < 0
+    first = np.where(below.any(0), below.argmax(0), -1)
+    lo_r = np.where(first > 0, r[np.maximum(first - 1, 0)], np.nan)
+    hi_r = np.where(first > 0, r[np.maximum(first, 0)], np.nan)
+    for _ in range(30):
+        mid = (lo_r + hi_r) / 2
+        inside = scene.eval(fn, c + np.nan_to_num(mid)[..., None] * dirs) >= 0
+        lo_r, hi_r = np.where(inside, mid, lo_r), np.where(inside, hi_r, mid)
+    return c + ((lo_r + hi_r) / 2)[..., None] * dirs
+
+
+def _panel_3d(ax, scene: _Scene) -> None:
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+    for k, (name, inside, _outside) in enumerate(scene.regions):
+        color = REGION_COLORS[k % len(REGION_COLORS)]
+        surf = _level_surface(scene, inside)
+        if surf is not None:
+            ax.plot_surface(surf[..., 0], surf[..., 1], surf[..., 2], color=color, alpha=0.25,
+                            linewidth=0, shade=True)
+            top = np.nanargmax(surf[..., 2])
+            p = surf.reshape(-1, 3)[top]
+            ax.text(p[0], p[1], p[2], name, color=color, fontweight="bold")
+    order = np.argsort(~scene.sat, kind="stable")
+    ax.add_collection3d(Line3DCollection([scene.traj[i] for i in order],
+                                         colors=[scene.colors[i] for i in order],
+                                         linewidths=0.7, alpha=0.85))
+    ax.scatter(scene.x0[:, 0], scene.x0[:, 1], scene.x0[:, 2], s=2, color=INIT)
+    ax.set_xlim(scene.lo[0], scene.hi[0])
+    ax.set_ylim(scene.lo[1], scene.hi[1])
+    ax.set_zlim(scene.lo[2], scene.hi[2])
+    ax.set_xlabel(scene.pos_names[0])
+    ax.set_ylabel(scene.pos_names[1])
+    ax.set_zlabel(scene.pos_names[2])
+
+
+def _panel_1d(ax, scene: _Scene) -> None:
+    """Position against step, regions as bands of the position axis."""
+    from matplotlib.collections import LineCollection
+
+    steps = np.arange(scene.traj.shape[1])
+    ys = np.linspace(scene.lo[0], scene.hi[0], 400)
+    for k, (name, inside, _) in enumerate(scene.regions):
+        color = REGION_COLORS[k % len(REGION_COLORS)]
+        v = scene.eval(inside, ys[:, None])
+        if (v >= 0).any():
+            ax.contourf(steps[[0, -1]], ys, np.repeat(v[:, None], 2, 1), levels=[0, np.inf],
+                        colors=[color], alpha=0.15)
+            ax.text(steps[-1], ys[np.argmax(v)], f" {name}", color=color, va="center")
+    order = np.argsort(~scene.sat, kind="stable")
+    segs = [np.column_stack((steps, scene.traj[i][:, 0])) for i in order]
+    ax.add_collection(LineCollection(segs, colors=[scene.colors[i] for i in order],
+                                     linewidths=0.8, alpha=0.85))
+    ax.scatter(np.zeros(len(scene.x0)), scene.x0[:, 0], s=4, color=INIT, zorder=5)
+    ax.set_xlim(steps[0], steps[-1])
+    ax.set_ylim(scene.lo[0], scene.hi[0])
+    ax.set_xlabel("step")
+    ax.set_ylabel(scene.pos_names[0])
+
+
+def _legend(fig, scene: _Scene, axes) -> None:
+    import matplotlib
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=scene.cmap(0.8), label="satisfies"),
+               Line2D([], [], color=VIOLATED, label="violates"),
+               Line2D([], [], color=INIT, marker="o", linestyle="", markersize=3,
+                      label="initial states")]
+    fig.legend(handles=handles, loc="outside lower center", ncols=3, frameon=False)
+    if scene.norm is not None:
+        sm = matplotlib.cm.ScalarMappable(norm=scene.norm, cmap=scene.cmap)
+        fig.colorbar(sm, ax=axes, shrink=0.6, label="performance (satisfying trajectories)")
+
+
+def plot_trajectories(result: SimulationResult, path: str | Path, *,
+                      max_traj: int | None = None, title: str | None = None) -> Path:
+    """Draw ``result`` (see module docstring) and write it to ``path`` (.png/.pdf/.svg).
+
+    Args:
+        result: a :class:`~stlsynth.simulate.SimulationResult`.
+        max_traj: draw at most this many trajectories (evenly picked).
+        title: figure title (default: counts and robustness summary).
+    """
+    path = check_plot_path(path)
+    scene = _Scene(result, max_traj)
+    s = result.summary
+    if title is None:
+        title = (f"{len(result.robustness)} trajectories: {s['satisfied_fraction']:.1%} satisfy, "
+                 f"robustness mean {s['robustness_mean']:.3g}, min {s['robustness_min']:.3g}")
+    d = len(scene.idx)
+    if d >= 3:
+        fig = new_figure(11, 10)
+        ax3 = fig.add_subplot(2, 2, 1, projection="3d")
+        _panel_3d(ax3, scene)
+        axes = [ax3]
+        for k, dims in enumerate(((0, 1), (1, 2), (0, 2))):
+            ax = fig.add_subplot(2, 2, k + 2)
+            _panel_2d(ax, scene, dims)
+            ax.set_title(f"{scene.pos_names[dims[0]]}-{scene.pos_names[dims[1]]} projection")
+            axes.append(ax)
+    elif d == 2:
+        ratio = float((scene.hi[1] - scene.lo[1]) / (scene.hi[0] - scene.lo[0]))
+        fig = new_figure(8, 1.3 + 6.7 * min(max(ratio, 0.35), 1.4))
+        ax = fig.add_subplot(1, 1, 1)
+        _panel_2d(ax, scene, (0, 1))
+        axes = [ax]
+    else:
+        fig = new_figure(8, 5)
+        ax = fig.add_subplot(1, 1, 1)
+        _panel_1d(ax, scene)
+        axes = [ax]
+    fig.suptitle(title)
+    _legend(fig, scene, axes)
+    return save_figure(fig, path)

@@ -1,0 +1,178 @@
+"""Simulate a trained model, or a spec with a freshly initialised controller (Fig. 3a).
+
+    >>> res = simulate("models/unicycle.pt", n=500, seed=0)
+    >>> res.summary["satisfied_fraction"], res.trajectories.shape    # (..., (500, 21, 3))
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stlsynth.controller import Controller
+from stlsynth.dynamics.base import Dynamics
+from stlsynth.errors import UsageError
+from stlsynth.modelfile import TrainedModel, load_model
+from stlsynth.rollout import CHUNK, resolve_device, simulate_chunks
+from stlsynth.spec.model import Spec
+
+_MODEL_MAGIC = (b"PK\x03\x04", b"\x80")  # torch zip archive; legacy pickle
+
+
+@dataclass
+class SimulationResult:
+    """Closed-loop trajectories and their scores.
+
+    Attributes:
+        trajectories: ``[N, H+1, n]`` float array, columns ``spec.states``.
+        robustness: ``[N]`` exact robustness at step 0.
+        performance: ``[N]`` discounted reward over the spec's window (None without reward).
+        satisfied: ``[N]`` bool, ``robustness >= 0``.
+        x0, params: the sampled initial states ``[N, n]`` and parameters ``{name: [N]}``.
+        summary: plain-data digest (fractions, means, minima, what was simulated).
+    """
+
+    spec: Spec
+    dynamics: Dynamics
+    trajectories: np.ndarray
+    robustness: np.ndarray
+    performance: np.ndarray | None
+    satisfied: np.ndarray
+    x0: np.ndarray
+    params: dict[str, np.ndarray]
+    summary: dict = field(default_factory=dict)
+
+
+def is_model_file(path: str | Path) -> bool:
+    """Whether ``path`` looks like a model file (by suffix, else by its first bytes)."""
+    p = Path(path)
+    if p.suffix == ".stl":
+        return False
+    if p.suffix in (".pt", ".pth"):
+        return True
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(4)
+    except OSError:
+        return False
+    return any(head.startswith(m) for m in _MODEL_MAGIC)
+
+
+def load_model_or_spec(target: TrainedModel | Spec | str | Path) -> TrainedModel | Spec:
+    """A loaded model or checked spec from a path (or the object itself)."""
+    if isinstance(target, TrainedModel | Spec):
+        return target
+    p = Path(target)
+    if not p.exists():
+        raise UsageError(f'"{p}" not found. Give a model file (.pt) or a spec file (.stl).')
+    if is_model_file(p):
+        return load_model(p)
+    from stlsynth.spec import load_spec
+
+    return load_spec(p)
+
+
+def fresh_controller(dynamics: Dynamics, hidden: tuple[int, ...] | None = None,
+                     activation: str = "tanh", seed: int = 0) -> Controller:
+    """An untrained controller with the plugin's default hidden sizes, seeded by ``seed``."""
+    return Controller(dynamics.n_states, dynamics.n_controls,
+                      tuple(hidden) if hidden else tuple(dynamics.default_hidden), activation,
+                      generator=torch.Generator().manual_seed(seed))
+
+
+def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed: int = 0,
+             device: str | torch.device = "cpu", *, hidden: tuple[int, ...] | None = None,
+             activation: str = "tanh", controller_seed: int | None = None,
+             chunk_size: int = CHUNK, dtype: torch.dtype = torch.float32) -> SimulationResult:
+    """Sample ``n`` scenarios (seeded) and simulate them in closed loop.
+
+    Args:
+        model_or_spec: a model file / :class:`TrainedModel` (its trained controller), or a
+            spec file / :class:`Spec` (a fresh controller: ``hidden``, ``activation``,
+            initialised from ``controller_seed``, default ``seed``).
+        n: number of trajectories.
+        seed: scenario seed (scenario i depends only on (seed, i)).
+        device: ``cpu`` or ``cuda[:N]``.
+    """
+    if n < 1:
+        raise UsageError(f"--n must be at least 1, got {n}.")
+    dev = resolve_device(device)
+    obj = load_model_or_spec(model_or_spec)
+    from stlsynth.dynamics.registry import make
+    from stlsynth.semantics.exact import exact_robustness
+    from stlsynth.semantics.reward import performance
+
+    if isinstance(obj, TrainedModel):
+        spec, dynamics, controller = obj.spec, obj.dynamics, obj.controller
+        source = {"kind": "model", "path": str(obj.path) if obj.path else None}
+    else:
+        spec = obj
+        if spec.dynamics is None:
+            raise UsageError("This spec declares signals, not dynamics, so there is nothing to "
+                             "simulate. Use stlsynth eval on recorded traces instead.")
+        base = Path(spec.filename).parent if spec.filename else None
+        dynamics = make(spec.dynamics, base)
+        cseed = seed if controller_seed is None else controller_seed
+        controller = fresh_controller(dynamics, hidden, activation, cseed)
+        source = {"kind": "spec (untrained controller)", "path": spec.filename,
+                  "controller_seed": cseed, "hidden": list(controller.hidden)}
+    controller = controller.to(device=dev, dtype=dtype)
+    rob_fn = exact_robustness(spec)
+    perf_fn = performance(spec) if spec.reward is not None else None
+    trajs, robs, perfs, x0s, pars = [], [], [], [], []
+    for ch in simulate_chunks(spec, dynamics, controller, n, seed=seed, chunk_size=chunk_size):
+        trajs.append(ch.traj.cpu())
+        robs.append(rob_fn(ch.traj).cpu())
+        if perf_fn is not None:
+            perfs.append(perf_fn(ch.traj).cpu())
+        x0s.append(ch.x0.cpu())
+        pars.append({k: v.cpu() for k, v in ch.params.items()})
+    rob = torch.cat(robs).double().numpy()
+    perf = torch.cat(perfs).double().numpy() if perf_fn is not None else None
+    sat = rob >= 0
+    summary = {
+        "source": source, "dynamics": spec.dynamics, "n": n, "seed": seed,
+        "horizon": spec.horizon, "device": str(dev),
+        "satisfied_fraction": float(sat.mean()), "violations": int((~sat).sum()),
+        "robustness_mean": float(rob.mean()), "robustness_min": float(rob.min()),
+        "robustness_max": float(rob.max()),
+        "performance_mean": float(perf.mean()) if perf is not None else None,
+        "performance_min": float(perf.min()) if perf is not None else None,
+        "reward_window": ([spec.reward.start, spec.reward.end]
+                          if spec.reward is not None else None),
+    }
+    return SimulationResult(
+        spec=spec, dynamics=dynamics, trajectories=torch.cat(trajs).numpy(), robustness=rob,
+        performance=perf, satisfied=sat, x0=torch.cat(x0s).numpy(),
+        params={k: torch.cat([p[k] for p in pars]).numpy() for k in pars[0]}, summary=summary)
+
+
+def check_save_path(path: str | Path) -> Path:
+    """The path if trajectories can be saved there (``.npy``/``.csv``, folder exists)."""
+    p = Path(path)
+    if p.suffix not in (".npy", ".csv"):
+        raise UsageError(f'Cannot save trajectories as "{p}": use a .npy or .csv file name.')
+    if not p.parent.is_dir():
+        raise UsageError(f'Cannot write "{p}": folder "{p.parent}" does not exist.')
+    return p
+
+
+def save_trajectories(result: SimulationResult, path: str | Path) -> Path:
+    """Write ``result.trajectories`` as ``.npy`` ``[N, H+1, n]`` or ``.csv`` (columns
+    ``trace, step, <states>``), the formats ``stlsynth eval`` reads."""
+    p = check_save_path(path)
+    traj = result.trajectories
+    if p.suffix == ".npy":
+        np.save(p, traj)
+    elif p.suffix == ".csv":
+        n, t, s = traj.shape
+        trace = np.repeat(np.arange(n), t)
+        step = np.tile(np.arange(t), n)
+        table = np.column_stack((trace, step, traj.reshape(n * t, s)))
+        header = ",".join(("trace", "step", *result.spec.states))
+        fmt = ["%d", "%d"] + ["%.9g"] * s
+        np.savetxt(p, table, delimiter=",", header=header, comments="", fmt=fmt)
+    return p

@@ -1,0 +1,121 @@
+"""simulate(): specs and model files, reproducibility, saving, plots."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from stlsynth.errors import UsageError
+from stlsynth.modelfile import save_model
+from stlsynth.semantics.exact import exact_robustness
+from stlsynth.semantics.reward import performance
+from stlsynth.simulate import fresh_controller, is_model_file, save_trajectories, simulate
+from stlsynth.spec import load_spec
+from stlsynth.traces import load_traces
+
+ROOT = Path(__file__).resolve().parents[1]
+UNI = ROOT / "specs" / "unicycle.stl"
+QUAD = ROOT / "specs" / "quadrotor.stl"
+
+
+@pytest.fixture(scope="module")
+def uni():
+    return simulate(UNI, n=64, seed=1)
+
+
+def test_result_shapes_and_scores_are_consistent(uni):
+    assert uni.trajectories.shape == (64, 21, 3)
+    assert uni.x0.shape == (64, 3) and uni.params["delta"].shape == (64,)
+    assert np.array_equal(uni.trajectories[:, 0], uni.x0)
+    traj = torch.from_numpy(uni.trajectories)
+    spec = uni.spec
+    assert np.allclose(uni.robustness, exact_robustness(spec)(traj).numpy(), atol=1e-5)
+    assert np.allclose(uni.performance, performance(spec)(traj).numpy(), atol=1e-4)
+    assert np.array_equal(uni.satisfied, uni.robustness >= 0)
+    s = uni.summary
+    assert s["n"] == 64 and s["reward_window"] == [1, 20]
+    assert s["satisfied_fraction"] == pytest.approx(uni.satisfied.mean())
+    assert s["robustness_min"] == pytest.approx(uni.robustness.min())
+
+
+def test_seeded_and_chunk_independent(uni):
+    again = simulate(UNI, n=64, seed=1, chunk_size=10)
+    assert np.allclose(again.trajectories, uni.trajectories, atol=1e-6)
+    other = simulate(UNI, n=64, seed=2)
+    assert not np.allclose(other.x0, uni.x0)
+    wider = simulate(UNI, n=64, seed=1, hidden=(7, 3))
+    assert np.array_equal(wider.x0, uni.x0)
+    assert wider.summary["source"]["hidden"] == [7, 3]
+
+
+def test_model_file_simulates_its_controller(tmp_path, uni):
+    spec = load_spec(UNI)
+    from stlsynth.dynamics.unicycle import Unicycle
+
+    ctrl = fresh_controller(Unicycle(), seed=1)
+    path = save_model(tmp_path / "m.pt", spec=spec, controller=ctrl, seed=1)
+    assert is_model_file(path) and not is_model_file(UNI)
+    res = simulate(path, n=64, seed=1)
+    assert res.summary["source"]["kind"] == "model"
+    assert np.allclose(res.trajectories, uni.trajectories, atol=1e-6)
+    renamed = tmp_path / "model.bin"
+    path.rename(renamed)
+    assert is_model_file(renamed)
+
+
+def test_save_npy_and_csv_round_trip_through_eval_reader(tmp_path, uni):
+    for name in ("t.npy", "t.csv"):
+        p = save_trajectories(uni, tmp_path / name)
+        back = load_traces(p, uni.spec)
+        assert back.shape == uni.trajectories.shape
+        assert np.allclose(back, uni.trajectories, rtol=1e-7, atol=1e-7)
+    with pytest.raises(UsageError, match=".npy or .csv"):
+        save_trajectories(uni, tmp_path / "t.txt")
+
+
+def test_errors():
+    with pytest.raises(UsageError, match="at least 1"):
+        simulate(UNI, n=0)
+    with pytest.raises(UsageError, match="not found"):
+        simulate("no/such/file.stl")
+    if not torch.cuda.is_available():
+        with pytest.raises(UsageError, match="CUDA is not available"):
+            simulate(UNI, n=2, device="cuda")
+    with pytest.raises(UsageError, match="Unknown device"):
+        simulate(UNI, n=2, device="tpu9")
+
+
+def _png_ok(path: Path) -> None:
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20000
+
+
+def test_plot_2d_and_3d(tmp_path, uni):
+    from stlsynth.plots.trajectories import plot_trajectories
+
+    _png_ok(plot_trajectories(uni, tmp_path / "u.png"))
+    quad = simulate(QUAD, n=16)
+    _png_ok(plot_trajectories(quad, tmp_path / "q.png", max_traj=8))
+    with pytest.raises(UsageError, match=".png"):
+        plot_trajectories(uni, tmp_path / "u.jpg2")
+
+
+def test_model_file_round_trips_the_smooth_cbf(tmp_path, uni):
+    from stlsynth.dynamics.unicycle import Unicycle
+    from stlsynth.modelfile import load_model
+    from stlsynth.semantics.smooth import SmoothCBF
+
+    spec = load_spec(UNI)
+    cbf = SmoothCBF(spec, per_operator_lambda=True, generator=torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        for p in cbf.parameters():
+            p.add_(torch.rand(p.shape, generator=torch.Generator().manual_seed(5), dtype=p.dtype))
+    path = save_model(tmp_path / "m.pt", spec=spec, controller=fresh_controller(Unicycle()),
+                      cbf=cbf, cbf_config={"per_operator_lambda": True})
+    m = load_model(path)
+    traj = torch.from_numpy(uni.trajectories).double()
+    assert torch.allclose(m.cbf(traj), cbf(traj))
+    assert m.spec.source == spec.source and m.spec.filename == spec.filename
