@@ -105,6 +105,13 @@ def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = No
         cbf = cbf.double().eval()
         smooth_values = _chunked(cbf, data)
     labels = ids if ids is not None else tuple(str(i) for i in range(data.shape[0]))
+    for what, values in (("robustness", rob), ("smooth CBF value", smooth_values)):
+        if values is not None and np.isnan(values).any():
+            bad = np.flatnonzero(np.isnan(values))
+            raise UsageError(f"The {what} of trace {labels[bad[0]]} is NaN ({bad.size} trace"
+                             f"{'s' if bad.size > 1 else ''} in all): an expression of the spec "
+                             "is undefined there (log or sqrt of a negative number, 0/0, ...). "
+                             "Guard the expression, e.g. sqrt(abs(x)), or drop those traces.")
     return EvalResult(spec, labels, rob, smooth_values, int((rob >= 0).sum()), source)
 
 

@@ -184,3 +184,21 @@ def test_eval_bad_spec_exit_2(tmp_path):
     np.save(tmp_path / "t.npy", np.zeros((2, 21, 2)))
     res = run("eval", UNICYCLE, str(tmp_path / "t.npy"))
     assert res.exit_code == 2 and "2 state columns" in res.stderr
+
+
+def test_eval_undefined_expression_is_an_error_not_nan(tmp_path):
+    spec = tmp_path / "s.stl"
+    spec.write_text("signals x\nhorizon 1\nspec G[0,1] sqrt(x) > 1\n")
+    path = tmp_path / "t.npy"
+    np.save(path, np.array([[[4.0], [9.0]], [[4.0], [-1.0]]]))
+    res = run("eval", str(spec), str(path))
+    assert res.exit_code == 2
+    assert "The robustness of trace 1 is NaN (1 trace in all)" in res.stderr
+
+
+def test_eval_true_spec_is_infinitely_robust(tmp_path):
+    spec = tmp_path / "s.stl"
+    spec.write_text("signals x\nhorizon 1\nspec true\n")
+    np.save(tmp_path / "t.npy", np.zeros((2, 2, 1)))
+    data = json.loads(run("eval", str(spec), str(tmp_path / "t.npy"), "--json").stdout)
+    assert data["robustness"] == ["inf", "inf"] and data["satisfied"] == 2

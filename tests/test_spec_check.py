@@ -243,6 +243,9 @@ def test_golden_signals_spec_faults():
         t.stl:10:18: Unknown region "Q". Regions: R.
             spec R & c > 0 & in(Q) & G[0,3] log(-1) > d
                              ^^^^^
+        t.stl:10:33: Cannot evaluate "log" here (math domain error).
+            spec R & c > 0 & in(Q) & G[0,3] log(-1) > d
+                                            ^^^^^^^
         t.stl:10:43: Unknown name "d". States: a, b, F; constants: pi, e, c.
             spec R & c > 0 & in(Q) & G[0,3] log(-1) > d
                                                       ^
@@ -296,6 +299,34 @@ def test_golden_dynamics_and_signals_together(tmp_path):
             param mass = 2
             ^^^^^^^^^^^^^^
         ''')
+
+
+def test_golden_constant_parts_that_cannot_be_evaluated():
+    text = ("signals x\nhorizon 3\nconst c = 2\nregion A = x - log(c - 3) + 1/(c-2)\n"
+            "reward sqrt(x) * (1 + 0^-1)\nspec x > exp(1000) | x > -sqrt(4)\n")
+    assert check_error(text) == golden('''
+        t.stl:4:16: Cannot evaluate "log" here (math domain error).
+            region A = x - log(c - 3) + 1/(c-2)
+                           ^^^^^^^^^^
+        t.stl:4:29: Division by zero in a constant expression.
+            region A = x - log(c - 3) + 1/(c-2)
+                                        ^^^^^^^
+        t.stl:5:23: Division by zero in a constant expression.
+            reward sqrt(x) * (1 + 0^-1)
+                                  ^^^^
+        t.stl:6:10: Cannot evaluate "exp" here (math range error).
+            spec x > exp(1000) | x > -sqrt(4)
+                     ^^^^^^^^^
+        ''')
+
+
+def test_plugin_states_must_not_shadow_the_language(tmp_path):
+    (tmp_path / "bad.py").write_text(PLUGIN.replace('("p", "v")', '("p", "e")'))
+    msg = check_error("dynamics bad.py:Plant\nhorizon 3\ninit p = 0, e = 0\nspec p > 0",
+                      tmp_path)
+    assert msg.splitlines()[0] == ('t.stl:1:1: Dynamics "bad.py:Plant" names a state e, a '
+                                   "reserved word or built-in constant of the spec language; "
+                                   "rename it in the plugin.")
 
 
 def test_plugin_file_errors_are_located(tmp_path):

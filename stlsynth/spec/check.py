@@ -154,7 +154,49 @@ class _Checker:
 
     # ------------------------------------------------------------------ expressions
     def check_expr(self, expr: ast.Expr, allow_states: bool = True) -> None:
-        """Report unknown names and functions and wrong arities in ``expr``."""
+        """Report unknown names and functions, wrong arities, and constant parts that
+        cannot be evaluated (``log(-1)``, ``1/0``) in ``expr``."""
+        before = len(self.diags)
+        self._names(expr, allow_states)
+        if len(self.diags) == before and allow_states:
+            self._constant_parts(expr)
+
+    def _constant_parts(self, expr: ast.Expr) -> None:
+        """Evaluate every maximal state-free subexpression once; report what fails."""
+        if isinstance(expr, ast.Num):
+            return
+        if not self._mentions_states(expr):
+            try:
+                value = self._eval(expr)
+            except _EvalError as exc:
+                self.err(exc.pos, exc.message)
+                return
+            if not math.isfinite(value):
+                self.err(expr.pos, "This constant expression is not a finite number.")
+            return
+        match expr:
+            case ast.Neg(arg=arg):
+                self._constant_parts(arg)
+            case ast.BinOp(left=left, right=right):
+                self._constant_parts(left)
+                self._constant_parts(right)
+            case ast.Call(args=args):
+                for a in args:
+                    self._constant_parts(a)
+
+    def _mentions_states(self, expr: ast.Expr) -> bool:
+        match expr:
+            case ast.Name(id=name):
+                return name not in self.consts
+            case ast.Neg(arg=arg):
+                return self._mentions_states(arg)
+            case ast.BinOp(left=left, right=right):
+                return self._mentions_states(left) or self._mentions_states(right)
+            case ast.Call(args=args):
+                return any(self._mentions_states(a) for a in args)
+        return False
+
+    def _names(self, expr: ast.Expr, allow_states: bool) -> None:
         match expr:
             case ast.Num():
                 pass
@@ -168,10 +210,10 @@ class _Checker:
                     return
                 self._unknown_name(expr)
             case ast.Neg(arg=arg):
-                self.check_expr(arg, allow_states)
+                self._names(arg, allow_states)
             case ast.BinOp(left=left, right=right):
-                self.check_expr(left, allow_states)
-                self.check_expr(right, allow_states)
+                self._names(left, allow_states)
+                self._names(right, allow_states)
             case ast.Call(func=func, args=args):
                 if func not in ast.FUNCTIONS:
                     self.err(expr.pos, f'Unknown function "{func}".'
@@ -185,7 +227,7 @@ class _Checker:
                     elif arity is None and not args:
                         self.err(expr.pos, f'"{func}" needs at least one argument.')
                 for a in args:
-                    self.check_expr(a, allow_states)
+                    self._names(a, allow_states)
 
     def _eval(self, expr: ast.Expr) -> float:
         match expr:
@@ -229,7 +271,7 @@ class _Checker:
         """The number a constant expression (numbers and constants only) stands for."""
         before = len(self.diags)
         self.check_expr(expr, allow_states=False)
-        if len(self.diags) > before or not self.states_known and self._mentions_unknown(expr):
+        if len(self.diags) > before or self._mentions_states(expr):
             return None
         try:
             result = self._eval(expr)
@@ -240,18 +282,6 @@ class _Checker:
             self.err(expr.pos, "This constant expression is not a finite number.")
             return None
         return result
-
-    def _mentions_unknown(self, expr: ast.Expr) -> bool:
-        match expr:
-            case ast.Name(id=name):
-                return name not in self.consts
-            case ast.Neg(arg=arg):
-                return self._mentions_unknown(arg)
-            case ast.BinOp(left=left, right=right):
-                return self._mentions_unknown(left) or self._mentions_unknown(right)
-            case ast.Call(args=args):
-                return any(self._mentions_unknown(a) for a in args)
-        return False
 
     # ------------------------------------------------------------------ formulas
     def formula(self, phi: ast.Formula) -> ast.Formula:
@@ -431,10 +461,11 @@ class _Checker:
             self.dynamics_name = dyn.name
             self.states = tuple(cls.state_names)
             self.plugin_params = dict(cls.params)
-            bad = [s for s in self.states if s in RESERVED]
+            bad = [s for s in self.states if s in RESERVED or s in ast.BUILTIN_CONSTANTS]
             if bad:
                 self.err(dyn.pos, f'Dynamics "{dyn.name}" names a state {", ".join(bad)}, a '
-                                  "reserved word of the formula syntax; rename it in the plugin.")
+                                  "reserved word or built-in constant of the spec language; "
+                                  "rename it in the plugin.")
         elif sig is not None:
             seen: set[str] = set()
             for name in sig.names:

@@ -28,7 +28,8 @@ _INT = re.compile(r"\d+")
 @lru_cache(maxsize=1)
 def _lark() -> Lark:
     return Lark.open_from_package("stlsynth.spec", "grammar.lark", parser="lalr",
-                                  propagate_positions=True, maybe_placeholders=True)
+                                  propagate_positions=True, maybe_placeholders=True,
+                                  start=["start", "top"])
 
 
 def _meta_pos(meta) -> SourcePos | None:
@@ -377,15 +378,9 @@ def _syntax_message(exc: UnexpectedInput) -> tuple[SourcePos, str]:
     return pos, f"{message} {hint}" if hint else message
 
 
-def parse_spec(text: str, filename: str | None = None) -> ast.SpecFile:
-    """Parse spec source text into a :class:`~stlsynth.spec.ast.SpecFile`.
-
-    Raises:
-        SpecSyntaxError: the text does not follow the grammar (all kind faults together;
-            a grammar fault stops at the first).
-    """
+def _parse(text: str, filename: str | None, start: str, finish=None):
     try:
-        tree = _lark().parse(text)
+        tree = _lark().parse(text, start=start)
     except UnexpectedInput as exc:
         pos, message = _syntax_message(exc)
         raise SpecSyntaxError([Diagnostic(pos, message)], text, filename) from None
@@ -394,6 +389,8 @@ def parse_spec(text: str, filename: str | None = None) -> ast.SpecFile:
         result = builder.transform(tree)
     except VisitError as exc:  # an internal fault inside a transformer method
         raise exc.orig_exc from None
+    if finish is not None:
+        result = finish(builder, result)
     if builder.errors:
         errors = sorted(builder.errors, key=lambda d: (d.pos.line, d.pos.column) if d.pos
                         else (0, 0))
@@ -401,13 +398,21 @@ def parse_spec(text: str, filename: str | None = None) -> ast.SpecFile:
     return result
 
 
-def parse_formula(text: str) -> ast.Formula:
-    """Parse a lone formula (as written after ``spec``), for tests and tools."""
-    specfile = parse_spec(f"spec {text}")
-    return specfile.decls[0].formula
+def parse_spec(text: str, filename: str | None = None) -> ast.SpecFile:
+    """Parse spec source text into a :class:`~stlsynth.spec.ast.SpecFile`.
+
+    Raises:
+        SpecSyntaxError: the text does not follow the grammar (all kind faults together;
+            a grammar fault stops at the first).
+    """
+    return _parse(text, filename, "start")
 
 
-def parse_expr(text: str) -> ast.Expr:
+def parse_formula(text: str, filename: str | None = None) -> ast.Formula:
+    """Parse a lone formula (as written after ``spec``); a bare name is a reference."""
+    return _parse(text, filename, "top", lambda b, node: b.formula(node, "The text"))
+
+
+def parse_expr(text: str, filename: str | None = None) -> ast.Expr:
     """Parse a lone arithmetic expression (as written after ``const c =``)."""
-    specfile = parse_spec(f"const _ = {text}")
-    return specfile.decls[0].value
+    return _parse(text, filename, "top", lambda b, node: b.expr(node, "The text"))
