@@ -112,26 +112,32 @@ class Controller(nn.Module):
         ``params`` overrides the module's parameters (names as in ``named_parameters()``);
         each may be unbatched or batched per sample (leading dimension N).
         """
-        n = x.shape[0]
-        if isinstance(k, Tensor) and k.dim() > 0:
-            t = (k.to(x.dtype) * self.time_scale).reshape(n, 1)
-        else:
-            t = x.new_full((n, 1), float(k) * self.time_scale)
-        h = torch.cat((x, t), dim=1)
+        n_in = x.shape[1]
         last = len(self.layers) - 1
+        h = x
         for i, layer in enumerate(self.layers):
             if params is None:
                 w, b = layer.weight, layer.bias
             else:
                 w = params.get(f"layers.{i}.weight", layer.weight)
                 b = params.get(f"layers.{i}.bias", layer.bias)
+            if i == 0:  # [x, t] @ W.T + b  ==  x @ W[:, :n].T + (b + t W[:, n])
+                w, b = w[..., :n_in], self._time_bias(w[..., n_in], b, k, x)
             if w.dim() == 3:
-                h = torch.baddbmm(b.unsqueeze(2), w, h.unsqueeze(2)).squeeze(2)
+                h = torch.baddbmm(b.unsqueeze(-1), w, h.unsqueeze(2)).squeeze(2)
             else:
                 h = torch.addmm(b, h, w.t())
             if i < last:
                 h = self._act(h)
         return h
+
+    def _time_bias(self, w_t: Tensor, b: Tensor, k: int | Tensor, x: Tensor) -> Tensor:
+        """``b + (k * time_scale) * w_t``: ``[out]`` for a scalar step and unbatched
+        parameters, else ``[N, out]``."""
+        if isinstance(k, Tensor) and k.dim() > 0:
+            t = (k.to(x.dtype) * self.time_scale).reshape(-1, 1)
+            return b + t * w_t
+        return b + (float(k) * self.time_scale) * w_t
 
     def expanded_params(self, n: int) -> dict[str, Tensor]:
         """Every parameter repeated along a new leading batch dim ``[n, *shape]``, as

@@ -9,21 +9,14 @@ from pathlib import Path
 
 import pytest
 import torch
-from handmade_specs import unicycle_spec
 
-from stlsynth import modelfile
 from stlsynth.controller import Controller
 from stlsynth.dynamics.unicycle import Unicycle
 from stlsynth.errors import ModelFileError, UsageError
 from stlsynth.modelfile import FORMAT, load_model, save_model
+from stlsynth.spec import load_spec
 
-SPEC = unicycle_spec()
-
-
-@pytest.fixture(autouse=True)
-def _spec_double(monkeypatch):
-    """Re-checking stored spec text is the front end's job; here the text maps to SPEC."""
-    monkeypatch.setattr(modelfile, "_recheck_spec", lambda text, filename, base_dir: SPEC)
+SPEC = load_spec(Path(__file__).resolve().parents[1] / "specs" / "unicycle.stl")
 
 
 def _ctrl(seed=0):
@@ -38,7 +31,7 @@ def _save(tmp_path, **kw):
 def test_round_trip(tmp_path):
     path = _save(tmp_path, extra={"history": [1.0, 2.0]})
     m = load_model(path)
-    assert isinstance(m.dynamics, Unicycle) and m.spec is SPEC
+    assert isinstance(m.dynamics, Unicycle) and m.spec == SPEC
     x = torch.randn(4, 3)
     assert torch.equal(m.controller(x, 2), _ctrl()(x, 2))
     assert m.options == {"rho": 0.3, "hidden": [5]} and m.seed == 3
@@ -112,6 +105,14 @@ def test_wrong_version_and_missing_keys(tmp_path):
     del data["controller_state"]
     torch.save(data, path)
     with pytest.raises(ModelFileError, match="lacks controller_state"):
+        load_model(path)
+
+
+def test_stored_spec_that_no_longer_checks(tmp_path):
+    path = _save(tmp_path)
+    data = torch.load(path, weights_only=True)
+    torch.save({**data, "spec_text": data["spec_text"].replace("in(E1)", "in(E9)")}, path)
+    with pytest.raises(ModelFileError, match="no longer checks"):
         load_model(path)
 
 
