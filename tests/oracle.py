@@ -122,3 +122,70 @@ def horizon(f) -> int:
     if isinstance(f, ast.Always | ast.Eventually):
         return f.b + horizon(f.arg)
     return max(f.b + horizon(f.right), f.b - 1 + horizon(f.left) if f.b > 0 else 0)
+
+
+# --------------------------------------------------------------------------- smooth semantics
+
+
+def softmin(values: list[float], eta: float) -> float:
+    """Eq. (3): ``-log(sum exp(-eta v)) / eta``, shifted by the minimum for stability."""
+    m = min(values)
+    return m - math.log(sum(math.exp(-eta * (v - m)) for v in values)) / eta
+
+
+def wavg(values: list[float], betas: list[float], form: str) -> float:
+    """Eq. (5) (squared, uniform when every beta is 0) or eq. (6) (softmax) average."""
+    if form == "softmax":
+        top = max(betas)
+        w = [math.exp(b - top) for b in betas]
+    else:
+        w = [b * b for b in betas]
+        if sum(w) == 0:
+            w = [1.0] * len(values)
+    total = sum(w)
+    return sum(wi / total * v for wi, v in zip(w, values, strict=True))
+
+
+def smooth_robustness(node, trace: list[list[float]], t: int, states: tuple[str, ...],
+                      params: dict[str, object], lam_of: dict, beta_of: dict, form: str,
+                      consts: dict | None = None, path: tuple[int, ...] = ()) -> float:
+    """Algorithm 1 on a core (negation normal form) node, loops only.
+
+    ``params`` maps parameter names to floats (lambda) or lists (beta); ``lam_of`` /
+    ``beta_of`` map a node's path (child indices from the root) to its parameter names; a
+    node with no own lambda uses ``"lam"``.
+    """
+    from stlsynth.semantics import nnf  # the core node classes only
+
+    consts = consts or {}
+
+    def rec(child, k: int, j: int) -> float:
+        return smooth_robustness(child, trace, k, states, params, lam_of, beta_of, form,
+                                 consts, (*path, j))
+
+    if isinstance(node, nnf.And | nnf.Always | nnf.Until | nnf.Release):
+        eta = float(params[lam_of.get(path, "lam")]) ** 2 + 1
+    betas = list(params[beta_of[path]]) if path in beta_of else None
+    if isinstance(node, nnf.Atom):
+        return eval_expr(node.expr, dict(zip(states, trace[t], strict=True)), consts)
+    if isinstance(node, nnf.Const):
+        return node.value
+    if isinstance(node, nnf.And):
+        return softmin([rec(c, t, j) for j, c in enumerate(node.args)], eta)
+    if isinstance(node, nnf.Or):
+        return wavg([rec(c, t, j) for j, c in enumerate(node.args)], betas, form)
+    if isinstance(node, nnf.Always):
+        return softmin([rec(node.arg, t + k, 0) for k in range(node.a, node.b + 1)], eta)
+    if isinstance(node, nnf.Eventually):
+        return wavg([rec(node.arg, t + k, 0) for k in range(node.a, node.b + 1)], betas, form)
+    values = []
+    for k in range(node.a, node.b + 1):
+        right = rec(node.right, t + k, 1)
+        lefts = [rec(node.left, t + j, 0) for j in range(k)]
+        if isinstance(node, nnf.Until):
+            values.append(softmin([right, *lefts], eta))
+        else:
+            values.append(wavg([right, *lefts], betas[:k + 1], form))
+    if isinstance(node, nnf.Until):
+        return wavg(values, betas, form)
+    return softmin(values, eta)

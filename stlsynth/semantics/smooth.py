@@ -1,0 +1,284 @@
+"""The paper's smooth control barrier function (Algorithm 1), batched and trainable.
+
+:class:`SmoothCBF` lowers the normalised formula once into closures over a trajectory
+tensor ``[..., T+1, n]`` (same step ranges as the exact semantics) and evaluates:
+
+* predicates: the same barrier / margin as the exact semantics;
+* ``&`` and ``G[a,b]``: ``softmin(v; eta) = -log(sum exp(-eta v)) / eta`` (eq. 3, by
+  ``logsumexp``), ``eta = lam**2 + 1``;
+* ``|`` and ``F[a,b]``: the weighted average with a trainable beta vector, squared weights
+  ``beta_i^2 / sum beta^2`` (eq. 5; all-zero betas fall back to uniform weights) or softmax
+  weights (eq. 6);
+* ``l U[a,b] r``: ``wavg_{k=a..b} softmin(r(t+k), l(t), ..., l(t+k-1))``. Algorithm 1
+  folds the candidates k = a..b one at a time into a running weighted average; a nest of
+  two-way convex combinations is itself one convex combination over k, so we use a single
+  weighted average with one weight per k (``b-a+1`` betas; the same family of functions,
+  one weight per candidate step, which is what the logs should show). The inner softmin of
+  ``r`` and ``G[0,k-1] l`` with the shared eta is one flat softmin (nested softmins with one
+  eta compose exactly), computed for all k at once with ``logcumsumexp``;
+* release (``!(l U r)`` after negation is pushed inward) ``l R[a,b] r``, the sound dual:
+  ``softmin_{k=a..b} wavg(r(t+k), l(t), ..., l(t+k-1))``, the average taken with the
+  prefix ``[beta_0, beta_1 .. beta_k]`` of one vector of ``b+1`` betas.
+
+Since softmin <= min and min <= weighted average <= max, and both are monotone, the value
+is a lower bound of the exact robustness for every beta and every eta > 1 (Lemmas 1-2);
+positive smooth value implies satisfaction.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import torch
+from torch import nn
+
+from stlsynth.errors import UsageError
+from stlsynth.semantics import nnf
+from stlsynth.semantics.expr import lower_expr
+from stlsynth.semantics.inputs import check_traj
+from stlsynth.semantics.layout import ParamSlot, param_layout
+from stlsynth.spec.model import Region, Spec
+
+# A lowered node: (X[..., T+1, n], P) -> signal [..., L]; P holds the resolved parameters.
+SmoothFn = Callable[[torch.Tensor, dict[str, Any]], torch.Tensor]
+WEIGHT_FORMS = ("squared", "softmax")
+
+
+class SmoothCBF(nn.Module):
+    """Smooth robustness (the paper's stl2cbf) of a spec, with trainable lambda and betas.
+
+    Args:
+        spec: a checked Spec, an AST formula (then ``states``, ``consts``, ``regions``) or a
+            core :mod:`~stlsynth.semantics.nnf` node.
+        weights: ``"squared"`` (eq. 5) or ``"softmax"`` (eq. 6); default ``spec.weights``
+            (``"squared"`` for a bare formula).
+        lam_init: initial lambda (float); default a draw from U[-1, 1] with ``generator``
+            (the paper; ``eta = lam**2 + 1``). With ``per_operator_lambda`` one draw each.
+        beta_init: initial value of every beta (float), or a mapping name -> values.
+        generator: the seeded ``torch.Generator`` for the lambda draw (default: seed 0).
+        per_operator_lambda: one lambda per conjunctive node instead of one for the formula.
+
+    Parameters are float32 (``.double()`` converts); their names, shapes and meaning are
+    :attr:`slots` / :meth:`describe` (the same layout as :func:`~stlsynth.semantics.layout.
+    cbf_layout`), so a ``state_dict`` loads into a fresh SmoothCBF built from the same spec.
+    """
+
+    def __init__(self, spec: Spec | Any, *, states=None, consts: Mapping[str, float] | None = None,
+                 regions: Mapping[str, Region] | None = None, weights: str | None = None,
+                 lam_init: float | None = None, beta_init: float | Mapping[str, Any] = 1.0,
+                 generator: torch.Generator | None = None, per_operator_lambda: bool = False):
+        super().__init__()
+        problem = nnf.resolve(spec, states, consts, regions)
+        if weights is None:
+            weights = spec.weights if isinstance(spec, Spec) else "squared"
+        if weights not in WEIGHT_FORMS:
+            raise UsageError(f'Unknown weight form "{weights}"; use "squared" (the paper\'s '
+                             'eq. 5, beta^2 / sum beta^2) or "softmax" (eq. 6).')
+        self.weights = weights
+        self.node = problem.node
+        self.states = problem.states
+        self.horizon = nnf.horizon(problem.node)
+        self.per_operator_lambda = per_operator_lambda
+        self.slots: tuple[ParamSlot, ...] = tuple(param_layout(problem.node, per_operator_lambda))
+        if generator is None:
+            generator = torch.Generator().manual_seed(0)
+        for slot in self.slots:
+            self.register_parameter(slot.name, nn.Parameter(
+                self._initial(slot, lam_init, beta_init, generator)))
+        self._root = _Lowering(problem, self.slots, weights).run(problem.node, 0, 0, ())
+
+    @staticmethod
+    def _initial(slot: ParamSlot, lam_init, beta_init, generator) -> torch.Tensor:
+        if slot.kind == "lambda":
+            if lam_init is not None:
+                return torch.tensor(float(lam_init))
+            return torch.rand((), generator=generator) * 2 - 1
+        if isinstance(beta_init, Mapping):
+            if slot.name not in beta_init:
+                return torch.ones(slot.shape)
+            value = torch.as_tensor(beta_init[slot.name], dtype=torch.float32).clone()
+            if value.shape != slot.shape:
+                raise UsageError(f"beta_init[{slot.name!r}] has shape {list(value.shape)}; "
+                                 f"{slot.description} needs {list(slot.shape)}.")
+            return value
+        return torch.full(slot.shape, float(beta_init))
+
+    # ------------------------------------------------------------------ evaluation
+
+    def forward(self, traj: torch.Tensor, params: Mapping[str, torch.Tensor] | None = None
+                ) -> torch.Tensor:
+        """Smooth robustness at step 0: ``traj[..., T+1, n] -> [...]``.
+
+        ``params`` may override any parameter by name, either unbatched (the parameter's
+        shape) or batched per trajectory (``[*batch, *shape]`` with ``batch = traj.shape[:-2]``),
+        e.g. the expanded leaves of :meth:`expand_params` for per-sample gradients in one
+        backward pass.
+        """
+        traj = check_traj(traj, len(self.states), self.horizon)
+        return self._root(traj, self._resolve(traj, params))[..., 0]
+
+    def _resolve(self, traj: torch.Tensor, params) -> dict[str, Any]:
+        batch = traj.shape[:-2]
+        params = dict(params or {})
+        unknown = set(params) - {s.name for s in self.slots}
+        if unknown:
+            raise UsageError(f"Unknown CBF parameter(s) {sorted(unknown)}; this spec's are "
+                             f"{[s.name for s in self.slots]}.")
+        resolved: dict[str, Any] = {}
+        for slot in self.slots:
+            value = params.get(slot.name, getattr(self, slot.name))
+            if value.shape == slot.shape:
+                batched = False
+            elif value.shape == (*batch, *slot.shape):
+                batched = True
+            else:
+                raise UsageError(
+                    f"Parameter {slot.name} has shape {list(value.shape)}; expected "
+                    f"{list(slot.shape)} or, per trajectory, {list((*batch, *slot.shape))}.")
+            if slot.kind == "lambda":
+                eta = value * value + 1
+                resolved[slot.name] = ((eta[..., None, None], eta[..., None]) if batched
+                                       else (eta, eta))
+            else:
+                resolved[slot.name] = value.unsqueeze(-2) if batched else value
+        return resolved
+
+    # ------------------------------------------------------------------ introspection
+
+    @property
+    def eta(self) -> torch.Tensor:
+        """``lam**2 + 1``: a scalar, or one entry per conjunctive node (layout order) with
+        ``per_operator_lambda``."""
+        lams = [getattr(self, s.name) for s in self.slots if s.kind == "lambda"]
+        if not self.per_operator_lambda:
+            return lams[0] ** 2 + 1
+        return torch.stack(lams) ** 2 + 1 if lams else torch.ones(0)
+
+    def describe(self) -> list[dict[str, Any]]:
+        """Per parameter: name, kind, shape, sub-formula text, per-entry meaning, value."""
+        out = []
+        for s in self.slots:
+            value = getattr(self, s.name).detach()
+            out.append({"name": s.name, "kind": s.kind, "shape": list(s.shape),
+                        "formula": s.formula, "entries": list(s.entries),
+                        "value": value.tolist(), "description": s.description})
+        return out
+
+    def expand_params(self, n: int) -> dict[str, torch.Tensor]:
+        """Fresh leaf tensors ``[n, *shape]`` (copies of the current values, requiring grad):
+        pass them as ``params=`` and one backward gives every trajectory's own gradient."""
+        return {s.name: getattr(self, s.name).detach().expand(n, *s.shape).clone()
+                .requires_grad_(True) for s in self.slots}
+
+    def extra_repr(self) -> str:
+        return f"weights={self.weights!r}, horizon={self.horizon}, formula={self.node.label!r}"
+
+
+# --------------------------------------------------------------------------- lowering
+
+
+def softmin(v: torch.Tensor, eta3: torch.Tensor, eta2: torch.Tensor) -> torch.Tensor:
+    """``-log(sum_i exp(-eta v_i)) / eta`` over the last dim: ``[..., L, k] -> [..., L]``.
+
+    ``eta3`` broadcasts against ``v`` and ``eta2`` against the result (the same scalar, or
+    ``[*batch, 1, 1]`` and ``[*batch, 1]`` for per-trajectory eta)."""
+    return -torch.logsumexp(v * -eta3, -1) / eta2
+
+
+def weights_of(beta: torch.Tensor, form: str) -> torch.Tensor:
+    """Normalised weights over the last dim: eq. (5) ``beta^2 / sum beta^2`` (uniform when
+    every beta is zero, so the result stays a convex combination) or eq. (6) softmax."""
+    if form == "softmax":
+        return torch.softmax(beta, -1)
+    w = beta * beta
+    total = w.sum(-1, keepdim=True)
+    ok = total > 0
+    return torch.where(ok, w / torch.where(ok, total, 1), 1.0 / beta.shape[-1])
+
+
+def wavg(v: torch.Tensor, beta: torch.Tensor, form: str) -> torch.Tensor:
+    """Weighted average over the last dim of ``v[..., L, k]`` with ``beta[k]`` (or
+    ``[*batch, 1, k]``) -> ``[..., L]``."""
+    return (v * weights_of(beta, form)).sum(-1)
+
+
+class _Lowering:
+    """Node + step range -> closure ``(X, P) -> signal[..., hi-lo+1]``."""
+
+    def __init__(self, problem: nnf.Problem, slots: tuple[ParamSlot, ...], form: str):
+        self.states, self.consts, self.form = problem.states, problem.consts, form
+        self.lam_of = {s.path: s.name for s in slots if s.kind == "lambda" and s.path is not None}
+        self.beta_of = {s.path: s.name for s in slots if s.kind == "beta"}
+
+    def run(self, node: nnf.Node, lo: int, hi: int, path: tuple[int, ...]) -> SmoothFn:
+        kids = [self.run(c, *r, (*path, j)) for j, (c, r) in enumerate(
+            zip(nnf.children(node), nnf.child_ranges(node, lo, hi), strict=True))]
+        form = self.form
+        if isinstance(node, nnf.Atom):
+            f = lower_expr(node.expr, self.states, self.consts)
+            return lambda X, P: f(X[..., lo:hi + 1, :])
+        if isinstance(node, nnf.Const):
+            value, length = node.value, hi - lo + 1
+            return lambda X, P: X.new_full((*X.shape[:-2], length), value)
+        lam, beta = self.lam_of.get(path, "lam"), self.beta_of.get(path)
+        if isinstance(node, nnf.And | nnf.Or):
+            def stacked(X, P):
+                return torch.stack([k(X, P) for k in kids], -1)      # [..., L, c]
+            if isinstance(node, nnf.And):
+                return lambda X, P: softmin(stacked(X, P), *P[lam])
+            return lambda X, P: wavg(stacked(X, P), P[beta], form)
+        if isinstance(node, nnf.Always | nnf.Eventually):
+            (g,) = kids
+            width = node.b - node.a + 1
+            windows = ((lambda X, P: g(X, P).unsqueeze(-2)) if lo == hi
+                       else (lambda X, P: g(X, P).unfold(-1, width, 1)))  # [..., L, width]
+            if isinstance(node, nnf.Always):
+                if width == 1:
+                    return g
+                return lambda X, P: softmin(windows(X, P), *P[lam])
+            return lambda X, P: wavg(windows(X, P), P[beta], form)
+        if isinstance(node, nnf.Until):
+            return _until(node.a, node.b, *kids, lam, beta, form)
+        return _release(node.a, node.b, *kids, lam, beta, form)
+
+
+def _until(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str, beta: str, form: str
+           ) -> SmoothFn:
+    def until(X, P):
+        eta3, eta2 = P[lam]
+        lw = left(X, P).unfold(-1, b, 1) * -eta3                 # [..., L, b]: j = 0..b-1
+        prefix = torch.logcumsumexp(lw, -1)                      # logsumexp over j' <= j
+        rw = right(X, P).unfold(-1, b - a + 1, 1) * -eta3        # [..., L, K]: k = a..b
+        if a >= 1:
+            lse = torch.logaddexp(rw, prefix[..., a - 1:])
+        else:
+            lse = torch.cat([rw[..., :1], torch.logaddexp(rw[..., 1:], prefix)], -1)
+        return wavg(lse / -eta3, P[beta], form)
+
+    return until
+
+
+def _release(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str, beta: str, form: str
+             ) -> SmoothFn:
+    steps = torch.arange(a, b + 1)
+
+    def release(X, P):
+        raw = P[beta]                                            # [b+1] or [*batch, 1, b+1]
+        w = (torch.exp(raw - raw.amax(-1, keepdim=True)) if form == "softmax" else raw * raw)
+        w0, wl = w[..., :1], w[..., 1:]
+        lw = left(X, P).unfold(-1, b, 1)                         # [..., L, b]: j = 0..b-1
+        rw = right(X, P).unfold(-1, b - a + 1, 1)                # [..., L, K]: k = a..b
+
+        def upto_k(c):  # prefix sums over j < k for k = a..b (zero for k = 0)
+            c = torch.cumsum(c, -1)
+            return torch.cat([torch.zeros_like(c[..., :1]), c], -1)[..., a:]
+
+        num = w0 * rw + upto_k(wl * lw)
+        den = w0 + upto_k(wl.expand(*wl.shape[:-1], b))
+        uniform = (rw + upto_k(lw)) / (steps.to(rw) + 1)
+        ok = den > 0
+        value = torch.where(ok, num / torch.where(ok, den, 1), uniform)
+        return softmin(value, *P[lam])
+
+    return release

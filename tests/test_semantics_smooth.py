@@ -1,0 +1,311 @@
+"""The smooth CBF: soundness (Lemmas 1-2), limits, gradients, numerics, parameters."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from stlsynth.errors import UsageError
+from stlsynth.semantics import nnf
+from stlsynth.semantics.exact import exact_robustness
+from stlsynth.semantics.layout import cbf_layout
+from stlsynth.semantics.smooth import SmoothCBF
+from stlsynth.spec import ast
+from tests import oracle
+from tests.semantics_cases import STRATEGY_REGIONS, X, Y, num, unicycle_spec
+from tests.strategies import STATES, atoms, formulas, intervals
+
+SETTINGS = settings(max_examples=150, deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow])
+
+
+def _cbf(f, **kw) -> SmoothCBF:
+    return SmoothCBF(f, states=STATES, regions=STRATEGY_REGIONS, **kw).double()
+
+
+def _traj(draw, steps: int, n: int = 3, scale: float = 3.0) -> torch.Tensor:
+    vals = draw(st.lists(st.floats(-scale, scale, allow_nan=False), min_size=n * steps * 2,
+                         max_size=n * steps * 2))
+    return torch.tensor(vals, dtype=torch.float64).reshape(n, steps, 2)
+
+
+def _random_params(draw, cbf: SmoothCBF) -> dict[str, torch.Tensor]:
+    out = {}
+    for s in cbf.slots:
+        if s.kind == "lambda":
+            out[s.name] = torch.tensor(draw(st.floats(0.05, 30.0)) * draw(st.sampled_from([-1, 1])),
+                                       dtype=torch.float64)
+        else:
+            vals = draw(st.lists(st.one_of(st.just(0.0), st.floats(-4, 4)), min_size=s.size,
+                                 max_size=s.size))
+            out[s.name] = torch.tensor(vals, dtype=torch.float64)
+    return out
+
+
+@SETTINGS
+@given(f=formulas(max_leaves=6, with_bool=True), form=st.sampled_from(["squared", "softmax"]),
+       per_op=st.booleans(), extra=st.integers(0, 2), data=st.data())
+def test_smooth_never_exceeds_exact(f, form, per_op, extra, data):
+    cbf = _cbf(f, weights=form, per_operator_lambda=per_op)
+    traj = _traj(data.draw, cbf.horizon + 1 + extra)
+    params = _random_params(data.draw, cbf)
+    smooth = cbf(traj, params)
+    exact = exact_robustness(f, states=STATES, regions=STRATEGY_REGIONS)(traj)
+    assert not torch.isnan(smooth).any()
+    slack = 1e-9 * (1 + exact.abs().nan_to_num(posinf=0.0))
+    assert (smooth <= exact + slack).all(), (smooth, exact)
+
+
+@SETTINGS
+@given(f=formulas(max_leaves=6), form=st.sampled_from(["squared", "softmax"]),
+       per_op=st.booleans(), data=st.data())
+def test_batched_matches_the_algorithm_1_oracle(f, form, per_op, data):
+    cbf = _cbf(f, weights=form, per_operator_lambda=per_op)
+    traj = _traj(data.draw, cbf.horizon + 1, n=2)
+    params = _random_params(data.draw, cbf)
+    got = cbf(traj, params).tolist()
+    lam_of = {s.path: s.name for s in cbf.slots if s.kind == "lambda" and s.path is not None}
+    beta_of = {s.path: s.name for s in cbf.slots if s.kind == "beta"}
+    plain = {n: v.tolist() for n, v in params.items()}
+    for i, trace in enumerate(traj.tolist()):
+        want = oracle.smooth_robustness(cbf.node, trace, 0, STATES, plain, lam_of, beta_of, form)
+        assert math.isclose(got[i], want, rel_tol=1e-8, abs_tol=1e-8), (i, got[i], want)
+
+
+def _conjunctive(max_leaves: int = 5):
+    def extend(children):
+        pair = st.lists(children, min_size=2, max_size=3).map(tuple)
+        return st.one_of(
+            st.builds(ast.And, pair),
+            intervals().flatmap(lambda ab: st.builds(ast.Always, st.just(ab[0]),
+                                                     st.just(ab[1]), children)))
+
+    return st.recursive(atoms(), extend, max_leaves=max_leaves)
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(f=_conjunctive(), data=st.data())
+def test_conjunctive_formulas_tend_to_exact_as_eta_grows(f, data):
+    cbf = _cbf(f)
+    traj = _traj(data.draw, cbf.horizon + 1)
+    exact = exact_robustness(f, states=STATES, regions=STRATEGY_REGIONS)(traj)
+    gaps = []
+    for lam in (3.0, 30.0, 1000.0):
+        smooth = cbf(traj, {"lam": torch.tensor(lam, dtype=torch.float64)})
+        gaps.append((exact - smooth).max().item())
+    # softmin of m values is within log(m)/eta of the min; nesting adds these up
+    assert gaps[0] >= gaps[1] - 1e-12 >= gaps[2] - 2e-12 >= -1e-9
+    assert gaps[2] < 1e-2
+
+
+def test_one_hot_squared_weights_select_exactly():
+    f = ast.Or((ast.Eventually(0, 4, ast.Compare(">=", X, num(0))),
+                ast.Compare(">", Y, num(1))))
+    traj = torch.tensor([[[0.3, 0.0], [2.5, 0.0], [-1.0, 0.0], [1.0, 0.0], [0.7, 0.0]]],
+                        dtype=torch.float64)
+    cbf = _cbf(f)
+    onehot = {"beta0_or": torch.tensor([0.0, 3.0]), "beta1_F": torch.tensor([0, 7.0, 0, 0, 0])}
+    assert cbf(traj, onehot).item() == -1.0                   # y - 1 at step 0, exactly
+    onehot["beta0_or"] = torch.tensor([-2.0, 0.0])
+    assert cbf(traj, onehot).item() == 2.5                    # x at step 1 = the exact max
+    assert exact_robustness(f, states=STATES)(traj).item() == 2.5
+
+
+def test_hand_computed_operators():
+    a, b = ast.Compare(">=", X, num(0)), ast.Compare(">=", Y, num(0))
+    traj = torch.tensor([[[0.5, -1.0], [2.0, 3.0]]], dtype=torch.float64)
+    eta = 1.5 ** 2 + 1
+    lam = {"lam": torch.tensor(1.5, dtype=torch.float64)}
+    got = _cbf(ast.And((a, b)))(traj, lam).item()
+    assert got == pytest.approx(-math.log(math.exp(-eta * 0.5) + math.exp(eta)) / eta)
+    sq = _cbf(ast.Or((a, b)), beta_init={"beta0_or": [1.0, 2.0]})(traj).item()
+    assert sq == pytest.approx((1 * 0.5 + 4 * -1.0) / 5)
+    soft = _cbf(ast.Or((a, b)), weights="softmax", beta_init={"beta0_or": [1.0, 2.0]})(traj)
+    e1, e2 = math.exp(1), math.exp(2)
+    assert soft.item() == pytest.approx((e1 * 0.5 + e2 * -1.0) / (e1 + e2))
+    # all-zero squared betas: uniform weights, no NaN
+    zero = _cbf(ast.Or((a, b)), beta_init=0.0)(traj).item()
+    assert zero == pytest.approx(-0.25)
+
+
+def _until_hand(xs, ys, a, b, eta, w):
+    """Algorithm 1 for x >= 0 U[a,b] y >= 0 at step 0 with normalised weights w."""
+    vals = []
+    for k in range(a, b + 1):
+        terms = [ys[k], *xs[:k]]
+        vals.append(-math.log(sum(math.exp(-eta * v) for v in terms)) / eta)
+    return sum(wi * v for wi, v in zip(w, vals, strict=True))
+
+
+def _release_hand(xs, ys, a, b, eta, beta):
+    vals = []
+    for k in range(a, b + 1):
+        ws = [beta[0] ** 2] + [bj ** 2 for bj in beta[1:k + 1]]
+        vs = [ys[k], *xs[:k]]
+        if sum(ws) == 0:
+            ws = [1.0] * len(vs)
+        vals.append(sum(wi * v for wi, v in zip(ws, vs, strict=True)) / sum(ws))
+    return -math.log(sum(math.exp(-eta * v) for v in vals)) / eta
+
+
+def test_until_and_release_follow_algorithm_1_and_its_dual():
+    xs, ys = [0.4, -0.3, 1.2, 0.8, -0.5], [-1.0, 0.2, -0.6, 0.9, 0.1]
+    traj = torch.tensor([list(zip(xs, ys, strict=True))], dtype=torch.float64)
+    u = ast.Until(1, 3, ast.Compare(">=", X, num(0)), ast.Compare(">=", Y, num(0)))
+    lam = torch.tensor(0.7, dtype=torch.float64)
+    beta = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+    got = _cbf(u)(traj, {"lam": lam, "beta0_U": beta}).item()
+    w = (beta ** 2 / (beta ** 2).sum()).tolist()
+    assert got == pytest.approx(_until_hand(xs, ys, 1, 3, 1.49, w))
+    # !(!x U !y) is x R y
+    rel = ast.Not(ast.Until(0, 3, ast.Compare("<", X, num(0)), ast.Compare("<", Y, num(0))))
+    cbf = _cbf(rel)
+    assert [s.name for s in cbf.slots] == ["lam", "beta0_R"]
+    rbeta = torch.tensor([1.0, 0.5, -2.0, 1.5], dtype=torch.float64)
+    got = cbf(traj, {"lam": lam, "beta0_R": rbeta}).item()
+    assert got == pytest.approx(_release_hand(xs, ys, 0, 3, 1.49, rbeta.tolist()))
+    zeros = torch.tensor([0.0, 0.0, 2.0, 0.0], dtype=torch.float64)  # k = 0, 1: uniform
+    got = cbf(traj, {"lam": lam, "beta0_R": zeros}).item()
+    assert got == pytest.approx(_release_hand(xs, ys, 0, 3, 1.49, zeros.tolist()))
+
+
+def _gradcheck_case(f, **kw):
+    cbf = _cbf(f, **kw)
+    g = torch.Generator().manual_seed(3)
+    traj = (torch.rand(3, cbf.horizon + 1, 2, generator=g, dtype=torch.float64) * 2 - 1)
+    names = [s.name for s in cbf.slots]
+    values = [getattr(cbf, n).detach() + 0.3 * torch.randn(
+        getattr(cbf, n).shape, generator=g, dtype=torch.float64) for n in names]
+
+    def fn(traj, *ps):
+        return cbf(traj, dict(zip(names, ps, strict=True)))
+
+    inputs = (traj.requires_grad_(), *[v.requires_grad_() for v in values])
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("form", ["squared", "softmax"])
+def test_gradcheck_every_operator(form):
+    p, q = ast.InRegion("A"), ast.Not(ast.InRegion("B"))
+    f = ast.And((ast.Or((ast.Eventually(0, 2, p), ast.Until(1, 2, q, p))),
+                 ast.Always(0, 1, ast.Not(ast.Until(0, 2, p, ast.Compare(">", X, Y))))))
+    _gradcheck_case(f, weights=form)
+    _gradcheck_case(f, weights=form, per_operator_lambda=True)
+
+
+def test_gradcheck_unicycle():
+    cbf = SmoothCBF(unicycle_spec(), generator=torch.Generator().manual_seed(5)).double()
+    g = torch.Generator().manual_seed(4)
+    traj = torch.rand(2, 21, 3, generator=g, dtype=torch.float64) * 10
+    names = [s.name for s in cbf.slots]
+
+    def fn(traj, *ps):
+        return cbf(traj, dict(zip(names, ps, strict=True)))
+
+    ps = [getattr(cbf, n).detach().clone().requires_grad_() for n in names]
+    assert torch.autograd.gradcheck(fn, (traj.requires_grad_(), *ps), eps=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("form", ["squared", "softmax"])
+@pytest.mark.parametrize("lam", [0.0, 1.0, 100.0])       # eta = 1, 2, 1e4 + 1
+@pytest.mark.parametrize("beta", [0.0, 1.0, 1e3])
+def test_float32_stays_finite(form, lam, beta):
+    p, q = ast.InRegion("A"), ast.InRegion("B")
+    f = ast.And((ast.Or((ast.Eventually(0, 0, p), ast.Until(1, 3, q, p), ast.Always(2, 2, q))),
+                 ast.Not(ast.Until(0, 3, p, q)), ast.Always(0, 3, ast.Eventually(1, 2, q))))
+    cbf = SmoothCBF(f, states=STATES, regions=STRATEGY_REGIONS, weights=form, lam_init=lam,
+                    beta_init=beta)
+    g = torch.Generator().manual_seed(6)
+    traj = ((torch.rand(64, cbf.horizon + 1, 2, generator=g) * 2 - 1) * 30).requires_grad_()
+    value = cbf(traj)                                # region A's barrier reaches about -1e3
+    assert value.abs().max() > 100
+    value.sum().backward()
+    assert torch.isfinite(value).all()
+    assert torch.isfinite(traj.grad).all()
+    for _, prm in cbf.named_parameters():
+        assert prm.grad is None or torch.isfinite(prm.grad).all()
+
+
+def test_per_sample_parameters_match_individual_evaluations():
+    spec = unicycle_spec()
+    cbf = SmoothCBF(spec, generator=torch.Generator().manual_seed(1)).double()
+    g = torch.Generator().manual_seed(2)
+    traj = torch.rand(4, 21, 3, generator=g, dtype=torch.float64) * 10
+    params = cbf.expand_params(4)
+    with torch.no_grad():
+        for name in params:
+            params[name] += 0.1 * torch.randn(params[name].shape, generator=g,
+                                              dtype=torch.float64)
+    values = cbf(traj, params)
+    values.sum().backward()
+    for i in range(4):
+        single = {n: p[i].detach().clone().requires_grad_() for n, p in params.items()}
+        v = cbf(traj[i:i + 1], single)
+        torch.testing.assert_close(v[0], values[i])
+        v.sum().backward()
+        for n in params:
+            torch.testing.assert_close(single[n].grad, params[n].grad[i])
+
+
+def test_state_dict_loads_into_a_fresh_module_and_layout_agrees():
+    spec = unicycle_spec()
+    a = SmoothCBF(spec, generator=torch.Generator().manual_seed(7))
+    b = SmoothCBF(spec, generator=torch.Generator().manual_seed(8))
+    assert a.lam.item() != b.lam.item()
+    b.load_state_dict(a.state_dict())
+    traj = torch.rand(3, 21, 3) * 10
+    torch.testing.assert_close(a(traj), b(traj))
+    layout = cbf_layout(spec)
+    assert [(n, s) for n, s, _ in layout] == [(n, p.numel()) for n, p in a.named_parameters()]
+    assert layout[0][0] == "lam" and layout[1][:2] == ("beta0_or", 2)
+    described = {d["name"]: d for d in a.describe()}
+    assert described["beta1_F"]["entries"][6] == "F[1, 10] in(E1) step 7"
+    assert described["beta0_or"]["formula"] == "F[1, 10] in(E1) | F[1, 10] in(E2)"
+    assert a.eta.item() == pytest.approx(a.lam.item() ** 2 + 1)
+
+
+def test_lambda_draw_is_seeded_and_in_range():
+    spec = unicycle_spec()
+    draws = [SmoothCBF(spec, generator=torch.Generator().manual_seed(s)).lam.item()
+             for s in range(20)]
+    assert all(-1 <= d <= 1 for d in draws) and len(set(draws)) == 20
+    assert SmoothCBF(spec).lam.item() == SmoothCBF(spec).lam.item()
+    assert SmoothCBF(spec).beta1_F.tolist() == [1.0] * 10
+
+
+def test_per_operator_lambda_layout_and_eta():
+    spec = unicycle_spec()
+    cbf = SmoothCBF(spec, per_operator_lambda=True, lam_init=2.0)
+    names = [s.name for s in cbf.slots]
+    assert names == ["lam0_and", "beta0_or", "beta1_F", "beta2_F", "lam1_G"]
+    assert cbf.eta.tolist() == [5.0, 5.0]
+    nested = ast.Always(0, 2, ast.Eventually(1, 3, ast.Compare(">=", X, num(0))))
+    entries = SmoothCBF(nested, states=STATES).describe()[1]["entries"]
+    assert entries[0].endswith("step t+1")
+
+
+def test_bad_options_and_parameters_raise_usage_errors():
+    spec = unicycle_spec()
+    with pytest.raises(UsageError, match="weight form"):
+        SmoothCBF(spec, weights="cubic")
+    cbf = SmoothCBF(spec)
+    traj = torch.rand(2, 21, 3)
+    with pytest.raises(UsageError, match="Unknown CBF parameter"):
+        cbf(traj, {"beta9_F": torch.ones(3)})
+    with pytest.raises(UsageError, match="shape"):
+        cbf(traj, {"beta1_F": torch.ones(3)})
+    with pytest.raises(UsageError, match="needs"):
+        SmoothCBF(spec, beta_init={"beta0_or": [1.0, 2.0, 3.0]})
+    with pytest.raises(UsageError, match="steps"):
+        cbf(torch.rand(2, 20, 3))
+
+
+def test_constant_formulas_and_nnf_nodes_are_accepted():
+    traj = torch.zeros(2, 3, 2)
+    assert SmoothCBF(ast.BoolConst(True), states=STATES)(traj).tolist() == [math.inf] * 2
+    node = nnf.to_nnf(ast.Eventually(0, 2, ast.InRegion("A")), STRATEGY_REGIONS)
+    assert SmoothCBF(node, states=STATES)(traj).shape == (2,)
