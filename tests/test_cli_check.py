@@ -37,7 +37,8 @@ def test_check_summary():
     for piece in ("unicycle", "x, y, theta", "20 (the formula looks at steps 0..20)",
                   "(F[1, 10] in(E1) | F[1, 10] in(E2)) & G[1, 20] !in(E3)",
                   "delta ~ U[-0.01, 0.01]",
-                  "22 beta weights", "beta1_F", "sum over steps 1..20 of 0.9^k"):
+                  "22 beta weights", "beta1_F", "sum over steps 1..20 of 0.9^k",
+                  "theta in [1.25664,", "1.88496]"):
         assert piece in out, piece
 
 
@@ -47,8 +48,10 @@ def test_check_json():
     data = json.loads(res.stdout)
     assert data["states"] == ["x", "y", "z", "vx", "vy", "vz"]
     assert data["weights"] == "softmax" and data["needed_steps"] == 20
-    assert data["init"] == ["ball(x, y, z, vx, vy, vz) center [0.025, 0.025, 0, 0, 0, 0] "
-                            "radius 0.0125"]
+    (init,) = data["init"]
+    assert init["text"] == "ball(x, y, z, vx, vy, vz) center [0.025, 0.025, 0, 0, 0, 0] " \
+                           "radius 0.0125"
+    assert init["kind"] == "ball" and init["radius"] == 0.0125 and init["center"][0] == 0.025
     assert data["n_beta"] == 22 and data["n_cbf_params"] == 23
     assert [e["size"] for e in data["cbf_layout"]] == [1, 2, 10, 10]
     assert data["reward"] == {"expr": "10 * exp(-((x - 0.1)^2 + (y - 0.1)^2 + (z + 0.0375)^2) "

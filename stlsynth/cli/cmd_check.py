@@ -22,6 +22,7 @@ class _Table(Table):
     (spec text is full of brackets)."""
 
     def __init__(self, *args, title: str | None = None, caption: str | None = None, **kwargs):
+        kwargs.setdefault("min_width", min(len(title or "") + 4, console.width))
         super().__init__(*args, title=None if title is None else escape(title),
                          caption=None if caption is None else escape(caption), **kwargs)
 
@@ -65,7 +66,7 @@ def _check_table(s: dict) -> Table:
             text += f"\noutside {r['outside']} >= 0"
         table.add_row(f"region {r['name']}", text)
     for item in s["init"]:
-        table.add_row("init", item)
+        table.add_row("init", item["short"])
     for p in s["params"]:
         table.add_row("param", f"{p['name']} ~ U[{p['lo']!r}, {p['hi']!r}] per trajectory")
     for name, value in s["fixed_params"].items():

@@ -6,22 +6,36 @@ from stlsynth.spec.model import BallSet, BoxSet, Spec
 from stlsynth.spec.printer import format_expr, format_formula, format_number
 
 
-def describe_init(item: BoxSet | BallSet) -> str:
-    """``x in [0.6, 1.4], y = 0`` or ``ball(x, y) center [0, 0] radius 0.5``."""
+def describe_init(item: BoxSet | BallSet, digits: int | None = None) -> str:
+    """``x in [0.6, 1.4], y = 0`` or ``ball(x, y) center [0, 0] radius 0.5``; numbers exact
+    (they read back as spec text) unless ``digits`` significant digits are asked for."""
+    def num(v: float) -> str:
+        return format_number(v) if digits is None else f"{v:.{digits}g}"
+
     if isinstance(item, BoxSet):
         return ", ".join(
-            f"{n} = {format_number(lo)}" if lo == hi
-            else f"{n} in [{format_number(lo)}, {format_number(hi)}]"
+            f"{n} = {num(lo)}" if lo == hi else f"{n} in [{num(lo)}, {num(hi)}]"
             for n, lo, hi in zip(item.names, item.lo, item.hi, strict=True))
     kind = "sphere" if item.surface else "ball"
-    center = ", ".join(format_number(c) for c in item.center)
-    return f"{kind}({', '.join(item.names)}) center [{center}] radius {format_number(item.radius)}"
+    center = ", ".join(num(c) for c in item.center)
+    return f"{kind}({', '.join(item.names)}) center [{center}] radius {num(item.radius)}"
+
+
+def _init_data(item: BoxSet | BallSet) -> dict:
+    if isinstance(item, BoxSet):
+        data = {"kind": "box", "names": list(item.names), "lo": list(item.lo),
+                "hi": list(item.hi)}
+    else:
+        data = {"kind": "sphere" if item.surface else "ball", "names": list(item.names),
+                "center": list(item.center), "radius": item.radius}
+    return {"text": describe_init(item), "short": describe_init(item, 6), **data}
 
 
 def spec_summary(spec: Spec) -> dict:
     """Everything ``stlsynth check`` reports, as JSON-ready data.
 
-    Keys: file, dynamics, states, controls, horizon, needed_steps, formula, regions, init,
+    Keys: file, dynamics, states, controls, horizon, needed_steps, formula, regions, init
+    ([{text, short, kind, names, lo/hi or center/radius}]),
     params, fixed_params, default_params (plugin parameters the spec leaves at their
     nominal value), reward, weights, cbf_layout ([{name, size, description}]), n_beta,
     n_cbf_params.
@@ -57,7 +71,7 @@ def spec_summary(spec: Spec) -> dict:
         "regions": [{"name": r.name, "inside": format_expr(r.inside),
                      "outside": None if r.outside is None else format_expr(r.outside)}
                     for r in spec.regions.values()],
-        "init": [describe_init(i) for i in spec.init],
+        "init": [_init_data(i) for i in spec.init],
         "params": [{"name": p.name, "lo": p.lo, "hi": p.hi} for p in spec.params],
         "fixed_params": dict(spec.fixed_params),
         "default_params": defaults,
