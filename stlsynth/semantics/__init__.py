@@ -1,0 +1,31 @@
+"""STL semantics: the formula normalised once, lowered to batched torch functions.
+
+    >>> rob = exact_robustness(spec)            # traj[N, T+1, n] -> [N], min/max semantics
+    >>> cbf = SmoothCBF(spec)                   # nn.Module, Algorithm 1 (softmin / wavg)
+    >>> perf = performance(spec)                # discounted reward over the spec's window
+
+``nnf`` and ``layout`` are torch-free (``stlsynth check`` uses :func:`cbf_layout`); the
+names below are imported lazily, so importing this package does not import torch.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "to_nnf": "nnf", "horizon": "nnf",
+    "cbf_layout": "layout", "param_layout": "layout", "ParamSlot": "layout",
+    "lower_expr": "expr",
+    "exact_robustness": "exact", "robustness_signal": "exact",
+    "SmoothCBF": "smooth",
+    "performance": "reward",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        module = importlib.import_module(f"stlsynth.semantics.{_EXPORTS[name]}")
+        return getattr(module, name)
+    raise AttributeError(f"module 'stlsynth.semantics' has no attribute {name!r}")

@@ -161,44 +161,9 @@ def child_ranges(node: Node, lo: int, hi: int) -> tuple[tuple[int, int], ...]:
 
 
 def _format(formula: ast.Formula) -> str:
-    try:
-        from stlsynth.spec.printer import format_formula
-    except ImportError:  # the canonical printer has not landed yet: minimal stand-in
-        return _fallback_format(formula)
+    from stlsynth.spec.printer import format_formula  # the canonical printer (parse-able)
+
     return format_formula(formula)
-
-
-def _fallback_format(f) -> str:
-    def e(x) -> str:
-        if isinstance(x, ast.Num):
-            return repr(x.value)
-        if isinstance(x, ast.Name):
-            return x.id
-        if isinstance(x, ast.Neg):
-            return f"-({e(x.arg)})"
-        if isinstance(x, ast.BinOp):
-            return f"({e(x.left)} {x.op} {e(x.right)})"
-        return f"{x.func}({', '.join(e(a) for a in x.args)})"
-
-    if isinstance(f, ast.BoolConst):
-        return "true" if f.value else "false"
-    if isinstance(f, ast.Compare):
-        return f"{e(f.left)} {f.op} {e(f.right)}"
-    if isinstance(f, ast.InRegion):
-        return f"in({f.region})"
-    if isinstance(f, ast.Ref):
-        return f.name
-    if isinstance(f, ast.Not):
-        return f"!({_fallback_format(f.arg)})"
-    if isinstance(f, ast.And | ast.Or):
-        op = " & " if isinstance(f, ast.And) else " | "
-        return "(" + op.join(_fallback_format(a) for a in f.args) + ")"
-    if isinstance(f, ast.Implies):
-        return f"({_fallback_format(f.left)} -> {_fallback_format(f.right)})"
-    if isinstance(f, ast.Eventually | ast.Always):
-        op = "F" if isinstance(f, ast.Eventually) else "G"
-        return f"{op}[{f.a},{f.b}] {_fallback_format(f.arg)}"
-    return f"({_fallback_format(f.left)} U[{f.a},{f.b}] {_fallback_format(f.right)})"
 
 
 # --------------------------------------------------------------------------- normalisation
