@@ -180,15 +180,25 @@ def test_error_equality():
     assert "There is no equality" in msg and msg.splitlines()[0].startswith("t.stl:1:8:")
 
 
-def test_error_end_of_file():
-    msg = syntax_error("spec x &")
-    assert msg.startswith("t.stl:1:8: syntax error: unexpected end of file; expected an operand")
+def test_error_end_of_file_points_after_the_last_code():
+    msg = syntax_error("horizon 3\nspec x &   # comment\n\n")
+    assert msg == ("t.stl:2:9: syntax error: unexpected end of file; expected an operand (a "
+                   'name, a number, "(", "-", "!", F, G, in(...), true or false).\n'
+                   "    spec x &   # comment\n"
+                   "            ^")
 
 
 def test_error_bad_character():
-    msg = syntax_error("const a = 3 $ 4")
-    assert msg.startswith('t.stl:1:13: syntax error: unexpected the character "$"') or \
-        msg.startswith('t.stl:1:13: syntax error: unexpected "$"')
+    assert syntax_error("horizon 3 @").startswith(
+        't.stl:1:11: syntax error: unexpected "@"; expected a new declaration (dynamics, ')
+    assert syntax_error('"unterminated').startswith(
+        "t.stl:1:1: syntax error: unexpected character '\"'; expected a new declaration")
+
+
+def test_error_doubled_operator_gets_a_hint():
+    msg = syntax_error("spec x > 0 && y > 0")
+    assert msg.startswith('t.stl:1:13: syntax error: unexpected "&"; expected an operand')
+    assert msg.splitlines()[0].endswith('Write a single "&".')
 
 
 def test_kind_errors_are_collected():

@@ -340,7 +340,17 @@ def _expected_words(expected: set[str]) -> list[str]:
     return words
 
 
-def _syntax_message(exc: UnexpectedInput) -> tuple[SourcePos, str]:
+def _end_pos(text: str) -> SourcePos:
+    """Just after the last character of the last line that holds code (not a comment)."""
+    lines = text.splitlines()
+    for i in range(len(lines) - 1, -1, -1):
+        code = lines[i].split("#", 1)[0].rstrip()
+        if code:
+            return SourcePos(i + 1, len(code) + 1)
+    return SourcePos(1, 1)
+
+
+def _syntax_message(exc: UnexpectedInput, text: str) -> tuple[SourcePos, str]:
     if isinstance(exc, UnexpectedToken):
         tok = exc.token
         if tok.type == "$END":
@@ -355,16 +365,14 @@ def _syntax_message(exc: UnexpectedInput) -> tuple[SourcePos, str]:
                if tok.line is not None and tok.type != "$END" else None)
     elif isinstance(exc, UnexpectedCharacters):
         value = exc.char
-        found = f'the character "{exc.char}"'
+        found = f"character {exc.char!r}"
         words = _expected_words(set(exc.allowed or ()))
         pos = SourcePos(exc.line, exc.column, exc.column + 1)
     else:  # UnexpectedEOF and other input faults
         value, found, words, pos = "", "end of file", _expected_words(
             set(getattr(exc, "expected", ()) or ())), None
     if pos is None:
-        line = getattr(exc, "line", None)
-        column = getattr(exc, "column", None)
-        pos = SourcePos(line, column) if isinstance(line, int) and line > 0 else SourcePos(1, 1)
+        pos = _end_pos(text)
     if not words:
         expected = ""
     elif len(words) == 1:
@@ -373,6 +381,9 @@ def _syntax_message(exc: UnexpectedInput) -> tuple[SourcePos, str]:
         expected = f"; expected {', '.join(words[:-1])} or {words[-1]}"
     message = f"syntax error: unexpected {found}{expected}."
     hint = _HINTS.get(value)
+    start = getattr(getattr(exc, "token", None), "start_pos", None)
+    if value in ("&", "|") and isinstance(start, int) and start > 0 and text[start - 1] == value:
+        hint = f'Write a single "{value}".'
     if hint is None and found.startswith("keyword") and "NAME" in getattr(exc, "expected", ()):
         hint = f'"{value}" is a keyword here and cannot be used as a name.'
     return pos, f"{message} {hint}" if hint else message
@@ -382,7 +393,7 @@ def _parse(text: str, filename: str | None, start: str, finish=None):
     try:
         tree = _lark().parse(text, start=start)
     except UnexpectedInput as exc:
-        pos, message = _syntax_message(exc)
+        pos, message = _syntax_message(exc, text)
         raise SpecSyntaxError([Diagnostic(pos, message)], text, filename) from None
     builder = _ToAst()
     try:
