@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from stlsynth.errors import ModelFileError, UsageError
+from stlsynth.errors import UsageError
 
 DEFAULT_BETAS: tuple[float, ...] = (0.95, 0.98, 0.99, 0.999)
 
@@ -515,3 +515,382 @@ def violation(acc: RiskAccumulator, confidence: float = 0.95) -> Violation:
     lo, hi = clopper_pearson(acc.n_violations, acc.n, confidence)
     return Violation(acc.n_violations, acc.n, acc.n_violations / acc.n, lo, hi,
                      float(confidence))
+
+
+# ------------------------------------------------------------------------------------------
+# End-to-end estimation: sample, simulate, robustness, accumulate (torch imported lazily)
+# ------------------------------------------------------------------------------------------
+
+#: Default scenarios per chunk (one sampling block of :mod:`stlsynth.sampling`).
+DEFAULT_CHUNK = 2**16
+#: Every simulated batch is padded to a multiple of this many rows, so each scenario runs
+#: through the same vectorised kernels whatever the chunk size or thread split (a batch
+#: whose length is not a multiple of the SIMD width finishes in a scalar loop whose
+#: ``exp``/``tanh`` may differ from the vector path in the last bit).
+ALIGN = 1024
+_MEMORY_FRACTION = 0.7  # of the memory available, at most, for the simulation buffers
+
+ProgressFn = Callable[[int, int], None]
+
+
+def parse_count(value: Any, what: str = "--n") -> int:
+    """A positive scenario count from an int, an integral float or a string such as
+    ``"1e6"`` or ``"1_000_000"``; :class:`UsageError` for 1.5, 0, negatives or junk."""
+    if isinstance(value, bool):
+        raise UsageError(f"{what} must be a positive whole number; got {value!r}.")
+    if isinstance(value, int):
+        n = value
+    else:
+        try:
+            f = Fraction(str(value).strip().replace("_", ""))
+        except (ValueError, ZeroDivisionError):
+            f = None
+        if f is None:
+            raise UsageError(f"{what} must be a whole number such as 1000000 or 1e6; got "
+                             f"{value!r}.")
+        if f.denominator != 1:
+            raise UsageError(f"{what} must be a whole number of scenarios; got {value!r}.")
+        n = int(f)
+    if n < 1:
+        raise UsageError(f"{what} must be at least 1; got {value!r}.")
+    return n
+
+
+def _node_count(node: Any) -> int:
+    """Nodes in an AST (formula or expression) tree."""
+    fields = getattr(node, "__dataclass_fields__", None)
+    if fields is None:
+        return 0
+    total = 1
+    for name in fields:
+        if name == "pos":
+            continue
+        value = getattr(node, name)
+        for item in value if isinstance(value, tuple) else (value,):
+            total += _node_count(item)
+    return total
+
+
+def bytes_per_scenario(spec: Any, dtype_bytes: int = 4) -> int:
+    """A generous estimate of the simulation and robustness memory one scenario needs:
+    states and their stacked copy, and a few signals ``[H+1]`` per formula/region node."""
+    nodes = _node_count(spec.formula)
+    for region in spec.regions.values():
+        nodes += _node_count(region.inside) + _node_count(region.outside)
+    steps = spec.horizon + 1
+    return int(dtype_bytes * steps * (4 * len(spec.states) + 3 * nodes + 16))
+
+
+def memory_available(device: Any = "cpu") -> int | None:
+    """Bytes available for new allocations on ``device`` (``MemAvailable`` of
+    ``/proc/meminfo`` on the CPU), or None where unknown."""
+    import torch
+
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        free, _total = torch.cuda.mem_get_info(dev)
+        return int(free)
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def check_chunk(chunk: int, per_scenario: int, workers: int, capacity: int,
+                available: int | None, device: str = "cpu") -> None:
+    """Refuse a chunk (times workers) whose buffers would not fit in the memory available."""
+    if available is None:
+        return
+    padded = -(-chunk // ALIGN) * ALIGN
+    tail_bytes = 3 * 8 * capacity  # the top-k buffer while pruning (main and each worker)
+    need = workers * (padded * per_scenario + tail_bytes) + tail_bytes
+    budget = int(_MEMORY_FRACTION * available)
+    if need <= budget:
+        return
+    per_worker = (budget - tail_bytes) // workers - tail_bytes
+    fit = (per_worker // per_scenario) // ALIGN * ALIGN
+    hint = (f"Use --chunk {fit} or smaller" if fit >= ALIGN else
+            "Lower --workers, the betas' tail (a larger smallest beta) or N")
+    gib = 2.0**30
+    raise UsageError(f"--chunk {chunk} with {workers} worker(s) needs about {need / gib:.2f} GiB "
+                     f"on {device} ({per_scenario} bytes per scenario, plus "
+                     f"{tail_bytes / gib:.2f} GiB for the {capacity} kept losses) but only "
+                     f"{available / gib:.2f} GiB are available. {hint}.")
+
+
+def check_workers(workers: Any) -> int:
+    """A worker count >= 1, else :class:`UsageError`."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise UsageError(f"--workers must be a whole number >= 1; got {workers!r}.")
+    return workers
+
+
+def _parse_dtype(dtype: Any) -> Any:
+    import torch
+
+    names = {"float32": torch.float32, "float64": torch.float64}
+    if isinstance(dtype, torch.dtype) and dtype in names.values():
+        return dtype
+    if isinstance(dtype, str) and dtype in names:
+        return names[dtype]
+    raise UsageError(f'Unknown dtype "{dtype}". Use float32 or float64.')
+
+
+class _Runner:
+    """Simulates scenario ranges of one model and accumulates their robustness."""
+
+    def __init__(self, model: Any, seed: int, chunk: int, device: Any, dtype: Any,
+                 capacity: int):
+        import copy
+
+        from stlsynth.semantics.exact import exact_robustness
+
+        self.spec, self.dynamics = model.spec, model.dynamics
+        self.controller = copy.deepcopy(model.controller).to(device=device, dtype=dtype).eval()
+        self.robustness = exact_robustness(self.spec)
+        self.seed, self.chunk, self.device, self.dtype = seed, chunk, device, dtype
+        self.capacity = capacity
+
+    def chunk_robustness(self, start: int, stop: int) -> np.ndarray:
+        """Exact robustness ``[stop - start]`` (float64) of scenarios ``start .. stop-1``."""
+        import torch
+
+        from stlsynth.rollout import rollout
+        from stlsynth.sampling import sample_scenarios
+
+        x0, params = sample_scenarios(self.spec, self.dynamics, start, stop, seed=self.seed,
+                                      dtype=self.dtype, device=self.device)
+        m = stop - start
+        pad = -m % ALIGN
+        if pad:
+            x0 = torch.cat((x0, x0[:1].expand(pad, -1)))
+            params = {k: torch.cat((v, v[:1].expand(pad))) for k, v in params.items()}
+        with torch.no_grad():
+            traj = rollout(self.dynamics, self.controller, x0, params, self.spec.horizon)
+            rob = self.robustness(traj)[:m]
+        out = rob.detach().to("cpu", torch.float64).numpy()
+        bad = np.flatnonzero(~np.isfinite(out))
+        if bad.size:
+            raise UsageError(f"Scenario {start + int(bad[0])} (seed {self.seed}) and "
+                             f"{bad.size - 1} more of scenarios {start}..{stop - 1} give a NaN "
+                             "or infinite robustness, so no risk can be computed: the "
+                             "controller or the dynamics diverge there. Check the model with "
+                             "`stlsynth simulate`, then retrain or fix the dynamics plugin.")
+        return out
+
+    def run(self, start: int, stop: int, progress: ProgressFn | None = None,
+            total: int | None = None, done: int = 0) -> RiskAccumulator:
+        """The accumulator of scenarios ``start .. stop-1``, simulated ``chunk`` at a time."""
+        acc = RiskAccumulator(self.capacity)
+        for a in range(start, stop, self.chunk):
+            b = min(a + self.chunk, stop)
+            acc.update(self.chunk_robustness(a, b))
+            if progress is not None:
+                progress(done + b - start, total if total is not None else stop - start)
+        return acc
+
+
+_WORKER: _Runner | None = None
+
+
+def _init_worker(path: str, seed: int, chunk: int, device: str, dtype: str,
+                 capacity: int) -> None:
+    import torch
+
+    from stlsynth.modelfile import load_model
+
+    global _WORKER
+    torch.set_num_threads(1)
+    _WORKER = _Runner(load_model(path), seed, chunk, device, _parse_dtype(dtype), capacity)
+
+
+def _work(start: int, stop: int) -> RiskAccumulator:
+    assert _WORKER is not None, "worker not initialised"
+    return _WORKER.run(start, stop)
+
+
+def _split(n: int, chunk: int, workers: int) -> list[tuple[int, int]]:
+    """Chunk-aligned scenario ranges covering [0, n), about four per worker."""
+    n_chunks = -(-n // chunk)
+    per_task = max(1, -(-n_chunks // (4 * workers)))
+    step = per_task * chunk
+    return [(a, min(a + step, n)) for a in range(0, n, step)]
+
+
+@dataclass(frozen=True)
+class RiskReport:
+    """What :func:`estimate_risk` found; :meth:`to_dict` for JSON.
+
+    Attributes:
+        levels: one :class:`BetaRisk` per requested beta, in the order asked.
+        violation: P(robustness < 0) with its Clopper-Pearson interval.
+        mean_robustness, min_robustness, max_robustness: over all N scenarios.
+        n, seed, confidence, chunk, workers, device, dtype, seconds: what was run.
+        model, dynamics, formula: where the controller came from and what it is judged on.
+        accumulator: the merged summary (tail, counts, histogram), e.g. for plots.
+    """
+
+    levels: tuple[BetaRisk, ...]
+    violation: Violation
+    mean_robustness: float
+    min_robustness: float
+    max_robustness: float
+    n: int
+    seed: int
+    confidence: float
+    chunk: int
+    workers: int
+    device: str
+    dtype: str
+    seconds: float
+    model: str | None
+    dynamics: str | None
+    formula: str
+    accumulator: RiskAccumulator = field(repr=False, compare=False)
+
+    def to_dict(self) -> dict:
+        """Plain data (JSON-ready) with everything but the accumulator; the histogram as
+        ``{"bin_width", "edges_start", "counts"}``."""
+        hist = self.accumulator.hist
+        return {
+            "model": self.model, "dynamics": self.dynamics, "formula": self.formula,
+            "n": self.n, "seed": self.seed, "confidence": self.confidence,
+            "levels": [asdict(level) for level in self.levels],
+            "violation": asdict(self.violation),
+            "satisfied_fraction": 1.0 - self.violation.p,
+            "robustness_mean": self.mean_robustness,
+            "robustness_min": self.min_robustness,
+            "robustness_max": self.max_robustness,
+            "chunk": self.chunk, "workers": self.workers, "device": self.device,
+            "dtype": self.dtype, "seconds": self.seconds,
+            "scenarios_per_second": self.n / self.seconds if self.seconds > 0 else None,
+            "histogram": {"bin_width": hist.width, "edges_start": float(hist.edges()[0]),
+                          "counts": hist.counts.tolist()},
+        }
+
+
+def _load(model: Any) -> Any:
+    from stlsynth.modelfile import TrainedModel, load_model
+
+    if isinstance(model, TrainedModel):
+        return model
+    if isinstance(model, str | Path):
+        return load_model(model)
+    raise UsageError(f"estimate_risk needs a model file path or a TrainedModel; got "
+                     f"{type(model).__name__}.")
+
+
+def estimate_risk(model: Any, n: Any = 1_000_000, betas: Iterable[float] = DEFAULT_BETAS,
+                  seed: int = 0, confidence: float = 0.95, chunk: int = DEFAULT_CHUNK,
+                  workers: int = 1, device: Any = "cpu", dtype: Any = "float32",
+                  progress: ProgressFn | None = None) -> RiskReport:
+    """Risk of a trained controller over scenarios ``0 .. N-1`` (the paper's problem (ii)).
+
+    Each scenario (initial state and uncertain parameters) depends only on ``(seed, i)``;
+    scenarios are simulated ``chunk`` at a time without gradients (batches padded to a
+    multiple of :data:`ALIGN`), their exact robustness is added to a
+    :class:`RiskAccumulator`, and ``workers > 1`` splits [0, N) over that many local
+    processes (spawned, one torch thread each) and merges their summaries. The result is
+    bitwise the same for any chunk size and worker count; memory is O(chunk + tail).
+
+    Args:
+        model: a model file path or a loaded :class:`~stlsynth.modelfile.TrainedModel`.
+        n: scenarios N (an int, or text such as ``"1e6"``).
+        betas: the levels beta in (0, 1); each needs ``N (1 - beta) >= 1``.
+        seed: scenario seed.
+        confidence: level of the VaR upper bound and of the violation interval.
+        chunk: scenarios simulated at once (per worker).
+        workers: local processes.
+        device: ``cpu`` or ``cuda[:N]``.
+        dtype: ``float32`` (default: fast; chunk-independent thanks to the padding) or
+            ``float64``.
+        progress: called as ``progress(done, N)`` after every chunk (every task with workers).
+
+    Raises:
+        UsageError: bad N, beta, confidence, chunk, workers, device or dtype; a chunk too
+            large for the memory; NaN/inf robustness.
+        ModelFileError: a missing, damaged or unsafe model file.
+    """
+    import time
+
+    import torch
+
+    from stlsynth.rollout import resolve_device
+    from stlsynth.spec import format_formula
+
+    t0 = time.perf_counter()
+    n = parse_count(n)
+    betas = tuple(check_beta(b) for b in betas)
+    if not betas:
+        raise UsageError("Give at least one beta (e.g. --beta 0.99).")
+    confidence = check_confidence(confidence)
+    for beta in betas:
+        tail_size(n, beta)
+    chunk = parse_count(chunk, "--chunk")
+    workers = check_workers(workers)
+    dev = resolve_device(device)
+    tdtype = _parse_dtype(dtype)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise UsageError(f"--seed must be a non-negative whole number; got {seed!r}.")
+    trained = _load(model)
+    capacity = tail_capacity(n, betas, confidence)
+    itemsize = torch.empty(0, dtype=tdtype).element_size()
+    per = bytes_per_scenario(trained.spec, itemsize)
+    chunk = min(chunk, n)
+    workers = min(workers, -(-n // chunk))
+    check_chunk(chunk, per, workers, capacity, memory_available(dev), str(dev))
+
+    if workers == 1:
+        acc = _Runner(trained, seed, chunk, dev, tdtype, capacity).run(0, n, progress, n)
+    else:
+        acc = _run_workers(trained, n, seed, chunk, workers, str(dev), str(tdtype)[6:],
+                           capacity, progress)
+    levels = tuple(var_cvar(acc, betas, confidence))
+    seconds = time.perf_counter() - t0
+    return RiskReport(
+        levels=levels, violation=violation(acc, confidence), mean_robustness=acc.mean(),
+        min_robustness=acc.min_rob, max_robustness=acc.max_rob, n=n, seed=seed,
+        confidence=confidence, chunk=chunk, workers=workers, device=str(dev),
+        dtype=str(tdtype)[6:], seconds=seconds,
+        model=str(trained.path) if trained.path is not None else None,
+        dynamics=trained.spec.dynamics, formula=format_formula(trained.spec.formula),
+        accumulator=acc)
+
+
+def _run_workers(trained: Any, n: int, seed: int, chunk: int, workers: int, device: str,
+                 dtype: str, capacity: int, progress: ProgressFn | None) -> RiskAccumulator:
+    """Scenarios [0, n) over ``workers`` spawned processes, merged in range order."""
+    import multiprocessing
+    import tempfile
+    from concurrent.futures import ProcessPoolExecutor
+
+    from stlsynth.modelfile import save_model
+
+    tasks = _split(n, chunk, workers)
+    with tempfile.TemporaryDirectory(prefix="stlsynth-risk-") as tmp:
+        if trained.path is not None and Path(trained.path).is_file():
+            path = str(trained.path)
+        else:  # an in-memory model: hand it to the workers through a model file
+            path = str(save_model(Path(tmp) / "model.pt", spec=trained.spec,
+                                  controller=trained.controller))
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                                 initargs=(path, seed, chunk, device, dtype, capacity)) as pool:
+            futures = [pool.submit(_work, a, b) for a, b in tasks]
+            parts: list[RiskAccumulator] = []
+            done = 0
+            try:
+                for (a, b), fut in zip(tasks, futures, strict=True):
+                    parts.append(fut.result())
+                    done += b - a
+                    if progress is not None:
+                        progress(done, n)
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
+    return RiskAccumulator.merge_all(parts)
