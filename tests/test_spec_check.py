@@ -10,6 +10,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
 
 from stlsynth.errors import SpecError, UsageError
 from stlsynth.spec import (
@@ -21,6 +22,7 @@ from stlsynth.spec import (
     spec_from_text,
 )
 from stlsynth.spec.model import BallSet, BoxSet, ParamRange
+from tests.strategies import SPEC_HEADER, formulas
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -350,3 +352,19 @@ def test_spec_keeps_source_and_filename(tmp_path):
     spec = load_spec(path)
     assert spec.source == path.read_text() and spec.filename == str(path)
     assert spec.formula == ast.Compare(">", ast.Name("x"), ast.Num(0))
+
+
+@settings(max_examples=100, deadline=None)
+@given(formulas(max_leaves=6, with_bool=True))
+def test_random_formulas_check_and_need_exactly_their_steps(phi):
+    need = needed_steps(phi)
+    text = SPEC_HEADER.format(horizon=max(need, 1)) + f"spec {format_formula(phi)}\n"
+    spec = spec_from_text(text)
+    assert spec.formula == phi and spec.needed_steps == need
+    if need > 1:
+        short = SPEC_HEADER.format(horizon=need - 1) + f"spec {format_formula(phi)}\n"
+        with pytest.raises(SpecError) as info:
+            spec_from_text(short)
+        (diag,) = info.value.diagnostics
+        assert diag.message.startswith(f"The formula looks at steps up to {need} but the "
+                                       f"horizon is {need - 1}.")
