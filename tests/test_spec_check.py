@@ -267,6 +267,18 @@ def test_golden_names_used_before_declaration():
         ''')
 
 
+def test_rejected_declaration_is_not_reported_as_declared_later():
+    text = "signals x\nhorizon 3\nregion F = x\nspec in(F)\n"
+    assert check_error(text) == golden('''
+        t.stl:3:1: "F" is a reserved word of the formula syntax and cannot name a region. Choose another name.
+            region F = x
+            ^^^^^^^^^^^^
+        t.stl:4:6: Unknown region "F". Regions: none.
+            spec in(F)
+                 ^^^^^
+        ''')
+
+
 def test_golden_recursive_formula_and_const_math():
     text = "signals x\nhorizon 3\nconst z = 1/0\nconst w = sqrt(0 - 1)\n" \
            "formula A = F[0,1] A\nspec A | B\n"

@@ -104,9 +104,15 @@ class _Checker:
         return (f"States: {_listing(self.states)}; constants: "
                 f"{_listing(list(ast.BUILTIN_CONSTANTS) + consts)}.")
 
-    def _declared_later(self, name: str, kind: str) -> str | None:
-        if name in self.later and self.later[name][0] == kind:
-            where = _line(self.later[name][1])
+    def _declared_later(self, name: str, kind: str, use: SourcePos | None) -> str | None:
+        """The message for a name used above its (later) declaration, or None."""
+        if name not in self.later or self.later[name][0] != kind:
+            return None
+        decl = self.later[name][1]
+        if decl is None or use is None:
+            return None
+        if (decl.line, decl.column) > (use.line, use.column):
+            where = _line(decl)
             return (f'{kind.capitalize()} "{name}" is used before it is declared ({where}). '
                     "Move its declaration above this line.")
         return None
@@ -123,7 +129,7 @@ class _Checker:
             self.err(node.pos, f'"{name}" is a named formula, not a value; formulas cannot '
                                "appear inside arithmetic.")
             return
-        later = self._declared_later(name, "constant")
+        later = self._declared_later(name, "constant", node.pos)
         if later:
             self.err(node.pos, later)
             return
@@ -295,7 +301,7 @@ class _Checker:
                 return phi
             case ast.InRegion(region=name):
                 if name not in self.regions:
-                    later = self._declared_later(name, "region")
+                    later = self._declared_later(name, "region", phi.pos)
                     if later:
                         self.err(phi.pos, later)
                     else:
@@ -333,7 +339,7 @@ class _Checker:
         if name == self.current_formula:
             self.err(ref.pos, f'Formula "{name}" refers to itself; named formulas cannot be '
                               "recursive.")
-        elif (later := self._declared_later(name, "formula")) is not None:
+        elif (later := self._declared_later(name, "formula", ref.pos)) is not None:
             self.err(ref.pos, later)
         elif name in self.states or name in self.consts:
             kind = "state" if name in self.states else "constant"
