@@ -1,0 +1,126 @@
+"""``stlsynth risk``: VaR/CVaR of a trained model over many seeded scenarios (Table III)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from stlsynth.cli.app import app
+from stlsynth.cli.common import console, emit_json, err_console, handle_errors
+
+
+@app.command()
+def risk(
+    model: Annotated[Path, typer.Argument(help="A model file written by stlsynth train.")],
+    n: Annotated[str, typer.Option("--n", help="Scenarios to simulate, e.g. 1e6.")] = "1e6",
+    beta: Annotated[list[float] | None, typer.Option(
+        "--beta", help="Level beta in (0, 1); repeat for several. Default: 0.95, 0.98, 0.99, "
+        "0.999 (the paper's Table III).")] = None,
+    confidence: Annotated[float, typer.Option(
+        help="Confidence of the VaR upper bound and the violation interval.")] = 0.95,
+    seed: Annotated[int, typer.Option(help="Scenario seed (scenario i depends only on "
+                                           "(seed, i)).")] = 0,
+    chunk: Annotated[str, typer.Option(help="Scenarios simulated at once (per worker).")]
+    = "65536",
+    workers: Annotated[int, typer.Option(help="Local processes; same result for any "
+                                              "count.")] = 1,
+    device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
+    dtype: Annotated[str, typer.Option(help="float32 or float64 simulation.")] = "float32",
+    json_out: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
+    plot: Annotated[Path | None, typer.Option(help="Write a robustness histogram with the "
+                                              "VaR/CVaR lines (.png/.pdf/.svg).")] = None,
+) -> None:
+    """Risk of a trained controller: VaR and CVaR of -robustness, exactly, in bounded memory."""
+    with handle_errors():
+        from stlsynth.plots.common import check_plot_path
+        from stlsynth.risk import DEFAULT_BETAS, estimate_risk
+
+        if plot is not None:
+            check_plot_path(plot)
+        with _progress(enabled=err_console.is_terminal) as progress:
+            report = estimate_risk(model, n=n, betas=tuple(beta) if beta else DEFAULT_BETAS,
+                                   seed=seed, confidence=confidence, chunk=chunk,
+                                   workers=workers, device=device, dtype=dtype,
+                                   progress=progress)
+        out = report.to_dict()
+        if plot is not None:
+            from stlsynth.plots.risk import plot_risk
+
+            out["plot"] = str(plot_risk(report, plot))
+        if json_out:
+            emit_json(out)
+            return
+        _print_report(out)
+
+
+class _progress:
+    """A rich progress bar on stderr (only on a terminal) fed by ``progress(done, total)``."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.bar = None
+        self.task = None
+
+    def __enter__(self):
+        if not self.enabled:
+            return None
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeRemainingColumn,
+        )
+
+        self.bar = Progress(TextColumn("simulating"), BarColumn(), MofNCompleteColumn(),
+                            TimeRemainingColumn(), console=err_console, transient=True)
+        self.bar.start()
+        return self
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.task is None:
+            self.task = self.bar.add_task("risk", total=total)
+        self.bar.update(self.task, completed=done)
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def _num(x: float | None, digits: int = 4) -> str:
+    return "n/a" if x is None else f"{x:.{digits}f}"
+
+
+def _print_report(r: dict) -> None:
+    from rich.table import Table
+
+    conf = r["confidence"]
+    t = Table(title=f"risk of {r['model'] or 'model'}: {r['n']:,} scenarios, seed {r['seed']}")
+    for col in ("beta", "VaR", "CVaR", "-VaR", "-CVaR", f"VaR upper ({conf:g})"):
+        t.add_column(col, justify="right")
+    for lv in r["levels"]:
+        upper = (_num(lv["var_upper"]) if lv["var_upper"] is not None
+                 else f"n/a (needs N >= {lv['n_needed']:,})")
+        t.add_row(f"{lv['beta']:g}", _num(lv["var"]), _num(lv["cvar"]), _num(lv["rob_var"]),
+                  _num(lv["rob_cvar"]), upper)
+    console.print(t)
+    v = r["violation"]
+    s = Table(show_header=False, box=None, padding=(0, 2))
+    s.add_column(style="bold")
+    s.add_column()
+    s.add_row("P(robustness < 0)", f"{v['p']:.6g}  [{v['ci_low']:.6g}, {v['ci_high']:.6g}] "
+              f"({v['confidence']:g} Clopper-Pearson; {v['count']:,} of {v['n']:,})")
+    s.add_row("robustness mean / min / max", f"{r['robustness_mean']:.4f} / "
+              f"{r['robustness_min']:.4f} / {r['robustness_max']:.4f}")
+    s.add_row("spec", f"{r['dynamics']}: {r['formula']}")
+    s.add_row("run", f"{r['seconds']:.2f} s on {r['device']} ({r['dtype']}, chunk "
+              f"{r['chunk']:,}, {r['workers']} worker(s), "
+              f"{r['scenarios_per_second']:,.0f} scenarios/s)")
+    if "plot" in r:
+        s.add_row("plot", r["plot"])
+    console.print(s)
+    console.print("-VaR and -CVaR are lower bounds on robustness: P(robustness >= -VaR) >= "
+                  "beta. The VaR upper bound holds for the true distribution with the stated "
+                  "confidence.", style="dim")
