@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -17,6 +19,7 @@ from stlsynth.spec import (
     parse_expr,
     parse_formula,
     parse_spec,
+    spec_from_text,
 )
 from tests.strategies import exprs, formulas, intervals, numbers
 
@@ -128,15 +131,16 @@ def test_spec_file_round_trip(items):
     assert parse_spec(format_spec(specfile)) == specfile
 
 
-@pytest.mark.parametrize("name", ["unicycle", "quadrotor"])
+@pytest.mark.parametrize("name", ["unicycle", "quadrotor", "monitor_example"])
 def test_shipped_specs_round_trip(name):
-    from pathlib import Path
-
     path = Path(__file__).resolve().parents[1] / "specs" / f"{name}.stl"
     specfile = parse_spec(path.read_text())
     text = format_spec(specfile)
     assert parse_spec(text) == specfile
-    assert format_formula(load_spec(path).formula) in text
+    # the canonical text states the same checked problem
+    again = spec_from_text(text, str(path), path.parent)
+    original = load_spec(path)
+    assert dataclasses.replace(again, source=original.source) == original
 
 
 def test_nan_has_no_literal():
