@@ -125,8 +125,8 @@ class Controller(nn.Module):
                 w, b = w[..., :n_in], self._time_bias(w[..., n_in], b, k, x)
             if w.dim() == 3:
                 h = torch.baddbmm(b.unsqueeze(-1), w, h.unsqueeze(2)).squeeze(2)
-            else:
-                h = torch.addmm(b, h, w.t())
+            else:  # feature-major GEMM: much faster than h @ w.T for tall, thin h on CPU
+                h = torch.addmm(b.unsqueeze(1) if b.dim() == 1 else b.t(), w, h.t()).t()
             if i < last:
                 h = self._act(h)
         return h
