@@ -81,9 +81,6 @@ def test_check_syntax_error_and_missing_file(tmp_path):
     assert res.exit_code == 2 and "not found" in res.stderr
 
 
-@pytest.mark.xfail(strict=True, reason="stlsynth/cli/common.py prints error text as rich "
-                                       "markup, which eats [lo, hi]; remove this marker once "
-                                       "handle_errors escapes it")
 def test_error_text_keeps_brackets(tmp_path):
     path = tmp_path / "b.stl"
     path.write_text("dynamics unicycle\nhorizon 5\ninit x in [0, 1], y in [0, 1]\nspec x > 0\n")

@@ -26,7 +26,8 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    debug: Annotated[bool, typer.Option("--debug", help="Re-raise errors with a traceback.")] = False,
+    debug: Annotated[bool, typer.Option("--debug",
+                                        help="Re-raise errors with a traceback.")] = False,
     version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
                                           help="Print the version and exit.")] = False,
 ) -> None:

@@ -16,6 +16,7 @@ from typing import Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from stlsynth.errors import StlsynthError
 
@@ -45,8 +46,8 @@ def handle_errors() -> Iterator[None]:
     except StlsynthError as exc:
         if STATE.debug:
             raise
-        err_console.print(f"[bold red]error:[/] {exc.render()}", highlight=False, markup=True,
-                          soft_wrap=True)
+        err_console.print(f"[bold red]error:[/] {escape(exc.render())}", highlight=False,
+                          markup=True, soft_wrap=True)
         raise typer.Exit(exc.exit_code) from None
     except KeyboardInterrupt:
         err_console.print("[yellow]interrupted[/]")

@@ -180,7 +180,8 @@ class Until:
     pos: SourcePos | None = field(**_POS)
 
 
-Formula = BoolConst | Compare | InRegion | Ref | Not | And | Or | Implies | Eventually | Always | Until
+Formula = (BoolConst | Compare | InRegion | Ref | Not | And | Or | Implies | Eventually | Always
+           | Until)
 
 # --------------------------------------------------------------------------- declarations
 
