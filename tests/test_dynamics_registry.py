@@ -104,3 +104,12 @@ def test_unknown_name_suggests_and_lists():
     assert 'Did you mean "unicycle"' in msg
     assert "quadrotor" in msg and "unicycle" in msg
     assert "path/to/file.py:ClassName" in msg
+
+
+def test_describe_all_reports_a_broken_entry_point(tmp_path, monkeypatch):
+    _fake_entry_points(tmp_path, monkeypatch, [("di", "ep_di_plugin:DoubleIntegrator"),
+                                               ("broken", "no_such_module_xyz:Thing")])
+    infos = {d["name"]: d for d in registry.describe_all()}
+    assert infos["di"]["states"] == ["p", "v"] and infos["di"]["target"].startswith("ep_di")
+    assert "no_such_module_xyz" in infos["broken"]["error"]
+    assert infos["unicycle"]["controls"] == ["v", "w"]

@@ -8,6 +8,8 @@ from types import MappingProxyType
 import pytest
 import torch
 from handmade_specs import quadrotor_spec, unicycle_spec
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from stlsynth.dynamics.quadrotor import Quadrotor
 from stlsynth.dynamics.unicycle import Unicycle
@@ -94,3 +96,17 @@ def test_errors_name_the_fault():
         sample_scenarios(unicycle_spec(init=()), Unicycle, 0, 3)
     with pytest.raises(UsageError, match="non-negative integer"):
         sample_scenarios(unicycle_spec(), Unicycle, 0, 3, seed=-1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(cuts=st.lists(st.integers(0, 3000), min_size=1, max_size=5), seed=st.integers(0, 2**40))
+def test_any_chunking_gives_the_same_scenarios(cuts, seed):
+    spec = quadrotor_spec()
+    bounds = sorted({0, 3000, *cuts})
+    whole, pw = sample_scenarios(spec, Quadrotor, 0, 3000, seed=seed, dtype=torch.float64)
+    parts = [sample_scenarios(spec, Quadrotor, a, b, seed=seed, dtype=torch.float64)
+             for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    assert torch.equal(torch.cat([x for x, _ in parts]), whole)
+    assert torch.equal(torch.cat([p["delta"] for _, p in parts]), pw["delta"])
+    r = (whole - torch.tensor([0.025, 0.025, 0, 0, 0, 0], dtype=torch.float64)).norm(dim=1)
+    assert r.max() <= 0.0125 * (1 + 1e-12)

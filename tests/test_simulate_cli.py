@@ -110,3 +110,14 @@ def test_user_plugin_file_named_in_a_spec(tmp_path, monkeypatch):
     lines = (tmp_path / "di.csv").read_text().splitlines()
     assert lines[0] == "trace,step,p,v" and len(lines) == 1 + 25 * 21
     assert (tmp_path / "di.png").stat().st_size > 10000
+
+
+def test_module_form_in_a_spec(tmp_path):
+    text = (ROOT / "specs" / "unicycle.stl").read_text().replace(
+        "dynamics unicycle", "dynamics stlsynth.dynamics.unicycle:Unicycle")
+    spec = tmp_path / "mod.stl"
+    spec.write_text(text)
+    res = _run("simulate", spec, "--n", 8, "--json")
+    assert res.exit_code == 0, res.output
+    ref = json.loads(_run("simulate", UNI, "--n", 8, "--json").stdout)
+    assert json.loads(res.stdout)["robustness_mean"] == pytest.approx(ref["robustness_mean"])
