@@ -86,7 +86,7 @@ def fresh_controller(dynamics: Dynamics, hidden: tuple[int, ...] | None = None,
 def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed: int = 0,
              device: str | torch.device = "cpu", *, hidden: tuple[int, ...] | None = None,
              activation: str = "tanh", controller_seed: int | None = None,
-             chunk_size: int = CHUNK, dtype: torch.dtype = torch.float32) -> SimulationResult:
+             chunk_size: int = CHUNK, dtype: torch.dtype | None = None) -> SimulationResult:
     """Sample ``n`` scenarios (seeded) and simulate them in closed loop.
 
     Args:
@@ -96,6 +96,7 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
         n: number of trajectories.
         seed: scenario seed (scenario i depends only on (seed, i)).
         device: ``cpu`` or ``cuda[:N]``.
+        dtype: simulation dtype (default: the model's, float32 for a fresh controller).
     """
     if n < 1:
         raise UsageError(f"--n must be at least 1, got {n}.")
@@ -119,7 +120,7 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
         controller = fresh_controller(dynamics, hidden, activation, cseed)
         source = {"kind": "spec (untrained controller)", "path": spec.filename,
                   "controller_seed": cseed, "hidden": list(controller.hidden)}
-    controller = controller.to(device=dev, dtype=dtype)
+    controller = controller.to(device=dev, dtype=dtype or next(controller.parameters()).dtype)
     rob_fn = exact_robustness(spec)
     perf_fn = performance(spec) if spec.reward is not None else None
     trajs, robs, perfs, x0s, pars = [], [], [], [], []

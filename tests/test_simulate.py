@@ -119,3 +119,13 @@ def test_model_file_round_trips_the_smooth_cbf(tmp_path, uni):
     traj = torch.from_numpy(uni.trajectories).double()
     assert torch.allclose(m.cbf(traj), cbf(traj))
     assert m.spec.source == spec.source and m.spec.filename == spec.filename
+
+
+def test_plot_refuses_all_nan_trajectories(tmp_path):
+    from stlsynth.plots.trajectories import plot_trajectories
+
+    res = simulate(UNI, n=4)
+    res.trajectories[:] = np.nan
+    res.x0[:] = np.nan
+    with pytest.raises(UsageError, match="NaN or infinite"):
+        plot_trajectories(res, tmp_path / "nan.png")

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from stlsynth.errors import UsageError
 from stlsynth.plots.common import (
     INIT,
     REGION_COLORS,
@@ -87,6 +88,10 @@ class _Scene:
 
     def _extent(self) -> tuple[np.ndarray, np.ndarray]:
         pts = np.concatenate((self.traj.reshape(-1, len(self.idx)), self.x0))
+        pts = pts[np.isfinite(pts).all(1)]
+        if not len(pts):
+            raise UsageError("Every trajectory point is NaN or infinite, so there is nothing "
+                             "to plot; check the dynamics plugin's step.")
         lo, hi = pts.min(0), pts.max(0)
         span = np.maximum(hi - lo, 0.25 * (hi - lo).max() + 1e-9)
         mid = (lo + hi) / 2
