@@ -180,19 +180,19 @@ def test_bad_formulas_raise_usage_errors():
 def test_predicates_are_evaluated_only_on_needed_steps():
     seen = []
 
-    def spy(X):
-        seen.append(X.shape[-2])
-        return X[..., 0]
+    def spy(W):
+        seen.append((W.lo, W.hi, W[0].shape[-1]))
+        return W[0]
 
     from stlsynth.semantics import exact as exact_mod
 
-    original = exact_mod.lower_expr
-    exact_mod.lower_expr = lambda *a, **k: spy
+    original = exact_mod.lower_columns
+    exact_mod.lower_columns = lambda *a, **k: spy
     try:
         exact_robustness(ast.Eventually(3, 7, _p()), states=("x",))(torch.zeros(2, 21, 1))
     finally:
-        exact_mod.lower_expr = original
-    assert seen == [5]
+        exact_mod.lower_columns = original
+    assert seen == [(3, 7, 5)]
 
 
 # --------------------------------------------------------------------------- the paper's specs

@@ -18,11 +18,12 @@ from collections.abc import Callable, Mapping
 import torch
 
 from stlsynth.semantics import nnf
-from stlsynth.semantics.expr import lower_expr
+from stlsynth.semantics.expr import Columns, Window, lower_columns
 from stlsynth.semantics.inputs import check_traj
 from stlsynth.spec.model import Region
 
 SignalFn = Callable[[torch.Tensor], torch.Tensor]
+NodeFn = Callable[[Columns], torch.Tensor]  # state columns of X[..., T+1, n] -> [..., L]
 
 
 def exact_robustness(spec_or_formula, *, states=None, consts: Mapping[str, float] | None = None,
@@ -42,7 +43,11 @@ def exact_robustness(spec_or_formula, *, states=None, consts: Mapping[str, float
     """
     problem = nnf.resolve(spec_or_formula, states, consts, regions)
     need = nnf.horizon(problem.node)
-    fn = _Lowering(problem).run(problem.node, 0, 0)
+    root = _Lowering(problem).run(problem.node, 0, 0)
+
+    def fn(X: torch.Tensor) -> torch.Tensor:
+        return root(Columns(X))
+
     if compile:
         fn = _compiled(fn)
     n = len(problem.states)
@@ -70,27 +75,27 @@ def robustness_signal(spec_or_formula, *, states=None,
         last = traj.shape[-2] - 1 - need
         if last not in by_length:
             by_length[last] = lowering.run(problem.node, 0, last)
-        return by_length[last](traj)
+        return by_length[last](Columns(traj))
 
     signal.horizon = need
     return signal
 
 
 class _Lowering:
-    """Node + step range -> closure ``X[..., T+1, n] -> signal[..., hi-lo+1]``."""
+    """Node + step range -> closure ``Columns(X[..., T+1, n]) -> signal[..., hi-lo+1]``."""
 
     def __init__(self, problem: nnf.Problem):
         self.states, self.consts = problem.states, problem.consts
 
-    def run(self, node: nnf.Node, lo: int, hi: int) -> SignalFn:
+    def run(self, node: nnf.Node, lo: int, hi: int) -> NodeFn:
         kids = [self.run(c, *r) for c, r in zip(nnf.children(node), nnf.child_ranges(node, lo, hi),
                                                 strict=True)]
         if isinstance(node, nnf.Atom):
-            f = lower_expr(node.expr, self.states, self.consts)
-            return lambda X: f(X[..., lo:hi + 1, :])
+            f = lower_columns(node.expr, self.states, self.consts)
+            return lambda C: f(Window(C, lo, hi))
         if isinstance(node, nnf.Const):
-            value, length = node.value, hi - lo + 1
-            return lambda X: X.new_full((*X.shape[:-2], length), value)
+            value = node.value
+            return lambda C: Window(C, lo, hi).full(value)
         if isinstance(node, nnf.And | nnf.Or):
             return _reduce(kids, torch.minimum if isinstance(node, nnf.And) else torch.maximum)
         if isinstance(node, nnf.Always | nnf.Eventually):
@@ -100,8 +105,8 @@ class _Lowering:
                 return g
             red = torch.amin if isinstance(node, nnf.Always) else torch.amax
             if lo == hi:
-                return lambda X: red(g(X), -1, keepdim=True)
-            return lambda X: red(g(X).unfold(-1, width, 1), -1)
+                return lambda C: red(g(C), -1, keepdim=True)
+            return lambda C: red(g(C).unfold(-1, width, 1), -1)
         if isinstance(node, nnf.Until):
             return _until(node.a, node.b, *kids, torch.cummin, torch.minimum, torch.amax,
                           torch.maximum)
@@ -109,28 +114,28 @@ class _Lowering:
                       torch.minimum)
 
 
-def _reduce(fns: list[SignalFn], pair) -> SignalFn:
-    def reduced(X: torch.Tensor) -> torch.Tensor:
-        out = fns[0](X)
+def _reduce(fns: list[NodeFn], pair) -> NodeFn:
+    def reduced(C: Columns) -> torch.Tensor:
+        out = fns[0](C)
         for f in fns[1:]:
-            out = pair(out, f(X))
+            out = pair(out, f(C))
         return out
 
     return reduced
 
 
-def _until(a: int, b: int, left: SignalFn, right: SignalFn, cum, inner, outer, outer_pair
-           ) -> SignalFn:
+def _until(a: int, b: int, left: NodeFn, right: NodeFn, cum, inner, outer, outer_pair
+           ) -> NodeFn:
     """Until (cum=cummin, inner=min, outer=max) or release (the duals).
 
     ``out[t] = outer_{k=a..b} inner(right[t+k], cum_{j<k} left[t+j])``; at ``k = 0`` the
     left prefix is empty and only ``right[t]`` counts.
     """
 
-    def until(X: torch.Tensor) -> torch.Tensor:
-        lw = left(X).unfold(-1, b, 1)                  # [..., L, b]: left at t+0 .. t+b-1
+    def until(C: Columns) -> torch.Tensor:
+        lw = left(C).unfold(-1, b, 1)                  # [..., L, b]: left at t+0 .. t+b-1
         prefix = cum(lw, -1).values                    # prefix[..., j]: over t .. t+j
-        rw = right(X).unfold(-1, b - a + 1, 1)         # [..., L, b-a+1]: right at t+a .. t+b
+        rw = right(C).unfold(-1, b - a + 1, 1)         # [..., L, b-a+1]: right at t+a .. t+b
         if a >= 1:
             return outer(inner(rw, prefix[..., a - 1:]), -1)
         rest = outer(inner(rw[..., 1:], prefix), -1)

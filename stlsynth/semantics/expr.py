@@ -16,7 +16,7 @@ from stlsynth.errors import UsageError, did_you_mean
 from stlsynth.spec import ast
 
 ExprFn = Callable[[torch.Tensor], torch.Tensor]
-_Lowered = float | Callable[[torch.Tensor], torch.Tensor]
+_Lowered = float | Callable[["Columns"], torch.Tensor]
 
 _UNARY_TORCH = {"exp": torch.exp, "log": torch.log, "sqrt": torch.sqrt, "sin": torch.sin,
                 "cos": torch.cos, "tan": torch.tan, "tanh": torch.tanh, "abs": torch.abs}
@@ -37,16 +37,56 @@ def lower_expr(expr: ast.Expr, states: Sequence[str],
         UsageError: an unknown name or function, a wrong arity, or a constant
             sub-expression with no value (``log(-1)``, ``1/0``).
     """
+    fn = lower_columns(expr, states, consts)
+    return lambda X: fn(Columns(X))
+
+
+class Columns:
+    """The state columns ``X[..., i]`` of ``X[..., n]``, each made once (so a backward pass
+    scatters one gradient per state, not one per reference)."""
+
+    __slots__ = ("X", "_cache")
+
+    def __init__(self, X: torch.Tensor):
+        self.X, self._cache = X, {}
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        col = self._cache.get(i)
+        if col is None:
+            col = self._cache[i] = self.X[..., i]
+        return col
+
+    def full(self, value: float) -> torch.Tensor:
+        return self.X.new_full(self.X.shape[:-1], value)
+
+
+class Window:
+    """Steps ``lo .. hi`` of the columns of a trajectory ``[..., T+1, n]``: ``[..., L]``."""
+
+    __slots__ = ("cols", "lo", "hi")
+
+    def __init__(self, cols: Columns, lo: int, hi: int):
+        self.cols, self.lo, self.hi = cols, lo, hi
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        return self.cols[i][..., self.lo:self.hi + 1]
+
+    def full(self, value: float) -> torch.Tensor:
+        X = self.cols.X
+        return X.new_full((*X.shape[:-2], self.hi - self.lo + 1), value)
+
+
+def lower_columns(expr: ast.Expr, states: Sequence[str],
+                  consts: Mapping[str, float] | None = None
+                  ) -> Callable[[Columns | Window], torch.Tensor]:
+    """Like :func:`lower_expr`, but over a :class:`Columns` / :class:`Window` (used by the
+    formula lowerings, which share one :class:`Columns` per evaluation)."""
     index = {s: i for i, s in enumerate(states)}
     table = {**ast.BUILTIN_CONSTANTS, **dict(consts or {})}
     lowered = _Lowering(index, table).run(expr)
     if isinstance(lowered, float):
         value = lowered
-
-        def constant(X: torch.Tensor) -> torch.Tensor:
-            return X.new_full(X.shape[:-1], value)
-
-        return constant
+        return lambda C: C.full(value)
     return lowered
 
 
@@ -63,7 +103,7 @@ class _Lowering:
             f = self.run(e.arg)
             if isinstance(f, float):
                 return -f
-            return lambda X: -f(X)
+            return lambda C: -f(C)
         if isinstance(e, ast.BinOp):
             return self._binop(e.op, self.run(e.left), self.run(e.right))
         if isinstance(e, ast.Call):
@@ -73,7 +113,7 @@ class _Lowering:
     def _name(self, name: str) -> _Lowered:
         if name in self.index:
             i = self.index[name]
-            return lambda X: X[..., i]
+            return lambda C: C[i]
         if name in self.consts:
             return float(self.consts[name])
         known = [*self.index, *self.consts]
@@ -86,20 +126,20 @@ class _Lowering:
             return _const(lambda: _FOLD[op](l, r), f"{l} {op} {r}")
         if op == "^" and isinstance(r, float):
             if r == 2.0:
-                return lambda X: torch.square(l(X))
+                return lambda C: torch.square(l(C))
             if r == 1.0:
                 return l
-            return lambda X: l(X) ** r
+            return lambda C: l(C) ** r
         if isinstance(l, float):
-            return {"+": lambda X: l + r(X), "-": lambda X: l - r(X),
-                    "*": lambda X: l * r(X), "/": lambda X: l / r(X),
-                    "^": lambda X: torch.pow(l, r(X))}[op]
+            return {"+": lambda C: l + r(C), "-": lambda C: l - r(C),
+                    "*": lambda C: l * r(C), "/": lambda C: l / r(C),
+                    "^": lambda C: torch.pow(l, r(C))}[op]
         if isinstance(r, float):
-            return {"+": lambda X: l(X) + r, "-": lambda X: l(X) - r,
-                    "*": lambda X: l(X) * r, "/": lambda X: l(X) / r}[op]
-        return {"+": lambda X: l(X) + r(X), "-": lambda X: l(X) - r(X),
-                "*": lambda X: l(X) * r(X), "/": lambda X: l(X) / r(X),
-                "^": lambda X: torch.pow(l(X), r(X))}[op]
+            return {"+": lambda C: l(C) + r, "-": lambda C: l(C) - r,
+                    "*": lambda C: l(C) * r, "/": lambda C: l(C) / r}[op]
+        return {"+": lambda C: l(C) + r(C), "-": lambda C: l(C) - r(C),
+                "*": lambda C: l(C) * r(C), "/": lambda C: l(C) / r(C),
+                "^": lambda C: torch.pow(l(C), r(C))}[op]
 
     def _call(self, e: ast.Call) -> _Lowered:
         if e.func not in ast.FUNCTIONS:
@@ -115,7 +155,7 @@ class _Lowering:
             if isinstance(f, float):
                 return _const(lambda: _UNARY_MATH[e.func](f), f"{e.func}({f})")
             tf = _UNARY_TORCH[e.func]
-            return lambda X: tf(f(X))
+            return lambda C: tf(f(C))
         return _minmax(e.func, args)
 
 
@@ -127,17 +167,17 @@ def _minmax(func: str, args: list[_Lowered]) -> _Lowered:
         return c
     pair = torch.minimum if func == "min" else torch.maximum
 
-    def tensors(X: torch.Tensor) -> torch.Tensor:
-        out = fns[0](X)
+    def tensors(C) -> torch.Tensor:
+        out = fns[0](C)
         for f in fns[1:]:
-            out = pair(out, f(X))
+            out = pair(out, f(C))
         return out
 
     if c is None:
         return tensors if len(fns) > 1 else fns[0]
     if func == "min":
-        return lambda X: torch.clamp(tensors(X), max=c)
-    return lambda X: torch.clamp(tensors(X), min=c)
+        return lambda C: torch.clamp(tensors(C), max=c)
+    return lambda C: torch.clamp(tensors(C), min=c)
 
 
 _FOLD = {"+": lambda a, b: a + b, "-": lambda a, b: a - b, "*": lambda a, b: a * b,

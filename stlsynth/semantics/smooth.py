@@ -35,13 +35,13 @@ from torch import nn
 
 from stlsynth.errors import UsageError
 from stlsynth.semantics import nnf
-from stlsynth.semantics.expr import lower_expr
+from stlsynth.semantics.expr import Columns, Window, lower_columns
 from stlsynth.semantics.inputs import check_traj
 from stlsynth.semantics.layout import ParamSlot, param_layout
 from stlsynth.spec.model import Region, Spec
 
-# A lowered node: (X[..., T+1, n], P) -> signal [..., L]; P holds the resolved parameters.
-SmoothFn = Callable[[torch.Tensor, dict[str, Any]], torch.Tensor]
+# A lowered node: (columns of X[..., T+1, n], P) -> signal [..., L]; P: resolved parameters.
+SmoothFn = Callable[[Columns, dict[str, Any]], torch.Tensor]
 WEIGHT_FORMS = ("squared", "softmax")
 
 
@@ -116,7 +116,7 @@ class SmoothCBF(nn.Module):
         backward pass.
         """
         traj = check_traj(traj, len(self.states), self.horizon)
-        return self._root(traj, self._resolve(traj, params))[..., 0]
+        return self._root(Columns(traj), self._resolve(traj, params))[..., 0]
 
     def _resolve(self, traj: torch.Tensor, params) -> dict[str, Any]:
         batch = traj.shape[:-2]
@@ -200,7 +200,10 @@ def weights_of(beta: torch.Tensor, form: str) -> torch.Tensor:
 def wavg(v: torch.Tensor, beta: torch.Tensor, form: str) -> torch.Tensor:
     """Weighted average over the last dim of ``v[..., L, k]`` with ``beta[k]`` (or
     ``[*batch, 1, k]``) -> ``[..., L]``."""
-    return (v * weights_of(beta, form)).sum(-1)
+    w = weights_of(beta, form)
+    if w.ndim == 1:
+        return v @ w.to(v.dtype)     # a matrix-vector product (faster than multiply + sum)
+    return (v * w).sum(-1)
 
 
 class _Lowering:
@@ -216,28 +219,28 @@ class _Lowering:
             zip(nnf.children(node), nnf.child_ranges(node, lo, hi), strict=True))]
         form = self.form
         if isinstance(node, nnf.Atom):
-            f = lower_expr(node.expr, self.states, self.consts)
-            return lambda X, P: f(X[..., lo:hi + 1, :])
+            f = lower_columns(node.expr, self.states, self.consts)
+            return lambda C, P: f(Window(C, lo, hi))
         if isinstance(node, nnf.Const):
-            value, length = node.value, hi - lo + 1
-            return lambda X, P: X.new_full((*X.shape[:-2], length), value)
+            value = node.value
+            return lambda C, P: Window(C, lo, hi).full(value)
         lam, beta = self.lam_of.get(path, "lam"), self.beta_of.get(path)
         if isinstance(node, nnf.And | nnf.Or):
-            def stacked(X, P):
-                return torch.stack([k(X, P) for k in kids], -1)      # [..., L, c]
+            def stacked(C, P):
+                return torch.stack([k(C, P) for k in kids], -1)      # [..., L, c]
             if isinstance(node, nnf.And):
-                return lambda X, P: softmin(stacked(X, P), *P[lam])
-            return lambda X, P: wavg(stacked(X, P), P[beta], form)
+                return lambda C, P: softmin(stacked(C, P), *P[lam])
+            return lambda C, P: wavg(stacked(C, P), P[beta], form)
         if isinstance(node, nnf.Always | nnf.Eventually):
             (g,) = kids
             width = node.b - node.a + 1
-            windows = ((lambda X, P: g(X, P).unsqueeze(-2)) if lo == hi
-                       else (lambda X, P: g(X, P).unfold(-1, width, 1)))  # [..., L, width]
+            windows = ((lambda C, P: g(C, P).unsqueeze(-2)) if lo == hi
+                       else (lambda C, P: g(C, P).unfold(-1, width, 1)))  # [..., L, width]
             if isinstance(node, nnf.Always):
                 if width == 1:
                     return g
-                return lambda X, P: softmin(windows(X, P), *P[lam])
-            return lambda X, P: wavg(windows(X, P), P[beta], form)
+                return lambda C, P: softmin(windows(C, P), *P[lam])
+            return lambda C, P: wavg(windows(C, P), P[beta], form)
         if isinstance(node, nnf.Until):
             return _until(node.a, node.b, *kids, lam, beta, form)
         return _release(node.a, node.b, *kids, lam, beta, form)
@@ -245,11 +248,11 @@ class _Lowering:
 
 def _until(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str, beta: str, form: str
            ) -> SmoothFn:
-    def until(X, P):
+    def until(C, P):
         eta3, eta2 = P[lam]
-        lw = left(X, P).unfold(-1, b, 1) * -eta3                 # [..., L, b]: j = 0..b-1
+        lw = left(C, P).unfold(-1, b, 1) * -eta3                 # [..., L, b]: j = 0..b-1
         prefix = torch.logcumsumexp(lw, -1)                      # logsumexp over j' <= j
-        rw = right(X, P).unfold(-1, b - a + 1, 1) * -eta3        # [..., L, K]: k = a..b
+        rw = right(C, P).unfold(-1, b - a + 1, 1) * -eta3        # [..., L, K]: k = a..b
         if a >= 1:
             lse = torch.logaddexp(rw, prefix[..., a - 1:])
         else:
@@ -263,12 +266,12 @@ def _release(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str, beta: st
              ) -> SmoothFn:
     steps = torch.arange(a, b + 1)
 
-    def release(X, P):
+    def release(C, P):
         raw = P[beta]                                            # [b+1] or [*batch, 1, b+1]
         w = (torch.exp(raw - raw.amax(-1, keepdim=True)) if form == "softmax" else raw * raw)
         w0, wl = w[..., :1], w[..., 1:]
-        lw = left(X, P).unfold(-1, b, 1)                         # [..., L, b]: j = 0..b-1
-        rw = right(X, P).unfold(-1, b - a + 1, 1)                # [..., L, K]: k = a..b
+        lw = left(C, P).unfold(-1, b, 1)                         # [..., L, b]: j = 0..b-1
+        rw = right(C, P).unfold(-1, b - a + 1, 1)                # [..., L, K]: k = a..b
 
         def upto_k(c):  # prefix sums over j < k for k = a..b (zero for k = 0)
             c = torch.cumsum(c, -1)
