@@ -270,3 +270,24 @@ def test_minmax_mixed_constant_and_tensor_arguments():
     fn = lower_expr(e, STATES)
     pts = torch.tensor([[0.2, 3.0], [2.0, -5.0]], dtype=torch.float64)
     assert fn(pts).tolist() == [0.5, 2.0]
+
+
+def test_compile_option_falls_back_to_eager_when_compilation_fails(monkeypatch):
+    calls = []
+
+    def broken_compile(fn, **kw):
+        calls.append(kw)
+
+        def run(X):
+            raise RuntimeError("no compiler here")
+
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    spec = unicycle_spec()
+    traj = torch.rand(3, 21, 3, dtype=torch.float64) * 10
+    rob = exact_robustness(spec, compile=True)
+    want = exact_robustness(spec)(traj)
+    torch.testing.assert_close(rob(traj), want)
+    torch.testing.assert_close(rob(traj), want)
+    assert len(calls) == 1  # compiled once, then eager for good

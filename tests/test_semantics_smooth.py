@@ -254,7 +254,7 @@ def test_per_sample_parameters_match_individual_evaluations():
 def test_state_dict_loads_into_a_fresh_module_and_layout_agrees():
     spec = unicycle_spec()
     a = SmoothCBF(spec, generator=torch.Generator().manual_seed(7))
-    b = SmoothCBF(spec, generator=torch.Generator().manual_seed(8))
+    b = SmoothCBF(spec, generator=torch.Generator().manual_seed(8), **a.config())
     assert a.lam.item() != b.lam.item()
     b.load_state_dict(a.state_dict())
     traj = torch.rand(3, 21, 3) * 10
@@ -279,7 +279,11 @@ def test_lambda_draw_is_seeded_and_in_range():
 
 def test_per_operator_lambda_layout_and_eta():
     spec = unicycle_spec()
-    cbf = SmoothCBF(spec, per_operator_lambda=True, lam_init=2.0)
+    cbf = SmoothCBF(spec, per_operator_lambda=True, lam_init=2.0, weights="softmax")
+    rebuilt = SmoothCBF(spec, **cbf.config())
+    rebuilt.load_state_dict(cbf.state_dict())
+    traj = torch.rand(2, 21, 3) * 10
+    torch.testing.assert_close(rebuilt(traj), cbf(traj))
     names = [s.name for s in cbf.slots]
     assert names == ["lam0_and", "beta0_or", "beta1_F", "beta2_F", "lam1_G"]
     assert cbf.eta.tolist() == [5.0, 5.0]

@@ -165,6 +165,11 @@ class SmoothCBF(nn.Module):
                         "value": value.tolist(), "description": s.description})
         return out
 
+    def config(self) -> dict[str, Any]:
+        """Plain keyword arguments that rebuild this module's structure from the same spec
+        (``SmoothCBF(spec, **cbf.config())``; then ``load_state_dict`` restores the values)."""
+        return {"weights": self.weights, "per_operator_lambda": self.per_operator_lambda}
+
     def expand_params(self, n: int) -> dict[str, torch.Tensor]:
         """Fresh leaf tensors ``[n, *shape]`` (copies of the current values, requiring grad):
         pass them as ``params=`` and one backward gives every trajectory's own gradient."""
