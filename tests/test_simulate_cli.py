@@ -121,3 +121,21 @@ def test_module_form_in_a_spec(tmp_path):
     assert res.exit_code == 0, res.output
     ref = json.loads(_run("simulate", UNI, "--n", 8, "--json").stdout)
     assert json.loads(res.stdout)["robustness_mean"] == pytest.approx(ref["robustness_mean"])
+
+
+def test_simulate_a_model_file(tmp_path):
+    from stlsynth.modelfile import save_model
+    from stlsynth.simulate import fresh_controller
+    from stlsynth.spec import load_spec
+
+    spec = load_spec(UNI)
+    ctrl = fresh_controller(registry.make("unicycle"), seed=3)
+    path = save_model(tmp_path / "m.pt", spec=spec, controller=ctrl, seed=3)
+    res = _run("simulate", path, "--n", 12, "--seed", 3, "--json")
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.stdout)
+    assert s["source"] == {"kind": "model", "path": str(path)}
+    ref = json.loads(_run("simulate", UNI, "--n", 12, "--seed", 3, "--json").stdout)
+    assert s["robustness_mean"] == pytest.approx(ref["robustness_mean"], abs=1e-6)
+    table = _run("simulate", path, "--n", 12)
+    assert table.exit_code == 0 and "simulate: model" in table.stdout
