@@ -86,6 +86,8 @@ def test_errors():
             simulate(UNI, n=2, device="cuda")
     with pytest.raises(UsageError, match="Unknown device"):
         simulate(UNI, n=2, device="tpu9")
+    with pytest.raises(UsageError, match="signals, not dynamics"):
+        simulate(ROOT / "specs" / "monitor_example.stl")
 
 
 def _png_ok(path: Path) -> None:
