@@ -313,3 +313,37 @@ def test_constant_formulas_and_nnf_nodes_are_accepted():
     assert SmoothCBF(ast.BoolConst(True), states=STATES)(traj).tolist() == [math.inf] * 2
     node = nnf.to_nnf(ast.Eventually(0, 2, ast.InRegion("A")), STRATEGY_REGIONS)
     assert SmoothCBF(node, states=STATES)(traj).shape == (2,)
+
+
+def test_batched_parameters_over_a_two_dimensional_batch():
+    spec = unicycle_spec()
+    cbf = SmoothCBF(spec).double()
+    g = torch.Generator().manual_seed(9)
+    traj = torch.rand(2, 3, 21, 3, generator=g, dtype=torch.float64) * 10
+    params = {n: p.detach().expand(2, 3, *p.shape).clone() for n, p in cbf.named_parameters()}
+    params["beta1_F"][1, 2] = torch.arange(10.0)
+    got = cbf(traj, params)
+    assert got.shape == (2, 3)
+    torch.testing.assert_close(got[0], cbf(traj[0]))
+    alone = cbf(traj[1, 2], {"beta1_F": torch.arange(10.0, dtype=torch.float64)})
+    torch.testing.assert_close(got[1, 2], alone)
+
+
+@pytest.mark.parametrize("name,scale", [("unicycle.stl", 10.0), ("quadrotor.stl", 0.15)])
+def test_shipped_specs_smooth_is_a_lower_bound(name, scale):
+    from pathlib import Path
+
+    from stlsynth.spec import load_spec
+
+    spec = load_spec(Path(__file__).resolve().parents[1] / "specs" / name)
+    g = torch.Generator().manual_seed(10)
+    traj = torch.rand(300, spec.horizon + 1, len(spec.states), generator=g,
+                      dtype=torch.float64) * scale
+    exact = exact_robustness(spec)(traj)
+    for seed in range(3):
+        cbf = SmoothCBF(spec, generator=torch.Generator().manual_seed(seed)).double()
+        with torch.no_grad():
+            for prm in cbf.parameters():
+                prm.copy_(torch.randn(prm.shape, generator=g, dtype=torch.float64) * 2)
+        assert (cbf(traj) <= exact + 1e-12).all()
+    assert SmoothCBF(spec).weights == spec.weights
