@@ -32,10 +32,10 @@ def stable_sinc(h: Tensor) -> Tensor:
     """``sin(h)/h`` elementwise (1 at 0), with finite, accurate gradients everywhere."""
     import torch
 
-    small = h.abs() < _SINC_TAYLOR_BELOW
-    safe = torch.where(small, torch.ones_like(h), h)
     h2 = h * h
-    taylor = 1.0 - h2 / 6.0 * (1.0 - h2 / 20.0 * (1.0 - h2 / 42.0))
+    small = h2 < _SINC_TAYLOR_BELOW**2
+    safe = torch.where(small, 1.0, h)
+    taylor = 1.0 + h2 * (h2 * (1.0 / 120.0 - h2 * (1.0 / 5040.0)) - 1.0 / 6.0)
     return torch.where(small, taylor, torch.sin(safe) / safe)
 
 
@@ -63,7 +63,7 @@ class Unicycle(Dynamics):
         import torch
 
         theta = x[:, 2]
-        v, w = u[:, 0], u[:, 1]
+        v, w = u.unbind(1)
         half = 0.5 * w
         mid = theta + half
         arc = v * stable_sinc(half)
