@@ -212,7 +212,7 @@ def wavg(v: torch.Tensor, beta: torch.Tensor, form: str) -> torch.Tensor:
 
 
 class _Lowering:
-    """Node + step range -> closure ``(X, P) -> signal[..., hi-lo+1]``."""
+    """Node + step range -> closure ``(Columns(X), P) -> signal[..., hi-lo+1]``."""
 
     def __init__(self, problem: nnf.Problem, slots: tuple[ParamSlot, ...], form: str):
         self.states, self.consts, self.form = problem.states, problem.consts, form
@@ -283,7 +283,7 @@ def _release(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str, beta: st
             return torch.cat([torch.zeros_like(c[..., :1]), c], -1)[..., a:]
 
         num = w0 * rw + upto_k(wl * lw)
-        den = w0 + upto_k(wl.expand(*wl.shape[:-1], b))
+        den = w0 + upto_k(wl)
         uniform = (rw + upto_k(lw)) / (steps.to(rw) + 1)
         ok = den > 0
         value = torch.where(ok, num / torch.where(ok, den, 1), uniform)
