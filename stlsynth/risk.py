@@ -572,13 +572,13 @@ def _node_count(node: Any) -> int:
 
 
 def bytes_per_scenario(spec: Any, dtype_bytes: int = 4) -> int:
-    """A generous estimate of the simulation and robustness memory one scenario needs:
-    states and their stacked copy, and a few signals ``[H+1]`` per formula/region node."""
-    nodes = _node_count(spec.formula)
-    for region in spec.regions.values():
-        nodes += _node_count(region.inside) + _node_count(region.outside)
+    """A generous estimate of the peak simulation and robustness memory of one scenario:
+    the states, their stacked trajectory and copies, and two live signals ``[H+1]`` per
+    formula node. Measured on the unicycle: about 750 bytes (float32) and 1300 bytes
+    (float64) per scenario; this gives 3900 and 7700."""
     steps = spec.horizon + 1
-    return int(dtype_bytes * steps * (4 * len(spec.states) + 3 * nodes + 16))
+    return int(dtype_bytes * steps * (4 * len(spec.states) + 2 * _node_count(spec.formula)
+                                      + 16))
 
 
 def memory_available(device: Any = "cpu") -> int | None:

@@ -1,0 +1,170 @@
+"""End-to-end risk of the unicycle model: ``stlsynth.risk.estimate_risk`` (sampling, rollout,
+exact robustness, streaming top-k risk) against the same sampling and rollout followed by a
+plain numpy robustness of the formula and a ``numpy.sort`` of all N losses, in the same run.
+
+    python benchmarks/bench_risk.py [--n 1e6] [--big 1e7] [--workers 1] [--threads 1]
+                                    [--model models/unicycle.pt] [--skip-big]
+
+Each measurement runs in its own subprocess, so its peak RSS (``resource.getrusage``) is its
+own; timings exclude imports and a 1e4-scenario warm-up. Prints times, scenarios per second,
+the ratio, peak RSS, and checks that both agree on VaR/CVaR. ``--big`` repeats stlsynth alone
+at N = 1e7 to show the bounded memory (goal: < 1 GB). Uses a trained model from ``models/``
+when there is one, else a freshly initialised controller (same cost per scenario).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BETAS = (0.95, 0.98, 0.99, 0.999)
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+
+
+def _model_path(arg: str | None, tmp: Path) -> Path:
+    if arg:
+        return Path(arg)
+    found = sorted(p for p in (ROOT / "models").glob("unicycle*.pt"))
+    if found:
+        return found[0]
+    from stlsynth.dynamics.registry import make
+    from stlsynth.modelfile import save_model
+    from stlsynth.simulate import fresh_controller
+    from stlsynth.spec import load_spec
+
+    spec = load_spec(ROOT / "specs" / "unicycle.stl")
+    return save_model(tmp / "unicycle-fresh.pt", spec=spec,
+                      controller=fresh_controller(make(spec.dynamics), seed=0))
+
+
+def numpy_robustness(traj):
+    """The unicycle formula by hand in numpy: traj ``[N, 21, 3]`` -> ``[N]``."""
+    import numpy as np
+
+    x, y = traj[:, :, 0], traj[:, :, 1]
+    x10, y10 = x[:, 1:11], y[:, 1:11]
+    b1 = 1 - 2 / 3 * ((x10 - 2) ** 2 + (y10 - 8) ** 2)
+    b2 = 1 - 2 / 3 * ((x10 - 8) ** 2 + (y10 - 2) ** 2)
+    x20, y20 = x[:, 1:21], y[:, 1:21]
+    b3 = 1 - np.exp(1 - 2 / 3 * ((x20 - 5) ** 2 + (y20 - 5) ** 2))
+    return np.minimum(np.maximum(b1.max(1), b2.max(1)), b3.min(1))
+
+
+def sort_risk(rob, betas=BETAS):
+    """VaR/CVaR of -rob from one full sort: {beta: (VaR, CVaR)}."""
+    import numpy as np
+
+    loss = np.sort(-rob.astype(np.float64))
+    n = loss.size
+    out = {}
+    for b in betas:
+        j = math.ceil(round(b * n, 9))
+        var = loss[j - 1]
+        out[b] = (float(var), float(loss[loss >= var].mean()))
+    return out
+
+
+def child_stlsynth(model: str, n: int, workers: int, chunk: int) -> dict:
+    from stlsynth.risk import estimate_risk
+
+    estimate_risk(model, n=10_000, betas=(0.95,), chunk=chunk)  # warm-up
+    t = time.perf_counter()
+    rep = estimate_risk(model, n=n, betas=BETAS, chunk=chunk, workers=workers)
+    sec = time.perf_counter() - t
+    return {"seconds": sec, "rss_mb": _peak_rss_mb(),
+            "risk": {lv.beta: (lv.var, lv.cvar) for lv in rep.levels}}
+
+
+def child_baseline(model: str, n: int, chunk: int) -> dict:
+    import numpy as np
+    import torch
+
+    from stlsynth.modelfile import load_model
+    from stlsynth.rollout import rollout
+    from stlsynth.sampling import sample_scenarios
+
+    m = load_model(model)
+
+    def run(count: int) -> np.ndarray:
+        robs = []
+        with torch.no_grad():
+            for a in range(0, count, chunk):
+                b = min(a + chunk, count)
+                x0, p = sample_scenarios(m.spec, m.dynamics, a, b, seed=0)
+                traj = rollout(m.dynamics, m.controller, x0, p, m.spec.horizon)
+                robs.append(numpy_robustness(traj.numpy()))
+        return np.concatenate(robs)
+
+    sort_risk(run(10_000), (0.95,))  # warm-up
+    t = time.perf_counter()
+    risk = sort_risk(run(n))
+    sec = time.perf_counter() - t
+    return {"seconds": sec, "rss_mb": _peak_rss_mb(), "risk": risk}
+
+
+def _spawn(args: list[str], threads: int) -> dict:
+    cmd = [sys.executable, __file__, "--threads", str(threads), *args]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", default="1e6")
+    ap.add_argument("--big", default="1e7")
+    ap.add_argument("--skip-big", action="store_true")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    ap.add_argument("--chunk", type=int, default=65536)
+    ap.add_argument("--model", default=None)
+    ap.add_argument("--child", choices=["stlsynth", "baseline"], default=None)
+    a = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(a.threads)
+    n = int(float(a.n))
+    if a.child == "stlsynth":
+        print(json.dumps(child_stlsynth(a.model, n, a.workers, a.chunk)))
+        return
+    if a.child == "baseline":
+        print(json.dumps(child_baseline(a.model, n, a.chunk)))
+        return
+
+    with tempfile.TemporaryDirectory() as tmp:
+        model = str(_model_path(a.model, Path(tmp)))
+        common = ["--model", model, "--chunk", str(a.chunk)]
+        ours = _spawn(["--child", "stlsynth", "--n", str(n), "--workers", str(a.workers),
+                       *common], a.threads)
+        base = _spawn(["--child", "baseline", "--n", str(n), *common], a.threads)
+        big_n = int(float(a.big))
+        big = None if a.skip_big else _spawn(["--child", "stlsynth", "--n", str(big_n),
+                                              "--workers", str(a.workers), *common], a.threads)
+    print(f"model: {model}; torch threads per process: {a.threads}; workers: {a.workers}")
+    print(f"{'':28s}{'seconds':>10s}{'scen/s':>12s}{'peak RSS MB':>14s}")
+    rows = [(f"stlsynth risk, N={n:.0e}", ours, n), (f"rollout+numpy+sort, N={n:.0e}", base, n)]
+    if big is not None:
+        rows.append((f"stlsynth risk, N={big_n:.0e}", big, big_n))
+    for name, r, count in rows:
+        print(f"{name:28s}{r['seconds']:10.2f}{count / r['seconds']:12,.0f}{r['rss_mb']:14.0f}")
+    print(f"speed ratio baseline/stlsynth at N={n:.0e}: {base['seconds'] / ours['seconds']:.2f}")
+    worst = 0.0
+    for b in BETAS:
+        (v1, c1), (v2, c2) = ours["risk"][str(b)], base["risk"][str(b)]
+        worst = max(worst, abs(v1 - v2), abs(c1 - c2))
+        print(f"beta {b}: VaR {v1:.6f} vs {v2:.6f}; CVaR {c1:.6f} vs {c2:.6f}")
+    print(f"largest VaR/CVaR difference between the two: {worst:.2e}")
+
+
+if __name__ == "__main__":
+    main()
