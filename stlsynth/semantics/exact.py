@@ -39,7 +39,8 @@ def exact_robustness(spec_or_formula, *, states=None, consts: Mapping[str, float
             shape/dtype/device and cached; falls back to eager if compilation fails).
 
     The returned function accepts any float dtype on any device and raises
-    :class:`~stlsynth.errors.UsageError` for a wrong last dimension or too few steps.
+    :class:`~stlsynth.errors.UsageError` for a wrong last dimension or too few steps; its
+    ``horizon`` attribute is the last step the formula looks at (traces need one more step).
     """
     problem = nnf.resolve(spec_or_formula, states, consts, regions)
     need = nnf.horizon(problem.node)
