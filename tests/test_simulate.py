@@ -131,3 +131,17 @@ def test_plot_refuses_all_nan_trajectories(tmp_path):
     res.x0[:] = np.nan
     with pytest.raises(UsageError, match="NaN or infinite"):
         plot_trajectories(res, tmp_path / "nan.png")
+
+
+def test_plot_box_finds_every_small_region():
+    """Regression: a coarse grid missed the quadrotor's small E2 when trajectories spread."""
+    from stlsynth.plots.trajectories import _Scene
+
+    quad = simulate(QUAD, n=16)
+    quad.trajectories[:, -1, 1] = 0.45  # stretch the trajectories along y
+    scene = _Scene(quad, None)
+    want = {"E1": (0.025, 0.1, 0.0), "E2": (0.1, 0.025, 0.0), "E3": (0.0625, 0.0625, 0.0)}
+    for name, centre in want.items():
+        assert np.allclose(scene.centres[name], centre, atol=1e-4)
+        r = 0.00023438 ** 0.5
+        assert (scene.lo <= np.array(centre) - r).all() and (np.array(centre) + r <= scene.hi).all()

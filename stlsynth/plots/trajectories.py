@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from matplotlib import patheffects
 
 from stlsynth.errors import UsageError
 from stlsynth.plots.common import (
@@ -87,6 +88,7 @@ class _Scene:
             return fn(torch.from_numpy(full)).numpy()
 
     def _extent(self) -> tuple[np.ndarray, np.ndarray]:
+        """The plotting box: trajectories, initial states and every region found nearby."""
         pts = np.concatenate((self.traj.reshape(-1, len(self.idx)), self.x0))
         pts = pts[np.isfinite(pts).all(1)]
         if not len(pts):
@@ -95,15 +97,73 @@ class _Scene:
         lo, hi = pts.min(0), pts.max(0)
         span = np.maximum(hi - lo, 0.25 * (hi - lo).max() + 1e-9)
         mid = (lo + hi) / 2
-        g = 81 if len(self.idx) <= 2 else 41
-        axes = [np.linspace(m - 4 * s, m + 4 * s, g) for m, s in zip(mid, span, strict=True)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
-        for _, inside, _ in self.regions:
-            hit = grid[self.eval(inside, grid) >= 0]
-            if len(hit):
-                lo, hi = np.minimum(lo, hit.min(0)), np.maximum(hi, hit.max(0))
+        self.centres: dict[str, np.ndarray] = {}
+        d = len(self.idx)
+        dirs = np.concatenate((np.eye(d), -np.eye(d), _sphere_dirs(d, 64)))
+        for name, inside, _ in self.regions:
+            c = self._deepest(inside, mid, span)
+            if c is None:
+                continue
+            self.centres[name] = c
+            edge = _ray_boundary(self, inside, c, dirs * (8 * span))
+            edge = edge[np.isfinite(edge).all(1)]
+            box = np.concatenate((edge, c[None]))
+            lo, hi = np.minimum(lo, box.min(0)), np.maximum(hi, box.max(0))
         pad = 0.08 * np.maximum(hi - lo, 1e-9)
         return lo - pad, hi + pad
+
+    def _deepest(self, fn, mid: np.ndarray, span: np.ndarray) -> np.ndarray | None:
+        """The point maximising barrier ``fn`` near the trajectories (grid search, then
+        gradient ascent in box-normalised coordinates), or None if ``fn < 0`` there."""
+        import torch
+
+        d = len(self.idx)
+        g = 41 if d <= 2 else 17
+        axes = [np.linspace(m - 4 * s, m + 4 * s, g) for m, s in zip(mid, span, strict=True)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d)
+        vals = self.eval(fn, grid)
+        start = grid[np.argsort(np.nan_to_num(vals, nan=-np.inf))[-8:]]
+        sc, m0 = torch.from_numpy(span), torch.from_numpy(mid)
+        u = ((torch.from_numpy(start) - m0) / sc).requires_grad_()
+        ref = torch.from_numpy(self.ref)
+        opt = torch.optim.Adam([u], lr=0.02)
+        for _ in range(300):
+            full = ref.expand(len(start), -1).clone()
+            full[:, self.idx] = m0 + sc * u
+            val = fn(full)
+            opt.zero_grad()
+            (-val[torch.isfinite(val)].sum()).backward()
+            opt.step()
+        best = (m0 + sc * u).detach().numpy()
+        v = self.eval(fn, best)
+        if not np.isfinite(v).any() or np.nanmax(v) < 0:
+            return None
+        return best[np.nanargmax(v)]
+
+
+def _sphere_dirs(d: int, n: int) -> np.ndarray:
+    """``n`` fixed, roughly even unit directions in ``d`` dimensions (``[n, d]``)."""
+    z = np.random.default_rng(0).standard_normal((n, d))
+    return z / np.linalg.norm(z, axis=1, keepdims=True)
+
+
+def _ray_boundary(scene: _Scene, fn, c: np.ndarray, rays: np.ndarray) -> np.ndarray:
+    """Where ``fn`` first drops below 0 along ``c + r * rays[..., :]`` for r in [0, 1]
+    (``rays [..., d]``): points ``[..., d]``, NaN where it never does."""
+    r = np.linspace(0, 1, 161)
+    vals = scene.eval(fn, c + r.reshape(-1, *[1] * (rays.ndim - 1), 1) * rays)  # [R, ...]
+    below = ~(vals >= 0)
+    first = np.where(below.any(0), below.argmax(0), -1)
+    lo_r = np.where(first > 0, r[np.maximum(first - 1, 0)], np.nan)
+    hi_r = np.where(first > 0, r[np.maximum(first, 0)], np.nan)
+    for _ in range(30):
+        mid = (lo_r + hi_r) / 2
+        inside = scene.eval(fn, c + np.nan_to_num(mid)[..., None] * rays) >= 0
+        lo_r, hi_r = np.where(inside, mid, lo_r), np.where(inside, hi_r, mid)
+    return c + ((lo_r + hi_r) / 2)[..., None] * rays
+
+
+_HALO = [patheffects.withStroke(linewidth=3, foreground="white")]
 
 
 def _region_grids(scene: _Scene) -> tuple[list[np.ndarray], list[tuple]]:
@@ -135,7 +195,7 @@ def _contours_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
             ax.contour(a, b, vin.T, levels=[0], colors=[color], linewidths=1.5)
             j = np.unravel_index(np.argmax(vin), vin.shape)
             ax.text(a[j[0]], b[j[1]], name, color=color, ha="center", va="center",
-                    fontsize=10, fontweight="bold")
+                    fontsize=10, fontweight="bold", zorder=6, path_effects=_HALO)
         if vout is not None:
             vout = vout.min(axis=hidden) if hidden else vout
             if dims[0] > dims[1]:
@@ -175,32 +235,21 @@ def _panel_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
     ax.set_ylim(scene.lo[dims[1]], scene.hi[dims[1]])
     ax.set_xlabel(scene.pos_names[dims[0]])
     ax.set_ylabel(scene.pos_names[dims[1]])
-    ax.set_aspect("equal", adjustable="box")
+    ratio = (scene.hi[dims[1]] - scene.lo[dims[1]]) / (scene.hi[dims[0]] - scene.lo[dims[0]])
+    if 0.25 <= ratio <= 4:  # true shapes unless that would squash the panel to a sliver
+        ax.set_aspect("equal", adjustable="box")
 
 
-def _level_surface(scene: _Scene, fn, n_theta: int = 18, n_phi: int = 36):
-    """Points ``[n_theta, n_phi, 3]`` on ``fn = 0`` along rays from ``fn``'s grid maximum."""
-    axes = [np.linspace(scene.lo[i], scene.hi[i], 41) for i in range(3)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
-    v = scene.eval(fn, grid)
-    if not (v >= 0).any():
+def _level_surface(scene: _Scene, name: str, fn, n_theta: int = 18, n_phi: int = 36):
+    """Points ``[n_theta, n_phi, 3]`` on ``fn = 0`` along rays from the region's deepest
+    point (None if the region was not found)."""
+    c = scene.centres.get(name)
+    if c is None:
         return None
-    c = grid[np.unravel_index(np.argmax(v), v.shape)]
     th, ph = np.meshgrid(np.linspace(0, np.pi, n_theta), np.linspace(0, 2 * np.pi, n_phi),
                          indexing="ij")
     dirs = np.stack((np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)), -1)
-    dirs = dirs * (scene.hi - scene.lo)  # scale rays to the box so flat boxes work too
-    r = np.linspace(0, 1.5, 121)
-    vals = scene.eval(fn, c + r[:, None, None, None] * dirs)  # [R, th, ph]
-    below = vals < 0
-    first = np.where(below.any(0), below.argmax(0), -1)
-    lo_r = np.where(first > 0, r[np.maximum(first - 1, 0)], np.nan)
-    hi_r = np.where(first > 0, r[np.maximum(first, 0)], np.nan)
-    for _ in range(30):
-        mid = (lo_r + hi_r) / 2
-        inside = scene.eval(fn, c + np.nan_to_num(mid)[..., None] * dirs) >= 0
-        lo_r, hi_r = np.where(inside, mid, lo_r), np.where(inside, hi_r, mid)
-    return c + ((lo_r + hi_r) / 2)[..., None] * dirs
+    return _ray_boundary(scene, fn, c, 1.5 * dirs * (scene.hi - scene.lo))
 
 
 def _panel_3d(ax, scene: _Scene) -> None:
@@ -208,7 +257,7 @@ def _panel_3d(ax, scene: _Scene) -> None:
 
     for k, (name, inside, _outside) in enumerate(scene.regions):
         color = REGION_COLORS[k % len(REGION_COLORS)]
-        surf = _level_surface(scene, inside)
+        surf = _level_surface(scene, name, inside)
         if surf is not None:
             ax.plot_surface(surf[..., 0], surf[..., 1], surf[..., 2], color=color, alpha=0.25,
                             linewidth=0, shade=True)
@@ -294,7 +343,7 @@ def plot_trajectories(result: SimulationResult, path: str | Path, *,
             axes.append(ax)
     elif d == 2:
         ratio = float((scene.hi[1] - scene.lo[1]) / (scene.hi[0] - scene.lo[0]))
-        fig = new_figure(8, 1.3 + 6.7 * min(max(ratio, 0.35), 1.4))
+        fig = new_figure(8, 1.3 + 6.7 * min(max(ratio, 0.4), 1.25))
         ax = fig.add_subplot(1, 1, 1)
         _panel_2d(ax, scene, (0, 1))
         axes = [ax]
