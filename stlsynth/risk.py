@@ -146,13 +146,20 @@ def var_upper_rank(n: int, beta: float, confidence: float) -> int | None:
 
 def samples_needed(beta: float, confidence: float) -> int:
     """The smallest N for which the VaR_beta upper bound at ``confidence`` exists
-    (``beta**N <= 1 - confidence``: the largest sample bounds VaR with that confidence)."""
-    b = check_beta(beta)
+    (``beta**N <= 1 - confidence``: the largest sample bounds VaR with that confidence);
+    the same binomial test as :func:`var_upper_rank`."""
+    from scipy.stats import binom
+
     delta = 1.0 - check_confidence(confidence)
-    n = max(1, math.ceil(math.log(delta) / math.log(b)))
-    while n > 1 and b ** (n - 1) <= delta:
+    p = float(1 - _exact_beta(check_beta(beta)))
+
+    def exists(n: int) -> bool:
+        return binom.cdf(0, n, p) <= delta
+
+    n = max(1, math.ceil(math.log(delta) / math.log1p(-p)))
+    while n > 1 and exists(n - 1):
         n -= 1
-    while b ** n > delta:
+    while not exists(n):
         n += 1
     return n
 
@@ -438,6 +445,8 @@ class BetaRisk:
             N < ``n_needed``); ``-var_upper`` is a robustness lower bound that holds with
             probability >= beta, with confidence ``confidence``.
         var_upper_rank: which largest loss that is (1 = the largest).
+        rob_var_bound: ``-var_upper``: with confidence ``confidence``, the true
+            P(robustness >= rob_var_bound) is at least beta (None without the bound).
         n_needed: the smallest N for which the bound exists.
     """
 
@@ -450,6 +459,7 @@ class BetaRisk:
     tail_count: int
     var_upper: float | None
     var_upper_rank: int | None
+    rob_var_bound: float | None
     n_needed: int
 
 
@@ -493,7 +503,8 @@ def var_cvar(acc: RiskAccumulator, betas: Iterable[float] = DEFAULT_BETAS,
         upper = float(tail[m - 1]) if m else None
         out.append(BetaRisk(beta=beta, tail=k, var=var, cvar=cvar, rob_var=-var,
                             rob_cvar=-cvar, tail_count=count, var_upper=upper,
-                            var_upper_rank=m, n_needed=samples_needed(beta, confidence)))
+                            var_upper_rank=m, rob_var_bound=None if upper is None else -upper,
+                            n_needed=samples_needed(beta, confidence)))
     return out
 
 

@@ -200,6 +200,20 @@ def test_var_upper_rank_is_the_largest_valid_rank():
         assert stats.binom.cdf(m, n, p) > delta
 
 
+@settings(max_examples=80, deadline=None)
+@given(st.integers(1, 10**7), st.floats(0.5, 0.9999), st.floats(0.5, 0.999))
+def test_var_upper_rank_maximal_for_random_settings(n, beta, conf):
+    m = var_upper_rank(n, beta, conf)
+    p, delta = float(1 - Fraction(repr(beta))), 1 - conf
+    if m is None:
+        assert n < samples_needed(beta, conf)
+        assert stats.binom.cdf(0, n, p) > delta
+    else:
+        assert n >= samples_needed(beta, conf)
+        assert stats.binom.cdf(m - 1, n, p) <= delta
+        assert m == n or stats.binom.cdf(m, n, p) > delta
+
+
 def test_samples_needed_is_where_the_bound_starts():
     for beta, conf in [(0.99, 0.95), (0.95, 0.95), (0.999, 0.99), (0.9, 0.5)]:
         n = samples_needed(beta, conf)
@@ -221,6 +235,7 @@ def test_var_upper_bound_covers_true_quantile_at_stated_rate():
         loss = rng.uniform(size=n)  # true VaR_0.9 = 0.9
         (res,) = var_cvar(RiskAccumulator(cap).update(-loss), (beta,), conf)
         assert res.var_upper_rank == m and res.var_upper >= res.var
+        assert res.rob_var_bound == -res.var_upper
         hits += res.var_upper >= beta
     sd = math.sqrt(exact_cover * (1 - exact_cover) / reps)
     assert hits / reps >= conf - 3 * sd
@@ -230,6 +245,7 @@ def test_var_upper_bound_covers_true_quantile_at_stated_rate():
 def test_bound_absent_below_samples_needed():
     (res,) = var_cvar(RiskAccumulator(100).update(np.linspace(-1, 1, 100)), (0.99,), 0.95)
     assert res.var_upper is None and res.var_upper_rank is None and res.n_needed == 299
+    assert res.rob_var_bound is None
 
 
 # -- violation probability -----------------------------------------------------------------
