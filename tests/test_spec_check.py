@@ -380,3 +380,16 @@ def test_random_formulas_check_and_need_exactly_their_steps(phi):
         (diag,) = info.value.diagnostics
         assert diag.message.startswith(f"The formula looks at steps up to {need} but the "
                                        f"horizon is {need - 1}.")
+
+
+@settings(max_examples=150, deadline=None)
+@given(formula=formulas())
+def test_needed_steps_agrees_with_the_semantics_horizon(formula):
+    """The checker's step count and the lowering's horizon are the same number (regression:
+    the checker once counted ``l U[a,b] r`` as ``b + max(...)``, one step too many)."""
+    from stlsynth.semantics.nnf import horizon, to_nnf
+    from stlsynth.spec.ast import Name
+    from stlsynth.spec.model import Region
+
+    regions = {"A": Region("A", Name("x")), "B": Region("B", Name("x"), Name("y"))}
+    assert needed_steps(formula) == horizon(to_nnf(formula, regions))

@@ -35,7 +35,8 @@ def needed_steps(formula: ast.Formula) -> int:
     """The last step (from 0) that ``formula`` looks at; references must be inlined.
 
     Predicates need 0; ``F/G[a,b] phi`` need ``b + need(phi)``; ``l U[a,b] r`` needs
-    ``b + max(need(l), need(r))``; Boolean operators take the maximum.
+    ``max(b - 1 + need(l), b + need(r))`` (``l`` is looked at on steps ``t .. t+b-1`` only);
+    Boolean operators take the maximum. Agrees with ``stlsynth.semantics.nnf.horizon``.
     """
     match formula:
         case ast.BoolConst() | ast.Compare() | ast.InRegion():
@@ -49,7 +50,7 @@ def needed_steps(formula: ast.Formula) -> int:
         case ast.Eventually(b=b, arg=arg) | ast.Always(b=b, arg=arg):
             return b + needed_steps(arg)
         case ast.Until(b=b, left=left, right=right):
-            return b + max(needed_steps(left), needed_steps(right))
+            return max(b - 1 + needed_steps(left), b + needed_steps(right))
     raise TypeError(f"needed_steps: not an inlined formula: {formula!r}")
 
 
