@@ -535,9 +535,9 @@ def violation(acc: RiskAccumulator, confidence: float = 0.95) -> Violation:
 #: Default scenarios per chunk (one sampling block of :mod:`stlsynth.sampling`).
 DEFAULT_CHUNK = 2**16
 #: Every simulated batch is padded to a multiple of this many rows, so each scenario runs
-#: through the same vectorised kernels whatever the chunk size or thread split (a batch
-#: whose length is not a multiple of the SIMD width finishes in a scalar loop whose
-#: ``exp``/``tanh`` may differ from the vector path in the last bit).
+#: through the same vectorised kernels whatever the chunk size (a batch whose length is not
+#: a multiple of the SIMD width finishes in a scalar loop whose ``exp``/``tanh`` may differ
+#: from the vector path in the last bit).
 ALIGN = 1024
 _MEMORY_FRACTION = 0.7  # of the memory available, at most, for the simulation buffers
 
@@ -658,12 +658,15 @@ class _Runner:
                  capacity: int):
         import copy
 
+        import torch
+
         from stlsynth.semantics.exact import exact_robustness
 
         self.spec, self.dynamics = model.spec, model.dynamics
         self.controller = copy.deepcopy(model.controller).to(device=device, dtype=dtype).eval()
         self.robustness = exact_robustness(self.spec)
-        self.seed, self.chunk, self.device, self.dtype = seed, chunk, device, dtype
+        self.seed, self.chunk, self.dtype = seed, chunk, dtype
+        self.device = torch.device(device)
         self.capacity = capacity
 
     def chunk_robustness(self, start: int, stop: int) -> np.ndarray:
@@ -695,13 +698,27 @@ class _Runner:
 
     def run(self, start: int, stop: int, progress: ProgressFn | None = None,
             total: int | None = None, done: int = 0) -> RiskAccumulator:
-        """The accumulator of scenarios ``start .. stop-1``, simulated ``chunk`` at a time."""
+        """The accumulator of scenarios ``start .. stop-1``, simulated ``chunk`` at a time.
+
+        On the CPU this runs on one torch thread (restored afterwards): with several, torch
+        splits each batch at sizes that depend on the batch length, and a split that is not a
+        multiple of the SIMD width puts some scenarios through a scalar loop whose
+        ``exp``/``tanh`` can differ in the last bit. Use ``workers`` for parallelism.
+        """
+        import torch
+
         acc = RiskAccumulator(self.capacity)
-        for a in range(start, stop, self.chunk):
-            b = min(a + self.chunk, stop)
-            acc.update(self.chunk_robustness(a, b))
-            if progress is not None:
-                progress(done + b - start, total if total is not None else stop - start)
+        threads = torch.get_num_threads()
+        if self.device.type == "cpu":
+            torch.set_num_threads(1)
+        try:
+            for a in range(start, stop, self.chunk):
+                b = min(a + self.chunk, stop)
+                acc.update(self.chunk_robustness(a, b))
+                if progress is not None:
+                    progress(done + b - start, total if total is not None else stop - start)
+        finally:
+            torch.set_num_threads(threads)
         return acc
 
 

@@ -48,6 +48,18 @@ def test_chunk_size_gives_bitwise_identical_results(model_path):
         assert r.mean_robustness == runs[0].mean_robustness
 
 
+def test_thread_count_does_not_change_answer_and_is_restored(model_path):
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(3)
+        three = estimate_risk(model_path, n=9_000, betas=BETAS, chunk=2_500)
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
+    one = estimate_risk(model_path, n=9_000, betas=BETAS, chunk=9_000)
+    assert three.accumulator == one.accumulator
+
+
 def test_two_workers_equal_one_process(model_path):
     one = estimate_risk(model_path, n=20_000, betas=BETAS, chunk=3_000)
     model = load_model(model_path)
