@@ -617,7 +617,7 @@ def check_chunk(chunk: int, per_scenario: int, workers: int, capacity: int,
     if available is None:
         return
     padded = -(-chunk // ALIGN) * ALIGN
-    tail_bytes = 3 * 8 * capacity  # the top-k buffer while pruning (main and each worker)
+    tail_bytes = 4 * 8 * capacity  # top-k buffer (up to 2K) and its partition copy
     need = workers * (padded * per_scenario + tail_bytes) + tail_bytes
     budget = int(_MEMORY_FRACTION * available)
     if need <= budget:
@@ -909,11 +909,11 @@ def _run_workers(trained: Any, n: int, seed: int, chunk: int, workers: int, devi
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                                  initargs=(path, seed, chunk, device, dtype, capacity)) as pool:
             futures = [pool.submit(_work, a, b) for a, b in tasks]
-            parts: list[RiskAccumulator] = []
+            acc = RiskAccumulator(capacity)
             done = 0
             try:
                 for (a, b), fut in zip(tasks, futures, strict=True):
-                    parts.append(fut.result())
+                    acc = acc.merge(fut.result())  # merged as they come: O(K) held here
                     done += b - a
                     if progress is not None:
                         progress(done, n)
@@ -921,4 +921,4 @@ def _run_workers(trained: Any, n: int, seed: int, chunk: int, workers: int, devi
                 for fut in futures:
                     fut.cancel()
                 raise
-    return RiskAccumulator.merge_all(parts)
+    return acc
