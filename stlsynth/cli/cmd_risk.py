@@ -94,10 +94,12 @@ def _num(x: float | None, digits: int = 4) -> str:
 
 
 def _print_report(r: dict) -> None:
+    from rich.markup import escape
     from rich.table import Table
 
     conf = r["confidence"]
-    t = Table(title=f"risk of {r['model'] or 'model'}: {r['n']:,} scenarios, seed {r['seed']}")
+    t = Table(title=escape(f"risk of {r['model'] or 'model'}: {r['n']:,} scenarios, "
+                          f"seed {r['seed']}"))
     for col in ("beta", "VaR", "CVaR", "-VaR", "-CVaR", f"VaR upper ({conf:g})"):
         t.add_column(col, justify="right")
     for lv in r["levels"]:
@@ -110,17 +112,18 @@ def _print_report(r: dict) -> None:
     s = Table(show_header=False, box=None, padding=(0, 2))
     s.add_column(style="bold")
     s.add_column()
-    s.add_row("P(robustness < 0)", f"{v['p']:.6g}  [{v['ci_low']:.6g}, {v['ci_high']:.6g}] "
-              f"({v['confidence']:g} Clopper-Pearson; {v['count']:,} of {v['n']:,})")
+    s.add_row("P(robustness < 0)", escape(f"{v['p']:.6g}  [{v['ci_low']:.6g}, "
+                                          f"{v['ci_high']:.6g}] ({v['confidence']:g} "
+                                          f"Clopper-Pearson; {v['count']:,} of {v['n']:,})"))
     s.add_row("robustness mean / min / max", f"{r['robustness_mean']:.4f} / "
               f"{r['robustness_min']:.4f} / {r['robustness_max']:.4f}")
-    s.add_row("spec", f"{r['dynamics']}: {r['formula']}")
+    s.add_row("spec", escape(f"{r['dynamics']}: {r['formula']}"))
     s.add_row("run", f"{r['seconds']:.2f} s on {r['device']} ({r['dtype']}, chunk "
               f"{r['chunk']:,}, {r['workers']} worker(s), "
               f"{r['scenarios_per_second']:,.0f} scenarios/s)")
     if "plot" in r:
-        s.add_row("plot", r["plot"])
+        s.add_row("plot", escape(r["plot"]))
     console.print(s)
     console.print("-VaR and -CVaR are lower bounds on robustness: P(robustness >= -VaR) >= "
                   "beta. The VaR upper bound holds for the true distribution with the stated "
-                  "confidence.", style="dim")
+                  "confidence.", style="dim", highlight=False)
