@@ -199,11 +199,11 @@ def _bin_index(x: np.ndarray | float, e: int) -> np.ndarray:
 def _hist_exponent(lo: float, hi: float) -> int:
     """The smallest e >= -60 with bins of width ``2**e`` spanning [lo, hi] in <= 1024 bins
     and indices below 2**52. A function of (lo, hi) only, non-decreasing as [lo, hi] grows."""
-    spread = hi - lo
+    spread = hi / _HIST_SPAN - lo / _HIST_SPAN  # no overflow even for +-1.7e308
     big = max(abs(lo), abs(hi))
     e = _HIST_EMIN
     if spread > 0:
-        e = max(e, math.floor(math.log2(spread / _HIST_SPAN)) - 1)
+        e = max(e, math.floor(math.log2(spread)) - 1)
     if big > 0:
         e = max(e, math.frexp(big)[1] - 52)
 

@@ -331,3 +331,14 @@ def test_histogram_of_constant_values():
     h = StreamingHistogram()
     h.add(np.full(10, 0.7), 0.7, 0.7)
     assert h.counts.tolist() == [10]
+
+
+@pytest.mark.parametrize("values", [[1.7e308, -1.7e308, 0.0], [1e300, 1e300], [5e-324, 0.0],
+                                    [-1e-20, 1e-20, 3e-21]])
+def test_histogram_extreme_values(values):
+    v = np.array(values)
+    h = StreamingHistogram()
+    h.add(v, float(v.min()), float(v.max()))
+    assert h.counts.sum() == v.size and 1 <= h.counts.size <= 1024
+    edges = h.edges()
+    assert edges[0] <= v.min() and v.max() < edges[-1] or edges[-1] == np.inf
