@@ -8,8 +8,10 @@ plain numpy robustness of the formula and a ``numpy.sort`` of all N losses, in t
 Each measurement runs in its own subprocess, so its peak RSS (``resource.getrusage``) is its
 own; timings exclude imports and a 1e4-scenario warm-up. Prints times, scenarios per second,
 the ratio, peak RSS, and checks that both agree on VaR/CVaR. ``--big`` repeats stlsynth alone
-at N = 1e7 to show the bounded memory (goal: < 1 GB). Uses a trained model from ``models/``
-when there is one, else a freshly initialised controller (same cost per scenario).
+at N = 1e7 to show the bounded memory (goal: < 1 GB), and runs the accumulator alone on
+``--acc-n`` (1e8) synthetic values (time excludes drawing them). Uses a trained model from
+``models/`` when there is one, else a freshly initialised controller (same cost per
+scenario).
 """
 
 from __future__ import annotations
@@ -113,6 +115,27 @@ def child_baseline(model: str, n: int, chunk: int) -> dict:
     return {"seconds": sec, "rss_mb": _peak_rss_mb(), "risk": risk}
 
 
+def child_accumulator(n: int, chunk: int) -> dict:
+    """The statistics alone on N synthetic Gaussian robustness values (no simulation)."""
+    import numpy as np
+
+    from stlsynth.risk import RiskAccumulator, tail_capacity, var_cvar
+
+    rng = np.random.default_rng(0)
+    acc = RiskAccumulator(tail_capacity(n, BETAS, 0.95))
+    gen = 0.0
+    t = time.perf_counter()
+    for a in range(0, n, chunk):
+        g = time.perf_counter()
+        rob = rng.normal(size=min(chunk, n - a))
+        gen += time.perf_counter() - g
+        acc.update(rob)
+    levels = var_cvar(acc, BETAS, 0.95)
+    sec = time.perf_counter() - t - gen
+    return {"seconds": sec, "rss_mb": _peak_rss_mb(),
+            "risk": {lv.beta: (lv.var, lv.cvar) for lv in levels}}
+
+
 def _spawn(args: list[str], threads: int) -> dict:
     cmd = [sys.executable, __file__, "--threads", str(threads), *args]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True)
@@ -128,7 +151,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
     ap.add_argument("--chunk", type=int, default=65536)
     ap.add_argument("--model", default=None)
-    ap.add_argument("--child", choices=["stlsynth", "baseline"], default=None)
+    ap.add_argument("--acc-n", default="1e8", help="N for the accumulator-only run")
+    ap.add_argument("--child", choices=["stlsynth", "baseline", "accumulator"], default=None)
     a = ap.parse_args()
     import torch
 
@@ -140,6 +164,9 @@ def main() -> None:
     if a.child == "baseline":
         print(json.dumps(child_baseline(a.model, n, a.chunk)))
         return
+    if a.child == "accumulator":
+        print(json.dumps(child_accumulator(n, a.chunk)))
+        return
 
     with tempfile.TemporaryDirectory() as tmp:
         model = str(_model_path(a.model, Path(tmp)))
@@ -150,11 +177,15 @@ def main() -> None:
         big_n = int(float(a.big))
         big = None if a.skip_big else _spawn(["--child", "stlsynth", "--n", str(big_n),
                                               "--workers", str(a.workers), *common], a.threads)
+        acc_n = int(float(a.acc_n))
+        accu = None if a.skip_big else _spawn(["--child", "accumulator", "--n", str(acc_n),
+                                               "--chunk", str(a.chunk)], a.threads)
     print(f"model: {model}; torch threads per process: {a.threads}; workers: {a.workers}")
     print(f"{'':28s}{'seconds':>10s}{'scen/s':>12s}{'peak RSS MB':>14s}")
     rows = [(f"stlsynth risk, N={n:.0e}", ours, n), (f"rollout+numpy+sort, N={n:.0e}", base, n)]
     if big is not None:
         rows.append((f"stlsynth risk, N={big_n:.0e}", big, big_n))
+        rows.append((f"accumulator only, N={acc_n:.0e}", accu, acc_n))
     for name, r, count in rows:
         print(f"{name:28s}{r['seconds']:10.2f}{count / r['seconds']:12,.0f}{r['rss_mb']:14.0f}")
     print(f"speed ratio baseline/stlsynth at N={n:.0e}: {base['seconds'] / ours['seconds']:.2f}")
