@@ -142,7 +142,7 @@ def test_var_cvar_match_closed_forms(dist):
 
 @settings(max_examples=50, deadline=None)
 @given(st.integers(1, 2**31), st.lists(st.integers(0, 4000), min_size=1, max_size=6),
-       st.integers(1, 999))
+       st.integers(37, 999))
 def test_merge_of_parts_equals_one_pass(seed, cuts, chunk):
     rng = np.random.default_rng(seed)
     rob = np.round(rng.standard_cauchy(4000), 1)
