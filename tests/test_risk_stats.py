@@ -242,6 +242,19 @@ def test_var_upper_bound_covers_true_quantile_at_stated_rate():
     assert abs(hits / reps - exact_cover) < 4 * sd
 
 
+def test_var_upper_bound_covers_on_discrete_losses():
+    # losses uniform on {0..9}: F(8) = 0.9 exactly, so the true VaR_0.9 is 8 (ties everywhere)
+    n, beta, conf, reps = 300, 0.9, 0.8, 400
+    rng = np.random.default_rng(99)
+    cap = tail_capacity(n, (beta,), conf)
+    hits = 0
+    for _ in range(reps):
+        loss = rng.integers(0, 10, size=n).astype(np.float64)
+        (res,) = var_cvar(RiskAccumulator(cap).update(-loss), (beta,), conf)
+        hits += res.var_upper >= 8
+    assert hits / reps >= conf - 3 * math.sqrt(conf * (1 - conf) / reps)
+
+
 def test_bound_absent_below_samples_needed():
     (res,) = var_cvar(RiskAccumulator(100).update(np.linspace(-1, 1, 100)), (0.99,), 0.95)
     assert res.var_upper is None and res.var_upper_rank is None and res.n_needed == 299
