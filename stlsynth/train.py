@@ -81,6 +81,9 @@ class TrainOptions:
         decide: what the switching rule judges: sample | quantile | mean.
         decide_samples: fresh initial states for ``decide="sample"`` (the paper: 1).
         quantile: the quantile of the batch's J for ``decide="quantile"``.
+        cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
+            every iteration, whatever the branch (they only tighten the lower bound J of the
+            robustness; the paper updates them in the STL branch only).
         keep_best: return the best validated feasible iterate (the decision statistic on the
             validation set >= rho, highest mean performance); False: the last iterate.
         val_every, val_samples: validation period (iterations) and size during training.
@@ -113,6 +116,7 @@ class TrainOptions:
     decide_samples: int = 1
     quantile: float = 0.1
     keep_best: bool = True
+    cbf_every_step: bool = True
     val_every: int = 100
     val_samples: int = 1000
     hidden: tuple[int, ...] | None = None
@@ -137,10 +141,11 @@ class TrainOptions:
 PAPER_PRESETS: dict[str, dict[str, Any]] = {
     "unicycle": dict(tau=100.0, batch=60, lr=0.1, betas=(0.95, 0.95), bias_correction=False,
                      reset_every=1000, grad_perf="max", grad_stl="max", decide="sample",
-                     decide_samples=1, keep_best=False, init_scale=1.0, iters=40000),
+                     decide_samples=1, keep_best=False, cbf_every_step=False, init_scale=1.0,
+                     iters=40000),
     "quadrotor": dict(tau=5e4, batch=20, lr=0.01, betas=(0.99, 0.99), betas_stl=(0.5, 0.5),
                       bias_correction=False, reset_every=400, grad_perf="max", grad_stl="max",
-                      decide="sample", decide_samples=1, keep_best=False, lam_init=None,
+                      decide="sample", decide_samples=1, keep_best=False, cbf_every_step=False,
                       iters=10000),
 }
 _PAPER_GENERIC = dict(PAPER_PRESETS["unicycle"])
@@ -326,6 +331,17 @@ def _statistic(j: Tensor, how: str, q: float) -> Tensor:
     return j.min()  # decide="sample": J of the fresh decision state(s); the worst of them
 
 
+def switching_rule(j_now: Tensor, j_after_perf: Tensor, rho: float) -> Tensor:
+    """The paper's Algorithm 2, lines 10-17, as a branch index (0-dim long tensor).
+
+    ``j_now``: the decision statistic of J at the current parameters; ``j_after_perf``: the
+    same after the candidate performance update. Below the margin (``j_now <= rho``): 0
+    (take the performance update) if it does not lower the statistic, else 1 (the STL
+    update); above the margin: 2 (the performance update slowed by tau).
+    """
+    return torch.where(j_now <= rho, torch.where(j_after_perf >= j_now, 0, 1), 2)
+
+
 def make_step(prob: Problem) -> Callable[..., tuple]:
     """The iteration function (pure: tensors in, tensors out; compilable)."""
     o = prob.opts
@@ -385,12 +401,10 @@ def make_step(prob: Problem) -> Callable[..., tuple]:
                 x_dec, p_dec, j0 = x0, p, J
             s0 = _statistic(j0, o.decide, o.quantile)
             s_perf = _statistic(J_at(th_perf, phi, x_dec, p_dec), o.decide, o.quantile)
-            below = s0 <= rho
-            improved = s_perf >= s0
-            branch = torch.where(below, torch.where(improved, 0, 1), 2)
+            branch = switching_rule(s0, s_perf, rho)
             new_theta = torch.where(branch == 0, th_perf, torch.where(branch == 1, th_stl,
                                                                        th_slow))
-            new_phi = torch.where(branch == 1, ph_stl, phi)
+            new_phi = ph_stl if o.cbf_every_step else torch.where(branch == 1, ph_stl, phi)
         ok = ok & torch.isfinite(new_theta).all() & torch.isfinite(new_phi).all()
         return (new_theta, new_phi, m1, v1, m2, v2, branch, ok, perf.mean(), J.mean(),
                 viol.to(J.dtype).mean())
