@@ -55,9 +55,10 @@ def handle_errors() -> Iterator[None]:
     except Exception as exc:  # noqa: BLE001 - last line of defence: never a raw traceback
         if STATE.debug:
             raise
-        err_console.print(f"[bold red]internal error:[/] {type(exc).__name__}: {exc}. "
-                          "This is a bug in stlsynth; rerun with --debug for the traceback "
-                          "and report it.", highlight=False, markup=False, soft_wrap=True)
+        err_console.print(f"[bold red]internal error:[/] {escape(type(exc).__name__)}: "
+                          f"{escape(str(exc))}. This is a bug in stlsynth; rerun with --debug "
+                          "for the traceback and report it.", highlight=False, markup=True,
+                          soft_wrap=True)
         raise typer.Exit(1) from None
 
 
