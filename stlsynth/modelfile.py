@@ -38,7 +38,8 @@ import torch
 from stlsynth import __version__
 from stlsynth.controller import Controller
 from stlsynth.dynamics.base import Dynamics
-from stlsynth.errors import ModelFileError, StlsynthError, UsageError
+from stlsynth.errors import ModelFileError, StlsynthError
+from stlsynth.outputs import check_output_path, write_error
 from stlsynth.spec.model import Spec
 
 FORMAT = "stlsynth-model"
@@ -96,10 +97,7 @@ def save_model(path: str | Path, *, spec: Spec, controller: Controller, cbf: Any
     ``cbf`` is H2's ``SmoothCBF`` (its ``state_dict`` is stored) and ``cbf_config`` the
     keyword arguments that rebuild it from the spec (default: ``cbf.config()`` if it has one).
     """
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise UsageError(f'Cannot write model file "{path}": folder "{path.parent}" does not '
-                         "exist. Create it or choose another path.")
+    path = check_output_path(path, None, "a model file")
     if cbf is not None and cbf_config is None:
         cbf_config = cbf.config() if hasattr(cbf, "config") else {}
     data = {
@@ -117,11 +115,17 @@ def save_model(path: str | Path, *, spec: Spec, controller: Controller, cbf: Any
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
     _check_plain(data, "model")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise write_error(path, "a model file", exc) from None
     try:
         with os.fdopen(fd, "wb") as fh:
             torch.save(data, fh)
         os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise write_error(path, "a model file", exc) from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

@@ -16,6 +16,7 @@ from stlsynth.controller import Controller
 from stlsynth.dynamics.base import Dynamics
 from stlsynth.errors import UsageError
 from stlsynth.modelfile import TrainedModel, load_model
+from stlsynth.outputs import check_output_path, write_error
 from stlsynth.rollout import CHUNK, resolve_device, simulate_chunks
 from stlsynth.spec.model import Spec
 
@@ -152,23 +153,27 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
 
 
 def check_save_path(path: str | Path) -> Path:
-    """The path if trajectories can be saved there (``.npy``/``.csv``, folder exists)."""
-    p = Path(path)
-    if p.suffix not in (".npy", ".csv"):
-        raise UsageError(f'Cannot save trajectories as "{p}": use a .npy or .csv file name.')
-    if not p.parent.is_dir():
-        raise UsageError(f'Cannot write "{p}": folder "{p.parent}" does not exist.')
-    return p
+    """The path if trajectories can be saved there (``.npy``/``.csv``, writable folder)."""
+    return check_output_path(path, (".npy", ".csv"), "trajectories")
 
 
 def save_trajectories(result: SimulationResult, path: str | Path) -> Path:
     """Write ``result.trajectories`` as ``.npy`` ``[N, H+1, n]`` or ``.csv`` (columns
     ``trace, step, <states>``), the formats ``stlsynth eval`` reads."""
     p = check_save_path(path)
+    try:
+        _write_trajectories(result, p)
+    except OSError as exc:
+        raise write_error(p, "trajectories", exc) from None
+    return p
+
+
+def _write_trajectories(result: SimulationResult, p: Path) -> None:
     traj = result.trajectories
-    if p.suffix == ".npy":
-        np.save(p, traj)
-    elif p.suffix == ".csv":
+    if p.suffix.lower() == ".npy":
+        with open(p, "wb") as fh:  # np.save would append .npy to an upper-case suffix
+            np.save(fh, traj)
+    else:
         n, t, s = traj.shape
         trace = np.repeat(np.arange(n), t)
         step = np.tile(np.arange(t), n)
@@ -176,4 +181,3 @@ def save_trajectories(result: SimulationResult, path: str | Path) -> Path:
         header = ",".join(("trace", "step", *result.spec.states))
         fmt = ["%d", "%d"] + ["%.9g"] * s
         np.savetxt(p, table, delimiter=",", header=header, comments="", fmt=fmt)
-    return p

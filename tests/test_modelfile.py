@@ -51,7 +51,7 @@ def test_atomic_write_keeps_old_file_on_failure(tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(torch, "save", boom)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(UsageError, match="Could not write a model file .*disk full"):
         _save(tmp_path)
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["m.pt"]
@@ -148,3 +148,15 @@ def test_hostile_pickle_is_refused_and_not_executed(tmp_path, writer):
     with pytest.raises(ModelFileError, match="nothing in it was executed"):
         load_model(path)
     assert not marker.exists()
+
+
+def test_save_model_into_a_folder_that_refuses_files(tmp_path, monkeypatch):
+    import tempfile
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    with pytest.raises(UsageError, match="does not accept new files"):
+        _save(tmp_path)
+    assert not list(tmp_path.iterdir())

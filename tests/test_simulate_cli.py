@@ -139,3 +139,26 @@ def test_simulate_a_model_file(tmp_path):
     assert s["robustness_mean"] == pytest.approx(ref["robustness_mean"], abs=1e-6)
     table = _run("simulate", path, "--n", 12)
     assert table.exit_code == 0 and "simulate: model" in table.stdout
+
+
+@pytest.mark.parametrize("option, name", [("--save", "t.npy"), ("--plot", "t.png")])
+def test_unwritable_output_refused_before_simulating(tmp_path, monkeypatch, option, name):
+    import stlsynth.simulate
+
+    def never(*args, **kwargs):
+        raise AssertionError("simulated although the output path was bad")
+
+    monkeypatch.setattr(stlsynth.simulate, "simulate", never)
+    (tmp_path / name).mkdir()  # a folder where the file should go
+    res = _run("simulate", UNI, option, tmp_path / name)
+    assert res.exit_code == 2 and "that is a folder" in res.stderr
+    if Path("/proc/self").is_dir():  # procfs refuses new files, even for root
+        res = _run("simulate", UNI, option, Path("/proc") / name)
+        assert res.exit_code == 2, res.output
+        assert "does not accept new files" in res.stderr.replace("\n", " ")
+
+
+def test_upper_case_npy_suffix_saved_as_named(tmp_path):
+    res = _run("simulate", UNI, "--n", 3, "--save", tmp_path / "T.NPY")
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "T.NPY").is_file() and np.load(tmp_path / "T.NPY").shape == (3, 21, 3)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from stlsynth.errors import UsageError
+from stlsynth.outputs import check_output_path, write_error
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -32,13 +32,7 @@ def new_figure(width: float = 7.0, height: float = 6.0) -> Figure:
 
 def check_plot_path(path: str | Path) -> Path:
     """The path if a figure can be written there; :class:`UsageError` otherwise."""
-    p = Path(path)
-    if p.suffix.lower() not in SUFFIXES:
-        raise UsageError(f'Cannot write a plot to "{p}": use a file name ending in '
-                         f"{', '.join(SUFFIXES)}.")
-    if not p.parent.is_dir():
-        raise UsageError(f'Cannot write a plot to "{p}": folder "{p.parent}" does not exist.')
-    return p
+    return check_output_path(path, SUFFIXES, "a plot")
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 130) -> Path:
@@ -47,5 +41,5 @@ def save_figure(fig: Figure, path: str | Path, dpi: int = 130) -> Path:
     try:
         fig.savefig(p, dpi=dpi)
     except OSError as exc:
-        raise UsageError(f'Cannot write plot "{p}": {exc.strerror or exc}.') from None
+        raise write_error(p, "a plot", exc) from None
     return p
