@@ -12,6 +12,7 @@ the batch and get every sample's gradient from one backward pass.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -77,9 +78,17 @@ class Controller(nn.Module):
         self.n_states, self.n_controls = n_states, n_controls
         self.hidden, self.activation, self.time_scale = hidden, activation, float(time_scale)
         self._act = ACTIVATIONS[activation]
-        sizes = (n_states + 1, *hidden, n_controls)
-        self.layers = nn.ModuleList(nn.Linear(a, b, dtype=dtype)
-                                    for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+        shapes = self.param_shapes(self.config())
+        try:
+            self.layers = nn.ModuleList(nn.Linear(w[1], w[0], dtype=dtype)
+                                        for w in list(shapes.values())[::2])
+        except (RuntimeError, MemoryError) as exc:
+            if "alloc" not in str(exc) and not isinstance(exc, MemoryError):
+                raise
+            count = sum(math.prod(v) for v in shapes.values())
+            raise UsageError(f"A controller with hidden sizes {list(hidden)} has {count:,} "
+                             f"weights, more than this machine can allocate. Choose smaller "
+                             "hidden sizes, e.g. --hidden 16,16.") from None
         self.reset_parameters(generator, init_scale)
 
     def reset_parameters(self, generator: torch.Generator | None = None,
@@ -97,6 +106,17 @@ class Controller(nn.Module):
         return {"n_states": self.n_states, "n_controls": self.n_controls,
                 "hidden": list(self.hidden), "activation": self.activation,
                 "time_scale": self.time_scale}
+
+    @staticmethod
+    def param_shapes(config: Mapping) -> dict[str, tuple[int, ...]]:
+        """The ``state_dict`` shapes a controller built from ``config`` has (no allocation):
+        ``layers.i.weight [out, in]`` and ``layers.i.bias [out]``, the time input included."""
+        sizes = (int(config["n_states"]) + 1, *(int(h) for h in config["hidden"]),
+                 int(config["n_controls"]))
+        shapes: dict[str, tuple[int, ...]] = {}
+        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+            shapes[f"layers.{i}.weight"], shapes[f"layers.{i}.bias"] = (b, a), (b,)
+        return shapes
 
     @classmethod
     def from_config(cls, config: Mapping, dtype: torch.dtype = torch.float32) -> Controller:

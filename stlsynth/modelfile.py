@@ -25,6 +25,7 @@ import datetime as _dt
 import os
 import pickle
 import platform
+import re
 import tempfile
 import warnings
 from collections.abc import Mapping
@@ -138,13 +139,16 @@ def _read(path: Path, map_location: Any) -> dict:
                              "by stlsynth train.")
     if path.is_dir():
         raise ModelFileError(f'"{path}" is a folder, not a model file.')
+    if path.stat().st_size == 0:
+        raise ModelFileError(f'Model file "{path}" is empty (0 bytes): it was never written '
+                             "completely. Retrain, or copy the file again.")
     try:
         with warnings.catch_warnings():  # torch warns about foreign pickle protocols
             warnings.simplefilter("ignore", UserWarning)
             data = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()] or [type(exc).__name__]
-        first = next((ln for ln in lines if "Unsupported" in ln), lines[0])
+        first = next((ln for ln in lines if "unsupported" in ln.lower()), lines[0])
         raise ModelFileError(
             f'Refused to load "{path}": it is not a stlsynth model file, or it holds Python '
             "objects other than tensors and plain data (loading them could run code, so "
@@ -152,6 +156,7 @@ def _read(path: Path, map_location: Any) -> dict:
     except (RuntimeError, EOFError, OSError, ValueError, KeyError, IndexError,
             AttributeError, TypeError) as exc:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        first = re.split(r"\. (?=This |If you )", first)[0].rstrip(". ") or "empty file"
         raise ModelFileError(
             f'Cannot read model file "{path}": it is truncated, corrupt or not a torch file '
             f"({type(exc).__name__}: {first[:200]}). Retrain, or copy the file again.") from None
@@ -174,7 +179,49 @@ def _read(path: Path, map_location: Any) -> dict:
     if missing:
         raise ModelFileError(f'Model file "{path}" lacks {", ".join(missing)}: it is damaged or '
                              "was not written by stlsynth train. Retrain.")
+    for key, (types, expected) in _FIELD_TYPES.items():
+        value = data.get(key)
+        if isinstance(value, bool) and bool not in types or not isinstance(value, types):
+            raise ModelFileError(f'Model file "{path}": field "{key}" should be {expected} but '
+                                 f"is of type {type(value).__name__}; the file is damaged or was "
+                                 "not written by stlsynth train. Retrain.")
+    for key in ("controller_state", "cbf_state"):
+        _check_weights(path, key, data[key] or {})
     return data
+
+
+#: Field -> (accepted types, what belongs there), checked on load.
+_FIELD_TYPES: dict[str, tuple[tuple[type, ...], str]] = {
+    "spec_text": ((str,), "the spec text"),
+    "spec_filename": ((str, type(None)), "a file name or None"),
+    "spec_dir": ((str, type(None)), "a folder name or None"),
+    "dynamics": ((str, type(None)), "a dynamics name"),
+    "controller_config": ((Mapping,), "a mapping of controller options"),
+    "controller_state": ((Mapping,), "a mapping of weight tensors"),
+    "cbf_config": ((Mapping, type(None)), "a mapping of CBF options or None"),
+    "cbf_state": ((Mapping, type(None)), "a mapping of CBF parameter tensors or None"),
+    "options": ((Mapping,), "a mapping of training options"),
+    "seed": ((int, type(None)), "an integer seed or None"),
+    "metrics": ((Mapping,), "a mapping of metrics"),
+    "extra": ((Mapping, type(None)), "a mapping or None"),
+    "versions": ((Mapping,), "a mapping of package versions"),
+    "created": ((str,), "a time stamp"),
+}
+
+
+def _check_weights(path: Path, key: str, state: Mapping) -> None:
+    """Every entry of a stored state_dict is a finite real floating-point tensor."""
+    what = "controller weights" if key == "controller_state" else "CBF parameters"
+    for name, t in state.items():
+        if not isinstance(t, torch.Tensor) or not t.is_floating_point():
+            kind = t.dtype if isinstance(t, torch.Tensor) else type(t).__name__
+            raise ModelFileError(f'Model file "{path}": the {what} entry "{name}" is {kind}, '
+                                 "not a real floating-point tensor; the file is damaged. "
+                                 "Retrain.")
+        if not bool(torch.isfinite(t).all()):
+            raise ModelFileError(f'Model file "{path}": the {what} entry "{name}" holds NaN or '
+                                 "infinite values, so every number computed from it would be "
+                                 "meaningless. Retrain (or use an earlier checkpoint).")
 
 
 def _recheck_spec(text: str, filename: str | None, base_dir: Path | None) -> Spec:
@@ -223,6 +270,9 @@ def load_model(path: str | Path, map_location: Any = "cpu") -> TrainedModel:
     state = data["controller_state"]
     try:
         cfg = data["controller_config"]
+        shapes = {k: tuple(v.shape) for k, v in state.items()}
+        if shapes != Controller.param_shapes(cfg):  # before allocating what cfg asks for
+            raise ValueError(f"config {dict(cfg)} does not match the stored shapes {shapes}")
         dtype = next(iter(state.values())).dtype if state else torch.float32
         controller = Controller.from_config(cfg, dtype=dtype)
         controller.load_state_dict(state)

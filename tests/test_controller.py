@@ -87,3 +87,14 @@ def test_config_round_trip():
     d.load_state_dict(c.state_dict())
     x = torch.randn(3, 3)
     assert torch.equal(c(x, 5), d(x, 5))
+
+
+def test_hidden_sizes_too_large_to_allocate_give_a_usage_error():
+    with pytest.raises(UsageError, match="more than this machine can allocate"):
+        Controller(3, 2, (10**8, 10**8))
+
+
+def test_param_shapes_match_the_built_state_dict():
+    c = Controller(3, 2, (5, 4))
+    assert Controller.param_shapes(c.config()) == {k: tuple(v.shape)
+                                                   for k, v in c.state_dict().items()}

@@ -160,3 +160,59 @@ def test_save_model_into_a_folder_that_refuses_files(tmp_path, monkeypatch):
     with pytest.raises(UsageError, match="does not accept new files"):
         _save(tmp_path)
     assert not list(tmp_path.iterdir())
+
+
+def _tampered(tmp_path, **fields):
+    path = _save(tmp_path, cbf=None)
+    data = torch.load(path, weights_only=True)
+    torch.save({**data, **fields}, path)
+    return path
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("spec_text", 5, 'field "spec_text" should be the spec text but is of type int'),
+    ("controller_state", [1, 2], '"controller_state" should be a mapping'),
+    ("cbf_state", [1, 2], '"cbf_state" should be a mapping'),
+    ("options", [1], '"options" should be a mapping'),
+    ("seed", "abc", '"seed" should be an integer seed'),
+    ("seed", True, '"seed" should be an integer seed'),
+])
+def test_fields_of_the_wrong_type_are_named(tmp_path, field, value, message):
+    with pytest.raises(ModelFileError, match=message):
+        load_model(_tampered(tmp_path, **{field: value}))
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_weights_are_refused_not_simulated(tmp_path, bad):
+    state = {k: v.clone() for k, v in _ctrl().state_dict().items()}
+    state["layers.1.bias"][0] = bad
+    with pytest.raises(ModelFileError, match='"layers.1.bias" holds NaN or infinite'):
+        load_model(_tampered(tmp_path, controller_state=state))
+
+
+@pytest.mark.parametrize("dtype", [torch.int64, torch.complex64])
+def test_non_real_weights_are_refused(tmp_path, dtype):
+    state = dict(_ctrl().state_dict())
+    state["layers.0.weight"] = state["layers.0.weight"].to(dtype)
+    with pytest.raises(ModelFileError, match="not a real floating-point tensor"):
+        load_model(_tampered(tmp_path, controller_state=state))
+
+
+def test_huge_config_is_refused_without_allocating_it(tmp_path):
+    cfg = {**_ctrl().config(), "hidden": [10**8, 10**8]}  # 4e16 bytes if it were built
+    with pytest.raises(ModelFileError, match="do not fit its config"):
+        load_model(_tampered(tmp_path, controller_config=cfg))
+
+
+def test_empty_and_foreign_zip_files_are_named(tmp_path):
+    import zipfile
+
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    with pytest.raises(ModelFileError, match="is empty"):
+        load_model(empty)
+    foreign = tmp_path / "foreign.pt"
+    with zipfile.ZipFile(foreign, "w") as zf:
+        zf.writestr("hello.txt", "hi")
+    with pytest.raises(ModelFileError, match="not in a subdirectory"):
+        load_model(foreign)
