@@ -122,6 +122,7 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
         source = {"kind": "spec (untrained controller)", "path": spec.filename,
                   "controller_seed": cseed, "hidden": list(controller.hidden)}
     controller = controller.to(device=dev, dtype=dtype or next(controller.parameters()).dtype)
+    _check_memory(spec, n, chunk_size, next(controller.parameters()).dtype)
     rob_fn = exact_robustness(spec)
     perf_fn = performance(spec) if spec.reward is not None else None
     trajs, robs, perfs, x0s, pars = [], [], [], [], []
@@ -133,6 +134,7 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
         x0s.append(ch.x0.cpu())
         pars.append({k: v.cpu() for k, v in ch.params.items()})
     rob = torch.cat(robs).double().numpy()
+    _check_finite(spec, trajs, rob)
     perf = torch.cat(perfs).double().numpy() if perf_fn is not None else None
     sat = rob >= 0
     summary = {
@@ -150,6 +152,47 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
         spec=spec, dynamics=dynamics, trajectories=torch.cat(trajs).numpy(), robustness=rob,
         performance=perf, satisfied=sat, x0=torch.cat(x0s).numpy(),
         params={k: torch.cat([p[k] for p in pars]).numpy() for k in pars[0]}, summary=summary)
+
+
+def _check_memory(spec: Spec, n: int, chunk_size: int, dtype: torch.dtype) -> None:
+    """Refuse ``n`` whose kept trajectories (every one is returned) would not fit in RAM."""
+    from stlsynth.risk import bytes_per_scenario, memory_available
+
+    item = torch.empty((), dtype=dtype).element_size()
+    # trajectories twice (chunks + their concatenation), x0 and parameters, scores (float64)
+    per_traj = 2 * item * (spec.horizon + 2) * len(spec.states) + 8 * (len(spec.params) + 4)
+    need = n * per_traj + min(n, chunk_size) * bytes_per_scenario(spec, item)
+    available = memory_available("cpu")
+    if available is None or need <= 0.8 * available:
+        return
+    fit = max(int((0.8 * available - chunk_size * bytes_per_scenario(spec, item)) // per_traj), 1)
+    gib = 2.0**30
+    raise UsageError(f"--n {n} keeps every trajectory in memory, about {need / gib:.1f} GiB, but "
+                     f"only {available / gib:.1f} GiB are available. Use --n {fit} or fewer; for "
+                     "statistics over many scenarios use stlsynth risk, which keeps none.")
+
+
+def _check_finite(spec: Spec, trajs: list[torch.Tensor], rob: np.ndarray) -> None:
+    """Refuse trajectories with NaN/inf states or robustness, naming the first one."""
+    first, count, start = None, 0, 0
+    for t in trajs:
+        nonfinite = ~torch.isfinite(t)
+        count += int(nonfinite.any(2).any(1).sum())
+        if first is None and bool(nonfinite.any()):
+            i, k, j = (int(v) for v in nonfinite.nonzero()[0])
+            first = (start + i, k, spec.states[j])
+        start += t.shape[0]
+    if first is not None:
+        raise UsageError(f"{count} of {start} trajectories reached a NaN or infinite state (first: "
+                         f'trajectory {first[0]} at step {first[1]}, state "{first[2]}"). The '
+                         "dynamics plugin's step is undefined there; bound its inputs or fix "
+                         "the step.")
+    bad = np.flatnonzero(~np.isfinite(rob))
+    if len(bad):
+        raise UsageError(f"The robustness of {len(bad)} of {len(rob)} trajectories is NaN "
+                         f"(first: trajectory {int(bad[0])}): an expression of the spec is "
+                         "undefined on them (log or sqrt of a negative number, 0/0, ...). Guard "
+                         "the expression, e.g. sqrt(abs(x)).")
 
 
 def check_save_path(path: str | Path) -> Path:

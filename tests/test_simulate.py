@@ -145,3 +145,37 @@ def test_plot_box_finds_every_small_region():
         assert np.allclose(scene.centres[name], centre, atol=1e-4)
         r = 0.00023438 ** 0.5
         assert (scene.lo <= np.array(centre) - r).all() and (np.array(centre) + r <= scene.hi).all()
+
+
+def test_nan_states_are_refused_with_the_first_named(monkeypatch):
+    from stlsynth.dynamics.unicycle import Unicycle
+
+    step = Unicycle.step
+
+    def nan_step(self, x, u, p, k):
+        out = step(self, x, u, p, k)
+        if k == 4:
+            out = out.clone()
+            out[3:5, 1] = float("nan")
+        return out
+
+    monkeypatch.setattr(Unicycle, "step", nan_step)
+    with pytest.raises(UsageError, match=r'2 of 8 trajectories .* trajectory 3 at step 5, state '
+                                         r'"y"'):
+        simulate(UNI, n=8)
+
+
+def test_nan_robustness_is_refused_not_averaged(tmp_path):
+    spec = tmp_path / "sqrt.stl"
+    spec.write_text(UNI.read_text().replace("spec (F[1,10]", "spec G[1,3] sqrt(x - 1) > 0 & "
+                                                             "(F[1,10]"))
+    with pytest.raises(UsageError, match=r"robustness of \d+ of 20 trajectories is NaN"):
+        simulate(spec, n=20)
+
+
+def test_too_many_trajectories_for_memory_are_refused_before_simulating(monkeypatch):
+    import stlsynth.risk
+
+    monkeypatch.setattr(stlsynth.risk, "memory_available", lambda device="cpu": 2**30)
+    with pytest.raises(UsageError, match=r"--n 100000000 keeps every trajectory .* Use --n \d+"):
+        simulate(UNI, n=10**8)
