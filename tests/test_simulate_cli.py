@@ -162,3 +162,11 @@ def test_upper_case_npy_suffix_saved_as_named(tmp_path):
     res = _run("simulate", UNI, "--n", 3, "--save", tmp_path / "T.NPY")
     assert res.exit_code == 0, res.output
     assert (tmp_path / "T.NPY").is_file() and np.load(tmp_path / "T.NPY").shape == (3, 21, 3)
+
+
+def test_dynamics_listing_keeps_brackets_and_fits_80_columns():
+    res = CliRunner().invoke(app, ["dynamics"], env={"COLUMNS": "80"})
+    assert res.exit_code == 0, res.output
+    assert "delta in [-0.01, 0.01], default 0" in res.stdout  # was eaten as rich markup
+    assert "exact step-1 discretisation" in res.stdout.replace("\n", " ")  # was cut short
+    assert "…" not in res.stdout

@@ -86,18 +86,31 @@ def dynamics(
         if json_out:
             emit_json(infos)
             return
-        from rich.table import Table
+        from rich.markup import escape
 
-        t = Table(title="dynamics plugins")
-        for col in ("name", "states", "controls", "parameters [lo, hi] (default)",
-                    "default hidden", "description"):
-            t.add_column(col)
-        for d in infos:
-            if "error" in d:
-                t.add_row(d["name"], "-", "-", "-", "-", f"[red]cannot load:[/] {d['error']}")
-                continue
-            params = ", ".join(f"{k} [{v['lo']:g}, {v['hi']:g}] ({v['default']:g})"
-                               for k, v in d["params"].items()) or "-"
-            t.add_row(d["name"], ", ".join(d["states"]), ", ".join(d["controls"]), params,
-                      str(d["default_hidden"]), d["doc"])
-        console.print(t)
+        for i, d in enumerate(infos):
+            status = "[red]cannot load[/]" if "error" in d else escape(d["doc"])
+            console.print(("\n" if i else "") + f"[bold]{escape(d['name'])}[/]: {status}",
+                          soft_wrap=False)
+            console.print(_plugin_rows(d))
+
+
+def _plugin_rows(d: dict):
+    """A plugin's states, controls, parameters and default hidden sizes (or its load error)
+    as an indented two-column grid (readable at 80 columns)."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    t = Table(show_header=False, box=None, padding=(0, 2), pad_edge=True)
+    t.add_column(style="cyan", no_wrap=True)
+    t.add_column(overflow="fold")
+    if "error" in d:
+        t.add_row("error", escape(d["error"]))
+        return t
+    t.add_row("states", escape(", ".join(d["states"])))
+    t.add_row("controls", escape(", ".join(d["controls"])))
+    for k, v in d["params"].items():
+        t.add_row("parameter", escape(f"{k} in [{v['lo']:g}, {v['hi']:g}], default "
+                                      f"{v['default']:g}"))
+    t.add_row("hidden", escape(f"{d['default_hidden']} (default controller layers)"))
+    return t
