@@ -161,6 +161,15 @@ def test_error_expected_number():
         "            ^")
 
 
+def test_error_negative_bound_shows_only_the_number():
+    # the catch-all dynamics-name token used to swallow "-1,10]" into the message
+    assert syntax_error("horizon 3\nspec F[-1,10] x > 0") == (
+        't.stl:2:8: syntax error: unexpected "-1"; expected a number. Step counts (horizon, '
+        "interval bounds) are whole numbers, never negative.\n"
+        "    spec F[-1,10] x > 0\n"
+        "           ^^")
+
+
 def test_error_missing_window():
     assert syntax_error("horizon 3\nspec F in(A)") == (
         't.stl:2:8: syntax error: unexpected keyword "in"; expected "[".\n'

@@ -357,11 +357,14 @@ def _syntax_message(exc: UnexpectedInput, text: str) -> tuple[SourcePos, str]:
             found, value = "end of file", ""
         else:
             value = str(tok)
+            if tok.type == "DYN_TARGET" and "DYN_TARGET" not in exc.expected:
+                # the catch-all dynamics-name token swallowed "-1,10]": show the first word
+                value = re.match(r"-?[\w.]+|\S", value).group()
             found = f'"{value}"'
             if re.fullmatch(r"[A-Za-z_]\w*", value) and tok.type != "NAME":
                 found = f'keyword "{value}"'
         words = _expected_words(set(exc.expected))
-        pos = (SourcePos(tok.line, tok.column, tok.end_column)
+        pos = (SourcePos(tok.line, tok.column, tok.column + len(value))
                if tok.line is not None and tok.type != "$END" else None)
     elif isinstance(exc, UnexpectedCharacters):
         value = exc.char
@@ -384,6 +387,8 @@ def _syntax_message(exc: UnexpectedInput, text: str) -> tuple[SourcePos, str]:
     start = getattr(getattr(exc, "token", None), "start_pos", None)
     if value in ("&", "|") and isinstance(start, int) and start > 0 and text[start - 1] == value:
         hint = f'Write a single "{value}".'
+    if hint is None and value.startswith("-") and "NUMBER" in getattr(exc, "expected", ()):
+        hint = "Step counts (horizon, interval bounds) are whole numbers, never negative."
     if hint is None and found.startswith("keyword") and "NAME" in getattr(exc, "expected", ()):
         hint = f'"{value}" is a keyword here and cannot be used as a name.'
     return pos, f"{message} {hint}" if hint else message
