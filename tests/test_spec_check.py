@@ -334,6 +334,16 @@ def test_golden_constant_parts_that_cannot_be_evaluated():
         ''')
 
 
+def test_golden_state_divided_by_a_constant_zero():
+    # "x / 0" checked fine and gave inf/NaN robustness at run time
+    text = "signals x, y\nhorizon 3\nconst c = 1 - 1\nspec x / (2*c) > 1 & y / 0.5 > 0\n"
+    assert check_error(text) == golden('''
+        t.stl:4:6: Division by zero: the divisor is always 0, so this expression is never a number.
+            spec x / (2*c) > 1 & y / 0.5 > 0
+                 ^^^^^^^^^
+        ''')
+
+
 def test_plugin_states_must_not_shadow_the_language(tmp_path):
     (tmp_path / "bad.py").write_text(PLUGIN.replace('("p", "v")', '("p", "e")'))
     msg = check_error("dynamics bad.py:Plant\nhorizon 3\ninit p = 0, e = 0\nspec p > 0",

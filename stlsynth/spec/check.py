@@ -184,9 +184,17 @@ class _Checker:
         match expr:
             case ast.Neg(arg=arg):
                 self._constant_parts(arg)
-            case ast.BinOp(left=left, right=right):
+            case ast.BinOp(op=op, left=left, right=right):
                 self._constant_parts(left)
                 self._constant_parts(right)
+                if op == "/" and not self._mentions_states(right):
+                    try:
+                        zero = self._eval(right) == 0
+                    except _EvalError:
+                        zero = False  # already reported by the call above
+                    if zero:
+                        self.err(expr.pos, "Division by zero: the divisor is always 0, so "
+                                           "this expression is never a number.")
             case ast.Call(args=args):
                 for a in args:
                     self._constant_parts(a)
