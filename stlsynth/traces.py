@@ -60,6 +60,13 @@ def read_traces(path: str | Path, spec: Spec) -> Traces:
 
 def _read_npy(p: Path, spec: Spec) -> Traces:
     n = len(spec.states)
+    with p.open("rb") as fh:
+        head = fh.read(6)
+    if head != b"\x93NUMPY":
+        kind = ("a zip archive (.npz?)" if head.startswith(b"PK") else
+                "empty" if not head else "not in NumPy's .npy format")
+        raise UsageError(f'Trace file "{p}" is {kind}: give one array written by numpy.save, '
+                         "or a .csv with one column per state.")
     try:
         arr = np.load(p, allow_pickle=False)
     except ValueError as exc:

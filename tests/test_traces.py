@@ -65,8 +65,14 @@ def test_npy_non_finite_values_are_located(tmp_path):
 def test_npy_refuses_pickles_and_junk(tmp_path):
     np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
     fails(tmp_path / "obj.npy", "not a plain numeric .npy array")
+    # random bytes were reported as "pickled (object) data" by numpy
     (tmp_path / "junk.npy").write_bytes(b"not an array at all")
-    fails(tmp_path / "junk.npy", "Cannot read trace file|not a plain numeric")
+    fails(tmp_path / "junk.npy", "not in NumPy's .npy format")
+    (tmp_path / "empty.npy").write_bytes(b"")
+    fails(tmp_path / "empty.npy", "is empty")
+    np.savez(tmp_path / "z.npz", a=np.zeros(3))
+    (tmp_path / "z.npz").rename(tmp_path / "z.npy")
+    fails(tmp_path / "z.npy", r"a zip archive \(.npz\?\)")
     np.save(tmp_path / "str.npy", np.array([["a", "b"]]))
     fails(tmp_path / "str.npy", "real numbers")
 
