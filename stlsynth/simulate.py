@@ -71,6 +71,13 @@ def load_model_or_spec(target: TrainedModel | Spec | str | Path) -> TrainedModel
         raise UsageError(f'"{p}" not found. Give a model file (.pt) or a spec file (.stl).')
     if is_model_file(p):
         return load_model(p)
+    if p.is_file() and p.suffix.lower() != ".stl":
+        try:
+            p.read_bytes().decode("utf-8")
+        except UnicodeDecodeError:
+            raise UsageError(f'"{p}" is neither a model file (a torch archive written by '
+                             "stlsynth train) nor a spec file (.stl text). Give one of those."
+                             ) from None
     from stlsynth.spec import load_spec
 
     return load_spec(p)

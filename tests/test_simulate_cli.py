@@ -170,3 +170,11 @@ def test_dynamics_listing_keeps_brackets_and_fits_80_columns():
     assert "delta in [-0.01, 0.01], default 0" in res.stdout  # was eaten as rich markup
     assert "exact step-1 discretisation" in res.stdout.replace("\n", " ")  # was cut short
     assert "…" not in res.stdout
+
+
+def test_binary_file_that_is_no_model_is_named_as_neither(tmp_path):
+    arr = tmp_path / "traj.npy"
+    np.save(arr, np.zeros((2, 21, 3)))
+    res = _run("simulate", arr)
+    assert res.exit_code == 2  # was: 'Spec file "traj.npy" is not UTF-8 text'
+    assert "neither a model file" in res.stderr and "nor a spec file" in res.stderr
