@@ -67,12 +67,15 @@ def _model_cbf(spec: Spec, model_path: str | Path):
     if model.cbf is None:
         raise UsageError(f'Model file "{model_path}" stores no CBF parameters; evaluate with '
                          "--smooth alone for the default ones.")
-    if model.spec.formula != spec.formula or model.spec.states != spec.states:
+    if model.spec.states != spec.states:
+        raise UsageError(f'Model file "{model_path}" was trained over the states '
+                         f"{', '.join(model.spec.states)} ({model.spec.dynamics}), but this spec "
+                         f"has {', '.join(spec.states)}. Give the spec the model was trained on.")
+    if model.spec.formula != spec.formula:
         raise UsageError(f'Model file "{model_path}" was trained for the formula '
-                         f'"{format_formula(model.spec.formula)}" over states '
-                         f"{', '.join(model.spec.states)}, not this spec's "
-                         f'"{format_formula(spec.formula)}" over {", ".join(spec.states)}. '
-                         "Give the spec the model was trained on.")
+                         f'"{format_formula(model.spec.formula)}", not this spec\'s '
+                         f'"{format_formula(spec.formula)}". Give the spec the model was trained '
+                         "on.")
     return model.cbf
 
 

@@ -45,6 +45,8 @@ from stlsynth.spec.model import Spec
 
 FORMAT = "stlsynth-model"
 FORMAT_VERSION = 1
+#: First bytes of a torch zip archive and of a legacy torch pickle.
+MAGIC = (b"PK\x03\x04", b"\x80")
 _REQUIRED = ("spec_text", "spec_filename", "dynamics", "controller_config", "controller_state",
              "cbf_config", "cbf_state", "options", "seed", "metrics", "versions", "created")
 
@@ -142,6 +144,11 @@ def _read(path: Path, map_location: Any) -> dict:
     if path.stat().st_size == 0:
         raise ModelFileError(f'Model file "{path}" is empty (0 bytes): it was never written '
                              "completely. Retrain, or copy the file again.")
+    with path.open("rb") as fh:
+        head = fh.read(4)
+    if not head.startswith(MAGIC):
+        raise ModelFileError(f'"{path}" is not a model file: it is no torch archive (stlsynth '
+                             "train writes one). Give a .pt file written by stlsynth train.")
     try:
         with warnings.catch_warnings():  # torch warns about foreign pickle protocols
             warnings.simplefilter("ignore", UserWarning)

@@ -15,12 +15,10 @@ import torch
 from stlsynth.controller import Controller
 from stlsynth.dynamics.base import Dynamics
 from stlsynth.errors import UsageError
-from stlsynth.modelfile import TrainedModel, load_model
+from stlsynth.modelfile import MAGIC, TrainedModel, load_model
 from stlsynth.outputs import check_output_path, write_error
 from stlsynth.rollout import CHUNK, resolve_device, simulate_chunks
 from stlsynth.spec.model import Spec
-
-_MODEL_MAGIC = (b"PK\x03\x04", b"\x80")  # torch zip archive; legacy pickle
 
 
 @dataclass
@@ -59,7 +57,7 @@ def is_model_file(path: str | Path) -> bool:
             head = fh.read(4)
     except OSError:
         return False
-    return any(head.startswith(m) for m in _MODEL_MAGIC)
+    return head.startswith(MAGIC)
 
 
 def load_model_or_spec(target: TrainedModel | Spec | str | Path) -> TrainedModel | Spec:

@@ -202,3 +202,19 @@ def test_eval_true_spec_is_infinitely_robust(tmp_path):
     np.save(tmp_path / "t.npy", np.zeros((2, 2, 1)))
     data = json.loads(run("eval", str(spec), str(tmp_path / "t.npy"), "--json").stdout)
     assert data["robustness"] == ["inf", "inf"] and data["satisfied"] == 2
+
+
+def test_eval_model_of_other_dynamics_names_the_states(tmp_path):
+    from stlsynth.controller import Controller
+    from stlsynth.modelfile import save_model
+    from stlsynth.semantics.smooth import SmoothCBF
+
+    # the message showed two identical formula texts and hid that the states differ
+    quad = load_spec(Path(UNICYCLE).parent / "quadrotor.stl")
+    model = save_model(tmp_path / "q.pt", spec=quad, controller=Controller(6, 3, (10,)),
+                       cbf=SmoothCBF(quad))
+    np.save(tmp_path / "t.npy", np.zeros((2, 21, 3)))
+    res = run("eval", UNICYCLE, str(tmp_path / "t.npy"), "--model", str(model))
+    assert res.exit_code == 2
+    assert "trained over the states x, y, z, vx, vy, vz (quadrotor), but this spec has x, y, " \
+           "theta" in res.stderr.replace("\n", " ")

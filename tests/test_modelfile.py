@@ -91,8 +91,8 @@ def test_foreign_files(tmp_path):
     torch.save([1, 2, 3], p)
     with pytest.raises(ModelFileError, match="no format tag"):
         load_model(p)
-    p.write_text("not a model at all\n")
-    with pytest.raises(ModelFileError):
+    p.write_text("not a model at all\n")  # was called possibly hostile ("Unsupported operand")
+    with pytest.raises(ModelFileError, match="it is no torch archive"):
         load_model(p)
 
 
