@@ -218,3 +218,11 @@ def test_eval_model_of_other_dynamics_names_the_states(tmp_path):
     assert res.exit_code == 2
     assert "trained over the states x, y, z, vx, vy, vz (quadrotor), but this spec has x, y, " \
            "theta" in res.stderr.replace("\n", " ")
+
+
+def test_eval_caption_is_not_wrapped(tmp_path):
+    np.save(tmp_path / "t.npy", np.zeros((30, 21, 3)))
+    res = CliRunner().invoke(app, ["eval", UNICYCLE, str(tmp_path / "t.npy"), "--rows", "2"],
+                             env={"COLUMNS": "100"})
+    assert res.exit_code == 0, res.output
+    assert "first 2 of 30 shown; --rows N or --json for more" in res.stdout  # was split in two

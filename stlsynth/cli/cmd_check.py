@@ -22,7 +22,8 @@ class _Table(Table):
     (spec text is full of brackets)."""
 
     def __init__(self, *args, title: str | None = None, caption: str | None = None, **kwargs):
-        kwargs.setdefault("min_width", min(len(title or "") + 4, console.width))
+        widest = max(len(title or ""), len(caption or ""))  # neither wraps in a slim table
+        kwargs.setdefault("min_width", min(widest + 4, console.width))
         super().__init__(*args, title=None if title is None else escape(title),
                          caption=None if caption is None else escape(caption), **kwargs)
 
