@@ -126,14 +126,22 @@ class _Scene:
         sc, m0 = torch.from_numpy(span), torch.from_numpy(mid)
         u = ((torch.from_numpy(start) - m0) / sc).requires_grad_()
         ref = torch.from_numpy(self.ref)
-        opt = torch.optim.Adam([u], lr=0.02)
-        for _ in range(300):
+        # Adam ascent (lr 0.02), written out: importing torch.optim pulls in torch._dynamo,
+        # which cost 1.5 s of every plot
+        m, v = torch.zeros_like(u), torch.zeros_like(u)
+        b1, b2, lr = 0.9, 0.999, 0.02
+        for t in range(1, 301):
             full = ref.expand(len(start), -1).clone()
             full[:, self.idx] = m0 + sc * u
             val = fn(full)
-            opt.zero_grad()
-            (-val[torch.isfinite(val)].sum()).backward()
-            opt.step()
+            (g,) = torch.autograd.grad(val[torch.isfinite(val)].sum(), u, allow_unused=True)
+            if g is None:
+                break
+            with torch.no_grad():
+                m.mul_(b1).add_(g, alpha=1 - b1)
+                v.mul_(b2).addcmul_(g, g, value=1 - b2)
+                step = lr * (m / (1 - b1**t)) / ((v / (1 - b2**t)).sqrt() + 1e-8)
+                u += torch.nan_to_num(step)
         best = (m0 + sc * u).detach().numpy()
         v = self.eval(fn, best)
         if not np.isfinite(v).any() or np.nanmax(v) < 0:
