@@ -373,7 +373,7 @@ def validate_model(model, n: int, seed: int) -> dict:
     from stlsynth.train import Problem, make_options, validate
 
     opts = plain_options(model.options)
-    opts["compile"] = False
+    opts.update(compile=False, device="cpu")
     prob = Problem(model.spec, make_options(model.spec, **opts))
     theta = prob.theta_layout.flatten(dict(model.controller.named_parameters()))
     phi = prob.phi_layout.flatten(dict(model.cbf.named_parameters()))
@@ -391,7 +391,7 @@ def initial_model(row: Row, model):
     from stlsynth.train import Problem, make_options
 
     opts = plain_options(model.options)
-    opts["compile"] = False
+    opts.update(compile=False, device="cpu")
     prob = Problem(model.spec, make_options(model.spec, **opts))
     return TrainedModel(spec=model.spec, dynamics=prob.dynamics, controller=prob.controller,
                         cbf=prob.cbf, options=model.options, seed=model.seed)
@@ -436,11 +436,9 @@ def figures_for_row(row: Row, s: Settings, model, report, rep: Reporter) -> dict
     figdir.mkdir(parents=True, exist_ok=True)
     figs: dict[str, str] = {}
     sim = simulate(model, n=s.n_traj, seed=s.traj_seed)
-    label = f"{row.name}" + (f" (stlsynth's {row.figure})" if row.figure else "")
-    p = plot_trajectories(sim, figdir / f"{row.name}_trajectories.png", title=(
-        f"{label}: {s.n_traj} trajectories, {sim.summary['satisfied_fraction']:.1%} satisfy, "
-        f"robustness mean {sim.summary['robustness_mean']:.3f}, "
-        f"min {sim.summary['robustness_min']:.3f}"))
+    label = f"{row.name}, trained" + (f" (stlsynth's {row.figure})" if row.figure else "")
+    p = plot_trajectories(sim, figdir / f"{row.name}_trajectories.png",
+                          title=f"{label}\n{_sim_summary(sim)}")
     figs["trajectories"] = rel(p)
     log, header, records, reason = read_matching_log(row, s, model)
     if log is None:
@@ -461,6 +459,39 @@ def figures_for_row(row: Row, s: Settings, model, report, rep: Reporter) -> dict
     return figs
 
 
+def distribution_figure(entries: list[dict], s: Settings) -> str:
+    """The paper's Fig. 6: distributions of performance and robustness of the given rows on
+    their validation scenarios (``--n-val``, the validation seed)."""
+    import numpy as np
+
+    from stlsynth.plots.common import REGION_COLORS, new_figure, save_figure
+    from stlsynth.simulate import simulate
+
+    sims = []
+    for e in entries:
+        seed = int(e["options"].get("validation_seed", 2_147_483_647))
+        sims.append((e, simulate(ROOT / e["model"], n=s.n_val, seed=seed)))
+    fig = new_figure(11, 4.2)
+    for col, (what, label) in enumerate((("performance", "performance (reward over steps "
+                                                          "1..20)"),
+                                         ("robustness", "robustness"))):
+        ax = fig.add_subplot(1, 2, col + 1)
+        values = [getattr(sim, what) for _, sim in sims]
+        edges = np.histogram_bin_edges(np.concatenate(values), bins=60)
+        for i, ((e, _), v) in enumerate(zip(sims, values, strict=True)):
+            ax.hist(v, bins=edges, density=True, histtype="stepfilled", alpha=0.35,
+                    color=REGION_COLORS[i], label=f"rho = {e['rho']:g} (mean {v.mean():.3f})")
+            ax.axvline(float(v.mean()), color=REGION_COLORS[i], linewidth=1.2)
+        if what == "robustness":
+            ax.axvline(0.0, color="black", linewidth=0.8)
+        ax.set_xlabel(label)
+        ax.set_ylabel("density")
+        ax.legend(fontsize="small")
+    fig.suptitle(f"unicycle: distributions over {s.n_val:,} validation scenarios "
+                 "(stlsynth's Fig. 6)")
+    return rel(save_figure(fig, s.out / "figures" / "unicycle_distributions.png"))
+
+
 def untrained_figure(row: Row, s: Settings, model) -> str:
     from stlsynth.plots.trajectories import plot_trajectories
     from stlsynth.simulate import simulate
@@ -471,9 +502,14 @@ def untrained_figure(row: Row, s: Settings, model) -> str:
     path = s.out / "figures" / f"{dyn}_untrained_trajectories.png"
     plot_trajectories(sim, path, title=(
         f"{dyn}, untrained controller (initialisation of {row.name}, seed {model.seed})"
-        + (f", stlsynth's {fig}" if fig else "") + f": {sim.summary['satisfied_fraction']:.1%}"
-        f" of {s.n_traj} satisfy"))
+        + (f", stlsynth's {fig}" if fig else "") + f"\n{_sim_summary(sim)}"))
     return rel(path)
+
+
+def _sim_summary(sim) -> str:
+    s = sim.summary
+    return (f"{s['n']} trajectories: {s['satisfied_fraction']:.1%} satisfy, robustness mean "
+            f"{s['robustness_mean']:.3f}, min {s['robustness_min']:.3f}")
 
 
 def run_row(row: Row, s: Settings, rep: Reporter, untrained_done: set) -> dict:
@@ -709,7 +745,11 @@ def write_markdown(s: Settings, mach: dict, entries: list[dict], started: str,
                  f"({ROWS[e['name']].tradeoff_figure or 'baseline'}; log axis)"),
                 ("betas", f"{e['name']}: disjunction weights over training "
                  f"({ROWS[e['name']].betas_figure or 'not in the paper'})"),
-                ("risk", f"{e['name']}: robustness histogram of the risk run with -VaR/-CVaR")):
+                ("risk", f"{e['name']}: robustness histogram of the risk run with -VaR/-CVaR"),
+                ("distributions", "unicycle, rho 0.3 vs 0.5: distributions of performance "
+                 "and robustness (Fig. 6)")):
+            if kind == "distributions" and e["name"] != "unicycle_rho0.5":
+                continue
             if kind in f:
                 L += [f"**{caption}**", "",
                       f"![{caption}]({os.path.relpath(ROOT / f[kind], out_dir)})", ""]
@@ -799,6 +839,13 @@ def run(s: Settings) -> dict:
     untrained: set[str] = set()
     for row in rows:
         entries.append(run_row(row, s, rep, untrained))
+    names = [e["name"] for e in entries]
+    if "unicycle_rho0.3" in names and "unicycle_rho0.5" in names:
+        comparison = distribution_figure([e for e in entries if e["name"] in
+                                          ("unicycle_rho0.3", "unicycle_rho0.5")], s)
+        for e in entries:
+            if e["name"] in ("unicycle_rho0.3", "unicycle_rho0.5"):
+                e["figures"]["distributions"] = comparison
     seconds = time.perf_counter() - t0
     results = {"format": "stlsynth-results", "version": 1, "generated": started,
                "seconds": seconds, "quick": s.quick, "machine": mach,
