@@ -179,3 +179,26 @@ def test_too_many_trajectories_for_memory_are_refused_before_simulating(monkeypa
     monkeypatch.setattr(stlsynth.risk, "memory_available", lambda device="cpu": 2**30)
     with pytest.raises(UsageError, match=r"--n 100000000 keeps every trajectory .* Use --n \d+"):
         simulate(UNI, n=10**8)
+
+
+@pytest.mark.parametrize("formula, roles", [
+    ("(F[1,10] in(E1) | F[1,10] in(E2)) & G[1,20] !in(E3)",
+     {"E1": "use", "E2": "use", "E3": "avoid"}),
+    ("in(E1) -> G[0,5] !in(E2)", {"E1": "avoid", "E2": "avoid"}),
+    ("!(in(E1) | !in(E2)) & (in(E3) U[0,4] !in(E3))", {"E1": "avoid", "E2": "use", "E3": "use"}),
+])
+def test_region_roles_follow_negation_polarity(formula, roles):
+    from stlsynth.plots.trajectories import region_roles
+    from stlsynth.spec import parse_formula
+
+    assert region_roles(parse_formula(formula)) == roles
+
+
+def test_plot_draws_a_capped_subset_and_says_so(uni):
+    from stlsynth.plots.trajectories import _Scene, default_title
+
+    scene = _Scene(uni, 10)
+    assert scene.traj.shape[0] == scene.x0.shape[0] == 10  # x0 was drawn for all 64
+    title = default_title(uni, len(scene.traj))
+    assert title.startswith("unicycle.stl (untrained controller): 10 of 64 trajectories drawn")
+    assert scene.label("E3") == "E3 (avoid)" and scene.label("E1") == "E1"

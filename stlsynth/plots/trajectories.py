@@ -48,7 +48,8 @@ class _Scene:
             np.linspace(0, n - 1, max_traj).round().astype(int)
         self.traj = result.trajectories[keep][..., self.idx].astype(np.float64)
         self.sat = result.satisfied[keep]
-        self.x0 = result.x0[..., self.idx]
+        self.x0 = result.x0[keep][..., self.idx]
+        self.dot = float(np.clip(600 / len(keep), 0.5, 3.0))  # initial-state marker size
         self.ref = result.x0.mean(axis=0).astype(np.float64)
         base = matplotlib.colormaps[SATISFIED_CMAP]
         cmap = matplotlib.colors.ListedColormap(base(np.linspace(0.35, 1.0, 256)))
@@ -63,8 +64,14 @@ class _Scene:
         self.cmap = cmap
         self.colors = [cmap(s) if ok else VIOLATED for s, ok in zip(shade, self.sat, strict=True)]
         self.regions = self._lower_regions()
+        roles = region_roles(spec.formula)
+        self.avoid = {name for name, role in roles.items() if role == "avoid"}
         self.grids: tuple | None = None
         self.lo, self.hi = self._extent()
+
+    def label(self, name: str) -> str:
+        """A region's label: its name, with "(avoid)" where the formula only excludes it."""
+        return f"{name} (avoid)" if name in self.avoid else name
 
     def _lower_regions(self) -> list[tuple[str, object, object | None]]:
         from stlsynth.semantics.expr import lower_expr
@@ -149,6 +156,35 @@ class _Scene:
         return best[np.nanargmax(v)]
 
 
+def region_roles(formula) -> dict[str, str]:
+    """``"avoid"`` for each region the formula uses only as ``!in(R)`` (after pushing
+    negations down: ``!``, and the left side of ``->``, flip), ``"use"`` otherwise."""
+    from stlsynth.spec import ast
+
+    signs: dict[str, set[bool]] = {}
+
+    def walk(f, positive: bool) -> None:
+        match f:
+            case ast.InRegion(region=name):
+                signs.setdefault(name, set()).add(positive)
+            case ast.Not(arg=arg):
+                walk(arg, not positive)
+            case ast.Implies(left=left, right=right):
+                walk(left, not positive)
+                walk(right, positive)
+            case ast.And(args=args) | ast.Or(args=args):
+                for a in args:
+                    walk(a, positive)
+            case ast.Eventually(arg=arg) | ast.Always(arg=arg):
+                walk(arg, positive)
+            case ast.Until(left=left, right=right):
+                walk(left, positive)
+                walk(right, positive)
+
+    walk(formula, True)
+    return {name: "avoid" if s == {False} else "use" for name, s in signs.items()}
+
+
 def _sphere_dirs(d: int, n: int) -> np.ndarray:
     """``n`` fixed, roughly even unit directions in ``d`` dimensions (``[n, d]``)."""
     z = np.random.default_rng(0).standard_normal((n, d))
@@ -199,11 +235,14 @@ def _contours_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
         if dims[0] > dims[1]:
             vin = vin.T
         if (vin >= 0).any():
-            ax.contourf(a, b, vin.T, levels=[0, np.inf], colors=[color], alpha=0.15)
-            ax.contour(a, b, vin.T, levels=[0], colors=[color], linewidths=1.5)
+            avoid = name in scene.avoid
+            ax.contourf(a, b, vin.T, levels=[0, np.inf], colors=[color], alpha=0.15,
+                        **({"hatches": ["///"]} if avoid else {}))
+            ax.contour(a, b, vin.T, levels=[0], colors=[color], linewidths=1.5,
+                       zorder=4)  # outline above the trajectories: visible in a crowd
             j = np.unravel_index(np.argmax(vin), vin.shape)
-            ax.text(a[j[0]], b[j[1]], name, color=color, ha="center", va="center",
-                    fontsize=10, fontweight="bold", zorder=6, path_effects=_HALO)
+            ax.text(a[j[0]], b[j[1]], scene.label(name), color=color, ha="center",
+                    va="center", fontsize=10, fontweight="bold", zorder=6, path_effects=_HALO)
         if vout is not None:
             vout = vout.min(axis=hidden) if hidden else vout
             if dims[0] > dims[1]:
@@ -226,7 +265,7 @@ def _init_outline_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
             i, j = (s.names.index(n) for n in names)
             ax.add_patch(Circle((s.center[i], s.center[j]), s.radius, fill=False,
                                 edgecolor=INIT, linewidth=1.2, zorder=4))
-    ax.scatter(scene.x0[:, dims[0]], scene.x0[:, dims[1]], s=3, color=INIT, zorder=5,
+    ax.scatter(scene.x0[:, dims[0]], scene.x0[:, dims[1]], s=scene.dot, color=INIT, zorder=5,
                linewidths=0)
 
 
@@ -271,12 +310,12 @@ def _panel_3d(ax, scene: _Scene) -> None:
                             linewidth=0, shade=True)
             top = np.nanargmax(surf[..., 2])
             p = surf.reshape(-1, 3)[top]
-            ax.text(p[0], p[1], p[2], name, color=color, fontweight="bold")
+            ax.text(p[0], p[1], p[2], scene.label(name), color=color, fontweight="bold")
     order = np.argsort(~scene.sat, kind="stable")
     ax.add_collection3d(Line3DCollection([scene.traj[i] for i in order],
                                          colors=[scene.colors[i] for i in order],
                                          linewidths=0.7, alpha=0.85))
-    ax.scatter(scene.x0[:, 0], scene.x0[:, 1], scene.x0[:, 2], s=2, color=INIT)
+    ax.scatter(scene.x0[:, 0], scene.x0[:, 1], scene.x0[:, 2], s=scene.dot, color=INIT)
     ax.set_xlim(scene.lo[0], scene.hi[0])
     ax.set_ylim(scene.lo[1], scene.hi[1])
     ax.set_zlim(scene.lo[2], scene.hi[2])
@@ -297,12 +336,13 @@ def _panel_1d(ax, scene: _Scene) -> None:
         if (v >= 0).any():
             ax.contourf(steps[[0, -1]], ys, np.repeat(v[:, None], 2, 1), levels=[0, np.inf],
                         colors=[color], alpha=0.15)
-            ax.text(steps[-1], ys[np.argmax(v)], f" {name}", color=color, va="center")
+            ax.text(steps[-1], ys[np.argmax(v)], f" {scene.label(name)}", color=color,
+                    va="center")
     order = np.argsort(~scene.sat, kind="stable")
     segs = [np.column_stack((steps, scene.traj[i][:, 0])) for i in order]
     ax.add_collection(LineCollection(segs, colors=[scene.colors[i] for i in order],
                                      linewidths=0.8, alpha=0.85))
-    ax.scatter(np.zeros(len(scene.x0)), scene.x0[:, 0], s=4, color=INIT, zorder=5)
+    ax.scatter(np.zeros(len(scene.x0)), scene.x0[:, 0], s=scene.dot, color=INIT, zorder=5)
     ax.set_xlim(steps[0], steps[-1])
     ax.set_ylim(scene.lo[0], scene.hi[0])
     ax.set_xlabel("step")
@@ -323,21 +363,32 @@ def _legend(fig, scene: _Scene, axes) -> None:
         fig.colorbar(sm, ax=axes, shrink=0.6, label="performance (satisfying trajectories)")
 
 
+def default_title(result: SimulationResult, drawn: int) -> str:
+    """What was simulated, how many trajectories (and how many drawn), the scores."""
+    s = result.summary
+    src = s.get("source") or {}
+    name = Path(src["path"]).name if src.get("path") else "in-memory"
+    what = "trained model" if src.get("kind") == "model" else "untrained controller"
+    n = len(result.robustness)
+    count = f"{n} trajectories" if drawn >= n else f"{drawn} of {n} trajectories drawn"
+    return (f"{name} ({what}): {count}\n{s['satisfied_fraction']:.1%} satisfy, robustness "
+            f"mean {s['robustness_mean']:.3g}, min {s['robustness_min']:.3g}")
+
+
 def plot_trajectories(result: SimulationResult, path: str | Path, *,
-                      max_traj: int | None = None, title: str | None = None) -> Path:
+                      max_traj: int | None = 1000, title: str | None = None) -> Path:
     """Draw ``result`` (see module docstring) and write it to ``path`` (.png/.pdf/.svg).
 
     Args:
         result: a :class:`~stlsynth.simulate.SimulationResult`.
-        max_traj: draw at most this many trajectories (evenly picked).
-        title: figure title (default: counts and robustness summary).
+        max_traj: draw at most this many trajectories (evenly picked; None: all). The
+            scores in the title are over every trajectory.
+        title: figure title (default: :func:`default_title`).
     """
     path = check_plot_path(path)
     scene = _Scene(result, max_traj)
-    s = result.summary
     if title is None:
-        title = (f"{len(result.robustness)} trajectories: {s['satisfied_fraction']:.1%} satisfy, "
-                 f"robustness mean {s['robustness_mean']:.3g}, min {s['robustness_min']:.3g}")
+        title = default_title(result, len(scene.traj))
     d = len(scene.idx)
     if d >= 3:
         fig = new_figure(11, 10)
