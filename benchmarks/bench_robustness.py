@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import torch
+from handwritten import unicycle_barriers  # benchmarks/, on sys.path when run as a script
 
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.spec import load_spec
@@ -28,12 +29,7 @@ SPEC = Path(__file__).resolve().parents[1] / "specs" / "unicycle.stl"
 
 def hand_written(traj: torch.Tensor) -> torch.Tensor:
     """min(max(max_{k=1..10} b1, max_{k=1..10} b2), min_{k=1..20} b3_out) (REFERENCE.md)."""
-    x, y = traj[:, :, 0], traj[:, :, 1]
-    x10, y10 = x[:, 1:11], y[:, 1:11]
-    b1 = 1 - 2 / 3 * ((x10 - 2) ** 2 + (y10 - 8) ** 2)
-    b2 = 1 - 2 / 3 * ((x10 - 8) ** 2 + (y10 - 2) ** 2)
-    x20, y20 = x[:, 1:21], y[:, 1:21]
-    b3 = 1 - torch.exp(1 - 2 / 3 * ((x20 - 5) ** 2 + (y20 - 5) ** 2))
+    b1, b2, b3 = unicycle_barriers(traj)
     return torch.minimum(torch.maximum(b1.amax(1), b2.amax(1)), b3.amin(1))
 
 

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import torch
+from handwritten import unicycle_barriers  # benchmarks/, on sys.path when run as a script
 
 from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.spec import load_spec
@@ -26,12 +27,7 @@ SPEC = Path(__file__).resolve().parents[1] / "specs" / "unicycle.stl"
 def hand_written(traj, lam, beta_or, beta1, beta2):
     """softmin(wavg(wavg_k b1, wavg_k b2), softmin_k b3_out) with squared weights."""
     eta = lam * lam + 1
-    x, y = traj[:, :, 0], traj[:, :, 1]
-    x10, y10 = x[:, 1:11], y[:, 1:11]
-    b1 = 1 - 2 / 3 * ((x10 - 2) ** 2 + (y10 - 8) ** 2)
-    b2 = 1 - 2 / 3 * ((x10 - 8) ** 2 + (y10 - 2) ** 2)
-    x20, y20 = x[:, 1:21], y[:, 1:21]
-    b3 = 1 - torch.exp(1 - 2 / 3 * ((x20 - 5) ** 2 + (y20 - 5) ** 2))
+    b1, b2, b3 = unicycle_barriers(traj)
     w1, w2, wo = beta1 ** 2, beta2 ** 2, beta_or ** 2
     reach1 = b1 @ (w1 / w1.sum())
     reach2 = b2 @ (w2 / w2.sum())
