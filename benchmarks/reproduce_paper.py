@@ -7,8 +7,9 @@
 
 Rows: the three of the paper's Table I (``unicycle_rho0.3``, ``unicycle_rho0.5``,
 ``quadrotor_rho0.1``, models ``models/<row>.pt``) and the Lagrangian baseline of eq. (9) on the
-unicycle (``unicycle_rho0.3_lagrangian``, same options and budget as ``unicycle_rho0.3`` but
-``method="lagrangian"``; model ``<out>/baselines/<row>.pt``).
+unicycle with multipliers 1, 10 and 100 (``unicycle_rho0.3_lagrangian``, ``..._w10``,
+``..._w100``: same options, seed and budget as ``unicycle_rho0.3`` but
+``method="lagrangian"``; models ``<out>/baselines/<row>.pt``).
 
 For every row: train (:func:`stlsynth.train.train`) with the options and seed recorded in the
 existing model file (the library defaults with the row's rho when there is none), validate on
@@ -56,6 +57,7 @@ class Row:
     betas_figure: str = ""      # the paper's beta-evolution figure
     method: str = "paper"
     base: str | None = None     # baseline rows copy this row's options
+    overrides: dict = field(default_factory=dict)   # ... and change these
     paper: dict = field(default_factory=dict)       # Table I
     paper_risk: dict = field(default_factory=dict)  # Table III: beta -> (-VaR, -CVaR)
 
@@ -81,7 +83,11 @@ ROWS: dict[str, Row] = {r.name: r for r in (
         paper_risk={0.95: (0.527, 0.455), 0.98: (0.452, 0.395), 0.99: (0.406, 0.360),
                     0.999: (0.305, 0.284)}),
     Row("unicycle_rho0.3_lagrangian", "specs/unicycle.stl", 0.3, method="lagrangian",
-        base="unicycle_rho0.3"),
+        base="unicycle_rho0.3", overrides={"multiplier": 1.0}),
+    Row("unicycle_rho0.3_lagrangian_w10", "specs/unicycle.stl", 0.3, method="lagrangian",
+        base="unicycle_rho0.3", overrides={"multiplier": 10.0}),
+    Row("unicycle_rho0.3_lagrangian_w100", "specs/unicycle.stl", 0.3, method="lagrangian",
+        base="unicycle_rho0.3", overrides={"multiplier": 100.0}),
 )}
 UNTRAINED_FIGURE = {"unicycle": "Fig. 3a", "quadrotor": "Fig. 4e"}
 
@@ -258,15 +264,18 @@ def row_options(row: Row, s: Settings) -> tuple[dict, str]:
     from stlsynth.train import make_options
 
     src_row = ROWS[row.base] if row.base else row
-    recorded = model_path(src_row, s)
+    # this run's model of the row, else the shipped one (--quick and --out keep the options
+    # of the shipped models and reduce only the budget)
+    recorded = next((p for p in (model_path(src_row, s), ROOT / "models" / f"{src_row.name}.pt")
+                     if p.is_file()), model_path(src_row, s))
     if recorded.is_file():
         opts, source = plain_options(load_model(recorded).options), f"recorded in {rel(recorded)}"
     else:
         opts = asdict(make_options(load_spec(ROOT / row.spec), rho=src_row.rho))
         source = "library defaults"
     opts["rho"] = src_row.rho
-    if row.method != "paper":
-        opts["method"] = row.method
+    opts["method"] = row.method
+    opts.update(row.overrides)
     if s.seed is not None:
         opts["seed"] = s.seed
     if s.iters is not None:
@@ -594,7 +603,8 @@ def table_one(entries: list[dict]) -> list[str]:
         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for e in entries:
         v, p = e["validation"], e.get("paper")
-        label = e["dynamics"] + (" (Lagrangian baseline)" if e["method"] == "lagrangian" else "")
+        label = e["dynamics"] + (f" (Lagrangian, w = {e['options'].get('multiplier', 1.0):g})"
+                                 if e["method"] == "lagrangian" else "")
         if p:
             lines.append(f"| {label} | {e['rho']:g} | paper | {p['net']} | {p['iters']} | "
                          f"{p['runtime_s']} s | {p['E_performance']:.4f} | {p['E_J']:.4f} | "
@@ -637,48 +647,69 @@ def table_three(e: dict) -> list[str]:
     return lines
 
 
-def lagrangian_verdict(base: dict, lag: dict) -> list[str]:
-    """What the baseline shows, from the numbers: is Algorithm 2 safer, and at what cost?"""
-    bv, lv = base["validation"], lag["validation"]
-    b_levels = {x["beta"]: x for x in base["risk"]["levels"]}
-    l_levels = {x["beta"]: x for x in lag["risk"]["levels"]}
+def _compare(base: dict, lag: dict) -> tuple[str, bool]:
+    """How a baseline compares with Algorithm 2: a phrase, and whether it matches or beats
+    Algorithm 2 on both safety (-VaR at every beta, violation probability) and performance."""
+    b_levels = {x["beta"]: x["rob_var"] for x in base["risk"]["levels"]}
+    l_levels = {x["beta"]: x["rob_var"] for x in lag["risk"]["levels"]}
     common = [b for b in b_levels if b in l_levels]
-    safer = [b for b in common if b_levels[b]["rob_var"] > l_levels[b]["rob_var"]]
+    worse = [b for b in common if l_levels[b] < b_levels[b]]
     bp, lp = base["risk"]["violation"]["p"], lag["risk"]["violation"]["p"]
+    dperf = lag["validation"]["E_performance"] - base["validation"]["E_performance"]
+    if len(worse) == len(common) and lp >= bp:
+        safety = "less safe at every beta"
+    elif not worse and lp <= bp:
+        safety = "at least as safe at every beta"
+    else:
+        safety = (f"less safe at beta {', '.join(f'{b:g}' for b in worse)}, not at the others"
+                  if worse else "as safe by -VaR but with a higher violation probability")
+    matches = not worse and lp <= bp and dperf >= 0
+    return f"{safety}, E[perf] {dperf:+.2f}", matches
+
+
+def lagrangian_verdict(base: dict, lags: list[dict]) -> list[str]:
+    """What the baselines show, from the numbers: does some fixed multiplier match Algorithm 2
+    on safety and performance at once (then the paper's claim fails on this run)?"""
+    bv = base["validation"]
     rho = base["rho"]
     qkey = next((k for k in bv if k.startswith("J_q")), None)
+    cols = [base] + lags
+    head = ["Algorithm 2"] + [f"Lagrangian, w = {e['options'].get('multiplier', 1.0):g}"
+                              for e in lags]
     lines = [
-        f"Same options and budget ({_iters(lag)} iterations, seed {lag['seed']}) as "
-        f"{base['name']}, but the fixed-multiplier objective perf + "
-        f"{lag['options'].get('multiplier', 1.0):g} * J of eq. (9):", "",
-        "| | Algorithm 2 | Lagrangian |", "|---|---|---|",
-        f"| E[perf] | {bv['E_performance']:.3f} | {lv['E_performance']:.3f} |",
-        f"| E[J] (margin rho = {rho:g}) | {bv['E_J']:.4f} | {lv['E_J']:.4f} |"]
-    if qkey and qkey in lv:
-        lines.append(f"| {qkey.replace('J_q', 'J quantile ')} | {bv[qkey]:.4f} | "
-                     f"{lv[qkey]:.4f} |")
-    lines += [f"| E[robustness] | {bv['E_robustness']:.4f} | {lv['E_robustness']:.4f} |",
-              f"| satisfied | {bv['satisfied']:.2%} | {lv['satisfied']:.2%} |",
-              f"| P(violation), {base['risk']['n']:,} scenarios | {bp:.3g} | {lp:.3g} |"]
-    for b in common:
-        lines.append(f"| -VaR {b:g} / -CVaR {b:g} | {b_levels[b]['rob_var']:.3f} / "
-                     f"{b_levels[b]['rob_cvar']:.3f} | {l_levels[b]['rob_var']:.3f} / "
-                     f"{l_levels[b]['rob_cvar']:.3f} |")
-    if len(safer) == len(common) and bp <= lp:
-        verdict = ("**The paper's claim holds on this run**: Algorithm 2 gives the higher "
-                   "robustness lower bound -VaR at every beta and no higher violation "
-                   "probability")
-        verdict += (f", at a performance cost of {lv['E_performance'] - bv['E_performance']:.2f}."
-                    if lv["E_performance"] > bv["E_performance"]
-                    else ", and its performance is not lower.")
-    elif not safer and lp <= bp:
-        verdict = ("**The paper's claim does not hold on this run**: the Lagrangian baseline is "
-                   "at least as safe at every beta (-VaR) with no higher violation probability.")
+        f"Same options, seed and budget ({_iters(base)} iterations) as {base['name']}, but the "
+        "fixed-multiplier objective E[perf] + w * E[J] of eq. (9), one Adam optimiser; the "
+        "returned iterate is chosen by the same keep-best rule.", "",
+        "| | " + " | ".join(head) + " |", "|---" * (len(cols) + 1) + "|"]
+
+    def row(label: str, fn) -> None:
+        lines.append(f"| {label} | " + " | ".join(fn(e) for e in cols) + " |")
+
+    row("E[perf]", lambda e: f"{e['validation']['E_performance']:.3f}")
+    row(f"E[J] (margin rho = {rho:g})", lambda e: f"{e['validation']['E_J']:.4f}")
+    if qkey and all(qkey in e["validation"] for e in cols):
+        row(qkey.replace("J_q", "J quantile "), lambda e: f"{e['validation'][qkey]:.4f}")
+    row("E[robustness]", lambda e: f"{e['validation']['E_robustness']:.4f}")
+    row("satisfied", lambda e: f"{e['validation']['satisfied']:.2%}")
+    row(f"P(violation), {base['risk']['n']:,} scenarios",
+        lambda e: f"{e['risk']['violation']['p']:.3g}")
+    for i, lv in enumerate(base["risk"]["levels"]):
+        row(f"-VaR {lv['beta']:g} / -CVaR {lv['beta']:g}",
+            lambda e, i=i: f"{e['risk']['levels'][i]['rob_var']:.3f} / "
+                           f"{e['risk']['levels'][i]['rob_cvar']:.3f}")
+    verdicts = [(e, *_compare(base, e)) for e in lags]
+    summary = "; ".join(f"w = {e['options'].get('multiplier', 1.0):g}: {text}"
+                        for e, text, _ in verdicts)
+    winners = [e for e, _, m in verdicts if m]
+    if winners:
+        ws = ", ".join(f"{e['options'].get('multiplier', 1.0):g}" for e in winners)
+        verdict = (f"**The paper's claim does not hold on this run**: the Lagrangian with "
+                   f"w = {ws} is at least as safe at every beta and at least as performant "
+                   f"as Algorithm 2 ({summary}).")
     else:
-        verdict = (f"**Mixed**: Algorithm 2 has the higher -VaR at beta "
-                   f"{', '.join(f'{b:g}' for b in safer) or 'none'} of "
-                   f"{', '.join(f'{b:g}' for b in common)}; violation probability "
-                   f"{bp:.3g} vs {lp:.3g}.")
+        verdict = ("**The paper's claim holds on this run**: no fixed multiplier tried gives "
+                   "a controller at least as safe (-VaR at every beta, violation probability) "
+                   f"and at least as performant as Algorithm 2 ({summary}).")
     return lines + ["", verdict]
 
 
@@ -728,9 +759,10 @@ def write_markdown(s: Settings, mach: dict, entries: list[dict], started: str,
           "is at least beta.", ""]
     for e in entries:
         L += table_three(e) + [""]
-    if "unicycle_rho0.3_lagrangian" in by and "unicycle_rho0.3" in by:
+    lags = [e for e in entries if e.get("baseline_of") == "unicycle_rho0.3"]
+    if lags and "unicycle_rho0.3" in by:
         L += ["## The Lagrangian baseline (eq. 9) against Algorithm 2", ""]
-        L += lagrangian_verdict(by["unicycle_rho0.3"], by["unicycle_rho0.3_lagrangian"])
+        L += lagrangian_verdict(by["unicycle_rho0.3"], lags)
         L += [""]
     L += ["## Figures", ""]
     out_dir = s.out.resolve()
@@ -829,6 +861,9 @@ def run(s: Settings) -> dict:
             missing_model_check(row, s)
     rep = Reporter()
     s.out.mkdir(parents=True, exist_ok=True)
+    ignore = s.out / ".gitignore"
+    if s.quick and s.out.resolve() == (ROOT / "docs" / "quick").resolve() and not ignore.exists():
+        ignore.write_text("# quick runs of benchmarks/reproduce_paper.py: not results\n*\n")
     mach = machine()
     started = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
     t0 = time.perf_counter()
