@@ -88,7 +88,9 @@ class TrainOptions:
             validation set >= rho, highest mean performance); False: the last iterate.
         val_every, val_samples: validation period (iterations) and size during training.
         hidden, activation, init_scale, time_scale: the controller (hidden None: the
-            plugin's ``default_hidden``; init U[-init_scale, init_scale]).
+            plugin's ``default_hidden``; init U[-init_scale, init_scale]; time input
+            ``k * time_scale``, None: ``1 / horizon`` so it stays in [0, 1), the authors
+            feed the raw step index, ``time_scale=1``).
         weights: weighted-average form (None: the spec's), per_operator_lambda.
         beta_init, lam_init: initial CBF parameters (lam_init None: U[-1, 1]).
         method: ``paper`` (Algorithm 2) or ``lagrangian`` (eq. 9, fixed multiplier).
@@ -122,7 +124,7 @@ class TrainOptions:
     hidden: tuple[int, ...] | None = None
     activation: str = "tanh"
     init_scale: float = 1.0
-    time_scale: float = 1.0
+    time_scale: float | None = None
     weights: str | None = None
     per_operator_lambda: bool = False
     beta_init: float = 1.0
@@ -142,11 +144,11 @@ PAPER_PRESETS: dict[str, dict[str, Any]] = {
     "unicycle": dict(tau=100.0, batch=60, lr=0.1, betas=(0.95, 0.95), bias_correction=False,
                      reset_every=1000, grad_perf="max", grad_stl="max", decide="sample",
                      decide_samples=1, keep_best=False, cbf_every_step=False, init_scale=1.0,
-                     iters=40000),
+                     time_scale=1.0, iters=40000),
     "quadrotor": dict(tau=5e4, batch=20, lr=0.01, betas=(0.99, 0.99), betas_stl=(0.5, 0.5),
                       bias_correction=False, reset_every=400, grad_perf="max", grad_stl="max",
                       decide="sample", decide_samples=1, keep_best=False, cbf_every_step=False,
-                      iters=10000),
+                      time_scale=1.0, iters=10000),
 }
 _PAPER_GENERIC = dict(PAPER_PRESETS["unicycle"])
 PRESETS = ("default", "paper")
@@ -213,6 +215,8 @@ def check_options(o: TrainOptions) -> None:
     need(o.val_every >= 1 and o.val_samples >= 1, "--val-every and --val-samples must be >= 1.")
     need(o.validation_samples >= 0, "--validation-samples must be >= 0.")
     need(o.init_scale > 0, f"--init-scale must be positive, got {o.init_scale}.")
+    need(o.time_scale is None or (math.isfinite(o.time_scale) and o.time_scale > 0),
+         f"--time-scale must be positive, got {o.time_scale}.")
     need(isinstance(o.seed, int) and o.seed >= 0, f"--seed must be a non-negative integer, "
          f"got {o.seed!r}.")
     need(math.isfinite(o.multiplier) and o.multiplier >= 0,
@@ -277,7 +281,9 @@ class Problem:
         hidden = opts.hidden or tuple(getattr(self.dynamics, "default_hidden", (16,)))
         gen = torch.Generator().manual_seed(opts.seed)
         self.controller = Controller(self.dynamics.n_states, self.dynamics.n_controls, hidden,
-                                     opts.activation, time_scale=opts.time_scale,
+                                     opts.activation, time_scale=(
+                                         opts.time_scale if opts.time_scale is not None
+                                         else 1.0 / max(spec.horizon, 1)),
                                      generator=gen, init_scale=opts.init_scale,
                                      dtype=self.dtype).to(self.device)
         self.cbf_config = {"weights": opts.weights or spec.weights,
@@ -598,6 +604,13 @@ def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = Non
     Raises:
         UsageError: bad options or paths. TrainingError: NaN/inf (last good model kept).
     """
+    for name, v in (("log_every", log_every), ("progress_every", progress_every)):
+        if not isinstance(v, int) or v < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be a positive integer, got {v!r}.")
+    if not isinstance(checkpoint_every, int) or checkpoint_every < 0:
+        raise UsageError(f"--checkpoint-every must be >= 0 (0: never), got {checkpoint_every!r}.")
+    if checkpoint_every and checkpoint is None:
+        raise UsageError("--checkpoint-every needs a checkpoint path (checkpoint=...).")
     state = None
     if resume is not None:
         state, saved = _load_checkpoint(resume, spec)

@@ -63,6 +63,13 @@ def train(
     hidden: Annotated[str | None, typer.Option(help="Hidden sizes, e.g. 5 or 16,16 (default: "
                                                "the plugin's).")] = None,
     activation: Annotated[str | None, typer.Option(help="Hidden activation.")] = None,
+    time_scale: Annotated[float | None, typer.Option(help="The controller's time input is "
+                                                     "k * this (default 1/horizon; the "
+                                                     "authors: 1).")] = None,
+    init_scale: Annotated[float | None, typer.Option(help="Initial weights U[-s, s].")] = None,
+    cbf_every_step: Annotated[bool | None, typer.Option(
+        "--cbf-every-step/--cbf-stl-branch-only", help="Update lambda and the betas in every "
+        "iteration, or only in the STL branch (the paper).")] = None,
     weights: Annotated[str | None, typer.Option(help="Weighted-average form: squared | "
                                                 "softmax (default: the spec's).")] = None,
     method: Annotated[str | None, typer.Option(help="paper (Algorithm 2) | lagrangian "
@@ -106,6 +113,7 @@ def train(
                     reset_every=reset_every, grad_perf=grad_perf, grad_stl=grad_stl,
                     decide=decide, quantile=quantile, keep_best=keep_best,
                     hidden=parse_hidden(hidden) if hidden else None, activation=activation,
+                    time_scale=time_scale, init_scale=init_scale, cbf_every_step=cbf_every_step,
                     weights=weights, method=method, multiplier=multiplier, seed=seed,
                     device=device, compile=compile_, dtype=dtype,
                     validation_samples=validation_samples)
