@@ -59,7 +59,9 @@ def _model(name: str) -> Path:
 
 def _entry(name: str, path: Path) -> dict:
     assert RESULTS.is_file(), f"{RESULTS.relative_to(ROOT)} is missing. {REGENERATE}"
-    rows = json.loads(RESULTS.read_text(encoding="utf-8"))["rows"]
+    results = json.loads(RESULTS.read_text(encoding="utf-8"))
+    assert not results["quick"], f"{RESULTS.relative_to(ROOT)} holds a --quick run. {REGENERATE}"
+    rows = results["rows"]
     assert name in rows, f"{RESULTS.relative_to(ROOT)} has no row {name}. {REGENERATE}"
     entry = rows[name]
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
