@@ -445,7 +445,7 @@ def figures_for_row(row: Row, s: Settings, model, report, rep: Reporter) -> dict
     figdir.mkdir(parents=True, exist_ok=True)
     figs: dict[str, str] = {}
     sim = simulate(model, n=s.n_traj, seed=s.traj_seed)
-    label = f"{row.name}, trained" + (f" (stlsynth's {row.figure})" if row.figure else "")
+    label = f"{row.name}, trained" + (f" (cf. paper {row.figure})" if row.figure else "")
     p = plot_trajectories(sim, figdir / f"{row.name}_trajectories.png",
                           title=f"{label}\n{_sim_summary(sim)}")
     figs["trajectories"] = rel(p)
@@ -456,13 +456,13 @@ def figures_for_row(row: Row, s: Settings, model, report, rep: Reporter) -> dict
     else:
         figs["log"] = rel(log)
         p = plot_tradeoff(records, figdir / f"{row.name}_tradeoff.png", title=(
-            f"{row.name}: validation performance vs robustness over training"
-            + (f" (stlsynth's {row.tradeoff_figure})" if row.tradeoff_figure else "")))
+            f"{row.name}: performance vs robustness"
+            + (f" (cf. paper {row.tradeoff_figure})" if row.tradeoff_figure else "")))
         figs["tradeoff"] = rel(p)
         if any(not k.startswith("lam") for k in records[0].get("params", {})):
             p = plot_betas(records, figdir / f"{row.name}_betas.png", header, title=(
                 f"{row.name}: disjunction weights over training"
-                + (f" (stlsynth's {row.betas_figure})" if row.betas_figure else "")))
+                + (f" (cf. paper {row.betas_figure})" if row.betas_figure else "")))
             figs["betas"] = rel(p)
     figs["risk"] = rel(plot_risk(report, figdir / f"{row.name}_risk.png"))
     return figs
@@ -497,7 +497,7 @@ def distribution_figure(entries: list[dict], s: Settings) -> str:
         ax.set_ylabel("density")
         ax.legend(fontsize="small")
     fig.suptitle(f"unicycle: distributions over {s.n_val:,} validation scenarios "
-                 "(stlsynth's Fig. 6)")
+                 "(cf. paper Fig. 6)")
     return rel(save_figure(fig, s.out / "figures" / "unicycle_distributions.png"))
 
 
@@ -511,7 +511,7 @@ def untrained_figure(row: Row, s: Settings, model) -> str:
     path = s.out / "figures" / f"{dyn}_untrained_trajectories.png"
     plot_trajectories(sim, path, title=(
         f"{dyn}, untrained controller (initialisation of {row.name}, seed {model.seed})"
-        + (f", stlsynth's {fig}" if fig else "") + f"\n{_sim_summary(sim)}"))
+        + (f", cf. paper {fig}" if fig else "") + f"\n{_sim_summary(sim)}"))
     return rel(path)
 
 
