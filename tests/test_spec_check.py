@@ -403,3 +403,50 @@ def test_needed_steps_agrees_with_the_semantics_horizon(formula):
 
     regions = {"A": Region("A", Name("x")), "B": Region("B", Name("x"), Name("y"))}
     assert needed_steps(formula) == horizon(to_nnf(formula, regions))
+
+
+# ----------------------------------------------------------------------------- nesting depth
+# 3000 levels raised RecursionError ("internal error"); the limit keeps every later stage
+# (inlining, lowering, printing) inside Python's recursion limit.
+
+_HEAD = "signals x, y\nhorizon 3\n"
+
+
+@pytest.mark.parametrize("body", [
+    "spec " + "(" * 3000 + "x > 0" + ")" * 3000,
+    "spec " + "!" * 3000 + "x > 0",
+    "spec " + "F[0,0] " * 3000 + "x > 0",
+    "spec x" + " + 1" * 3000 + " > 0",
+], ids=["parentheses", "negations", "eventually", "sum"])
+def test_runaway_nesting_is_a_located_error(body):
+    msg = check_error(_HEAD + body)
+    assert msg.startswith("t.stl:3:1: This line nests too deeply: stlsynth follows formulas "
+                          "and expressions at most 200 levels deep")
+
+
+def test_nesting_past_the_limit_after_parsing_is_refused():
+    msg = check_error(_HEAD + "region R = x" + " + 1" * 250 + "\nspec in(R)\n")
+    assert msg.startswith("t.stl:3:1: This declaration nests too deeply")
+
+
+def test_named_formulas_deep_when_inlined_are_refused_once():
+    lines = ["formula A0 = x > 0"] + [f"formula A{i} = !A{i - 1}" for i in range(1, 260)]
+    msg = check_error(_HEAD + "\n".join(lines) + "\nspec A259 & y > 0\n")
+    assert msg.count("nests too deeply") == 1
+    assert msg.startswith("t.stl:202:1: This formula, with the named formulas it uses written "
+                          "out, nests too deeply")
+
+
+def test_nesting_at_the_limit_checks_and_evaluates():
+    import torch
+
+    from stlsynth.semantics.exact import exact_robustness
+    from stlsynth.semantics.smooth import SmoothCBF
+
+    lines = ["formula A0 = x > 0"] + [f"formula A{i} = {'!' if i % 2 else 'G[0,1]'} A{i - 1}"
+                                      for i in range(1, 198)]
+    spec = spec_from_text(_HEAD.replace("horizon 3", "horizon 100") + "\n".join(lines)
+                          + "\nspec A197 & y" + " + 1" * 190 + " > 0\n", "t.stl")
+    traj = torch.rand(4, 101, 2, dtype=torch.float64)
+    exact = exact_robustness(spec)(traj)
+    assert bool((SmoothCBF(spec).double()(traj) <= exact + 1e-9).all())

@@ -19,6 +19,7 @@ from types import MappingProxyType
 from stlsynth.errors import Diagnostic, SourcePos, SpecError, UsageError, did_you_mean
 from stlsynth.spec import ast
 from stlsynth.spec.model import BallSet, BoxSet, ParamRange, Region, Reward, Spec
+from stlsynth.spec.parser import MAX_DEPTH, TOO_DEEP
 
 #: Words the formula syntax owns; a state, constant, region or formula may not take them.
 RESERVED = frozenset({"F", "G", "U", "in", "true", "false"})
@@ -364,7 +365,12 @@ class _Checker:
 
     # ------------------------------------------------------------------ declarations
     def run(self, source: str, filename: str | None) -> Spec:
-        decls = self.specfile.decls
+        decls = []
+        for d in self.specfile.decls:
+            if ast_depth(d) > MAX_DEPTH + 1:  # the declaration itself is one level
+                self.err(d.pos, "This declaration " + TOO_DEEP.format(depth=MAX_DEPTH))
+            else:
+                decls.append(d)
         first: dict[type, ast.Decl] = {}
         for d in decls:
             kind = type(d)
@@ -424,13 +430,16 @@ class _Checker:
                 case ast.FormulaDecl():
                     if self.check_name_free(d.name, d.pos, "formula"):
                         self.current_formula = d.name
-                        body = self.formula(d.formula)
+                        body = self._shallow(d, self.formula(d.formula))
+                        if body is None:  # reported; a stand-in keeps its uses quiet
+                            body = ast.BoolConst(True, pos=d.pos)
                         self.current_formula = None
                         self.formulas[d.name] = body
                         self.formula_pos[d.name] = d.pos
                 case ast.SpecDecl() if d is first.get(ast.SpecDecl):
-                    formula = self.formula(d.formula)
-                    self._fits(d, formula, horizon)
+                    formula = self._shallow(d, self.formula(d.formula))
+                    if formula is not None:
+                        self._fits(d, formula, horizon)
 
         if dyn is not None and self.states_known:
             missing = [s for s in self.states if s not in covered]
@@ -459,6 +468,15 @@ class _Checker:
             regions=MappingProxyType(dict(self.regions)), init=tuple(init),
             params=tuple(params), fixed_params=MappingProxyType(fixed), reward=reward,
             weights=weights)
+
+    def _shallow(self, decl: ast.Decl, formula: ast.Formula | None) -> ast.Formula | None:
+        """``formula`` (named formulas inlined) if it nests at most MAX_DEPTH levels, else
+        None and an error at ``decl``: everything downstream recurses over the tree."""
+        if formula is None or ast_depth(formula) <= MAX_DEPTH:
+            return formula
+        self.err(decl.pos, "This formula, with the named formulas it uses written out, "
+                           + TOO_DEEP.format(depth=MAX_DEPTH))
+        return None
 
     def _states(self, dyn, sig) -> None:
         if dyn is not None and sig is not None:
@@ -635,6 +653,23 @@ class _Checker:
             self.err(d.formula.pos or d.pos,
                      f"The formula looks at steps up to {need} but the horizon is {horizon}. "
                      f'Raise it to "horizon {need}" or shorten the intervals.')
+
+
+def ast_depth(node: object) -> int:
+    """Levels of an AST (formula or expression) tree, counted without recursion."""
+    deepest, stack = 0, [(node, 1)]
+    while stack:
+        item, depth = stack.pop()
+        fields = getattr(item, "__dataclass_fields__", None)
+        if fields is None:
+            continue
+        deepest = max(deepest, depth)
+        for name in fields:
+            if name != "pos":
+                value = getattr(item, name)
+                for child in value if isinstance(value, tuple) else (value,):
+                    stack.append((child, depth + 1))
+    return deepest
 
 
 def check_spec(specfile: ast.SpecFile, source: str = "", filename: str | None = None,

@@ -394,17 +394,43 @@ def _syntax_message(exc: UnexpectedInput, text: str) -> tuple[SourcePos, str]:
     return pos, f"{message} {hint}" if hint else message
 
 
+#: What the nesting error says; the checker refuses anything deeper than MAX_DEPTH levels.
+TOO_DEEP = ("nests too deeply: stlsynth follows formulas and expressions at most {depth} "
+            "levels deep (each operator and function call is a level, and so, while reading, "
+            "is each parenthesis). Simplify it.")
+MAX_DEPTH = 200
+
+
+def _longest_line_pos(text: str) -> SourcePos:
+    """Where the longest line starts (the likely home of a runaway nesting)."""
+    lines = text.splitlines() or [""]
+    i = max(range(len(lines)), key=lambda k: len(lines[k]))
+    return SourcePos(i + 1, 1, len(lines[i]) + 1)
+
+
+def _too_deep(text: str, filename: str | None) -> SpecSyntaxError:
+    return SpecSyntaxError([Diagnostic(_longest_line_pos(text),
+                                       "This line " + TOO_DEEP.format(depth=MAX_DEPTH))],
+                           text, filename)
+
+
 def _parse(text: str, filename: str | None, start: str, finish=None):
     try:
         tree = _lark().parse(text, start=start)
     except UnexpectedInput as exc:
         pos, message = _syntax_message(exc, text)
         raise SpecSyntaxError([Diagnostic(pos, message)], text, filename) from None
+    except RecursionError:
+        raise _too_deep(text, filename) from None
     builder = _ToAst()
     try:
         result = builder.transform(tree)
     except VisitError as exc:  # an internal fault inside a transformer method
+        if isinstance(exc.orig_exc, RecursionError):
+            raise _too_deep(text, filename) from None
         raise exc.orig_exc from None
+    except RecursionError:
+        raise _too_deep(text, filename) from None
     if finish is not None:
         result = finish(builder, result)
     if builder.errors:
