@@ -81,6 +81,10 @@ class TrainOptions:
         decide: what the switching rule judges: sample | quantile | mean.
         decide_samples: fresh initial states for ``decide="sample"`` (the paper: 1).
         quantile: the quantile of the batch's J for ``decide="quantile"``.
+        restarts, restart_iters: multi-start: the first ``restarts * restart_iters``
+            iterations train ``restarts`` differently seeded initialisations for
+            ``restart_iters`` each; the rest continues the best of them (feasible on the
+            validation set, then highest performance). ``restarts=1``: a single start.
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
             every iteration, whatever the branch (they only tighten the lower bound J of the
             robustness; the paper updates them in the STL branch only).
@@ -118,6 +122,8 @@ class TrainOptions:
     decide_samples: int = 1
     quantile: float = 0.1
     keep_best: bool = True
+    restarts: int = 4
+    restart_iters: int = 2500
     cbf_every_step: bool = True
     val_every: int = 100
     val_samples: int = 1000
@@ -144,11 +150,11 @@ PAPER_PRESETS: dict[str, dict[str, Any]] = {
     "unicycle": dict(tau=100.0, batch=60, lr=0.1, betas=(0.95, 0.95), bias_correction=False,
                      reset_every=1000, grad_perf="max", grad_stl="max", decide="sample",
                      decide_samples=1, keep_best=False, cbf_every_step=False, init_scale=1.0,
-                     time_scale=1.0, iters=40000),
+                     time_scale=1.0, restarts=1, iters=40000),
     "quadrotor": dict(tau=5e4, batch=20, lr=0.01, betas=(0.99, 0.99), betas_stl=(0.5, 0.5),
                       bias_correction=False, reset_every=400, grad_perf="max", grad_stl="max",
                       decide="sample", decide_samples=1, keep_best=False, cbf_every_step=False,
-                      time_scale=1.0, iters=10000),
+                      time_scale=1.0, restarts=1, iters=10000),
 }
 _PAPER_GENERIC = dict(PAPER_PRESETS["unicycle"])
 PRESETS = ("default", "paper")
@@ -212,6 +218,8 @@ def check_options(o: TrainOptions) -> None:
     need(o.reset_every >= 0, f"--reset-every must be >= 0 (0: never), got {o.reset_every}.")
     need(0 < o.quantile < 1, f"--quantile must be in (0, 1), got {o.quantile}.")
     need(o.decide_samples >= 1, f"--decide-samples must be >= 1, got {o.decide_samples}.")
+    need(o.restarts >= 1 and o.restart_iters >= 1, "--restarts and --restart-iters must be "
+         ">= 1 (--restarts 1: a single start).")
     need(o.val_every >= 1 and o.val_samples >= 1, "--val-every and --val-samples must be >= 1.")
     need(o.validation_samples >= 0, "--validation-samples must be >= 0.")
     need(o.init_scale > 0, f"--init-scale must be positive, got {o.init_scale}.")
@@ -295,6 +303,24 @@ class Problem:
         self.theta_layout = FlatLayout.of(dict(self.controller.named_parameters()))
         self.phi_layout = FlatLayout.of(dict(self.cbf.named_parameters()))
         self.gen = torch.Generator().manual_seed(opts.seed + 1)
+        self._init_ctrl = {k: v.detach().clone() for k, v in self.controller.named_parameters()}
+        self._init_cbf = {k: v.detach().clone() for k, v in self.cbf.named_parameters()}
+
+    def initial_flat(self, start: int) -> tuple[Tensor, Tensor]:
+        """Flat initial ``(theta, phi)`` of multi-start candidate ``start`` (0: the modules'
+        own initialisation from ``seed``)."""
+        if start == 0:
+            return (self.theta_layout.flatten(dict(self._init_ctrl)),
+                    self.phi_layout.flatten(dict(self._init_cbf)))
+        o = self.opts
+        gen = torch.Generator().manual_seed(o.seed + 1_000_003 * start)
+        ctrl = Controller.from_config(self.controller.config(), dtype=self.dtype)
+        ctrl.reset_parameters(gen, o.init_scale)
+        cbf = SmoothCBF(self.spec, lam_init=o.lam_init, beta_init=o.beta_init, generator=gen,
+                        **self.cbf_config)
+        return (self.theta_layout.flatten(dict(ctrl.named_parameters())).to(self.device),
+                self.phi_layout.flatten(dict(cbf.named_parameters())).to(self.device,
+                                                                         self.dtype))
 
     # per-sample forward: flat [M, P], [M, Q] -> perf [M], J [M], traj
     def evaluate(self, theta: Tensor, phi: Tensor, x0: Tensor, p: Mapping[str, Tensor]
@@ -645,6 +671,7 @@ class _Trainer:
         self.t, self.it = 0, 0
         self.branches = dict.fromkeys(BRANCHES, 0)
         self.best: tuple | None = None  # (perf, iteration, theta, phi)
+        self.cand: dict | None = None  # best multi-start candidate so far (score + state)
         self.runtime_before = 0.0
         self.history: list[dict] = []
         self.fixed: tuple | None = None
@@ -665,6 +692,9 @@ class _Trainer:
         if self.best is not None:
             s["best"] = {"perf": self.best[0], "iteration": self.best[1],
                          "theta": self.best[2].cpu(), "phi": self.best[3].cpu()}
+        if self.cand is not None:
+            s["cand"] = {k: (v.cpu() if isinstance(v, Tensor) else v)
+                         for k, v in self.cand.items()}
         if self.fixed is not None:
             s["fixed_x0"] = self.fixed[0].cpu()
             s["fixed_params"] = {k: v.cpu() for k, v in self.fixed[1].items()}
@@ -682,6 +712,9 @@ class _Trainer:
         if b is not None:
             self.best = (float(b["perf"]), int(b["iteration"]), b["theta"].to(dev),
                          b["phi"].to(dev))
+        if s.get("cand") is not None:
+            self.cand = {k: (v.to(dev) if isinstance(v, Tensor) else v)
+                         for k, v in s["cand"].items()}
         if "fixed_x0" in s:
             self.fixed = (s["fixed_x0"].to(dev), {k: v.to(dev)
                                                   for k, v in s["fixed_params"].items()})
@@ -704,6 +737,33 @@ class _Trainer:
         save_model(path, spec=prob.spec, controller=prob.controller, cbf=prob.cbf,
                    cbf_config=prob.cbf_config, options=_plain_options(prob.opts),
                    seed=prob.opts.seed, metrics=metrics, extra=extra)
+
+    def _multistart(self) -> None:
+        """At a candidate boundary: score the candidate that ends, start the next one, or
+        (after the last) continue from the best."""
+        o = self.prob.opts
+        R, K = o.restart_iters, o.restarts
+        if K <= 1 or self.it == 0 or self.it % R or self.it > K * R:
+            return
+        v = self._validate_small()
+        feasible = v["val_stat"] >= o.rho
+        score = [1.0 if feasible else 0.0,
+                 v["val_performance"] if feasible else v["val_stat"]]
+        if self.cand is None or score > self.cand["score"]:
+            self.cand = {"score": score, "start": self.it // R - 1, "theta": self.theta.clone(),
+                         "phi": self.phi.clone(), "m1": self.m1.clone(), "v1": self.v1.clone(),
+                         "m2": self.m2.clone(), "v2": self.v2.clone(), "t": self.t}
+        if self.it < K * R:
+            self.theta, self.phi = self.prob.initial_flat(self.it // R)
+            for buf in (self.m1, self.v1, self.m2, self.v2):
+                buf.zero_()
+            self.t = 0
+        else:
+            c = self.cand
+            self.theta, self.phi = c["theta"].clone(), c["phi"].clone()
+            self.m1, self.v1, self.m2, self.v2 = (c[k].clone() for k in ("m1", "v1", "m2",
+                                                                          "v2"))
+            self.t = int(c["t"])
 
     # ----------------------------------------------------------------- loop
     def _validate_small(self) -> dict:
@@ -738,6 +798,7 @@ class _Trainer:
         dec_n = o.decide_samples
         try:
             while self.it < o.iters:
+                self._multistart()
                 if o.reset_every and self.it % o.reset_every == 0:
                     for buf in (self.m1, self.v1, self.m2, self.v2):
                         buf.zero_()

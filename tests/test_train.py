@@ -165,8 +165,10 @@ def test_short_run_raises_smooth_robustness_above_rho(spec):
     assert sum(r.branches.values()) == 200
 
 
-def test_resume_equals_uninterrupted(spec, tmp_path):
-    kw = dict(FAST, seed=3, reset_every=15)
+@pytest.mark.parametrize("extra", [dict(reset_every=15, restarts=1),
+                                   dict(reset_every=4, restarts=3, restart_iters=6)])
+def test_resume_equals_uninterrupted(spec, tmp_path, extra):
+    kw = dict(FAST, seed=3, **extra)
     full = train(spec, iters=40, **kw)
     ck = tmp_path / "ck.pt"
     first = train(spec, iters=20, checkpoint=ck, checkpoint_every=20, **kw)
@@ -233,6 +235,25 @@ def test_ctrl_c_writes_a_usable_resumable_model(spec, tmp_path):
     assert model.metrics["interrupted"] is True
     more = train(spec, iters=12, resume=out)
     assert more.iterations == 12
+
+
+def test_multistart_continues_the_best_candidate(spec, monkeypatch):
+    import stlsynth.train as T
+
+    seen = []
+    real = T._Trainer._multistart
+
+    def spy(self):
+        before = self.cand
+        real(self)
+        if self.it == 10:  # after the last candidate: the best one's parameters
+            seen.append((self.cand, torch.equal(self.theta, self.cand["theta"])))
+        del before
+
+    monkeypatch.setattr(T._Trainer, "_multistart", spy)
+    r = train(spec, iters=12, restarts=2, restart_iters=5, **FAST)
+    (cand, same), = seen
+    assert same and cand["start"] in (0, 1) and r.iterations == 12
 
 
 def test_lagrangian_runs(spec):
