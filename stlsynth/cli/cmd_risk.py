@@ -39,7 +39,7 @@ def risk(
 
         if plot is not None:
             check_plot_path(plot)
-        with _progress(enabled=err_console.is_terminal) as progress:
+        with _ProgressBar(enabled=err_console.is_terminal) as progress:
             report = estimate_risk(model, n=n, betas=tuple(beta) if beta else DEFAULT_BETAS,
                                    seed=seed, confidence=confidence, chunk=chunk,
                                    workers=workers, device=device, dtype=dtype,
@@ -55,7 +55,7 @@ def risk(
         _print_report(out)
 
 
-class _progress:
+class _ProgressBar:
     """A rich progress bar on stderr (only on a terminal) fed by ``progress(done, total)``."""
 
     def __init__(self, enabled: bool):
