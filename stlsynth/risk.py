@@ -823,7 +823,8 @@ def estimate_risk(model: Any, n: Any = 1_000_000, betas: Iterable[float] = DEFAU
     multiple of :data:`ALIGN`), their exact robustness is added to a
     :class:`RiskAccumulator`, and ``workers > 1`` splits [0, N) over that many local
     processes (spawned, one torch thread each) and merges their summaries. The result is
-    bitwise the same for any chunk size and worker count; memory is O(chunk + tail).
+    bitwise the same for any chunk size and worker count on the CPU (one torch thread per
+    process); memory is O(chunk + tail).
 
     Args:
         model: a model file path or a loaded :class:`~stlsynth.modelfile.TrainedModel`.
