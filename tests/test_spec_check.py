@@ -450,3 +450,19 @@ def test_nesting_at_the_limit_checks_and_evaluates():
     traj = torch.rand(4, 101, 2, dtype=torch.float64)
     exact = exact_robustness(spec)(traj)
     assert bool((SmoothCBF(spec).double()(traj) <= exact + 1e-9).all())
+
+
+def test_utf8_bom_is_not_a_syntax_error(tmp_path):
+    # Windows editors start UTF-8 files with a BOM; it was reported as an unexpected "\ufeff"
+    path = tmp_path / "bom.stl"
+    path.write_bytes(b"\xef\xbb\xbf" + (ROOT / "specs" / "unicycle.stl").read_bytes())
+    spec = load_spec(path)
+    assert spec.formula == load_spec(ROOT / "specs" / "unicycle.stl").formula
+    assert not spec.source.startswith("\ufeff")
+
+
+def test_absurd_horizon_is_refused_quickly():
+    # horizon 1e8 checked in 90 s (a string per beta entry) and simulated for hours
+    msg = check_error("signals x\nhorizon 100000000\nspec F[0,100000000] x > 0\n")
+    assert msg.startswith("t.stl:2:1: A horizon of 100000000 steps is more than stlsynth "
+                          "handles (at most 1,000,000")

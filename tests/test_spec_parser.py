@@ -170,6 +170,16 @@ def test_error_negative_bound_shows_only_the_number():
         "           ^^")
 
 
+@pytest.mark.parametrize("text, hint", [
+    ("spec x ≥ 1", 'Write ">=".'),
+    ("spec ¬(x > 1)", 'Write "!" for not.'),
+    ("spec x > 0 ∧ y > 0", 'Write "&" for and.'),
+    ("const α = 1", "Names and operators are ASCII"),
+])
+def test_error_unicode_symbols_get_the_ascii_spelling(text, hint):
+    assert hint in syntax_error(text).splitlines()[0]
+
+
 def test_error_missing_window():
     assert syntax_error("horizon 3\nspec F in(A)") == (
         't.stl:2:8: syntax error: unexpected keyword "in"; expected "[".\n'

@@ -28,7 +28,7 @@ def read_spec_text(path: str | Path) -> str:
     if p.is_dir():
         raise UsageError(f'"{p}" is a folder, not a spec file. Give a .stl file.')
     try:
-        return p.read_text(encoding="utf-8")
+        return p.read_text(encoding="utf-8-sig")  # a BOM (Windows editors) is not code
     except FileNotFoundError:
         raise UsageError(f'Spec file "{p}" not found. Check the path.') from None
     except UnicodeDecodeError:

@@ -523,6 +523,12 @@ class _Checker:
             return 0
         if decl.steps < 1:
             self.err(decl.pos, "The horizon must be at least 1 step.")
+        elif decl.steps > MAX_HORIZON:
+            self.err(decl.pos, f"A horizon of {decl.steps} steps is more than stlsynth handles "
+                               f"(at most {MAX_HORIZON:,}: trajectories, robustness signals and "
+                               "disjunction weights grow with it, one Python step per step). "
+                               "Use a coarser time step, or check for a typo.")
+            return MAX_HORIZON
         return decl.steps
 
     def _const(self, d: ast.ConstDecl) -> None:
@@ -653,6 +659,10 @@ class _Checker:
             self.err(d.formula.pos or d.pos,
                      f"The formula looks at steps up to {need} but the horizon is {horizon}. "
                      f'Raise it to "horizon {need}" or shorten the intervals.')
+
+
+#: The longest horizon a spec may declare (steps).
+MAX_HORIZON = 1_000_000
 
 
 def ast_depth(node: object) -> int:

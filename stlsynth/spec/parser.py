@@ -306,6 +306,9 @@ _HINTS = {
     "and": 'Write "&" for and.', "or": 'Write "|" for or.', "not": 'Write "!" for not.',
     "implies": 'Write "->" for implies.', "==": "There is no equality; compare with < <= > >=.",
     "=": "There is no equality in formulas; compare with < <= > >=.",
+    "≥": 'Write ">=".', "≤": 'Write "<=".', "∧": 'Write "&" for and.',
+    "∨": 'Write "|" for or.', "¬": 'Write "!" for not.', "→": 'Write "->" for implies.',
+    "⇒": 'Write "->" for implies.', "−": 'Write "-" (ASCII minus).',
 }
 
 
@@ -389,6 +392,8 @@ def _syntax_message(exc: UnexpectedInput, text: str) -> tuple[SourcePos, str]:
         hint = f'Write a single "{value}".'
     if hint is None and value.startswith("-") and "NUMBER" in getattr(exc, "expected", ()):
         hint = "Step counts (horizon, interval bounds) are whole numbers, never negative."
+    if hint is None and value and not value.isascii():
+        hint = "Names and operators are ASCII: letters, digits and _ (e.g. alpha, not α)."
     if hint is None and found.startswith("keyword") and "NAME" in getattr(exc, "expected", ()):
         hint = f'"{value}" is a keyword here and cannot be used as a name.'
     return pos, f"{message} {hint}" if hint else message
