@@ -14,7 +14,7 @@ from torch import Tensor
 
 from stlsynth.controller import Controller
 from stlsynth.dynamics.base import Dynamics
-from stlsynth.errors import UsageError
+from stlsynth.errors import StlsynthError, UsageError
 from stlsynth.sampling import sample_scenarios
 from stlsynth.spec.model import Spec
 
@@ -66,6 +66,53 @@ def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapp
     return torch.stack(xs, dim=1)
 
 
+def _plugin_call(dynamics: Dynamics, what: str, fn, *args):
+    """``fn(*args)``, a plugin method; its own exceptions become a :class:`UsageError`
+    that names the plugin and the method (``--debug`` shows the original traceback)."""
+    try:
+        return fn(*args)
+    except StlsynthError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - user code: any failure is the plugin's
+        raise UsageError(f'Dynamics plugin "{dynamics.name}" failed in {what}: '
+                         f"{type(exc).__name__}: {exc}. Fix the plugin (stlsynth --debug shows "
+                         "the traceback); for a built-in plugin, report a bug.") from exc
+
+
+def _expect(dynamics: Dynamics, what: str, out, like: Tensor, cols: int) -> None:
+    if not isinstance(out, Tensor):
+        raise UsageError(f'Dynamics plugin "{dynamics.name}": {what} returned '
+                         f"{type(out).__name__}, not a tensor [N, {cols}].")
+    if tuple(out.shape) != (like.shape[0], cols) or out.dtype != like.dtype \
+            or out.device != like.device:
+        raise UsageError(f'Dynamics plugin "{dynamics.name}": {what} returned a '
+                         f"{out.dtype} tensor of shape {list(out.shape)} on {out.device}; "
+                         f"expected {like.dtype} [{like.shape[0]}, {cols}] on {like.device} "
+                         "(the dtype and device of its input).")
+
+
+def check_dynamics(spec: Spec, dynamics: Dynamics, controller: Controller,
+                   device: torch.device | str | None = None,
+                   dtype: torch.dtype | None = None) -> None:
+    """Run two seeded scenarios over the whole horizon, calling the plugin's ``bound`` and
+    ``step`` one at a time, so a faulty plugin (an exception, a wrong shape, dtype or
+    device) is reported as its own fault, by name and step, before a long computation.
+    Call it once before :func:`rollout` loops (the loop itself stays check-free, so it
+    compiles)."""
+    ref = next(controller.parameters())
+    device = ref.device if device is None else torch.device(device)
+    dtype = ref.dtype if dtype is None else dtype
+    with torch.no_grad():
+        x, params = sample_scenarios(spec, dynamics, 0, 2, seed=0, dtype=dtype, device=device)
+        for k in range(spec.horizon):
+            raw = controller(x, k)
+            u = _plugin_call(dynamics, f"bound() at step {k}", dynamics.bound, raw)
+            _expect(dynamics, f"bound() at step {k}", u, x, dynamics.n_controls)
+            nxt = _plugin_call(dynamics, f"step() at step {k}", dynamics.step, x, u, params, k)
+            _expect(dynamics, f"step() at step {k}", nxt, x, dynamics.n_states)
+            x = nxt
+
+
 @dataclass(frozen=True)
 class Chunk:
     """Scenarios ``start .. stop-1``: ``x0 [M, n]``, ``params {name: [M]}``,
@@ -92,9 +139,13 @@ def simulate_chunks(spec: Spec, dynamics: Dynamics, controller: Controller, n: i
     ref = next(controller.parameters())
     device = ref.device if device is None else torch.device(device)
     dtype = ref.dtype if dtype is None else dtype
+    if n > 0:
+        check_dynamics(spec, dynamics, controller, device, dtype)
     with torch.no_grad():
         for a in range(start, start + n, chunk_size):
             b = min(a + chunk_size, start + n)
             x0, params = sample_scenarios(spec, dynamics, a, b, seed=seed, dtype=dtype,
                                           device=device)
-            yield Chunk(a, b, x0, params, rollout(dynamics, controller, x0, params, spec.horizon))
+            traj = _plugin_call(dynamics, "a rollout", rollout, dynamics, controller, x0, params,
+                                spec.horizon)
+            yield Chunk(a, b, x0, params, traj)

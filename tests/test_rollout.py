@@ -94,3 +94,43 @@ def test_mismatched_controller_or_states():
         rollout(dyn, _ctrl(Quadrotor()), torch.zeros(2, 3), {"delta": torch.zeros(2)}, 3)
     with pytest.raises(UsageError, match=r"\[N, 3\]"):
         rollout(dyn, _ctrl(dyn), torch.zeros(2, 4), {"delta": torch.zeros(2)}, 3)
+
+
+class _Faulty(Unicycle):
+    """A unicycle whose step misbehaves at step 3 in the way ``mode`` names."""
+
+    mode = "raise"
+
+    def step(self, x, u, p, k):
+        out = super().step(x, u, p, k)
+        if k == 3:
+            if self.mode == "raise":
+                raise ValueError("bad step")
+            if self.mode == "shape":
+                return out[:, :2]
+            if self.mode == "dtype":
+                return out.double()
+            if self.mode == "none":
+                return None
+        return out
+
+
+@pytest.mark.parametrize("mode, message", [
+    ("raise", r'"unicycle" failed in step\(\) at step 3: ValueError: bad step'),
+    ("shape", r"step\(\) at step 3 returned a torch.float32 tensor of shape \[2, 2\]"),
+    ("dtype", r"returned a torch.float64 tensor .* expected torch.float32 \[2, 3\]"),
+    ("none", r"step\(\) at step 3 returned NoneType, not a tensor \[N, 3\]"),
+])
+def test_a_faulty_plugin_is_named_not_an_internal_error(mode, message):
+    # these were "internal error ... a bug in stlsynth" from deep inside the rollout
+    dyn = _Faulty()
+    dyn.mode = mode
+    with pytest.raises(UsageError, match=message):
+        next(simulate_chunks(unicycle_spec(), dyn, _ctrl(dyn), 8))
+
+
+def test_check_dynamics_passes_the_builtins():
+    from stlsynth.rollout import check_dynamics
+
+    for spec, dyn in ((unicycle_spec(), Unicycle()), (quadrotor_spec(), Quadrotor())):
+        check_dynamics(spec, dyn, _ctrl(dyn, dtype=torch.float64))
