@@ -113,3 +113,31 @@ def test_describe_all_reports_a_broken_entry_point(tmp_path, monkeypatch):
     assert infos["di"]["states"] == ["p", "v"] and infos["di"]["target"].startswith("ep_di")
     assert "no_such_module_xyz" in infos["broken"]["error"]
     assert infos["unicycle"]["controls"] == ["v", "w"]
+
+
+# Plugin classes with bad attributes checked fine and failed later as internal errors
+# (KeyError from the plot, a silently wrong parameter range) or confused messages.
+@pytest.mark.parametrize("old, new, message", [
+    ('state_names = ("p", "v")', 'state_names = ("p", "p")', "state_names repeats p"),
+    ('state_names = ("p", "v")', 'state_names = ("p", "v w")', "'v w' is not"),
+    ('state_names = ("p", "v")', 'state_names = "pv"', "must be a tuple of names"),
+    ('position_states = ("p",)', 'position_states = ("q",)', "q, which is not in state_names"),
+    ("default=0.0, lo=0.0, hi=0.1", "default=0.5, lo=0.0, hi=0.1", "lo <= default <= hi"),
+    ("default=0.0, lo=0.0, hi=0.1", "default=0.0, lo=0.2, hi=0.1", "lo <= default <= hi"),
+    ("default_hidden = (8,)", "default_hidden = (0,)", "positive layer sizes"),
+])
+def test_bad_plugin_class_attributes_are_named(tmp_path, old, new, message):
+    src = PLUGIN_SRC.read_text()
+    assert old in src
+    (tmp_path / "di.py").write_text(src.replace(old, new))
+    with pytest.raises(UsageError, match=message):
+        registry.lookup("di.py:DoubleIntegrator", base_dir=tmp_path)
+
+
+def test_plugin_constructor_failure_is_named(tmp_path):
+    src = PLUGIN_SRC.read_text().replace(
+        "    def bound(self, raw):", "    def __init__(self):\n        raise RuntimeError('ctor "
+        "boom')\n\n    def bound(self, raw):")
+    (tmp_path / "di.py").write_text(src)
+    with pytest.raises(UsageError, match="failed in its constructor: RuntimeError: ctor boom"):
+        registry.make("di.py:DoubleIntegrator", base_dir=tmp_path)

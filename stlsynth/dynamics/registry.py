@@ -17,14 +17,16 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import importlib.util
+import re
 import sys
 from functools import lru_cache
 from pathlib import Path
 
-from stlsynth.dynamics.base import Dynamics
+from stlsynth.dynamics.base import Dynamics, ParamInfo
 from stlsynth.errors import UsageError, did_you_mean
 
 ENTRY_POINT_GROUP = "stlsynth.dynamics"
+_IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
 _BUILTINS: dict[str, str] = {
     "unicycle": "stlsynth.dynamics.unicycle:Unicycle",
@@ -121,7 +123,52 @@ def _lookup_cached(name: str, base_dir: str | None) -> type[Dynamics]:
     if not obj.state_names or not obj.control_names:
         raise UsageError(f'Dynamics "{name}" declares no state_names or no control_names. '
                          "Set both class attributes.")
+    fault = _class_fault(obj)
+    if fault:
+        raise UsageError(f'Dynamics "{name}": {fault}.')
     return obj
+
+
+def _names_fault(what: str, names: object) -> str | None:
+    if isinstance(names, str) or not isinstance(names, tuple | list):
+        return f'{what} must be a tuple of names such as ("x", "y"), not {names!r}'
+    bad = [n for n in names if not isinstance(n, str) or not _IDENT.fullmatch(n)]
+    if bad:
+        return (f"{what} must be names of ASCII letters, digits and _ (not starting with a "
+                f"digit); {bad[0]!r} is not")
+    dupes = sorted({n for n in names if list(names).count(n) > 1})
+    if dupes:
+        return f"{what} repeats {', '.join(dupes)}; each name must be unique"
+    return None
+
+
+def _class_fault(cls: type[Dynamics]) -> str | None:
+    """What is wrong with a plugin class's attributes (None if nothing)."""
+    import math
+
+    for what, names in (("state_names", cls.state_names), ("control_names", cls.control_names),
+                        ("params", tuple(cls.params))):
+        fault = _names_fault(what, names)
+        if fault:
+            return fault
+    for pname, info in cls.params.items():
+        if not isinstance(info, ParamInfo):
+            return f'params["{pname}"] must be a ParamInfo(default, lo, hi), not {info!r}'
+        values = (info.lo, info.default, info.hi)
+        if not all(isinstance(v, int | float) and math.isfinite(v) for v in values) \
+                or not info.lo <= info.default <= info.hi:
+            return (f'params["{pname}"] needs finite numbers lo <= default <= hi, got lo '
+                    f"{info.lo!r}, default {info.default!r}, hi {info.hi!r}")
+    unknown = [s for s in cls.position_states if s not in cls.state_names]
+    if unknown:
+        return (f"position_states names {', '.join(map(str, unknown))}, which "
+                f"{'is' if len(unknown) == 1 else 'are'} not in state_names "
+                f"({', '.join(cls.state_names)})")
+    hidden = cls.default_hidden
+    if not isinstance(hidden, tuple | list) or not all(
+            isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden):
+        return f"default_hidden must be a tuple of positive layer sizes, not {hidden!r}"
+    return None
 
 
 def lookup(name: str, base_dir: str | Path | None = None) -> type[Dynamics]:
@@ -133,8 +180,15 @@ lookup.cache_clear = _lookup_cached.cache_clear  # type: ignore[attr-defined]
 
 
 def make(name: str, base_dir: str | Path | None = None) -> Dynamics:
-    """An instance of the plugin named ``name``."""
-    return lookup(name, base_dir)()
+    """An instance of the plugin named ``name`` (a failing constructor is a UsageError)."""
+    cls = lookup(name, base_dir)
+    try:
+        return cls()
+    except Exception as exc:  # noqa: BLE001 - user code: any failure is the plugin's
+        raise UsageError(f'Dynamics plugin "{name}" failed in its constructor: '
+                         f"{type(exc).__name__}: {exc}. A plugin class must be constructible "
+                         "with no arguments; fix it (stlsynth --debug shows the traceback)."
+                         ) from exc
 
 
 def describe_all(base_dir: str | Path | None = None) -> list[dict]:
