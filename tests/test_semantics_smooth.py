@@ -347,3 +347,11 @@ def test_shipped_specs_smooth_is_a_lower_bound(name, scale):
                 prm.copy_(torch.randn(prm.shape, generator=g, dtype=torch.float64) * 2)
         assert (cbf(traj) <= exact + 1e-12).all()
     assert SmoothCBF(spec).weights == spec.weights
+
+
+@pytest.mark.parametrize("kw", [{"lam_init": float("nan")}, {"beta_init": float("inf")},
+                                {"beta_init": {"beta1_F": [float("nan")] * 10}}])
+def test_non_finite_initial_parameters_are_refused(kw):
+    # lam_init=nan was accepted and made every smooth value NaN
+    with pytest.raises(UsageError, match="not finite"):
+        SmoothCBF(unicycle_spec(), **kw)

@@ -84,8 +84,12 @@ class SmoothCBF(nn.Module):
         if generator is None:
             generator = torch.Generator().manual_seed(0)
         for slot in self.slots:
-            self.register_parameter(slot.name, nn.Parameter(
-                self._initial(slot, lam_init, beta_init, generator)))
+            value = self._initial(slot, lam_init, beta_init, generator)
+            if not bool(torch.isfinite(value).all()):
+                what = "lam_init" if slot.kind == "lambda" else "beta_init"
+                raise UsageError(f"{what} for {slot.name} is not finite ({value.tolist()}); "
+                                 "NaN or infinite CBF parameters make every value NaN.")
+            self.register_parameter(slot.name, nn.Parameter(value))
         self._root = _Lowering(problem, self.slots, weights).run(problem.node, 0, 0, ())
 
     @staticmethod
