@@ -89,6 +89,18 @@ def _cast(x0: Tensor, params: Mapping[str, Tensor], dtype: torch.dtype,
             {k: v.to(device=device, dtype=dtype) for k, v in params.items()})
 
 
+#: Seeds are 0 .. MAX_SEED (what torch.Generator.manual_seed accepts as a signed int).
+MAX_SEED = 2**63 - 1
+
+
+def check_seed(seed: object) -> int:
+    """``seed`` if it is an integer in ``0 .. MAX_SEED``, else :class:`UsageError`."""
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= MAX_SEED:
+        raise UsageError(f"The seed must be a whole number from 0 to 2^63 - 1 "
+                         f"({MAX_SEED}), got {seed!r}.")
+    return seed
+
+
 def block_seed(seed: int, block: int) -> int:
     """The 64-bit generator seed of block ``block`` under ``seed``."""
     return int(np.random.SeedSequence([seed, block]).generate_state(1, dtype=np.uint64)[0])
@@ -99,8 +111,7 @@ def sample_scenarios(spec: Spec, dynamics: Dynamics | type[Dynamics], start: int
                      device: torch.device | str = "cpu") -> tuple[Tensor, dict[str, Tensor]]:
     """Scenarios ``start .. stop-1`` under ``seed``: ``x0 [M, n]`` and ``{param: [M]}``,
     ``M = stop - start``; scenario ``i`` depends only on ``(seed, i)``."""
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise UsageError(f"The seed must be a non-negative integer, got {seed!r}.")
+    check_seed(seed)
     if not 0 <= start <= stop:
         raise UsageError(f"Bad scenario range {start}:{stop}; need 0 <= start <= stop.")
     _check(spec, dynamics)

@@ -18,6 +18,7 @@ from stlsynth.errors import UsageError
 from stlsynth.modelfile import MAGIC, TrainedModel, load_model
 from stlsynth.outputs import check_output_path, write_error
 from stlsynth.rollout import CHUNK, resolve_device, simulate_chunks
+from stlsynth.sampling import check_seed
 from stlsynth.spec.model import Spec
 
 
@@ -86,7 +87,7 @@ def fresh_controller(dynamics: Dynamics, hidden: tuple[int, ...] | None = None,
     """An untrained controller with the plugin's default hidden sizes, seeded by ``seed``."""
     return Controller(dynamics.n_states, dynamics.n_controls,
                       tuple(hidden) if hidden else tuple(dynamics.default_hidden), activation,
-                      generator=torch.Generator().manual_seed(seed))
+                      generator=torch.Generator().manual_seed(check_seed(seed)))
 
 
 def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed: int = 0,

@@ -94,8 +94,9 @@ def test_errors_name_the_fault():
                          Unicycle, 0, 3)
     with pytest.raises(UsageError, match="no initial set"):
         sample_scenarios(unicycle_spec(init=()), Unicycle, 0, 3)
-    with pytest.raises(UsageError, match="non-negative integer"):
-        sample_scenarios(unicycle_spec(), Unicycle, 0, 3, seed=-1)
+    for seed in (-1, 2**64, True):  # 2**64 was an internal overflow error in the CLI
+        with pytest.raises(UsageError, match="seed must be a whole number from 0 to 2"):
+            sample_scenarios(unicycle_spec(), Unicycle, 0, 3, seed=seed)
 
 
 @settings(max_examples=40, deadline=None)

@@ -178,3 +178,8 @@ def test_binary_file_that_is_no_model_is_named_as_neither(tmp_path):
     res = _run("simulate", arr)
     assert res.exit_code == 2  # was: 'Spec file "traj.npy" is not UTF-8 text'
     assert "neither a model file" in res.stderr and "nor a spec file" in res.stderr
+
+
+def test_seed_beyond_64_bits_is_a_usage_error():
+    res = _run("simulate", UNI, "--n", 2, "--seed", 2**70)
+    assert res.exit_code == 2 and "from 0 to 2^63 - 1" in res.stderr  # was an internal error
