@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from types import MappingProxyType
+from unittest import mock
 
 import pytest
 import torch
@@ -11,6 +12,7 @@ from handmade_specs import quadrotor_spec, unicycle_spec
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from stlsynth import sampling
 from stlsynth.dynamics.quadrotor import Quadrotor
 from stlsynth.dynamics.unicycle import Unicycle
 from stlsynth.errors import UsageError
@@ -104,9 +106,11 @@ def test_errors_name_the_fault():
 def test_any_chunking_gives_the_same_scenarios(cuts, seed):
     spec = quadrotor_spec()
     bounds = sorted({0, 3000, *cuts})
-    whole, pw = sample_scenarios(spec, Quadrotor, 0, 3000, seed=seed, dtype=torch.float64)
-    parts = [sample_scenarios(spec, Quadrotor, a, b, seed=seed, dtype=torch.float64)
-             for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    # blocks of 512 (not 2^16): cuts then cross block boundaries, and each draw is cheap
+    with mock.patch.object(sampling, "BLOCK", 512):
+        whole, pw = sample_scenarios(spec, Quadrotor, 0, 3000, seed=seed, dtype=torch.float64)
+        parts = [sample_scenarios(spec, Quadrotor, a, b, seed=seed, dtype=torch.float64)
+                 for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
     assert torch.equal(torch.cat([x for x, _ in parts]), whole)
     assert torch.equal(torch.cat([p["delta"] for _, p in parts]), pw["delta"])
     r = (whole - torch.tensor([0.025, 0.025, 0, 0, 0, 0], dtype=torch.float64)).norm(dim=1)
