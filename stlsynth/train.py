@@ -120,7 +120,7 @@ class TrainOptions:
     grad_stl: str = "violators"
     decide: str = "quantile"
     decide_samples: int = 1
-    quantile: float = 0.1
+    quantile: float = 0.03
     keep_best: bool = True
     restarts: int = 4
     restart_iters: int = 2500
