@@ -96,16 +96,16 @@ def _read_npy(p: Path, spec: Spec) -> Traces:
 def _read_csv(p: Path, spec: Spec) -> Traces:
     try:
         with p.open(newline="", encoding="utf-8-sig") as fh:
-            rows = list(csv.reader(fh))
+            lines = fh.read().splitlines()
     except UnicodeDecodeError:
         raise UsageError(f'Trace file "{p}" is not UTF-8 text; give a .csv text file.') from None
-    except (OSError, csv.Error) as exc:
+    except OSError as exc:
         raise UsageError(f'Cannot read trace file "{p}" as CSV: {exc}.') from None
-    rows = [r for r in rows if any(c.strip() for c in r)]
-    if not rows:
+    lines = [ln for ln in lines if ln.strip().strip(",")]
+    if not lines:
         raise UsageError(f'Trace file "{p}" is empty; it needs a header row naming the states '
                          f"({', '.join(spec.states)}) and one row per step.")
-    header = [h.strip() for h in rows[0]]
+    header = [h.strip() for h in next(csv.reader(lines[:1]))]
     id_cols = [h for h in header if h in TRACE_COLUMNS]
     allowed = set(spec.states) | set(TRACE_COLUMNS) | {STEP_COLUMN}
     missing = [s for s in spec.states if s not in header]
@@ -125,51 +125,108 @@ def _read_csv(p: Path, spec: Spec) -> Traces:
         raise UsageError(f'Trace file "{p}": {"; ".join(problems)}. The header must name the '
                          f"states {', '.join(spec.states)}, plus optionally a trace (or id) "
                          "column and a step column.")
-    if len(rows) == 1:
+    if len(lines) == 1:
         raise UsageError(f'Trace file "{p}" has a header but no rows of data.')
     cols = {h: i for i, h in enumerate(header)}
     state_idx = [cols[s] for s in spec.states]
     id_idx = cols[id_cols[0]] if id_cols else None
     step_idx = cols.get(STEP_COLUMN)
-    groups: dict[str, list[list[float]]] = {}
-    steps: dict[str, list[str]] = {}
-    for lineno, row in enumerate(rows[1:], start=2):
-        if len(row) != len(header):
-            raise UsageError(f'Trace file "{p}", line {lineno}: {len(row)} fields but the header '
-                             f"has {len(header)}.")
-        values = []
-        for s, i in zip(spec.states, state_idx, strict=True):
-            cell = row[i].strip()
-            try:
-                values.append(float(cell))
-            except ValueError:
-                raise UsageError(f'Trace file "{p}", line {lineno}, column {s}: "{cell}" is not '
-                                 "a number.") from None
-        key = row[id_idx].strip() if id_idx is not None else "0"
-        groups.setdefault(key, []).append(values)
-        if step_idx is not None:
-            steps.setdefault(key, []).append(row[step_idx].strip())
-    for key, labels in steps.items():
-        expected = [str(k) for k in range(len(labels))]
-        if [_int_text(s) for s in labels] != expected:
-            raise UsageError(f'Trace file "{p}": the step column of trace "{key}" must count '
-                             "0, 1, 2, ... in file order; sort the rows by step.")
-    lengths = {k: len(v) for k, v in groups.items()}
-    if len(set(lengths.values())) > 1:
-        shown = ", ".join(f'"{k}": {n}' for k, n in list(lengths.items())[:6])
-        raise UsageError(f'Trace file "{p}": traces have different numbers of steps ({shown}'
-                         f"{', ...' if len(lengths) > 6 else ''}); every trace needs the same "
-                         "number of rows.")
-    data = np.array(list(groups.values()), dtype=np.float64)
-    return Traces(data, tuple(groups))
+    try:  # all-numeric files (the common case): numpy's C parser, ~20x faster than csv
+        table = np.loadtxt(lines[1:], delimiter=",", dtype=np.float64, ndmin=2)
+        if table.shape[1] != len(header):
+            raise ValueError("column count")
+        values = table[:, state_idx]
+        if id_idx is None:
+            group, names = np.zeros(len(table), dtype=np.int64), ["0"]
+        else:
+            uniq, first, inverse = np.unique(table[:, id_idx], return_index=True,
+                                             return_inverse=True)
+            appearance = np.argsort(first, kind="stable")
+            group = np.argsort(appearance)[inverse]  # groups numbered in order of appearance
+            names = [_number_text(v) for v in uniq[appearance]]
+        steps = None if step_idx is None else table[:, step_idx]
+    except ValueError:  # text ids, quoting, or a fault: the csv module, faults located
+        values, group, names, steps = _parse_rows(p, spec, header, lines, state_idx, id_idx,
+                                                  step_idx)
+    return _group(p, spec, values, group, names, steps)
 
 
-def _int_text(text: str) -> str:
+def _parse_rows(p: Path, spec: Spec, header: list[str], lines: list[str], state_idx: list[int],
+                id_idx: int | None, step_idx: int | None):
+    """Cells of the data rows through the csv module: ``values [R, n]``, trace keys and step
+    labels (None where the column is absent); a ragged row or a non-number is located."""
     try:
-        value = float(text)
+        body = list(csv.reader(lines[1:]))
+    except csv.Error as exc:
+        raise UsageError(f'Cannot read trace file "{p}" as CSV: {exc}.') from None
+    short = next((i for i, r in enumerate(body) if len(r) != len(header)), None)
+    if short is not None:
+        raise UsageError(f'Trace file "{p}", line {short + 2}: {len(body[short])} fields but the '
+                         f"header has {len(header)}.")
+    columns = list(zip(*body, strict=True))  # a tuple of cells per column, parsed in C
+    values = np.empty((len(body), len(spec.states)))
+    for j, (s, i) in enumerate(zip(spec.states, state_idx, strict=True)):
+        try:
+            values[:, j] = np.array(columns[i], dtype=np.float64)
+        except ValueError:
+            line, cell = next((k + 2, c.strip()) for k, c in enumerate(columns[i])
+                              if not _is_number(c))
+            raise UsageError(f'Trace file "{p}", line {line}, column {s}: "{cell}" is not '
+                             "a number.") from None
+    index: dict[str, int] = {}
+    if id_idx is None:
+        group, index["0"] = np.zeros(len(body), dtype=np.int64), 0
+    else:
+        group = np.fromiter((index.setdefault(c.strip(), len(index)) for c in columns[id_idx]),
+                            dtype=np.int64, count=len(body))
+    steps = None
+    if step_idx is not None:  # a step that is no whole number can never match 0, 1, 2, ...
+        steps = np.array([_step_value(c) for c in columns[step_idx]], dtype=np.float64)
+    return values, group, list(index), steps
+
+
+def _group(p: Path, spec: Spec, values: np.ndarray, group: np.ndarray, names: list[str],
+           steps: np.ndarray | None) -> Traces:
+    """Rows ``values [R, n]`` of traces ``group [R]`` (numbered in order of first appearance,
+    named ``names``) into ``[N, steps, n]``; each trace's ``steps`` must count 0, 1, 2, ..."""
+    order = np.argsort(group, kind="stable")  # rows of each trace together, in file order
+    counts = np.bincount(group, minlength=len(names))
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    if steps is not None:
+        expected = np.arange(len(order)) - np.repeat(starts, counts)
+        wrong = steps[order] != expected
+        if wrong.any():
+            key = names[int(group[order][np.argmax(wrong)])]
+            raise UsageError(f'Trace file "{p}": the step column of trace "{key}" must '
+                             "count 0, 1, 2, ... in file order; sort the rows by step.")
+    if len(set(counts.tolist())) > 1:
+        shown = ", ".join(f'"{k}": {counts[g]}' for g, k in enumerate(names[:6]))
+        raise UsageError(f'Trace file "{p}": traces have different numbers of steps ({shown}'
+                         f"{', ...' if len(names) > 6 else ''}); every trace needs the same "
+                         "number of rows.")
+    data = values[order].reshape(len(names), int(counts[0]), len(spec.states))
+    return Traces(data, tuple(names))
+
+
+def _step_value(cell: str) -> float:
+    """A step cell as a number (NaN if it is none)."""
+    try:
+        return float(cell)
     except ValueError:
-        return text
-    return str(int(value)) if value.is_integer() else text
+        return float("nan")
+
+
+def _number_text(value: float) -> str:
+    """A numeric id or step as text: whole numbers without a decimal point."""
+    return str(int(value)) if float(value).is_integer() else repr(float(value))
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _check_values(p: Path, traces: Traces, spec: Spec) -> None:

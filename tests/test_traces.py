@@ -126,3 +126,22 @@ def test_shipped_monitor_example():
     spec = load_spec(ROOT / "specs" / "monitor_example.stl")
     res = read_traces(ROOT / "specs" / "monitor_example.csv", spec)
     assert res.ids == ("a", "b", "c") and res.data.shape == (3, 11, 2)
+
+
+def test_numeric_and_text_csv_paths_agree(tmp_path):
+    # all-numeric files go through numpy's parser (a 44 MB file took 13 s through the csv
+    # module, now about 1 s); files with text ids through csv: the same traces either way
+    rng = np.random.default_rng(4)
+    n, steps = 7, 12
+    rows = [(k, s, *rng.normal(size=2)) for s in range(steps) for k in (5, 2, 9, 0, 3, 8, 1)]
+    numeric = "trace,step,speed,gap\n" + "".join(f"{k},{s},{a!r},{b!r}\n"
+                                                  for k, s, a, b in rows)
+    text = "trace,step,speed,gap\n" + "".join(f"run{k},{s}.0,{a!r},{b!r}\n"
+                                               for k, s, a, b in rows)
+    fast = read_traces(write(tmp_path, "n.csv", numeric), SPEC)
+    slow = read_traces(write(tmp_path, "t.csv", text), SPEC)
+    assert fast.ids == ("5", "2", "9", "0", "3", "8", "1")  # order of first appearance
+    assert slow.ids == tuple(f"run{k}" for k in fast.ids)
+    assert fast.data.shape == (n, steps, 2) and np.array_equal(fast.data, slow.data)
+    want = np.array([[r[2:] for r in rows if r[0] == k] for k in (5, 2, 9, 0, 3, 8, 1)])
+    assert np.array_equal(fast.data, want)  # states in spec order: speed, gap
