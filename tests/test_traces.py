@@ -133,7 +133,8 @@ def test_numeric_and_text_csv_paths_agree(tmp_path):
     # module, now about 1 s); files with text ids through csv: the same traces either way
     rng = np.random.default_rng(4)
     n, steps = 7, 12
-    rows = [(k, s, *rng.normal(size=2)) for s in range(steps) for k in (5, 2, 9, 0, 3, 8, 1)]
+    rows = [(k, s, *rng.normal(size=2).tolist()) for s in range(steps)
+            for k in (5, 2, 9, 0, 3, 8, 1)]
     numeric = "trace,step,speed,gap\n" + "".join(f"{k},{s},{a!r},{b!r}\n"
                                                   for k, s, a, b in rows)
     text = "trace,step,speed,gap\n" + "".join(f"run{k},{s}.0,{a!r},{b!r}\n"
