@@ -335,7 +335,8 @@ def _panel_1d(ax, scene: _Scene) -> None:
         v = scene.eval(inside, ys[:, None])
         if (v >= 0).any():
             ax.contourf(steps[[0, -1]], ys, np.repeat(v[:, None], 2, 1), levels=[0, np.inf],
-                        colors=[color], alpha=0.15)
+                        colors=[color], alpha=0.15,
+                        **({"hatches": ["///"]} if name in scene.avoid else {}))
             ax.text(steps[-1], ys[np.argmax(v)], f" {scene.label(name)}", color=color,
                     va="center")
     order = np.argsort(~scene.sat, kind="stable")
@@ -343,7 +344,10 @@ def _panel_1d(ax, scene: _Scene) -> None:
     ax.add_collection(LineCollection(segs, colors=[scene.colors[i] for i in order],
                                      linewidths=0.8, alpha=0.85))
     ax.scatter(np.zeros(len(scene.x0)), scene.x0[:, 0], s=scene.dot, color=INIT, zorder=5)
-    ax.set_xlim(steps[0], steps[-1])
+    from matplotlib.ticker import MaxNLocator
+
+    ax.set_xlim(steps[0] - 0.3, steps[-1])  # room for the initial states at step 0
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylim(scene.lo[0], scene.hi[0])
     ax.set_xlabel("step")
     ax.set_ylabel(scene.pos_names[0])
