@@ -10,7 +10,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 
 from stlsynth.errors import SpecError, UsageError
 from stlsynth.spec import (
@@ -394,6 +394,8 @@ def test_random_formulas_check_and_need_exactly_their_steps(phi):
 
 @settings(max_examples=150, deadline=None)
 @given(formula=formulas())
+@example(formula=ast.Until(0, 0, ast.Eventually(0, 2, ast.InRegion("A")),
+                           ast.Compare("<", ast.Num(0.0), ast.Num(0.0))))  # U[0,0] counted l
 def test_needed_steps_agrees_with_the_semantics_horizon(formula):
     """The checker's step count and the lowering's horizon are the same number (regression:
     the checker once counted ``l U[a,b] r`` as ``b + max(...)``, one step too many)."""

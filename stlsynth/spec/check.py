@@ -36,7 +36,8 @@ def needed_steps(formula: ast.Formula) -> int:
     """The last step (from 0) that ``formula`` looks at; references must be inlined.
 
     Predicates need 0; ``F/G[a,b] phi`` need ``b + need(phi)``; ``l U[a,b] r`` needs
-    ``max(b - 1 + need(l), b + need(r))`` (``l`` is looked at on steps ``t .. t+b-1`` only);
+    ``max(b - 1 + need(l), b + need(r))`` (``l`` is looked at on steps ``t .. t+b-1`` only,
+    so ``U[0,0]`` needs ``need(r)``);
     Boolean operators take the maximum. Agrees with ``stlsynth.semantics.nnf.horizon``.
     """
     match formula:
@@ -51,6 +52,8 @@ def needed_steps(formula: ast.Formula) -> int:
         case ast.Eventually(b=b, arg=arg) | ast.Always(b=b, arg=arg):
             return b + needed_steps(arg)
         case ast.Until(b=b, left=left, right=right):
+            if b == 0:  # U[0,0] is just its right side: the left is never looked at
+                return needed_steps(right)
             return max(b - 1 + needed_steps(left), b + needed_steps(right))
     raise TypeError(f"needed_steps: not an inlined formula: {formula!r}")
 
