@@ -35,6 +35,7 @@ import json
 import os
 import platform
 import shlex
+import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass, field, fields
@@ -115,6 +116,7 @@ class Settings:
     compile: bool | None
     log_every: int
     argv: list[str]
+    logs: dict[str, Path] = field(default_factory=dict)
 
 
 def parse_args(argv: list[str] | None) -> Settings:
@@ -151,7 +153,19 @@ def parse_args(argv: list[str] | None) -> Settings:
     ap.add_argument("--no-compile", dest="compile", action="store_false")
     ap.add_argument("--log-every", type=int, default=None,
                     help="iterations between training-log records (default 100; --quick 20)")
+    ap.add_argument("--log", action="append", default=None, metavar="ROW=PATH",
+                    help="the JSONL training log of a row's model (e.g. written by stlsynth "
+                         "train --log); copied to <out>/logs/ when its options match the model")
     a = ap.parse_args(argv)
+    logs = {}
+    for item in a.log or []:
+        name, sep, path = item.partition("=")
+        if not sep or not path:
+            from stlsynth.errors import UsageError
+
+            raise UsageError(f'--log needs ROW=PATH, e.g. --log unicycle_rho0.3=run.jsonl; got '
+                             f'"{item}".')
+        logs[name.strip()] = Path(path)
     only: list[str] = []
     for item in a.only or []:
         only += [s.strip() for s in item.split(",") if s.strip()]
@@ -167,7 +181,7 @@ def parse_args(argv: list[str] | None) -> Settings:
         n_traj=a.n_traj, betas=tuple(a.beta) if a.beta else BETAS, risk_seed=a.risk_seed,
         traj_seed=a.traj_seed, workers=a.workers, compile=compile_,
         log_every=a.log_every or (20 if a.quick else 100),
-        argv=list(sys.argv[1:] if argv is None else argv))
+        argv=list(sys.argv[1:] if argv is None else argv), logs=logs)
 
 
 def _count(value: float | None, default: int, what: str) -> int:
@@ -413,7 +427,8 @@ def read_matching_log(row: Row, s: Settings, model) -> tuple[Path | None, dict, 
     from stlsynth.plots.training import read_log
 
     tried = []
-    for cand in log_candidates(row, s):
+    given = s.logs.get(row.name)
+    for cand in ([given] if given else []) + log_candidates(row, s):
         if not cand.is_file():
             continue
         try:
@@ -426,8 +441,21 @@ def read_matching_log(row: Row, s: Settings, model) -> tuple[Path | None, dict, 
         keys = [k for k in mine if k not in ("validation_samples", "compile", "device")]
         if all(logged.get(k) == mine[k] for k in keys) and records[-1]["iteration"] == \
                 model.extra.get("iterations", records[-1]["iteration"]):
+            if given is not None and cand == given:  # keep it with the results
+                dest = s.out / "logs" / f"{row.name}.jsonl"
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                if given.resolve() != dest.resolve():
+                    shutil.copyfile(given, dest)
+                cand = dest
             return cand, header, records, ""
-        tried.append(f"{rel(cand)} belongs to another run (options differ)")
+        differ = [k for k in keys if logged.get(k) != mine[k]] or ["iterations"]
+        if cand == given:
+            from stlsynth.errors import UsageError
+
+            raise UsageError(f'--log {row.name}: "{given}" is the log of another run than '
+                             f"{rel(model_path(row, s))} (different {', '.join(differ[:4])}). "
+                             "Give the log written by the run that made this model.")
+        tried.append(f"{rel(cand)} belongs to another run (different {', '.join(differ[:4])})")
     reason = "; ".join(tried) or ("no training log found (looked for " + ", ".join(
         rel(p) for p in log_candidates(row, s)) + ")")
     return None, {}, [], reason
@@ -794,6 +822,15 @@ def write_markdown(s: Settings, mach: dict, entries: list[dict], started: str,
                  "and robustness (Fig. 6)")):
             if kind == "distributions" and e["name"] != "unicycle_rho0.5":
                 continue
+            restarts = int(e["options"].get("restarts", 1) or 1)
+            if kind in ("tradeoff", "betas") and restarts > 1:
+                r_it = int(e["options"]["restart_iters"])
+                caption += (f". Iterations 1..{restarts * r_it} are {restarts} starts of "
+                            f"{r_it} iterations each (multi-start); the best one continues")
+            best = (e.get("recorded_metrics") or {}).get("best_iteration")
+            if kind == "tradeoff" and best is not None and best != _iters(e):
+                caption += (f". The model is the iterate of iteration {best} (keep-best: the "
+                            "best validated one that keeps the margin), not the last")
             if kind in f:
                 L += [f"**{caption}**", "",
                       f"![{caption}]({os.path.relpath(ROOT / f[kind], out_dir)})", ""]
@@ -867,7 +904,15 @@ def train_command(e: dict) -> str:
 
 def run(s: Settings) -> dict:
     """Everything the script does; returns the results.json content."""
+    from stlsynth.errors import UsageError
+
     rows = select_rows(s.only)
+    for name, path in s.logs.items():
+        select_rows((name,))
+        if name not in {r.name for r in rows}:
+            raise UsageError(f"--log {name}=... names a row this run does not include.")
+        if not path.is_file():
+            raise UsageError(f'--log {name}: "{path}" does not exist.')
     if s.skip_train:
         for row in rows:
             missing_model_check(row, s)

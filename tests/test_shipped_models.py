@@ -223,6 +223,12 @@ def test_reproduce_paper_quick_machinery(tmp_path, capsys):
     assert row["risk"]["levels"] == first["risk"]["levels"]
     assert "tradeoff" in row["figures"]  # the run's own log was found and matched
 
+    # --log: another run's log is refused, not drawn as this model's training
+    other = out / "logs" / "unicycle_rho0.3_lagrangian.jsonl"
+    assert script.main([*TINY, "--out", str(out), "--only", "unicycle_rho0.3", "--skip-train",
+                        "--log", f"unicycle_rho0.3={other}"]) == 2
+    assert "is the log of another run" in capsys.readouterr().err
+
 
 def test_reproduce_paper_errors_exit_2(tmp_path, capsys):
     script = _script()
