@@ -226,3 +226,13 @@ def test_eval_caption_is_not_wrapped(tmp_path):
                              env={"COLUMNS": "100"})
     assert res.exit_code == 0, res.output
     assert "first 2 of 30 shown; --rows N or --json for more" in res.stdout  # was split in two
+
+
+def test_check_says_a_spec_without_reward_cannot_be_trained(tmp_path):
+    # the row said "training can only maximise robustness", but stlsynth train refuses it
+    spec = tmp_path / "norew.stl"
+    spec.write_text("".join(line for line in Path(UNICYCLE).read_text().splitlines(True)
+                            if not line.startswith("reward")))
+    res = CliRunner().invoke(app, ["check", str(spec)], env={"COLUMNS": "120"})
+    assert res.exit_code == 0, res.output
+    assert "none (simulate and risk work; stlsynth train needs one)" in res.stdout

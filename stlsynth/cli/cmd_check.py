@@ -79,7 +79,7 @@ def _check_table(s: dict) -> Table:
         table.add_row("reward", f"sum over steps {r['start']}..{r['end']} of "
                                 f"{r['discount']!r}^k * ({r['expr']})")
     elif s["dynamics"] is not None:
-        table.add_row("reward", "none (training can only maximise robustness)")
+        table.add_row("reward", "none (simulate and risk work; stlsynth train needs one)")
     table.add_row("formula", s["formula"])
     form = "eq. 5, beta^2" if s["weights"] == "squared" else "eq. 6, softmax"
     table.add_row("weights", f"{s['weights']} ({form})")
