@@ -57,6 +57,17 @@ def train(
     = None,
     quantile: Annotated[float | None, typer.Option(help="Quantile of J for --decide "
                                                    "quantile.")] = None,
+    decide_samples: Annotated[int | None, typer.Option(help="Fresh initial states judged by "
+                                                       "--decide sample (worst of them).")]
+    = None,
+    restarts: Annotated[int | None, typer.Option(help="Multi-start: initialisations tried "
+                                                 "(1: a single start).")] = None,
+    restart_iters: Annotated[int | None, typer.Option(help="Iterations per multi-start "
+                                                      "candidate.")] = None,
+    val_every: Annotated[int | None, typer.Option(help="Validate (keep-best) every N "
+                                                  "iterations.")] = None,
+    val_samples: Annotated[int | None, typer.Option(help="Validation samples during "
+                                                    "training.")] = None,
     keep_best: Annotated[bool | None, typer.Option(
         "--keep-best/--keep-last", help="Return the best validated feasible iterate, or the "
         "last one.")] = None,
@@ -112,6 +123,8 @@ def train(
                     betas_stl=_pair(betas_stl, "betas-stl"), bias_correction=bias_correction,
                     reset_every=reset_every, grad_perf=grad_perf, grad_stl=grad_stl,
                     decide=decide, quantile=quantile, keep_best=keep_best,
+                    decide_samples=decide_samples, restarts=restarts,
+                    restart_iters=restart_iters, val_every=val_every, val_samples=val_samples,
                     hidden=parse_hidden(hidden) if hidden else None, activation=activation,
                     time_scale=time_scale, init_scale=init_scale, cbf_every_step=cbf_every_step,
                     weights=weights, method=method, multiplier=multiplier, seed=seed,
