@@ -53,13 +53,9 @@ def _model_path(arg: str | None, tmp: Path) -> Path:
 def numpy_robustness(traj):
     """The unicycle formula by hand in numpy: traj ``[N, 21, 3]`` -> ``[N]``."""
     import numpy as np
+    from handwritten import unicycle_barriers
 
-    x, y = traj[:, :, 0], traj[:, :, 1]
-    x10, y10 = x[:, 1:11], y[:, 1:11]
-    b1 = 1 - 2 / 3 * ((x10 - 2) ** 2 + (y10 - 8) ** 2)
-    b2 = 1 - 2 / 3 * ((x10 - 8) ** 2 + (y10 - 2) ** 2)
-    x20, y20 = x[:, 1:21], y[:, 1:21]
-    b3 = 1 - np.exp(1 - 2 / 3 * ((x20 - 5) ** 2 + (y20 - 5) ** 2))
+    b1, b2, b3 = unicycle_barriers(traj, exp=np.exp)
     return np.minimum(np.maximum(b1.max(1), b2.max(1)), b3.min(1))
 
 

@@ -660,10 +660,13 @@ class _Runner:
 
         import torch
 
+        from stlsynth.rollout import check_dynamics
         from stlsynth.semantics.exact import exact_robustness
 
         self.spec, self.dynamics = model.spec, model.dynamics
         self.controller = copy.deepcopy(model.controller).to(device=device, dtype=dtype).eval()
+        # A faulty plugin is named as such (method, step) before the long loop starts.
+        check_dynamics(self.spec, self.dynamics, self.controller, device=device, dtype=dtype)
         self.robustness = exact_robustness(self.spec)
         self.seed, self.chunk, self.dtype = seed, chunk, dtype
         self.device = torch.device(device)
