@@ -187,6 +187,26 @@ def test_nan_robustness_names_the_scenario(tmp_path):
         estimate_risk(path, n=2_000, betas=(0.9,))
 
 
+def test_a_raising_plugin_is_named_before_the_loop(tmp_path):
+    # was "internal error ... a bug in stlsynth" from deep inside the scenario loop
+    plugin = tmp_path / "rplug.py"
+    plugin.write_text(
+        "from stlsynth.dynamics.unicycle import Unicycle\n"
+        "class Raising(Unicycle):\n"
+        "    name = 'raising'\n"
+        "    def step(self, x, u, p, k):\n"
+        "        if k == 4:\n"
+        "            raise ValueError('broken at 4')\n"
+        "        return super().step(x, u, p, k)\n")
+    text = (ROOT / "specs" / "unicycle.stl").read_text().replace(
+        "dynamics unicycle", "dynamics rplug.py:Raising")
+    spec = spec_from_text(text, str(tmp_path / "r.stl"), tmp_path)
+    path = save_model(tmp_path / "r.pt", spec=spec,
+                      controller=fresh_controller(make("unicycle"), seed=0))
+    with pytest.raises(UsageError, match=r"failed in step\(\) at step 4: ValueError: broken"):
+        estimate_risk(path, n=2_000, betas=(0.9,))
+
+
 def test_parse_count_forms():
     assert parse_count("1e6") == parse_count(1e6) == parse_count("1_000_000") == 10**6
     for bad in ("1.5", "-1", "0", "abc", "nan", True):
