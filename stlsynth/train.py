@@ -81,6 +81,9 @@ class TrainOptions:
         decide: what the switching rule judges: sample | quantile | mean.
         decide_samples: fresh initial states for ``decide="sample"`` (the paper: 1).
         quantile: the quantile of the batch's J for ``decide="quantile"``.
+        revert_margin: when the validation statistic falls below ``rho - revert_margin``
+            (a collapse), go back to the best feasible iterate and zero the moment buffers
+            (None: never).
         restarts, restart_iters: multi-start: the first ``restarts * restart_iters``
             iterations train ``restarts`` differently seeded initialisations for
             ``restart_iters`` each; the rest continues the best of them (feasible on the
@@ -122,6 +125,7 @@ class TrainOptions:
     decide_samples: int = 1
     quantile: float = 0.03
     keep_best: bool = True
+    revert_margin: float | None = None
     restarts: int = 4
     restart_iters: int = 2500
     cbf_every_step: bool = True
@@ -218,6 +222,8 @@ def check_options(o: TrainOptions) -> None:
     need(o.reset_every >= 0, f"--reset-every must be >= 0 (0: never), got {o.reset_every}.")
     need(0 < o.quantile < 1, f"--quantile must be in (0, 1), got {o.quantile}.")
     need(o.decide_samples >= 1, f"--decide-samples must be >= 1, got {o.decide_samples}.")
+    need(o.revert_margin is None or (math.isfinite(o.revert_margin) and o.revert_margin >= 0),
+         f"--revert-margin must be a non-negative number, got {o.revert_margin}.")
     need(o.restarts >= 1 and o.restart_iters >= 1, "--restarts and --restart-iters must be "
          ">= 1 (--restarts 1: a single start).")
     need(o.val_every >= 1 and o.val_samples >= 1, "--val-every and --val-samples must be >= 1.")
@@ -672,6 +678,7 @@ class _Trainer:
         self.branches = dict.fromkeys(BRANCHES, 0)
         self.best: tuple | None = None  # (perf, iteration, theta, phi)
         self.cand: dict | None = None  # best multi-start candidate so far (score + state)
+        self.reverts = 0
         self.runtime_before = 0.0
         self.history: list[dict] = []
         self.fixed: tuple | None = None
@@ -688,6 +695,7 @@ class _Trainer:
              "v1": self.v1.cpu(), "m2": self.m2.cpu(), "v2": self.v2.cpu(), "t": self.t,
              "iteration": self.it, "branches": dict(self.branches),
              "rng": self.prob.gen.get_state(), "runtime_s": self.runtime_before,
+             "reverts": self.reverts,
              "best": None}
         if self.best is not None:
             s["best"] = {"perf": self.best[0], "iteration": self.best[1],
@@ -708,6 +716,7 @@ class _Trainer:
         self.branches = {k: int(v) for k, v in s["branches"].items()}
         self.prob.gen.set_state(s["rng"])
         self.runtime_before = float(s["runtime_s"])
+        self.reverts = int(s.get("reverts", 0))
         b = s.get("best")
         if b is not None:
             self.best = (float(b["perf"]), int(b["iteration"]), b["theta"].to(dev),
@@ -825,7 +834,14 @@ class _Trainer:
                     last_val = self._validate_small()
                     if not math.isfinite(last_val["val_J"]):
                         raise _NonFinite(self.it)
-                    if (o.keep_best and last_val["val_stat"] >= o.rho
+                    if (o.revert_margin is not None and self.best is not None
+                            and last_val["val_stat"] < o.rho - o.revert_margin):
+                        self.theta, self.phi = self.best[2].clone(), self.best[3].clone()
+                        for buf in (self.m1, self.v1, self.m2, self.v2):
+                            buf.zero_()
+                        self.t = 0
+                        self.reverts += 1
+                    elif (o.keep_best and last_val["val_stat"] >= o.rho
                             and (self.best is None or last_val["val_performance"] > self.best[0])):
                         self.best = (last_val["val_performance"], self.it, self.theta.clone(),
                                      self.phi.clone())
@@ -874,7 +890,7 @@ class _Trainer:
         prob.load_flat(theta, phi)
         metrics = validate(prob, theta, phi, o.validation_samples, o.validation_seed)
         metrics.update({"runtime_s": runtime, "iterations": self.it, "best_iteration": best_it,
-                        "interrupted": interrupted})
+                        "interrupted": interrupted, "reverts": self.reverts})
         if out is not None:
             self.save(out, metrics, with_state=interrupted)
         return TrainResult(controller=prob.controller, cbf=prob.cbf, metrics=metrics,

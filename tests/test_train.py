@@ -256,6 +256,28 @@ def test_multistart_continues_the_best_candidate(spec, monkeypatch):
     assert same and cand["start"] in (0, 1) and r.iterations == 12
 
 
+def test_revert_returns_to_the_best_iterate_on_collapse(spec, monkeypatch):
+    import stlsynth.train as T
+
+    calls = {"n": 0}
+    snaps = []
+
+    def fake_validate(self):
+        calls["n"] += 1
+        if calls["n"] > 1:
+            snaps.append(self.theta.clone())  # the state just before the check
+        stat = 1.0 if calls["n"] == 1 else -100.0  # feasible once, then collapsed
+        return {"val_performance": 1.0, "val_J": stat, "val_stat": stat,
+                "val_robustness": stat, "val_satisfied": 1.0}
+
+    monkeypatch.setattr(T._Trainer, "_validate_small", fake_validate)
+    r = train(spec, iters=30, revert_margin=0.5, restarts=1, **FAST)
+    assert r.metrics["reverts"] == 2 and r.best_iteration == 10
+    best = T.FlatLayout.of(dict(r.controller.named_parameters())).flatten(
+        dict(r.controller.named_parameters()))
+    assert not torch.equal(snaps[0], best)  # it had moved on, and was sent back
+
+
 def test_lagrangian_runs(spec):
     r = train(spec, iters=30, method="lagrangian", multiplier=5.0, **FAST)
     assert r.branches == {"perf": 0, "stl": 0, "slow": 0, "lagrangian": 30}
