@@ -790,8 +790,11 @@ def write_markdown(s: Settings, mach: dict, entries: list[dict], started: str,
     if any(not e["trained_here"] for e in entries):
         L += ["Training times of models used as they are (`--skip-train`) are the ones recorded "
               "in the model files.", ""]
-    L += ["Training times: stlsynth on the machine above; the paper's on the authors' "
-          "(MATLAB).", ""]
+    L += ["Training times: wall-clock, stlsynth on the machine above (when other jobs share "
+          "its cores they are upper bounds), the paper's on the authors' machine (MATLAB). "
+          "Multi-start runs spend their first restarts x restart_iters iterations on several "
+          "initialisations and return the best validated iterate (keep-best); see the "
+          "options in `results.json`.", ""]
     L += ["## Table III: risk (lower bounds on robustness)", "",
           "-VaR_beta: at least a fraction beta of the scenarios have robustness >= -VaR; "
           "-CVaR: the mean robustness of the worst (1 - beta) fraction. The bound column is "
