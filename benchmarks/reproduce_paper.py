@@ -421,8 +421,9 @@ def initial_model(row: Row, model):
 
 
 def read_matching_log(row: Row, s: Settings, model) -> tuple[Path | None, dict, list, str]:
-    """The training log of this model (its header's options and seed must match the model's),
-    or None with the reason."""
+    """The training log of this model, or None with the reason: its header must record the
+    model's options (seed included) and iteration count, and its record of the model's iterate
+    the model's CBF parameters."""
     from stlsynth.errors import StlsynthError
     from stlsynth.plots.training import read_log
 
@@ -439,8 +440,12 @@ def read_matching_log(row: Row, s: Settings, model) -> tuple[Path | None, dict, 
         logged = plain_options(header.get("options", {}))
         mine = plain_options(model.options)
         keys = [k for k in mine if k not in ("validation_samples", "compile", "device")]
-        if all(logged.get(k) == mine[k] for k in keys) and records[-1]["iteration"] == \
-                model.extra.get("iterations", records[-1]["iteration"]):
+        differ = [k for k in keys if logged.get(k) != mine[k]]
+        if records[-1]["iteration"] != model.extra.get("iterations", records[-1]["iteration"]):
+            differ.append("iterations")
+        if not differ:
+            differ = _params_differ(model, records)
+        if not differ:
             if given is not None and cand == given:  # keep it with the results
                 dest = s.out / "logs" / f"{row.name}.jsonl"
                 dest.parent.mkdir(parents=True, exist_ok=True)
@@ -448,7 +453,6 @@ def read_matching_log(row: Row, s: Settings, model) -> tuple[Path | None, dict, 
                     shutil.copyfile(given, dest)
                 cand = dest
             return cand, header, records, ""
-        differ = [k for k in keys if logged.get(k) != mine[k]] or ["iterations"]
         if cand == given:
             from stlsynth.errors import UsageError
 
@@ -459,6 +463,22 @@ def read_matching_log(row: Row, s: Settings, model) -> tuple[Path | None, dict, 
     reason = "; ".join(tried) or ("no training log found (looked for " + ", ".join(
         rel(p) for p in log_candidates(row, s)) + ")")
     return None, {}, [], reason
+
+
+def _params_differ(model, records: list[dict]) -> list[str]:
+    """``[]`` if the log's record at the model's iteration (the returned iterate) holds the
+    model's CBF parameters (float32 precision), else what differs."""
+    import numpy as np
+
+    it = model.extra.get("best_iteration", records[-1]["iteration"])
+    rec = next((r for r in records if r["iteration"] == it), None)
+    if rec is None or "params" not in rec:
+        return [f"no record of iteration {it}, the model's iterate"]
+    mine = {k: v.detach().cpu().double().numpy() for k, v in model.cbf.named_parameters()}
+    bad = [k for k, v in rec["params"].items()
+           if k not in mine or not np.allclose(mine[k], np.asarray(v, dtype=np.float64),
+                                                rtol=1e-6, atol=1e-7)]
+    return [f"CBF parameters ({', '.join(bad[:3])}) at iteration {it}"] if bad else []
 
 
 def figures_for_row(row: Row, s: Settings, model, report, rep: Reporter) -> dict:
@@ -738,7 +758,9 @@ def lagrangian_verdict(base: dict, lags: list[dict]) -> list[str]:
         verdict = ("**The paper's claim holds on this run**: no fixed multiplier tried gives "
                    "a controller at least as safe (-VaR at every beta, violation probability) "
                    f"and at least as performant as Algorithm 2 ({summary}).")
-    return lines + ["", verdict]
+    caveat = ("One seed per row, on stlsynth's trainer (multi-start, keep-best and Adam "
+              "shared by both methods), not the authors' code.")
+    return lines + ["", verdict + " " + caveat]
 
 
 def command_line(s: Settings) -> str:

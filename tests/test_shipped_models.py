@@ -228,6 +228,16 @@ def test_reproduce_paper_quick_machinery(tmp_path, capsys):
     assert script.main([*TINY, "--out", str(out), "--only", "unicycle_rho0.3", "--skip-train",
                         "--log", f"unicycle_rho0.3={other}"]) == 2
     assert "is the log of another run" in capsys.readouterr().err
+    # ... also when only the parameters tell (same options: a log edited or of a changed code)
+    lines = (out / "logs" / "unicycle_rho0.3.jsonl").read_text().splitlines()
+    recs = [json.loads(line) for line in lines]
+    for rec in recs[1:]:
+        rec["params"] = {k: (np.asarray(v) + 0.5).tolist() for k, v in rec["params"].items()}
+    forged = tmp_path / "forged.jsonl"
+    forged.write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+    assert script.main([*TINY, "--out", str(out), "--only", "unicycle_rho0.3", "--skip-train",
+                        "--log", f"unicycle_rho0.3={forged}"]) == 2
+    assert "CBF parameters" in capsys.readouterr().err
 
 
 def test_reproduce_paper_errors_exit_2(tmp_path, capsys):
