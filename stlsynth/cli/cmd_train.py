@@ -60,6 +60,9 @@ def train(
     decide_samples: Annotated[int | None, typer.Option(help="Fresh initial states judged by "
                                                        "--decide sample (worst of them).")]
     = None,
+    revert_margin: Annotated[float | None, typer.Option(
+        help="Go back to the best feasible iterate when the validation statistic drops "
+        "below rho minus this (default: never).")] = None,
     restarts: Annotated[int | None, typer.Option(help="Multi-start: initialisations tried "
                                                  "(1: a single start).")] = None,
     restart_iters: Annotated[int | None, typer.Option(help="Iterations per multi-start "
@@ -123,7 +126,7 @@ def train(
                     betas_stl=_pair(betas_stl, "betas-stl"), bias_correction=bias_correction,
                     reset_every=reset_every, grad_perf=grad_perf, grad_stl=grad_stl,
                     decide=decide, quantile=quantile, keep_best=keep_best,
-                    decide_samples=decide_samples, restarts=restarts,
+                    decide_samples=decide_samples, restarts=restarts, revert_margin=revert_margin,
                     restart_iters=restart_iters, val_every=val_every, val_samples=val_samples,
                     hidden=parse_hidden(hidden) if hidden else None, activation=activation,
                     time_scale=time_scale, init_scale=init_scale, cbf_every_step=cbf_every_step,
