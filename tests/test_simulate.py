@@ -105,6 +105,87 @@ def test_plot_2d_and_3d(tmp_path, uni):
         plot_trajectories(uni, tmp_path / "u.jpg2")
 
 
+def _mixed(res, frac: float = 0.25):
+    """``res`` with its lowest-robustness ``frac`` marked violating (the untrained controller
+    violates everywhere; the plot only reads the flags)."""
+    import dataclasses
+
+    cut = np.quantile(res.robustness, frac)
+    return dataclasses.replace(res, satisfied=res.robustness > cut)
+
+
+def _line_layers(ax) -> dict:
+    from matplotlib.collections import LineCollection
+
+    return {c.get_label(): c for c in ax.collections if isinstance(c, LineCollection)
+            and c.get_label() in ("satisfies", "violates")}
+
+
+@pytest.fixture(scope="module")
+def di_spec(tmp_path_factory):
+    """A spec on the 1-position-state double integrator (the tests' user plugin)."""
+    import shutil
+
+    from test_simulate_cli import DI_SPEC
+
+    from stlsynth.dynamics import registry
+
+    d = tmp_path_factory.mktemp("di")
+    (d / "plugins").mkdir()
+    shutil.copy(ROOT / "tests" / "double_integrator.py", d / "plugins" / "di.py")
+    (d / "di.stl").write_text(DI_SPEC)
+    registry.lookup.cache_clear()
+    return d / "di.stl"
+
+
+@pytest.mark.parametrize("which", ["unicycle", "quadrotor", "double integrator"])
+def test_violating_trajectories_are_drawn_on_top_in_every_panel(which, di_spec):
+    from matplotlib.colors import to_rgba
+
+    from stlsynth.plots.common import VIOLATED
+    from stlsynth.plots.trajectories import trajectory_figure
+
+    spec = {"unicycle": UNI, "quadrotor": QUAD, "double integrator": di_spec}[which]
+    res = _mixed(simulate(spec, n=24, seed=3))
+    n_bad = int((~res.satisfied).sum())
+    assert 0 < n_bad < 24
+    fig = trajectory_figure(res)
+    fig.canvas.draw()  # a real draw: 3-D collections project their segments here
+    panels = [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]
+    assert len(panels) == (4 if which == "quadrotor" else 1)
+    for ax in panels:
+        layers = _line_layers(ax)
+        good, bad = layers["satisfies"], layers["violates"]
+        assert len(bad.get_segments()) == n_bad
+        assert len(good.get_segments()) == 24 - n_bad
+        assert all(np.allclose(c, to_rgba(VIOLATED)) for c in bad.get_colors())
+        assert bad.get_zorder() > good.get_zorder()
+        # above the green bundle, region fills and outlines (and the initial set's
+        # outline); only the initial-state dots and labels (zorder >= 5) may cover them
+        below = [a for a in (*ax.collections, *ax.patches) if a is not bad
+                 and a.get_zorder() < 5]
+        assert good in below and len(below) >= 2
+        assert all(a.get_zorder() < bad.get_zorder() for a in below), \
+            [(type(a).__name__, a.get_zorder()) for a in below]
+        if ax.name == "3d":
+            assert not ax.computed_zorder  # depth sorting would undo the layer order
+
+
+def test_capped_plot_keeps_every_violating_trajectory():
+    from stlsynth.plots.trajectories import drawn_subset
+
+    sat = np.ones(1000, bool)
+    sat[[3, 500, 501, 998]] = False
+    keep = drawn_subset(sat, 10)
+    assert keep.size == 10 and np.unique(keep).size == 10
+    assert set(np.flatnonzero(~sat)) <= set(keep)
+    assert np.array_equal(keep, np.sort(keep))
+    assert np.array_equal(drawn_subset(sat, None), np.arange(1000))
+    few = drawn_subset(sat, 3)  # more violators than room: evenly among them
+    assert few.size == 3 and not sat[few].any()
+    assert np.array_equal(drawn_subset(np.zeros(5, bool), 2), [0, 4])
+
+
 def test_model_file_round_trips_the_smooth_cbf(tmp_path, uni):
     from stlsynth.dynamics.unicycle import Unicycle
     from stlsynth.modelfile import load_model
@@ -200,5 +281,10 @@ def test_plot_draws_a_capped_subset_and_says_so(uni):
     scene = _Scene(uni, 10)
     assert scene.traj.shape[0] == scene.x0.shape[0] == 10  # x0 was drawn for all 64
     title = default_title(uni, len(scene.traj))
-    assert title.startswith("unicycle.stl (untrained controller): 10 of 64 trajectories drawn")
+    assert title.startswith("unicycle.stl (untrained controller): 10 of 64 trajectories drawn "
+                            "(10 of the 64 violating)")
+    mixed = _mixed(uni)
+    scene = _Scene(mixed, 20)
+    assert (~scene.sat).sum() == (~mixed.satisfied).sum() == 16
+    assert "20 of 64 trajectories drawn (all 16 violating)" in default_title(mixed, 20)
     assert scene.label("E3") == "E3 (avoid)" and scene.label("E1") == "E1"

@@ -3,10 +3,12 @@
 Regions are drawn as barrier level sets evaluated from the spec (solid: ``inside = 0``,
 dashed: ``outside = 0`` where declared), over a grid of the plugin's position states (other
 states held at the mean initial state). Satisfying trajectories are green, darker for
-higher performance; violating ones red; the initial set dark blue. With three position
-states: a 3-D view (regions as level surfaces, found along rays from each region's
-deepest grid point, so star-shaped regions are drawn exactly) plus the X-Y, Y-Z and X-Z
-projections (the shadow of each region: max of ``inside`` over the hidden axis).
+higher performance; violating ones red, drawn on top of everything but the initial states
+and labels (and always among the drawn ones when the count is capped); the initial set
+dark blue. With three position states: a 3-D view (regions as level surfaces, found along
+rays from each region's deepest grid point, so star-shaped regions are drawn exactly) plus
+the X-Y, Y-Z and X-Z projections (the shadow of each region: max of ``inside`` over the
+hidden axis).
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ from stlsynth.plots.common import (
 from stlsynth.spec.model import BallSet, BoxSet
 
 if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
     from stlsynth.simulate import SimulationResult
 
 
@@ -43,9 +47,7 @@ class _Scene:
         self.spec = spec
         self.pos_names = result.dynamics.plot_states()
         self.idx = [spec.state_index[s] for s in self.pos_names]
-        n = result.trajectories.shape[0]
-        keep = np.arange(n) if max_traj is None or max_traj >= n else \
-            np.linspace(0, n - 1, max_traj).round().astype(int)
+        keep = drawn_subset(result.satisfied, max_traj)
         self.traj = result.trajectories[keep][..., self.idx].astype(np.float64)
         self.sat = result.satisfied[keep]
         self.x0 = result.x0[keep][..., self.idx]
@@ -156,6 +158,22 @@ class _Scene:
         return best[np.nanargmax(v)]
 
 
+def drawn_subset(satisfied: np.ndarray, max_traj: int | None) -> np.ndarray:
+    """Indices (sorted) of the trajectories to draw, at most ``max_traj`` of
+    ``satisfied [N]``: every violating one first (evenly picked if they alone exceed the
+    cap), the rest evenly spread over the satisfying ones."""
+    n = satisfied.shape[0]
+    if max_traj is None or max_traj >= n:
+        return np.arange(n)
+    bad, good = np.flatnonzero(~satisfied), np.flatnonzero(satisfied)
+
+    def even(idx: np.ndarray, k: int) -> np.ndarray:
+        return idx if k >= idx.size else idx[np.linspace(0, idx.size - 1, k).round().astype(int)]
+
+    bad = even(bad, max_traj)
+    return np.sort(np.concatenate((bad, even(good, max_traj - bad.size))))
+
+
 def region_roles(formula) -> dict[str, str]:
     """``"avoid"`` for each region the formula uses only as ``!in(R)`` (after pushing
     negations down: ``!``, and the left side of ``->``, flip), ``"use"`` otherwise."""
@@ -208,6 +226,30 @@ def _ray_boundary(scene: _Scene, fn, c: np.ndarray, rays: np.ndarray) -> np.ndar
 
 
 _HALO = [patheffects.withStroke(linewidth=3, foreground="white")]
+_VIOLATED_EDGE = [patheffects.withStroke(linewidth=2.6, foreground="white")]
+#: Draw order (zorder) of the layers of a trajectory panel, bottom to top.
+Z_REGION, Z_SATISFIED, Z_OUTLINE, Z_VIOLATED, Z_INIT, Z_LABEL = 1, 3, 4, 4.5, 5, 6
+
+
+def _add_lines(ax, scene: _Scene, segs: list[np.ndarray], three_d: bool = False) -> None:
+    """Trajectory polylines ``segs[i] [T+1, d]`` (one per drawn trajectory) as two
+    collections: satisfying ones, then violating ones on top of them and of the region
+    outlines (thicker, opaque, white-edged, so a few stay visible in a crowd of green)."""
+    if three_d:
+        from mpl_toolkits.mplot3d.art3d import Line3DCollection as Lines
+    else:
+        from matplotlib.collections import LineCollection as Lines
+
+    add = ax.add_collection3d if three_d else ax.add_collection
+    for ok, style in ((True, {"linewidths": 0.7 if three_d else 0.8, "alpha": 0.85,
+                              "zorder": Z_SATISFIED}),
+                      (False, {"linewidths": 1.3, "alpha": 1.0, "zorder": Z_VIOLATED,
+                               "path_effects": _VIOLATED_EDGE})):
+        pick = np.flatnonzero(scene.sat == ok)
+        if pick.size:
+            lines = Lines([segs[i] for i in pick], colors=[scene.colors[i] for i in pick],
+                          label="satisfies" if ok else "violates", **style)
+            add(lines)
 
 
 def _region_grids(scene: _Scene) -> tuple[list[np.ndarray], list[tuple]]:
@@ -237,19 +279,20 @@ def _contours_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
         if (vin >= 0).any():
             avoid = name in scene.avoid
             ax.contourf(a, b, vin.T, levels=[0, np.inf], colors=[color], alpha=0.15,
-                        **({"hatches": ["///"]} if avoid else {}))
+                        zorder=Z_REGION, **({"hatches": ["///"]} if avoid else {}))
             ax.contour(a, b, vin.T, levels=[0], colors=[color], linewidths=1.5,
-                       zorder=4)  # outline above the trajectories: visible in a crowd
+                       zorder=Z_OUTLINE)  # above the green bundle: visible in a crowd
             j = np.unravel_index(np.argmax(vin), vin.shape)
             ax.text(a[j[0]], b[j[1]], scene.label(name), color=color, ha="center",
-                    va="center", fontsize=10, fontweight="bold", zorder=6, path_effects=_HALO)
+                    va="center", fontsize=10, fontweight="bold", zorder=Z_LABEL,
+                    path_effects=_HALO)
         if vout is not None:
             vout = vout.min(axis=hidden) if hidden else vout
             if dims[0] > dims[1]:
                 vout = vout.T
             if (vout < 0).any() and (vout >= 0).any():
                 ax.contour(a, b, vout.T, levels=[0], colors=[color], linewidths=1.0,
-                           linestyles="dashed")
+                           linestyles="dashed", zorder=Z_OUTLINE)
 
 
 def _init_outline_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
@@ -260,23 +303,18 @@ def _init_outline_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
         if isinstance(s, BoxSet) and all(n in s.names for n in names):
             i, j = (s.names.index(n) for n in names)
             ax.add_patch(Rectangle((s.lo[i], s.lo[j]), s.hi[i] - s.lo[i], s.hi[j] - s.lo[j],
-                                   fill=False, edgecolor=INIT, linewidth=1.2, zorder=4))
+                                   fill=False, edgecolor=INIT, linewidth=1.2, zorder=Z_OUTLINE))
         elif isinstance(s, BallSet) and all(n in s.names for n in names):
             i, j = (s.names.index(n) for n in names)
             ax.add_patch(Circle((s.center[i], s.center[j]), s.radius, fill=False,
-                                edgecolor=INIT, linewidth=1.2, zorder=4))
-    ax.scatter(scene.x0[:, dims[0]], scene.x0[:, dims[1]], s=scene.dot, color=INIT, zorder=5,
-               linewidths=0)
+                                edgecolor=INIT, linewidth=1.2, zorder=Z_OUTLINE))
+    ax.scatter(scene.x0[:, dims[0]], scene.x0[:, dims[1]], s=scene.dot, color=INIT,
+               zorder=Z_INIT, linewidths=0)
 
 
 def _panel_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
-    from matplotlib.collections import LineCollection
-
     _contours_2d(ax, scene, dims)
-    order = np.argsort(~scene.sat, kind="stable")  # violating ones drawn last, on top
-    segs = [scene.traj[i][:, list(dims)] for i in order]
-    ax.add_collection(LineCollection(segs, colors=[scene.colors[i] for i in order],
-                                     linewidths=0.8, alpha=0.85, zorder=3))
+    _add_lines(ax, scene, list(scene.traj[..., list(dims)]))
     _init_outline_2d(ax, scene, dims)
     ax.set_xlim(scene.lo[dims[0]], scene.hi[dims[0]])
     ax.set_ylim(scene.lo[dims[1]], scene.hi[dims[1]])
@@ -300,22 +338,22 @@ def _level_surface(scene: _Scene, name: str, fn, n_theta: int = 18, n_phi: int =
 
 
 def _panel_3d(ax, scene: _Scene) -> None:
-    from mpl_toolkits.mplot3d.art3d import Line3DCollection
-
+    # mplot3d would re-order artists by depth, which can bury the few violating
+    # trajectories under the green bundle: draw in the fixed layer order instead
+    ax.computed_zorder = False
     for k, (name, inside, _outside) in enumerate(scene.regions):
         color = REGION_COLORS[k % len(REGION_COLORS)]
         surf = _level_surface(scene, name, inside)
         if surf is not None:
             ax.plot_surface(surf[..., 0], surf[..., 1], surf[..., 2], color=color, alpha=0.25,
-                            linewidth=0, shade=True)
+                            linewidth=0, shade=True, zorder=Z_REGION)
             top = np.nanargmax(surf[..., 2])
             p = surf.reshape(-1, 3)[top]
-            ax.text(p[0], p[1], p[2], scene.label(name), color=color, fontweight="bold")
-    order = np.argsort(~scene.sat, kind="stable")
-    ax.add_collection3d(Line3DCollection([scene.traj[i] for i in order],
-                                         colors=[scene.colors[i] for i in order],
-                                         linewidths=0.7, alpha=0.85))
-    ax.scatter(scene.x0[:, 0], scene.x0[:, 1], scene.x0[:, 2], s=scene.dot, color=INIT)
+            ax.text(p[0], p[1], p[2], scene.label(name), color=color, fontweight="bold",
+                    zorder=Z_LABEL, path_effects=_HALO)
+    _add_lines(ax, scene, list(scene.traj), three_d=True)
+    ax.scatter(scene.x0[:, 0], scene.x0[:, 1], scene.x0[:, 2], s=scene.dot, color=INIT,
+               zorder=Z_INIT)
     ax.set_xlim(scene.lo[0], scene.hi[0])
     ax.set_ylim(scene.lo[1], scene.hi[1])
     ax.set_zlim(scene.lo[2], scene.hi[2])
@@ -326,8 +364,6 @@ def _panel_3d(ax, scene: _Scene) -> None:
 
 def _panel_1d(ax, scene: _Scene) -> None:
     """Position against step, regions as bands of the position axis."""
-    from matplotlib.collections import LineCollection
-
     steps = np.arange(scene.traj.shape[1])
     ys = np.linspace(scene.lo[0], scene.hi[0], 400)
     for k, (name, inside, _) in enumerate(scene.regions):
@@ -335,15 +371,12 @@ def _panel_1d(ax, scene: _Scene) -> None:
         v = scene.eval(inside, ys[:, None])
         if (v >= 0).any():
             ax.contourf(steps[[0, -1]], ys, np.repeat(v[:, None], 2, 1), levels=[0, np.inf],
-                        colors=[color], alpha=0.15,
+                        colors=[color], alpha=0.15, zorder=Z_REGION,
                         **({"hatches": ["///"]} if name in scene.avoid else {}))
             ax.text(steps[-1], ys[np.argmax(v)], f" {scene.label(name)}", color=color,
                     va="center")
-    order = np.argsort(~scene.sat, kind="stable")
-    segs = [np.column_stack((steps, scene.traj[i][:, 0])) for i in order]
-    ax.add_collection(LineCollection(segs, colors=[scene.colors[i] for i in order],
-                                     linewidths=0.8, alpha=0.85))
-    ax.scatter(np.zeros(len(scene.x0)), scene.x0[:, 0], s=scene.dot, color=INIT, zorder=5)
+    _add_lines(ax, scene, [np.column_stack((steps, t[:, 0])) for t in scene.traj])
+    ax.scatter(np.zeros(len(scene.x0)), scene.x0[:, 0], s=scene.dot, color=INIT, zorder=Z_INIT)
     from matplotlib.ticker import MaxNLocator
 
     ax.set_xlim(steps[0] - 0.3, steps[-1])  # room for the initial states at step 0
@@ -358,7 +391,8 @@ def _legend(fig, scene: _Scene, axes) -> None:
     from matplotlib.lines import Line2D
 
     handles = [Line2D([], [], color=scene.cmap(0.8), label="satisfies"),
-               Line2D([], [], color=VIOLATED, label="violates"),
+               Line2D([], [], color=VIOLATED, linewidth=1.3, path_effects=_VIOLATED_EDGE,
+                      label="violates"),
                Line2D([], [], color=INIT, marker="o", linestyle="", markersize=3,
                       label="initial states")]
     fig.legend(handles=handles, loc="outside lower center", ncols=3, frameon=False)
@@ -375,21 +409,31 @@ def default_title(result: SimulationResult, drawn: int) -> str:
     what = "trained model" if src.get("kind") == "model" else "untrained controller"
     n = len(result.robustness)
     count = f"{n} trajectories" if drawn >= n else f"{drawn} of {n} trajectories drawn"
+    bad = int((~result.satisfied).sum())
+    if drawn < n and bad:
+        count += (f" (all {bad} violating)" if bad <= drawn else
+                  f" ({drawn} of the {bad} violating)")
     return (f"{name} ({what}): {count}\n{s['satisfied_fraction']:.1%} satisfy, robustness "
             f"mean {s['robustness_mean']:.3g}, min {s['robustness_min']:.3g}")
 
 
 def plot_trajectories(result: SimulationResult, path: str | Path, *,
                       max_traj: int | None = 1000, title: str | None = None) -> Path:
-    """Draw ``result`` (see module docstring) and write it to ``path`` (.png/.pdf/.svg).
+    """Draw ``result`` (:func:`trajectory_figure`) and write it to ``path`` (.png/.pdf/.svg).
 
     Args:
         result: a :class:`~stlsynth.simulate.SimulationResult`.
-        max_traj: draw at most this many trajectories (evenly picked; None: all). The
-            scores in the title are over every trajectory.
+        max_traj: draw at most this many trajectories (every violating one, the rest evenly
+            picked; None: all). The scores in the title are over every trajectory.
         title: figure title (default: :func:`default_title`).
     """
     path = check_plot_path(path)
+    return save_figure(trajectory_figure(result, max_traj=max_traj, title=title), path)
+
+
+def trajectory_figure(result: SimulationResult, *, max_traj: int | None = 1000,
+                      title: str | None = None) -> Figure:
+    """The figure :func:`plot_trajectories` writes (see the module docstring)."""
     scene = _Scene(result, max_traj)
     if title is None:
         title = default_title(result, len(scene.traj))
@@ -417,4 +461,4 @@ def plot_trajectories(result: SimulationResult, path: str | Path, *,
         axes = [ax]
     fig.suptitle(title)
     _legend(fig, scene, axes)
-    return save_figure(fig, path)
+    return fig
