@@ -103,3 +103,29 @@ def test_rebinned_merges_whole_groups():
     e, c = rebinned(edges, counts, max_bars=120)
     assert c.sum() == counts.sum() and c.size <= 120
     assert c[0] == counts[:16].sum() and e[1] - e[0] == 8.0  # 1000 / 16 <= 120 < 1000 / 8
+
+
+def test_risk_figure_names_the_model_and_keeps_the_legend_off_the_bars(model_path):
+    from stlsynth.plots.risk import risk_figure
+    from stlsynth.risk import estimate_risk
+
+    report = estimate_risk(model_path, n=3000, betas=(0.9, 0.99), seed=4)
+    fig = risk_figure(report)
+    (ax,) = fig.axes
+    title = ax.get_title()
+    assert title.startswith("uni.pt: robustness of 3,000 scenarios (seed 4)")
+    assert f"{report.violation.count:,} of 3,000" in title
+    legend = ax.get_legend()
+    labels = [t.get_text() for t in legend.get_texts()]
+    for lv in report.levels:
+        assert f"\N{GREEK SMALL LETTER BETA} {lv.beta:g}: -VaR = {lv.rob_var:.4g}" in labels
+        assert f"\N{GREEK SMALL LETTER BETA} {lv.beta:g}: -CVaR = {lv.rob_cvar:.4g}" in labels
+    # one vertical line per -VaR / -CVaR value at that value, plus the zero line
+    xs = sorted(line.get_xdata()[0] for line in ax.get_lines())
+    values = [v for lv in report.levels for v in (lv.rob_var, lv.rob_cvar)]
+    assert np.allclose(xs, sorted([0.0, *values]))
+    fig.canvas.draw()
+    box, axbox = legend.get_window_extent(), ax.get_window_extent()
+    assert box.x0 >= axbox.x1  # right of the axes: covers no bar
+    assert box.x1 <= fig.bbox.x1 + 1  # and still on the figure
+    assert risk_figure(report, title="mine").axes[0].get_title() == "mine"
