@@ -469,6 +469,9 @@ def compiled_step(prob: Problem) -> tuple[Callable, bool]:
     comp = _STEP_CACHE[key]
     state = {"failed": False}
 
+    def status() -> str:
+        return f"failed, eager: {_COMPILE_FAILURES[-1]}" if state["failed"] else "compiled"
+
     def run(*args):
         if not state["failed"]:
             try:
@@ -478,6 +481,7 @@ def compiled_step(prob: Problem) -> tuple[Callable, bool]:
                 _COMPILE_FAILURES.append(f"{type(exc).__name__}: {str(exc)[:300]}")
         return eager(*args)
 
+    run.status = status  # type: ignore[attr-defined]
     return run, True
 
 
@@ -890,7 +894,8 @@ class _Trainer:
         prob.load_flat(theta, phi)
         metrics = validate(prob, theta, phi, o.validation_samples, o.validation_seed)
         metrics.update({"runtime_s": runtime, "iterations": self.it, "best_iteration": best_it,
-                        "interrupted": interrupted, "reverts": self.reverts})
+                        "interrupted": interrupted, "reverts": self.reverts,
+                        "compile": step.status() if hasattr(step, "status") else "eager"})
         if out is not None:
             self.save(out, metrics, with_state=interrupted)
         return TrainResult(controller=prob.controller, cbf=prob.cbf, metrics=metrics,

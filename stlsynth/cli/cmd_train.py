@@ -208,7 +208,7 @@ def _print_summary(s: dict) -> None:
     if s["interrupted"]:
         t.add_row("interrupted", "yes (Ctrl-C); the model holds the iterate below")
     t.add_row("iterations", f"{s['iterations']} (returned iterate: {s['best_iteration']})")
-    t.add_row("runtime", f"{s['runtime_s']:.1f} s")
+    t.add_row("runtime", f"{s['runtime_s']:.1f} s ({m.get('compile', 'eager')})")
     t.add_row("branches", ", ".join(f"{k} {v}" for k, v in s["branches"].items()))
     if m:
         t.add_row("validation samples", f"{m['samples']} (seed {m['seed']})")
