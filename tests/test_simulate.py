@@ -169,6 +169,24 @@ def test_violating_trajectories_are_drawn_on_top_in_every_panel(which, di_spec):
             [(type(a).__name__, a.get_zorder()) for a in below]
         if ax.name == "3d":
             assert not ax.computed_zorder  # depth sorting would undo the layer order
+        assert bad.get_path_effects() and bad.get_linewidth()[0] > good.get_linewidth()[0]
+
+
+def test_many_violating_trajectories_are_not_emphasised(uni):
+    from stlsynth.plots.trajectories import (
+        _EMPHASISE_MAX,
+        Z_OUTLINE,
+        Z_SATISFIED,
+        trajectory_figure,
+    )
+
+    assert (~uni.satisfied).sum() == 64 > _EMPHASISE_MAX  # untrained: all violate
+    (ax,) = [a for a in trajectory_figure(uni).axes if a.get_label() != "<colorbar>"]
+    bad = _line_layers(ax)["violates"]
+    assert not bad.get_path_effects()  # a white edge on each of many: a striped red mass
+    # above where green ones go, below the region outlines: a red mass leaves them visible
+    assert any(c.get_zorder() == Z_OUTLINE for c in ax.collections)
+    assert Z_SATISFIED < bad.get_zorder() < Z_OUTLINE
 
 
 def test_capped_plot_keeps_every_violating_trajectory():

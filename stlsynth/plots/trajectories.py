@@ -3,12 +3,12 @@
 Regions are drawn as barrier level sets evaluated from the spec (solid: ``inside = 0``,
 dashed: ``outside = 0`` where declared), over a grid of the plugin's position states (other
 states held at the mean initial state). Satisfying trajectories are green, darker for
-higher performance; violating ones red, drawn on top of everything but the initial states
-and labels (and always among the drawn ones when the count is capped); the initial set
-dark blue. With three position states: a 3-D view (regions as level surfaces, found along
-rays from each region's deepest grid point, so star-shaped regions are drawn exactly) plus
-the X-Y, Y-Z and X-Z projections (the shadow of each region: max of ``inside`` over the
-hidden axis).
+higher performance; violating ones red, drawn above them (when few, also above the region
+outlines, thicker and white-edged; when the count is capped, every violating one is drawn);
+the initial set dark blue. With three position states: a 3-D view (regions as level
+surfaces, found along rays from each region's deepest grid point, so star-shaped regions
+are drawn exactly) plus the X-Y, Y-Z and X-Z projections (the shadow of each region: max
+of ``inside`` over the hidden axis).
 """
 
 from __future__ import annotations
@@ -228,23 +228,45 @@ def _ray_boundary(scene: _Scene, fn, c: np.ndarray, rays: np.ndarray) -> np.ndar
 _HALO = [patheffects.withStroke(linewidth=3, foreground="white")]
 _VIOLATED_EDGE = [patheffects.withStroke(linewidth=2.6, foreground="white")]
 #: Draw order (zorder) of the layers of a trajectory panel, bottom to top.
-Z_REGION, Z_SATISFIED, Z_OUTLINE, Z_VIOLATED, Z_INIT, Z_LABEL = 1, 3, 4, 4.5, 5, 6
+Z_REGION, Z_SATISFIED, Z_VIOLATED_MANY, Z_OUTLINE, Z_VIOLATED, Z_INIT, Z_LABEL = \
+    1, 3, 3.5, 4, 4.5, 5, 6
+
+
+#: Up to this many drawn violating trajectories are emphasised (thicker, opaque, white
+#: edge) so a few stay visible in a crowd of green; more would be a striped red mass.
+_EMPHASISE_MAX = 50
+
+
+def _violated_style(scene: _Scene, width: float) -> dict:
+    """``linewidth, alpha, path_effects`` of the violating trajectories (``width``: that
+    of the satisfying ones)."""
+    if (~scene.sat).sum() > _EMPHASISE_MAX:
+        return {"linewidth": width, "alpha": 0.85, "path_effects": []}
+    return {"linewidth": 1.3, "alpha": 1.0, "path_effects": _VIOLATED_EDGE}
+
+
+def _violated_zorder(scene: _Scene) -> float:
+    """Few violating trajectories go above the region outlines too; a red mass of many
+    stays below them (still above the green ones), so the regions remain readable."""
+    return Z_VIOLATED if (~scene.sat).sum() <= _EMPHASISE_MAX else Z_VIOLATED_MANY
 
 
 def _add_lines(ax, scene: _Scene, segs: list[np.ndarray], three_d: bool = False) -> None:
     """Trajectory polylines ``segs[i] [T+1, d]`` (one per drawn trajectory) as two
     collections: satisfying ones, then violating ones on top of them and of the region
-    outlines (thicker, opaque, white-edged, so a few stay visible in a crowd of green)."""
+    outlines (emphasised when few: :data:`_EMPHASISE_MAX`)."""
     if three_d:
         from mpl_toolkits.mplot3d.art3d import Line3DCollection as Lines
     else:
         from matplotlib.collections import LineCollection as Lines
 
     add = ax.add_collection3d if three_d else ax.add_collection
-    for ok, style in ((True, {"linewidths": 0.7 if three_d else 0.8, "alpha": 0.85,
-                              "zorder": Z_SATISFIED}),
-                      (False, {"linewidths": 1.3, "alpha": 1.0, "zorder": Z_VIOLATED,
-                               "path_effects": _VIOLATED_EDGE})):
+    width = 0.7 if three_d else 0.8
+    bad = _violated_style(scene, width)
+    for ok, style in ((True, {"linewidths": width, "alpha": 0.85, "zorder": Z_SATISFIED}),
+                      (False, {"linewidths": bad["linewidth"], "alpha": bad["alpha"],
+                               "path_effects": bad["path_effects"],
+                               "zorder": _violated_zorder(scene)})):
         pick = np.flatnonzero(scene.sat == ok)
         if pick.size:
             lines = Lines([segs[i] for i in pick], colors=[scene.colors[i] for i in pick],
@@ -391,8 +413,8 @@ def _legend(fig, scene: _Scene, axes) -> None:
     from matplotlib.lines import Line2D
 
     handles = [Line2D([], [], color=scene.cmap(0.8), label="satisfies"),
-               Line2D([], [], color=VIOLATED, linewidth=1.3, path_effects=_VIOLATED_EDGE,
-                      label="violates"),
+               Line2D([], [], color=VIOLATED, label="violates",
+                      **_violated_style(scene, 1.5)),
                Line2D([], [], color=INIT, marker="o", linestyle="", markersize=3,
                       label="initial states")]
     fig.legend(handles=handles, loc="outside lower center", ncols=3, frameon=False)
