@@ -167,42 +167,39 @@ def test_chunk_too_large_for_memory_names_one_that_fits(model_path, monkeypatch)
     assert 0 < fit * bytes_per_scenario(spec, 4) < 200 * 2**20
 
 
-def test_nan_robustness_names_the_scenario(tmp_path):
-    plugin = tmp_path / "nanplug.py"
-    plugin.write_text(
+def _model_with_plugin(tmp_path: Path, module: str, cls: str, body: str) -> Path:
+    """A model file whose spec is the unicycle's with ``dynamics module.py:cls``, a Unicycle
+    subclass whose class body is ``body``."""
+    (tmp_path / f"{module}.py").write_text(
         "import torch\n"
         "from stlsynth.dynamics.unicycle import Unicycle\n"
-        "class NanUnicycle(Unicycle):\n"
+        f"class {cls}(Unicycle):\n" + body)
+    text = (ROOT / "specs" / "unicycle.stl").read_text().replace(
+        "dynamics unicycle", f"dynamics {module}.py:{cls}")
+    spec = spec_from_text(text, str(tmp_path / f"{module}.stl"), tmp_path)
+    return save_model(tmp_path / f"{module}.pt", spec=spec,
+                      controller=fresh_controller(make("unicycle"), seed=0))
+
+
+def test_nan_robustness_names_the_scenario(tmp_path):
+    path = _model_with_plugin(tmp_path, "nanplug", "NanUnicycle", (
         "    name = 'nan_unicycle'\n"
         "    def step(self, x, u, p, k):\n"
         "        out = super().step(x, u, p, k)\n"
         "        bad = (p['delta'] > 0.0099).unsqueeze(1)\n"
-        "        return torch.where(bad, torch.full_like(out, float('nan')), out)\n")
-    text = (ROOT / "specs" / "unicycle.stl").read_text().replace(
-        "dynamics unicycle", "dynamics nanplug.py:NanUnicycle")
-    spec = spec_from_text(text, str(tmp_path / "nan.stl"), tmp_path)
-    path = save_model(tmp_path / "nan.pt", spec=spec,
-                      controller=fresh_controller(make("unicycle"), seed=0))
+        "        return torch.where(bad, torch.full_like(out, float('nan')), out)\n"))
     with pytest.raises(UsageError, match=r"Scenario \d+ \(seed 0\) and \d+ more .* NaN"):
         estimate_risk(path, n=2_000, betas=(0.9,))
 
 
 def test_a_raising_plugin_is_named_before_the_loop(tmp_path):
     # was "internal error ... a bug in stlsynth" from deep inside the scenario loop
-    plugin = tmp_path / "rplug.py"
-    plugin.write_text(
-        "from stlsynth.dynamics.unicycle import Unicycle\n"
-        "class Raising(Unicycle):\n"
+    path = _model_with_plugin(tmp_path, "rplug", "Raising", (
         "    name = 'raising'\n"
         "    def step(self, x, u, p, k):\n"
         "        if k == 4:\n"
         "            raise ValueError('broken at 4')\n"
-        "        return super().step(x, u, p, k)\n")
-    text = (ROOT / "specs" / "unicycle.stl").read_text().replace(
-        "dynamics unicycle", "dynamics rplug.py:Raising")
-    spec = spec_from_text(text, str(tmp_path / "r.stl"), tmp_path)
-    path = save_model(tmp_path / "r.pt", spec=spec,
-                      controller=fresh_controller(make("unicycle"), seed=0))
+        "        return super().step(x, u, p, k)\n"))
     with pytest.raises(UsageError, match=r"failed in step\(\) at step 4: ValueError: broken"):
         estimate_risk(path, n=2_000, betas=(0.9,))
 
