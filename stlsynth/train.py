@@ -26,6 +26,13 @@ functional forms.
 ``method="lagrangian"``: the naive objective of eq. (9), ``perf + w * J`` with a fixed
 multiplier ``w`` (``multiplier``), one Adam optimiser, same budget: the baseline the paper
 argues against.
+
+``method="primal-dual"``: the same Lagrangian direction ``mean(G1) + w_t * mean(G2)`` (G2
+with the CBF parameters), one Adam optimiser, but the multiplier is adapted each iteration by
+dual ascent on the margin, ``w_{t+1} = clamp(w_t + dual_lr * (rho - s_t), 0, multiplier_max)``
+with ``s_t`` the switching rule's decision statistic (e.g. the ``quantile`` of the batch's J):
+``w`` grows while the statistic is below ``rho`` and shrinks when it is above. ``w`` is
+training state (carried through the step, checkpoints and the log).
 """
 
 from __future__ import annotations
@@ -51,7 +58,7 @@ from stlsynth.semantics.reward import performance
 from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.spec.model import Spec
 
-METHODS = ("paper", "lagrangian")
+METHODS = ("paper", "lagrangian", "primal-dual")
 GRADS = ("max", "mean", "violators")
 DECIDE = ("sample", "quantile", "mean")
 BRANCHES = ("perf", "stl", "slow")  # the paper's lines 12 (both improved), 14 (STL), 16 (slow)
@@ -100,8 +107,11 @@ class TrainOptions:
             feed the raw step index, ``time_scale=1``).
         weights: weighted-average form (None: the spec's), per_operator_lambda.
         beta_init, lam_init: initial CBF parameters (lam_init None: U[-1, 1]).
-        method: ``paper`` (Algorithm 2) or ``lagrangian`` (eq. 9, fixed multiplier).
-        multiplier: the Lagrangian's fixed multiplier.
+        method: ``paper`` (Algorithm 2), ``lagrangian`` (eq. 9, fixed multiplier) or
+            ``primal-dual`` (eq. 9 with the multiplier adapted by dual ascent on the margin).
+        multiplier: the Lagrangian's fixed multiplier, or primal-dual's initial one (None:
+            :data:`DEFAULT_MULTIPLIER` of the method).
+        dual_lr, multiplier_max: primal-dual's dual step size and the multiplier's cap.
         seed: seeds initialisation and every draw.
         device: cpu | cuda | cuda:N.  compile: use torch.compile.  dtype: float32 | float64.
         validation_samples, validation_seed: the final validation.
@@ -140,7 +150,9 @@ class TrainOptions:
     beta_init: float = 1.0
     lam_init: float | None = None
     method: str = "paper"
-    multiplier: float = 1.0
+    multiplier: float | None = None
+    dual_lr: float = 1.0
+    multiplier_max: float = 1000.0
     seed: int = 0
     device: str = "cpu"
     compile: bool = True
@@ -162,6 +174,13 @@ PAPER_PRESETS: dict[str, dict[str, Any]] = {
 }
 _PAPER_GENERIC = dict(PAPER_PRESETS["unicycle"])
 PRESETS = ("default", "paper")
+#: ``multiplier=None``: the (initial) multiplier per method.
+DEFAULT_MULTIPLIER = {"paper": 0.0, "lagrangian": 1.0, "primal-dual": 10.0}
+
+
+def initial_multiplier(o: TrainOptions) -> float:
+    """The multiplier ``w`` at iteration 0 (the Lagrangian's fixed one)."""
+    return DEFAULT_MULTIPLIER[o.method] if o.multiplier is None else float(o.multiplier)
 
 
 def make_options(spec: Spec | None = None, preset: str | None = None, **overrides: Any
@@ -233,8 +252,13 @@ def check_options(o: TrainOptions) -> None:
          f"--time-scale must be positive, got {o.time_scale}.")
     need(isinstance(o.seed, int) and o.seed >= 0, f"--seed must be a non-negative integer, "
          f"got {o.seed!r}.")
-    need(math.isfinite(o.multiplier) and o.multiplier >= 0,
+    need(o.multiplier is None or (math.isfinite(o.multiplier) and o.multiplier >= 0),
          f"--multiplier must be a non-negative number, got {o.multiplier}.")
+    need(math.isfinite(o.dual_lr) and o.dual_lr >= 0,
+         f"--dual-lr must be a non-negative number, got {o.dual_lr}.")
+    need(math.isfinite(o.multiplier_max) and o.multiplier_max >= initial_multiplier(o),
+         f"--multiplier-max must be a number >= the initial multiplier "
+         f"{initial_multiplier(o)}, got {o.multiplier_max}.")
     if o.hidden is not None:
         need(len(o.hidden) >= 1 and all(int(h) == h and h >= 1 for h in o.hidden),
              f"--hidden must be positive layer sizes such as 5 or 16,16, got {o.hidden}.")
@@ -415,16 +439,24 @@ def make_step(prob: Problem) -> Callable[..., tuple]:
         return prob.evaluate(theta.unsqueeze(0).expand(n, P), phi.unsqueeze(0).expand(n, Q),
                              x0, p)[1]
 
-    def step(theta, phi, m1, v1, m2, v2, t, x0, p, xd, pd):
+    def step(theta, phi, m1, v1, m2, v2, w, t, x0, p, xd, pd):
         G1, G2, perf, J = per_sample(theta, phi, x0, p)
         ok = torch.isfinite(G1).all() & torch.isfinite(G2).all() & torch.isfinite(perf).all() \
             & torch.isfinite(J).all()
         viol = J < rho
-        if o.method == "lagrangian":
-            d = torch.cat([G1.mean(0), G1.new_zeros(Q)]) + o.multiplier * G2.mean(0)
+        if o.method != "lagrangian":
+            if o.decide == "sample":
+                x_dec, p_dec, j0 = xd, pd, J_at(theta, phi, xd, pd)
+            else:
+                x_dec, p_dec, j0 = x0, p, J
+            s0 = _statistic(j0, o.decide, o.quantile)
+        if o.method != "paper":
+            d = torch.cat([G1.mean(0), G1.new_zeros(Q)]) + w * G2.mean(0)
             m2, v2, st = adam(m2, v2, d, b1, b2, t)
             new_theta, new_phi = theta + lr * st[:P], phi + lr * st[P:]
             branch = torch.zeros((), dtype=torch.long)
+            if o.method == "primal-dual":
+                w = (w + o.dual_lr * (rho - s0)).clamp(0.0, o.multiplier_max)
         else:
             d1 = _reduce(G1, o.grad_perf, viol)
             d2 = _reduce(G2, o.grad_stl, viol)
@@ -433,18 +465,13 @@ def make_step(prob: Problem) -> Callable[..., tuple]:
             th_perf = theta + lr * st1
             th_slow = theta + (lr / tau) * st1
             th_stl, ph_stl = theta + lr_stl * st2[:P], phi + lr_stl * st2[P:]
-            if o.decide == "sample":
-                x_dec, p_dec, j0 = xd, pd, J_at(theta, phi, xd, pd)
-            else:
-                x_dec, p_dec, j0 = x0, p, J
-            s0 = _statistic(j0, o.decide, o.quantile)
             s_perf = _statistic(J_at(th_perf, phi, x_dec, p_dec), o.decide, o.quantile)
             branch = switching_rule(s0, s_perf, rho)
             new_theta = torch.where(branch == 0, th_perf, torch.where(branch == 1, th_stl,
                                                                        th_slow))
             new_phi = ph_stl if o.cbf_every_step else torch.where(branch == 1, ph_stl, phi)
         ok = ok & torch.isfinite(new_theta).all() & torch.isfinite(new_phi).all()
-        return (new_theta, new_phi, m1, v1, m2, v2, branch, ok, perf.mean(), J.mean(),
+        return (new_theta, new_phi, m1, v1, m2, v2, w, branch, ok, perf.mean(), J.mean(),
                 viol.to(J.dtype).mean())
 
     return step
@@ -678,6 +705,7 @@ class _Trainer:
         D2 = P + Q
         self.m1, self.v1 = torch.zeros(P, **zeros), torch.zeros(P, **zeros)
         self.m2, self.v2 = torch.zeros(D2, **zeros), torch.zeros(D2, **zeros)
+        self.w = torch.tensor(initial_multiplier(o), **zeros)  # the multiplier (0-dim)
         self.t, self.it = 0, 0
         self.branches = dict.fromkeys(BRANCHES, 0)
         self.best: tuple | None = None  # (perf, iteration, theta, phi)
@@ -696,7 +724,8 @@ class _Trainer:
     # ----------------------------------------------------------------- state
     def snapshot(self) -> dict:
         s = {"theta": self.theta.cpu(), "phi": self.phi.cpu(), "m1": self.m1.cpu(),
-             "v1": self.v1.cpu(), "m2": self.m2.cpu(), "v2": self.v2.cpu(), "t": self.t,
+             "v1": self.v1.cpu(), "m2": self.m2.cpu(), "v2": self.v2.cpu(), "w": self.w.cpu(),
+             "t": self.t,
              "iteration": self.it, "branches": dict(self.branches),
              "rng": self.prob.gen.get_state(), "runtime_s": self.runtime_before,
              "reverts": self.reverts,
@@ -714,8 +743,9 @@ class _Trainer:
 
     def _restore(self, s: dict) -> None:
         dev = self.prob.device
-        for k in ("theta", "phi", "m1", "v1", "m2", "v2"):
-            setattr(self, k, s[k].to(dev))
+        for k in ("theta", "phi", "m1", "v1", "m2", "v2", "w"):
+            if k in s:  # "w": checkpoints of older versions have none (the initial one)
+                setattr(self, k, s[k].to(dev))
         self.t, self.it = int(s["t"]), int(s["iteration"])
         self.branches = {k: int(v) for k, v in s["branches"].items()}
         self.prob.gen.set_state(s["rng"])
@@ -765,17 +795,19 @@ class _Trainer:
         if self.cand is None or score > self.cand["score"]:
             self.cand = {"score": score, "start": self.it // R - 1, "theta": self.theta.clone(),
                          "phi": self.phi.clone(), "m1": self.m1.clone(), "v1": self.v1.clone(),
-                         "m2": self.m2.clone(), "v2": self.v2.clone(), "t": self.t}
+                         "m2": self.m2.clone(), "v2": self.v2.clone(), "w": self.w.clone(),
+                         "t": self.t}
         if self.it < K * R:
             self.theta, self.phi = self.prob.initial_flat(self.it // R)
             for buf in (self.m1, self.v1, self.m2, self.v2):
                 buf.zero_()
+            self.w.fill_(initial_multiplier(self.prob.opts))
             self.t = 0
         else:
             c = self.cand
             self.theta, self.phi = c["theta"].clone(), c["phi"].clone()
-            self.m1, self.v1, self.m2, self.v2 = (c[k].clone() for k in ("m1", "v1", "m2",
-                                                                          "v2"))
+            self.m1, self.v1, self.m2, self.v2, self.w = (c[k].clone() for k in (
+                "m1", "v1", "m2", "v2", "w"))
             self.t = int(c["t"])
 
     # ----------------------------------------------------------------- loop
@@ -819,15 +851,15 @@ class _Trainer:
                 x0, p = self.fixed if self.fixed is not None else prob.draw(o.batch)
                 xd, pd = prob.draw(dec_n) if o.decide == "sample" else (x0[:1], _first(p))
                 self.t += 1
-                (theta, phi, m1, v1, m2, v2, branch, ok, perf_m, J_m, viol) = step(
-                    self.theta, self.phi, self.m1, self.v1, self.m2, self.v2,
+                (theta, phi, m1, v1, m2, v2, w, branch, ok, perf_m, J_m, viol) = step(
+                    self.theta, self.phi, self.m1, self.v1, self.m2, self.v2, self.w,
                     torch.tensor(float(self.t), dtype=prob.dtype), x0, p, xd, pd)
                 if not bool(ok):
                     raise _NonFinite(self.it)
                 self.theta, self.phi = theta, phi
-                self.m1, self.v1, self.m2, self.v2 = m1, v1, m2, v2
+                self.m1, self.v1, self.m2, self.v2, self.w = m1, v1, m2, v2, w
                 self.it += 1
-                b = BRANCHES[int(branch)] if o.method == "paper" else "lagrangian"
+                b = BRANCHES[int(branch)] if o.method == "paper" else o.method
                 self.branches[b] = self.branches.get(b, 0) + 1
                 since[b] = since.get(b, 0) + 1
                 due_val = self.it % o.val_every == 0 or self.it == o.iters
@@ -856,6 +888,7 @@ class _Trainer:
                                                                  time.perf_counter() - t_start, 4),
                            "batch_performance": perf_m.item(), "batch_J": J_m.item(),
                            "batch_below_rho": viol.item(), "branch": b,
+                           "multiplier": self.w.item(),
                            "branches": dict(since),
                            "eta": [float(x) ** 2 + 1 for x in torch.stack(lam).tolist()]
                            if lam else [], **last_val}

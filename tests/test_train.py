@@ -1,6 +1,7 @@
 """Training (Algorithm 2): the switching rule, per-sample gradients against an independent
 vmap(grad) oracle, a short seeded run, resume == uninterrupted, NaN handling, Ctrl-C,
-the Lagrangian baseline, logs and option errors. Eager mode throughout (fast, no compile)."""
+the Lagrangian baseline, the primal-dual multiplier, logs and option errors. Eager mode
+throughout (fast, no compile)."""
 
 from __future__ import annotations
 
@@ -96,10 +97,10 @@ def test_step_takes_the_candidate_of_its_branch(spec, grad_perf, grad_stl, rho, 
                                      cbf_every_step=False)
     o = prob.opts
     P = prob.theta_layout.size
-    out = make_step(prob)(tr.theta, tr.phi, tr.m1, tr.v1, tr.m2, tr.v2, torch.tensor(1.0),
-                          x0, p, xd, pd)
-    theta, phi, branch = out[0], out[1], int(out[6])
-    assert bool(out[7]) and branch in expect
+    out = make_step(prob)(tr.theta, tr.phi, tr.m1, tr.v1, tr.m2, tr.v2, tr.w,
+                          torch.tensor(1.0), x0, p, xd, pd)
+    theta, phi, branch = out[0], out[1], int(out[7])
+    assert bool(out[8]) and branch in expect
     G1, G2 = _oracle_grads(prob, tr.theta, tr.phi, x0, p)
     J = prob.evaluate(tr.theta[None].expand(len(x0), -1), tr.phi[None].expand(len(x0), -1),
                       x0, p)[1]
@@ -128,9 +129,9 @@ def test_step_takes_the_candidate_of_its_branch(spec, grad_perf, grad_stl, rho, 
 
 def test_cbf_every_step_moves_phi_in_the_slow_branch(spec):
     prob, tr, x0, p, xd, pd = _setup(spec, rho=-1e9, cbf_every_step=True, grad_stl="mean")
-    out = make_step(prob)(tr.theta, tr.phi, tr.m1, tr.v1, tr.m2, tr.v2, torch.tensor(1.0),
-                          x0, p, xd, pd)
-    assert int(out[6]) == 2
+    out = make_step(prob)(tr.theta, tr.phi, tr.m1, tr.v1, tr.m2, tr.v2, tr.w,
+                          torch.tensor(1.0), x0, p, xd, pd)
+    assert int(out[7]) == 2
     assert not torch.equal(out[1], tr.phi)
 
 
@@ -166,7 +167,9 @@ def test_short_run_raises_smooth_robustness_above_rho(spec):
 
 
 @pytest.mark.parametrize("extra", [dict(reset_every=15, restarts=1),
-                                   dict(reset_every=4, restarts=3, restart_iters=6)])
+                                   dict(reset_every=4, restarts=3, restart_iters=6),
+                                   dict(method="primal-dual", dual_lr=3.0, reset_every=4,
+                                        restarts=3, restart_iters=6)])
 def test_resume_equals_uninterrupted(spec, tmp_path, extra):
     kw = dict(FAST, seed=3, **extra)
     full = train(spec, iters=40, **kw)
@@ -285,6 +288,41 @@ def test_lagrangian_runs(spec):
     assert r.best_iteration == 30  # no keep-best for the baseline
 
 
+@pytest.mark.parametrize("delta, want", [(1.0, 3.5), (0.25, 3.125), (-1.0, 2.5),
+                                         (-100.0, 0.0)])
+def test_primal_dual_step_moves_the_multiplier_by_the_margin(spec, delta, want):
+    """w rises while the statistic is below rho, falls when above, never below 0; the primal
+    step is the Lagrangian's with the current w (before the dual update)."""
+    kw = dict(method="primal-dual", multiplier=3.0, dual_lr=0.5, seed=5)
+    prob, tr, x0, p, xd, pd = _setup(spec, **kw)
+    n = len(x0)
+    J = prob.evaluate(tr.theta[None].expand(n, -1), tr.phi[None].expand(n, -1), x0, p)[1]
+    stat = torch.quantile(J, prob.opts.quantile).item()
+    prob, tr, x0, p, xd, pd = _setup(spec, rho=stat + delta, **kw)
+    assert tr.w.item() == 3.0
+    out = make_step(prob)(tr.theta, tr.phi, tr.m1, tr.v1, tr.m2, tr.v2, tr.w,
+                          torch.tensor(1.0), x0, p, xd, pd)
+    assert bool(out[8]) and int(out[7]) == 0
+    assert out[6].item() == pytest.approx(want, abs=1e-5)
+    o, P = prob.opts, prob.theta_layout.size
+    G1, G2 = _oracle_grads(prob, tr.theta, tr.phi, x0, p)
+    st = _adam(torch.cat([G1.mean(0), G1.new_zeros(G2.shape[1] - P)]) + 3.0 * G2.mean(0),
+               1.0, o, o.betas)
+    torch.testing.assert_close(out[0], tr.theta + o.lr * st[:P], rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(out[1], tr.phi + o.lr * st[P:], rtol=1e-4, atol=1e-6)
+
+
+def test_primal_dual_runs_logs_the_multiplier_and_keeps_best(spec, tmp_path):
+    jl = tmp_path / "log.jsonl"
+    r = train(spec, iters=30, method="primal-dual", rho=0.3, dual_lr=2.0, restarts=1,
+              log=jl, log_every=5, **FAST)
+    assert r.branches == {"perf": 0, "stl": 0, "slow": 0, "primal-dual": 30}
+    w = [x["multiplier"] for x in map(json.loads, jl.read_text().splitlines()[1:])]
+    assert len(w) == 6 and all(x >= 0 for x in w) and w[0] > 10.0  # starts below the margin
+    assert r.best_iteration % 10 == 0 and r.best_iteration > 0  # keep-best applies
+    assert r.options["multiplier"] is None and r.options["dual_lr"] == 2.0
+
+
 def test_paper_preset_sets_the_authors_settings(spec):
     o = make_options(spec, "paper")
     assert (o.lr, o.tau, o.batch, o.grad_perf, o.decide, o.bias_correction) == \
@@ -321,6 +359,8 @@ def test_logs_jsonl_and_csv(spec, tmp_path):
     (dict(lr=-1.0), "--lr"),
     (dict(betas=(0.9, 1.0)), "--betas"),
     (dict(quantile=1.5), "--quantile"),
+    (dict(method="primal-dual", dual_lr=-1.0), "--dual-lr"),
+    (dict(method="primal-dual", multiplier=20.0, multiplier_max=5.0), "--multiplier-max"),
     (dict(learning_rate=0.1), 'Did you mean "lr_stl"|Unknown training option'),
 ])
 def test_bad_options_raise_usage_errors(spec, kw, match):
@@ -371,3 +411,16 @@ def test_cli_json_summary(tmp_path):
                                  "runtime_s", "iterations"}
     assert load_model(out).metrics["iterations"] == 5
     assert (tmp_path / "figs" / "tradeoff.png").exists()
+
+
+def test_cli_accepts_primal_dual(tmp_path):
+    out = tmp_path / "m.pt"
+    res = runner.invoke(app, ["train", SPEC, "--iters", "4", "--batch", "8", "--no-compile",
+                              "--validation-samples", "50", "--out", str(out), "--json",
+                              "--method", "primal-dual", "--multiplier", "4",
+                              "--dual-lr", "0.5", "--multiplier-max", "50"])
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.stdout)
+    assert s["branches"]["primal-dual"] == 4
+    assert (s["options"]["method"], s["options"]["multiplier"], s["options"]["dual_lr"],
+            s["options"]["multiplier_max"]) == ("primal-dual", 4.0, 0.5, 50.0)

@@ -87,9 +87,15 @@ def train(
     weights: Annotated[str | None, typer.Option(help="Weighted-average form: squared | "
                                                 "softmax (default: the spec's).")] = None,
     method: Annotated[str | None, typer.Option(help="paper (Algorithm 2) | lagrangian "
-                                               "(eq. 9, fixed multiplier).")] = None,
-    multiplier: Annotated[float | None, typer.Option(help="The Lagrangian's fixed "
-                                                     "multiplier.")] = None,
+                                               "(eq. 9, fixed multiplier) | primal-dual "
+                                               "(eq. 9, multiplier by dual ascent).")] = None,
+    multiplier: Annotated[float | None, typer.Option(help="The Lagrangian's fixed multiplier "
+                                                     "(default 1), primal-dual's initial one "
+                                                     "(default 10).")] = None,
+    dual_lr: Annotated[float | None, typer.Option(help="primal-dual: step of the multiplier, "
+                                                  "w += dual_lr * (rho - statistic).")] = None,
+    multiplier_max: Annotated[float | None, typer.Option(help="primal-dual: cap of the "
+                                                         "multiplier.")] = None,
     preset: Annotated[str | None, typer.Option(help="default | paper (Algorithm 2 as printed, "
                                                "the authors' settings).")] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of initialisation and every draw.")]
@@ -130,7 +136,8 @@ def train(
                     restart_iters=restart_iters, val_every=val_every, val_samples=val_samples,
                     hidden=parse_hidden(hidden) if hidden else None, activation=activation,
                     time_scale=time_scale, init_scale=init_scale, cbf_every_step=cbf_every_step,
-                    weights=weights, method=method, multiplier=multiplier, seed=seed,
+                    weights=weights, method=method, multiplier=multiplier, dual_lr=dual_lr,
+                    multiplier_max=multiplier_max, seed=seed,
                     device=device, compile=compile_, dtype=dtype,
                     validation_samples=validation_samples)
         opts = {k: v for k, v in opts.items() if v is not None}
