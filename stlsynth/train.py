@@ -149,7 +149,7 @@ class TrainOptions:
     per_operator_lambda: bool = False
     beta_init: float = 1.0
     lam_init: float | None = None
-    method: str = "paper"
+    method: str = "primal-dual"
     multiplier: float | None = None
     dual_lr: float = 1.0
     multiplier_max: float = 1000.0
@@ -163,14 +163,15 @@ class TrainOptions:
 
 #: ``--preset paper``: Algorithm 2 as printed, with the authors' settings (REFERENCE.md).
 PAPER_PRESETS: dict[str, dict[str, Any]] = {
-    "unicycle": dict(tau=100.0, batch=60, lr=0.1, betas=(0.95, 0.95), bias_correction=False,
-                     reset_every=1000, grad_perf="max", grad_stl="max", decide="sample",
-                     decide_samples=1, keep_best=False, cbf_every_step=False, init_scale=1.0,
-                     time_scale=1.0, restarts=1, iters=40000),
-    "quadrotor": dict(tau=5e4, batch=20, lr=0.01, betas=(0.99, 0.99), betas_stl=(0.5, 0.5),
-                      bias_correction=False, reset_every=400, grad_perf="max", grad_stl="max",
-                      decide="sample", decide_samples=1, keep_best=False, cbf_every_step=False,
-                      time_scale=1.0, restarts=1, iters=10000),
+    "unicycle": dict(method="paper", tau=100.0, batch=60, lr=0.1, betas=(0.95, 0.95),
+                     bias_correction=False, reset_every=1000, grad_perf="max", grad_stl="max",
+                     decide="sample", decide_samples=1, keep_best=False, cbf_every_step=False,
+                     init_scale=1.0, time_scale=1.0, restarts=1, iters=40000),
+    "quadrotor": dict(method="paper", tau=5e4, batch=20, lr=0.01, betas=(0.99, 0.99),
+                      betas_stl=(0.5, 0.5), bias_correction=False, reset_every=400,
+                      grad_perf="max", grad_stl="max", decide="sample", decide_samples=1,
+                      keep_best=False, cbf_every_step=False, time_scale=1.0, restarts=1,
+                      iters=10000),
 }
 _PAPER_GENERIC = dict(PAPER_PRESETS["unicycle"])
 PRESETS = ("default", "paper")

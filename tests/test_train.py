@@ -51,7 +51,7 @@ def test_switching_rule_branches(j_now, j_after, rho, branch):
 
 
 def _setup(spec, **kw):
-    prob = Problem(spec, make_options(spec, **{**FAST, **kw}))
+    prob = Problem(spec, make_options(spec, **{**FAST, "method": "paper", **kw}))
     tr = _Trainer(prob, None)
     x0, p = prob.draw(prob.opts.batch)
     xd, pd = prob.draw(1)
@@ -159,15 +159,16 @@ def test_short_run_raises_smooth_robustness_above_rho(spec):
     ph = prob.phi_layout.flatten(dict(prob.cbf.named_parameters()))
     J0 = prob.evaluate(th.expand(n, -1), ph.expand(n, -1), x0, p)[1].mean().item()
     assert J0 < rho  # the random start violates the margin
-    r = train(spec, iters=200, rho=rho, seed=0, **FAST)
+    r = train(spec, iters=200, rho=rho, seed=0, method="paper", **FAST)
     assert r.metrics["E_J"] >= rho
     assert r.metrics["E_robustness"] >= r.metrics["E_J"] - 1e-6  # J is a lower bound
     assert r.metrics["satisfied"] > 0.95
     assert sum(r.branches.values()) == 200
 
 
-@pytest.mark.parametrize("extra", [dict(reset_every=15, restarts=1),
-                                   dict(reset_every=4, restarts=3, restart_iters=6),
+@pytest.mark.parametrize("extra", [dict(method="paper", reset_every=15, restarts=1),
+                                   dict(method="paper", reset_every=4, restarts=3,
+                                        restart_iters=6),
                                    dict(method="primal-dual", dual_lr=3.0, reset_every=4,
                                         restarts=3, restart_iters=6)])
 def test_resume_equals_uninterrupted(spec, tmp_path, extra):
@@ -325,8 +326,9 @@ def test_primal_dual_runs_logs_the_multiplier_and_keeps_best(spec, tmp_path):
 
 def test_paper_preset_sets_the_authors_settings(spec):
     o = make_options(spec, "paper")
-    assert (o.lr, o.tau, o.batch, o.grad_perf, o.decide, o.bias_correction) == \
-        (0.1, 100.0, 60, "max", "sample", False)
+    assert (o.method, o.lr, o.tau, o.batch, o.grad_perf, o.decide, o.bias_correction) == \
+        ("paper", 0.1, 100.0, 60, "max", "sample", False)
+    assert make_options(spec).method == "primal-dual"  # the default
     q = make_options(load_spec("specs/quadrotor.stl"), "paper", tau=10.0)
     assert (q.lr, q.batch, q.betas_stl, q.reset_every, q.tau) == (0.01, 20, (0.5, 0.5), 400, 10.0)
 
@@ -335,7 +337,7 @@ def test_logs_jsonl_and_csv(spec, tmp_path):
     from stlsynth.plots.training import plot_training, read_log
 
     jl = tmp_path / "log.jsonl"
-    r = train(spec, iters=20, log=jl, log_every=5, **FAST)
+    r = train(spec, iters=20, log=jl, log_every=5, method="paper", **FAST)
     header, recs = read_log(jl)
     assert [x["iteration"] for x in recs] == [5, 10, 15, 20]
     names = {d["name"] for d in header["cbf_params"]}

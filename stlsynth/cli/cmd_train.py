@@ -1,4 +1,5 @@
-"""``stlsynth train``: learn a controller with the paper's Algorithm 2 (or the Lagrangian)."""
+"""``stlsynth train``: learn a controller (primal-dual, the paper's Algorithm 2, the
+Lagrangian)."""
 
 from __future__ import annotations
 
@@ -120,7 +121,7 @@ def train(
     = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
-    """Train a controller for SPEC with the paper's risk-aware Algorithm 2."""
+    """Train a controller for SPEC: primal-dual (default) or the paper's Algorithm 2."""
     with handle_errors():
         from stlsynth.controller import parse_hidden
         from stlsynth.spec import load_spec
