@@ -51,6 +51,7 @@ from torch import Tensor
 from stlsynth.controller import Controller
 from stlsynth.dynamics.registry import make as make_dynamics
 from stlsynth.errors import TrainingError, UsageError, did_you_mean
+from stlsynth.outputs import check_output_path, write_error
 from stlsynth.rollout import resolve_device, rollout
 from stlsynth.sampling import sample_batch, sample_scenarios
 from stlsynth.semantics.exact import exact_robustness
@@ -597,15 +598,13 @@ class _Log:
         self.path, self.fh, self.csv_cols = path, None, None
         if path is None:
             return
-        if path.suffix.lower() not in (".jsonl", ".csv"):
-            raise UsageError(f'Cannot write a training log to "{path}": use a name ending in '
-                             ".jsonl or .csv.")
-        if not path.parent.is_dir():
-            raise UsageError(f'Cannot write a training log to "{path}": folder '
-                             f'"{path.parent}" does not exist.')
+        check_output_path(path, (".jsonl", ".csv"), "a training log")
         self.csv = path.suffix.lower() == ".csv"
         exists = append and path.exists()
-        self.fh = path.open("a" if exists else "w", encoding="utf-8")
+        try:
+            self.fh = path.open("a" if exists else "w", encoding="utf-8")
+        except OSError as exc:
+            raise write_error(path, "a training log", exc) from None
         if not exists and not self.csv:
             self.write_raw({"type": "header", **header})
 
@@ -683,9 +682,12 @@ def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = Non
     opts = make_options(spec, preset, **options)
     if opts.method == "lagrangian" and opts.keep_best is True and "keep_best" not in options:
         opts = replace(opts, keep_best=False)
-    for p in (out, checkpoint):
-        if p is not None and not Path(p).parent.is_dir():
-            raise UsageError(f'Cannot write "{p}": folder "{Path(p).parent}" does not exist.')
+    # Every output path is checked before any work, so a typo never costs a training run.
+    for p, suffixes, what in ((out, None, "a model file"),
+                              (checkpoint, None, "a checkpoint"),
+                              (log, (".jsonl", ".csv"), "a training log")):
+        if p is not None:
+            check_output_path(p, suffixes, what)
     prob = Problem(spec, opts)
     return _Trainer(prob, state).run(out=Path(out) if out else None,
                                      log=Path(log) if log else None, log_every=log_every,

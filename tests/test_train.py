@@ -396,6 +396,25 @@ def test_cli_errors_exit_2(args, match, tmp_path):
     assert "Traceback" not in res.output
 
 
+@pytest.mark.parametrize("flag, what", [("--log", "a training log"),
+                                        ("--out", "a model file"),
+                                        ("--checkpoint", "a checkpoint")])
+def test_unwritable_output_paths_are_refused_before_training(flag, what, tmp_path,
+                                                             monkeypatch):
+    # --log /proc/l.jsonl was an internal error (FileNotFoundError), after the compile
+    import stlsynth.train as train_mod
+
+    def no_training(*a, **k):
+        raise AssertionError("training started before the output paths were checked")
+
+    monkeypatch.setattr(train_mod._Trainer, "run", no_training)
+    name = "l.jsonl" if flag == "--log" else "m.pt"
+    res = runner.invoke(app, ["train", SPEC, "--iters", "2", "--no-compile",
+                              flag, str(tmp_path / "missing" / name)])
+    assert res.exit_code == 2, res.output
+    assert f"Cannot write {what}" in res.output and "does not exist" in res.output
+
+
 def test_cli_missing_spec_exits_2(tmp_path):
     res = runner.invoke(app, ["train", str(tmp_path / "nope.stl")])
     assert res.exit_code == 2 and "not found" in res.output
