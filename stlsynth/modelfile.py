@@ -91,6 +91,13 @@ def _check_plain(obj: Any, where: str) -> None:
                     "and tensors may be stored (weights_only loading)")
 
 
+def _umask() -> int:
+    """The process umask (read without changing it for longer than the call)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def save_model(path: str | Path, *, spec: Spec, controller: Controller, cbf: Any | None = None,
                cbf_config: Mapping | None = None, options: Mapping | None = None,
                seed: int | None = None, metrics: Mapping | None = None,
@@ -125,6 +132,7 @@ def save_model(path: str | Path, *, spec: Spec, controller: Controller, cbf: Any
     try:
         with os.fdopen(fd, "wb") as fh:
             torch.save(data, fh)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give what open() would
         os.replace(tmp, path)
     except OSError as exc:
         Path(tmp).unlink(missing_ok=True)

@@ -216,3 +216,19 @@ def test_empty_and_foreign_zip_files_are_named(tmp_path):
         zf.writestr("hello.txt", "hi")
     with pytest.raises(ModelFileError, match="not in a subdirectory"):
         load_model(foreign)
+
+
+def test_saved_model_gets_ordinary_file_permissions(tmp_path):
+    # model files were written 0600 (mkstemp's mode), unreadable to the rest of a team
+    from stlsynth.dynamics.registry import make
+    from stlsynth.simulate import fresh_controller
+    from stlsynth.spec import load_spec
+
+    spec = load_spec(Path(__file__).resolve().parents[1] / "specs" / "unicycle.stl")
+    old = os.umask(0o022)
+    try:
+        path = save_model(tmp_path / "m.pt", spec=spec,
+                          controller=fresh_controller(make("unicycle"), seed=0))
+    finally:
+        os.umask(old)
+    assert (path.stat().st_mode & 0o777) == 0o644
