@@ -86,27 +86,26 @@ def _exact_beta(beta: float) -> Fraction:
     return Fraction(repr(float(beta)))
 
 
+def _open_unit(value: float, what: str, example: str) -> float:
+    """``value`` as a float strictly inside (0, 1), else :class:`UsageError` naming ``what``."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise UsageError(f"{what} must be a number in (0, 1); got {value!r}.") from None
+    if not (0.0 < x < 1.0) or math.isnan(x):
+        raise UsageError(f"{what} must lie strictly between 0 and 1 (e.g. {example}); "
+                         f"got {value!r}.")
+    return x
+
+
 def check_beta(beta: float) -> float:
     """``beta`` as a float in (0, 1), else :class:`UsageError`."""
-    try:
-        b = float(beta)
-    except (TypeError, ValueError):
-        raise UsageError(f"beta must be a number in (0, 1); got {beta!r}.") from None
-    if not (0.0 < b < 1.0) or math.isnan(b):
-        raise UsageError(f"beta must lie strictly between 0 and 1 (e.g. 0.99); got {beta!r}.")
-    return b
+    return _open_unit(beta, "beta", "0.99")
 
 
 def check_confidence(confidence: float) -> float:
     """``confidence`` as a float in (0, 1), else :class:`UsageError`."""
-    try:
-        c = float(confidence)
-    except (TypeError, ValueError):
-        raise UsageError(f"confidence must be a number in (0, 1); got {confidence!r}.") from None
-    if not (0.0 < c < 1.0) or math.isnan(c):
-        raise UsageError("confidence must lie strictly between 0 and 1 (e.g. 0.95); "
-                         f"got {confidence!r}.")
-    return c
+    return _open_unit(confidence, "confidence", "0.95")
 
 
 def tail_size(n: int, beta: float) -> int:
