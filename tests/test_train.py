@@ -200,7 +200,7 @@ def test_resume_refuses_a_plain_model_and_another_spec(spec, tmp_path):
 
 
 def test_nan_stops_and_keeps_the_last_good_model(spec, tmp_path, monkeypatch):
-    import stlsynth.train as T
+    import stlsynth.train.problem as T
 
     real = T.performance
     calls = {"n": 0}
@@ -242,7 +242,7 @@ def test_ctrl_c_writes_a_usable_resumable_model(spec, tmp_path):
 
 
 def test_multistart_continues_the_best_candidate(spec, monkeypatch):
-    import stlsynth.train as T
+    import stlsynth.train.loop as T
 
     seen = []
     real = T._Trainer._multistart
@@ -261,7 +261,7 @@ def test_multistart_continues_the_best_candidate(spec, monkeypatch):
 
 
 def test_revert_returns_to_the_best_iterate_on_collapse(spec, monkeypatch):
-    import stlsynth.train as T
+    import stlsynth.train.loop as T
 
     calls = {"n": 0}
     snaps = []
@@ -277,7 +277,7 @@ def test_revert_returns_to_the_best_iterate_on_collapse(spec, monkeypatch):
     monkeypatch.setattr(T._Trainer, "_validate_small", fake_validate)
     r = train(spec, iters=30, revert_margin=0.5, restarts=1, **FAST)
     assert r.metrics["reverts"] == 2 and r.best_iteration == 10
-    best = T.FlatLayout.of(dict(r.controller.named_parameters())).flatten(
+    best = FlatLayout.of(dict(r.controller.named_parameters())).flatten(
         dict(r.controller.named_parameters()))
     assert not torch.equal(snaps[0], best)  # it had moved on, and was sent back
 

@@ -1,0 +1,391 @@
+"""The training loop: multi-start, keep-best, moment resets, validation during training,
+checkpoints and resume (bit-for-bit), the log, Ctrl-C and NaN handling; :func:`train`."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from stlsynth.controller import Controller
+from stlsynth.errors import TrainingError, UsageError
+from stlsynth.outputs import check_output_path
+from stlsynth.sampling import sample_scenarios
+from stlsynth.semantics.smooth import SmoothCBF
+from stlsynth.spec.model import Spec
+from stlsynth.train.log import TrainLog
+from stlsynth.train.options import (
+    _VAL_SEED_OFFSET,
+    BRANCHES,
+    initial_multiplier,
+    make_options,
+    plain_options,
+)
+from stlsynth.train.problem import Problem, _feasible_stat, validate
+from stlsynth.train.step import compiled_step
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns.
+
+    Attributes:
+        controller, cbf: the trained modules (the returned iterate).
+        metrics: the final validation (Table I columns) plus runtime and iterations.
+        options: the options used (plain data).
+        iterations: iterations run in total (resumed runs included).
+        best_iteration: the iterate returned (the last one unless ``keep_best``).
+        branches: how often each branch was taken (perf / stl / slow).
+        runtime_s: wall time of the training loop (this process).
+        interrupted: stopped early by Ctrl-C (the model was still written).
+        out: the model file written (or None).
+    """
+
+    controller: Controller
+    cbf: SmoothCBF
+    metrics: dict
+    options: dict
+    iterations: int
+    best_iteration: int
+    branches: dict
+    runtime_s: float
+    interrupted: bool = False
+    out: Path | None = None
+    history: list = field(default_factory=list)
+
+
+
+# --------------------------------------------------------------------------- train
+
+
+def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = None,
+          log: str | Path | None = None, log_every: int = 100, checkpoint: str | Path | None = None,
+          checkpoint_every: int = 0, resume: str | Path | None = None,
+          progress: Callable[[dict], None] | None = None, progress_every: int = 100,
+          **options: Any) -> TrainResult:
+    """Train a controller (and its CBF parameters) for ``spec``.
+
+    Args:
+        spec: a checked control spec (dynamics and reward declared).
+        preset: ``default`` or ``paper`` (Algorithm 2 as printed with the authors' settings
+            for the unicycle / quadrotor); explicit ``options`` override it.
+        out: model file to write at the end (also on Ctrl-C; the last good model on NaN).
+        log: training log, ``.jsonl`` (header + one record per logged iteration) or ``.csv``.
+        log_every: iterations between log records.
+        checkpoint, checkpoint_every: write a resumable checkpoint (a model file with the
+            optimiser and RNG state) to ``checkpoint`` every so many iterations (0: never).
+        resume: continue from a checkpoint; the result is the same as an uninterrupted run.
+        progress: called with a dict of live metrics every ``progress_every`` iterations.
+        **options: fields of :class:`TrainOptions`.
+
+    Returns:
+        A :class:`TrainResult` (final validation on ``validation_samples`` fresh samples).
+
+    Raises:
+        UsageError: bad options or paths. TrainingError: NaN/inf (last good model kept).
+    """
+    for name, v in (("log_every", log_every), ("progress_every", progress_every)):
+        if not isinstance(v, int) or v < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be a positive integer, got {v!r}.")
+    if not isinstance(checkpoint_every, int) or checkpoint_every < 0:
+        raise UsageError(f"--checkpoint-every must be >= 0 (0: never), got {checkpoint_every!r}.")
+    if checkpoint_every and checkpoint is None:
+        raise UsageError("--checkpoint-every needs a checkpoint path (checkpoint=...).")
+    state = None
+    if resume is not None:
+        state, saved = _load_checkpoint(resume, spec)
+        options = {**saved, **{k: v for k, v in options.items() if k == "iters"}}
+        preset = None
+    opts = make_options(spec, preset, **options)
+    if opts.method == "lagrangian" and opts.keep_best is True and "keep_best" not in options:
+        opts = replace(opts, keep_best=False)
+    # Every output path is checked before any work, so a typo never costs a training run.
+    for p, suffixes, what in ((out, None, "a model file"),
+                              (checkpoint, None, "a checkpoint"),
+                              (log, (".jsonl", ".csv"), "a training log")):
+        if p is not None:
+            check_output_path(p, suffixes, what)
+    prob = Problem(spec, opts)
+    return _Trainer(prob, state).run(out=Path(out) if out else None,
+                                     log=Path(log) if log else None, log_every=log_every,
+                                     checkpoint=Path(checkpoint) if checkpoint else None,
+                                     checkpoint_every=checkpoint_every, progress=progress,
+                                     progress_every=progress_every)
+
+
+class _Trainer:
+    def __init__(self, prob: Problem, state: dict | None):
+        self.prob = prob
+        o = prob.opts
+        dev, dt = prob.device, prob.dtype
+        zeros = dict(device=dev, dtype=dt)
+        P, Q = prob.theta_layout.size, prob.phi_layout.size
+        self.theta = prob.theta_layout.flatten(dict(prob.controller.named_parameters()))
+        self.phi = prob.phi_layout.flatten(dict(prob.cbf.named_parameters()))
+        D2 = P + Q
+        self.m1, self.v1 = torch.zeros(P, **zeros), torch.zeros(P, **zeros)
+        self.m2, self.v2 = torch.zeros(D2, **zeros), torch.zeros(D2, **zeros)
+        self.w = torch.tensor(initial_multiplier(o), **zeros)  # the multiplier (0-dim)
+        self.t, self.it = 0, 0
+        self.branches = dict.fromkeys(BRANCHES, 0)
+        self.best: tuple | None = None  # (perf, iteration, theta, phi)
+        self.cand: dict | None = None  # best multi-start candidate so far (score + state)
+        self.reverts = 0
+        self.runtime_before = 0.0
+        self.history: list[dict] = []
+        self.fixed: tuple | None = None
+        if not o.fresh_batch:
+            self.fixed = prob.draw(o.batch)
+        if state is not None:
+            self._restore(state)
+        self.val = sample_scenarios(prob.spec, prob.dynamics, 0, o.val_samples,
+                                    seed=o.seed + _VAL_SEED_OFFSET, dtype=dt, device=dev)
+
+    # ----------------------------------------------------------------- state
+    def snapshot(self) -> dict:
+        s = {"theta": self.theta.cpu(), "phi": self.phi.cpu(), "m1": self.m1.cpu(),
+             "v1": self.v1.cpu(), "m2": self.m2.cpu(), "v2": self.v2.cpu(), "w": self.w.cpu(),
+             "t": self.t,
+             "iteration": self.it, "branches": dict(self.branches),
+             "rng": self.prob.gen.get_state(), "runtime_s": self.runtime_before,
+             "reverts": self.reverts,
+             "best": None}
+        if self.best is not None:
+            s["best"] = {"perf": self.best[0], "iteration": self.best[1],
+                         "theta": self.best[2].cpu(), "phi": self.best[3].cpu()}
+        if self.cand is not None:
+            s["cand"] = {k: (v.cpu() if isinstance(v, Tensor) else v)
+                         for k, v in self.cand.items()}
+        if self.fixed is not None:
+            s["fixed_x0"] = self.fixed[0].cpu()
+            s["fixed_params"] = {k: v.cpu() for k, v in self.fixed[1].items()}
+        return s
+
+    def _restore(self, s: dict) -> None:
+        dev = self.prob.device
+        for k in ("theta", "phi", "m1", "v1", "m2", "v2", "w"):
+            if k in s:  # "w": checkpoints of older versions have none (the initial one)
+                setattr(self, k, s[k].to(dev))
+        self.t, self.it = int(s["t"]), int(s["iteration"])
+        self.branches = {k: int(v) for k, v in s["branches"].items()}
+        self.prob.gen.set_state(s["rng"])
+        self.runtime_before = float(s["runtime_s"])
+        self.reverts = int(s.get("reverts", 0))
+        b = s.get("best")
+        if b is not None:
+            self.best = (float(b["perf"]), int(b["iteration"]), b["theta"].to(dev),
+                         b["phi"].to(dev))
+        if s.get("cand") is not None:
+            self.cand = {k: (v.to(dev) if isinstance(v, Tensor) else v)
+                         for k, v in s["cand"].items()}
+        if "fixed_x0" in s:
+            self.fixed = (s["fixed_x0"].to(dev), {k: v.to(dev)
+                                                  for k, v in s["fixed_params"].items()})
+
+    def returned(self) -> tuple[Tensor, Tensor, int]:
+        if self.prob.opts.keep_best and self.best is not None:
+            return self.best[2], self.best[3], self.best[1]
+        return self.theta, self.phi, self.it
+
+    def save(self, path: Path, metrics: dict, with_state: bool) -> None:
+        from stlsynth.modelfile import save_model
+
+        prob = self.prob
+        theta, phi, best_it = self.returned()
+        prob.load_flat(theta, phi)
+        extra = {"best_iteration": best_it, "iterations": self.it,
+                 "branches": dict(self.branches)}
+        if with_state:
+            extra["train_state"] = self.snapshot()
+        save_model(path, spec=prob.spec, controller=prob.controller, cbf=prob.cbf,
+                   cbf_config=prob.cbf_config, options=plain_options(prob.opts),
+                   seed=prob.opts.seed, metrics=metrics, extra=extra)
+
+    def _multistart(self) -> None:
+        """At a candidate boundary: score the candidate that ends, start the next one, or
+        (after the last) continue from the best."""
+        o = self.prob.opts
+        R, K = o.restart_iters, o.restarts
+        if K <= 1 or self.it == 0 or self.it % R or self.it > K * R:
+            return
+        v = self._validate_small()
+        feasible = v["val_stat"] >= o.rho
+        score = [1.0 if feasible else 0.0,
+                 v["val_performance"] if feasible else v["val_stat"]]
+        if self.cand is None or score > self.cand["score"]:
+            self.cand = {"score": score, "start": self.it // R - 1, "theta": self.theta.clone(),
+                         "phi": self.phi.clone(), "m1": self.m1.clone(), "v1": self.v1.clone(),
+                         "m2": self.m2.clone(), "v2": self.v2.clone(), "w": self.w.clone(),
+                         "t": self.t}
+        if self.it < K * R:
+            self.theta, self.phi = self.prob.initial_flat(self.it // R)
+            for buf in (self.m1, self.v1, self.m2, self.v2):
+                buf.zero_()
+            self.w.fill_(initial_multiplier(self.prob.opts))
+            self.t = 0
+        else:
+            c = self.cand
+            self.theta, self.phi = c["theta"].clone(), c["phi"].clone()
+            self.m1, self.v1, self.m2, self.v2, self.w = (c[k].clone() for k in (
+                "m1", "v1", "m2", "v2", "w"))
+            self.t = int(c["t"])
+
+    # ----------------------------------------------------------------- loop
+    def _validate_small(self) -> dict:
+        prob = self.prob
+        x0, p = self.val
+        n = x0.shape[0]
+        with torch.no_grad():
+            perf, J, traj = prob.evaluate(self.theta.expand(n, -1), self.phi.expand(n, -1),
+                                          x0, p)
+            rob = prob.rob_fn(traj)
+        return {"val_performance": perf.double().mean().item(),
+                "val_J": J.double().mean().item(), "val_stat": _feasible_stat(prob, J),
+                "val_robustness": rob.double().mean().item(),
+                "val_satisfied": (rob > 0).double().mean().item()}
+
+    def _params_record(self) -> dict:
+        views = self.prob.phi_layout.views(self.phi)
+        return {k: v.tolist() for k, v in views.items()}
+
+    def run(self, *, out, log, log_every, checkpoint, checkpoint_every, progress,
+            progress_every) -> TrainResult:
+        prob, o = self.prob, self.prob.opts
+        step, _ = compiled_step(prob)
+        header = {"spec": prob.spec.filename, "options": plain_options(o),
+                  "cbf_params": [dict(d, value=None) for d in prob.cbf.describe()],
+                  "controller_params": self.prob.theta_layout.size}
+        logger = TrainLog(log, header, append=self.it > 0)
+        since = dict.fromkeys(BRANCHES, 0)
+        t_start = time.perf_counter()
+        interrupted = False
+        last_val: dict = {}
+        dec_n = o.decide_samples
+        try:
+            while self.it < o.iters:
+                self._multistart()
+                if o.reset_every and self.it % o.reset_every == 0:
+                    for buf in (self.m1, self.v1, self.m2, self.v2):
+                        buf.zero_()
+                    self.t = 0
+                x0, p = self.fixed if self.fixed is not None else prob.draw(o.batch)
+                xd, pd = prob.draw(dec_n) if o.decide == "sample" else (x0[:1], _first(p))
+                self.t += 1
+                so = step(self.theta, self.phi, self.m1, self.v1, self.m2, self.v2, self.w,
+                          torch.tensor(float(self.t), dtype=prob.dtype), x0, p, xd, pd)
+                if not bool(so.ok):
+                    raise _NonFinite(self.it)
+                self.theta, self.phi = so.theta, so.phi
+                self.m1, self.v1, self.m2, self.v2, self.w = so.m1, so.v1, so.m2, so.v2, so.w
+                self.it += 1
+                b = BRANCHES[int(so.branch)] if o.method == "paper" else o.method
+                self.branches[b] = self.branches.get(b, 0) + 1
+                since[b] = since.get(b, 0) + 1
+                due_val = self.it % o.val_every == 0 or self.it == o.iters
+                due_log = self.it % log_every == 0 or self.it == o.iters
+                due_prog = progress is not None and (self.it % progress_every == 0
+                                                     or self.it == o.iters)
+                if due_val or due_log or due_prog:
+                    last_val = self._validate_small()
+                    if not math.isfinite(last_val["val_J"]):
+                        raise _NonFinite(self.it)
+                    if (o.revert_margin is not None and self.best is not None
+                            and last_val["val_stat"] < o.rho - o.revert_margin):
+                        self.theta, self.phi = self.best[2].clone(), self.best[3].clone()
+                        for buf in (self.m1, self.v1, self.m2, self.v2):
+                            buf.zero_()
+                        self.t = 0
+                        self.reverts += 1
+                    elif (o.keep_best and last_val["val_stat"] >= o.rho
+                            and (self.best is None or last_val["val_performance"] > self.best[0])):
+                        self.best = (last_val["val_performance"], self.it, self.theta.clone(),
+                                     self.phi.clone())
+                if due_log or due_prog:
+                    eta = prob.phi_layout.views(self.phi)
+                    lam = [v for k, v in eta.items() if k.startswith("lam")]
+                    rec = {"iteration": self.it, "time_s": round(self.runtime_before +
+                                                                 time.perf_counter() - t_start, 4),
+                           "batch_performance": so.perf_mean.item(),
+                           "batch_J": so.J_mean.item(),
+                           "batch_below_rho": so.below_rho.item(), "branch": b,
+                           "multiplier": self.w.item(),
+                           "branches": dict(since),
+                           "eta": [float(x) ** 2 + 1 for x in torch.stack(lam).tolist()]
+                           if lam else [], **last_val}
+                    if due_log:
+                        rec["params"] = self._params_record()
+                        self.history.append(rec)
+                        logger.write(rec)
+                    if due_prog:
+                        progress({**rec, "iters": o.iters, "iters_done": self.it})
+                    since = dict.fromkeys(BRANCHES, 0)
+                if checkpoint is not None and checkpoint_every and self.it % checkpoint_every == 0:
+                    self.runtime_before += time.perf_counter() - t_start
+                    t_start = time.perf_counter()
+                    self.save(checkpoint, {}, with_state=True)
+        except KeyboardInterrupt:
+            interrupted = True
+        except _NonFinite as exc:
+            self.runtime_before += time.perf_counter() - t_start
+            logger.close()
+            where = ""
+            if out is not None:
+                self.save(out, {"stopped": "non-finite", "iteration": exc.iteration},
+                          with_state=True)
+                where = f' The last good model (iteration {self.returned()[2]}) was written ' \
+                        f'to "{out}".'
+            raise TrainingError(
+                f"Training stopped at iteration {exc.iteration + 1}: a gradient, loss or "
+                f"parameter became NaN or infinite.{where} Lower --lr / --lr-stl, use "
+                "--dtype float64, or check the spec's barriers and reward for overflow "
+                "(e.g. exp of a large number).") from None
+        finally:
+            logger.close()
+        runtime = self.runtime_before + time.perf_counter() - t_start
+        self.runtime_before = runtime
+        theta, phi, best_it = self.returned()
+        prob.load_flat(theta, phi)
+        metrics = validate(prob, theta, phi, o.validation_samples, o.validation_seed)
+        metrics.update({"runtime_s": runtime, "iterations": self.it, "best_iteration": best_it,
+                        "interrupted": interrupted, "reverts": self.reverts,
+                        "compile": step.status() if hasattr(step, "status") else "eager"})
+        if out is not None:
+            self.save(out, metrics, with_state=interrupted)
+        return TrainResult(controller=prob.controller, cbf=prob.cbf, metrics=metrics,
+                           options=plain_options(o), iterations=self.it,
+                           best_iteration=best_it, branches=dict(self.branches),
+                           runtime_s=runtime, interrupted=interrupted, out=out,
+                           history=self.history)
+
+
+class _NonFinite(Exception):
+    def __init__(self, iteration: int):
+        super().__init__(iteration)
+        self.iteration = iteration
+
+
+def _first(p: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    return {k: v[:1] for k, v in p.items()}
+
+
+def _load_checkpoint(path: str | Path, spec: Spec) -> tuple[dict, dict]:
+    from stlsynth.errors import ModelFileError
+    from stlsynth.modelfile import load_model
+
+    model = load_model(path)
+    state = (model.extra or {}).get("train_state")
+    if state is None:
+        raise ModelFileError(f'"{path}" is a model file without training state, so it cannot '
+                             "be resumed. Give a checkpoint written with --checkpoint-every "
+                             "(or one written on Ctrl-C).")
+    if model.spec.source != spec.source:
+        raise UsageError(f'Checkpoint "{path}" was trained on a different spec. Resume with '
+                         "the same spec file, or start a new run.")
+    saved = {k: (tuple(v) if isinstance(v, list) else v) for k, v in model.options.items()}
+    return state, saved

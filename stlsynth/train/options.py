@@ -1,0 +1,227 @@
+"""Training options: :class:`TrainOptions`, the presets and their checks (one declaration
+per option; the CLI's flags are generated from these fields, :mod:`stlsynth.cli.cmd_train`)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+from stlsynth.errors import UsageError, did_you_mean
+from stlsynth.spec.model import Spec
+
+METHODS = ("paper", "lagrangian", "primal-dual")
+GRADS = ("max", "mean", "violators")
+DECIDE = ("sample", "quantile", "mean")
+BRANCHES = ("perf", "stl", "slow")  # the paper's lines 12 (both improved), 14 (STL), 16 (slow)
+
+#: Seed offset of the fixed validation set used during training (keep-best, progress).
+_VAL_SEED_OFFSET = 7_919
+#: Default seed of the final validation samples (independent of the training seed).
+FINAL_VALIDATION_SEED = 2_147_483_647
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    """Every training option (defaults: what reached the best results, docs/training.md).
+
+    Attributes:
+        rho: robustness margin on the smooth CBF J.
+        tau: slow-down of the performance step while the margin holds.
+        iters: iterations.
+        batch: sampled initial states per iteration (the set I-hat).
+        fresh_batch: draw the batch afresh each iteration (False: once, at the start).
+        lr, lr_stl: step sizes of the performance and STL updates (lr_stl None: lr).
+        betas, betas_stl: Adam decay rates of the two moment buffers (betas_stl None: betas).
+        eps: added to the second moment under the square root.
+        bias_correction: Adam's bias correction (the authors' code has none).
+        reset_every: zero both moment buffers every so many iterations (0: never).
+        grad_perf, grad_stl: reduction of per-sample gradients: max | mean | violators.
+        decide: what the switching rule judges: sample | quantile | mean.
+        decide_samples: fresh initial states for ``decide="sample"`` (the paper: 1).
+        quantile: the quantile of the batch's J for ``decide="quantile"``.
+        revert_margin: when the validation statistic falls below ``rho - revert_margin``
+            (a collapse), go back to the best feasible iterate and zero the moment buffers
+            (None: never).
+        restarts, restart_iters: multi-start: the first ``restarts * restart_iters``
+            iterations train ``restarts`` differently seeded initialisations for
+            ``restart_iters`` each; the rest continues the best of them (feasible on the
+            validation set, then highest performance). ``restarts=1``: a single start.
+        cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
+            every iteration, whatever the branch (they only tighten the lower bound J of the
+            robustness; the paper updates them in the STL branch only).
+        keep_best: return the best validated feasible iterate (the decision statistic on the
+            validation set >= rho, highest mean performance); False: the last iterate.
+        val_every, val_samples: validation period (iterations) and size during training.
+        hidden, activation, init_scale, time_scale: the controller (hidden None: the
+            plugin's ``default_hidden``; init U[-init_scale, init_scale]; time input
+            ``k * time_scale``, None: ``1 / horizon`` so it stays in [0, 1), the authors
+            feed the raw step index, ``time_scale=1``).
+        weights: weighted-average form (None: the spec's), per_operator_lambda.
+        beta_init, lam_init: initial CBF parameters (lam_init None: U[-1, 1]).
+        method: ``paper`` (Algorithm 2), ``lagrangian`` (eq. 9, fixed multiplier) or
+            ``primal-dual`` (eq. 9 with the multiplier adapted by dual ascent on the margin).
+        multiplier: the Lagrangian's fixed multiplier, or primal-dual's initial one (None:
+            :data:`DEFAULT_MULTIPLIER` of the method).
+        dual_lr, multiplier_max: primal-dual's dual step size and the multiplier's cap.
+        seed: seeds initialisation and every draw.
+        device: cpu | cuda | cuda:N.  compile: use torch.compile.  dtype: float32 | float64.
+        validation_samples, validation_seed: the final validation.
+    """
+
+    rho: float = 0.3
+    tau: float = 10.0
+    iters: int = 40000
+    batch: int = 60
+    fresh_batch: bool = True
+    lr: float = 0.05
+    lr_stl: float | None = None
+    betas: tuple[float, float] = (0.95, 0.95)
+    betas_stl: tuple[float, float] | None = None
+    eps: float = 1e-7
+    bias_correction: bool = True
+    reset_every: int = 1000
+    grad_perf: str = "mean"
+    grad_stl: str = "violators"
+    decide: str = "quantile"
+    decide_samples: int = 1
+    quantile: float = 0.03
+    keep_best: bool = True
+    revert_margin: float | None = None
+    restarts: int = 4
+    restart_iters: int = 2500
+    cbf_every_step: bool = True
+    val_every: int = 100
+    val_samples: int = 1000
+    hidden: tuple[int, ...] | None = None
+    activation: str = "tanh"
+    init_scale: float = 1.0
+    time_scale: float | None = None
+    weights: str | None = None
+    per_operator_lambda: bool = False
+    beta_init: float = 1.0
+    lam_init: float | None = None
+    method: str = "primal-dual"
+    multiplier: float | None = None
+    dual_lr: float = 1.0
+    multiplier_max: float = 1000.0
+    seed: int = 0
+    device: str = "cpu"
+    compile: bool = True
+    dtype: str = "float32"
+    validation_samples: int = 10000
+    validation_seed: int = FINAL_VALIDATION_SEED
+
+
+#: ``--preset paper``: Algorithm 2 as printed, with the authors' settings (REFERENCE.md).
+PAPER_PRESETS: dict[str, dict[str, Any]] = {
+    "unicycle": dict(method="paper", tau=100.0, batch=60, lr=0.1, betas=(0.95, 0.95),
+                     bias_correction=False, reset_every=1000, grad_perf="max", grad_stl="max",
+                     decide="sample", decide_samples=1, keep_best=False, cbf_every_step=False,
+                     init_scale=1.0, time_scale=1.0, restarts=1, iters=40000),
+    "quadrotor": dict(method="paper", tau=5e4, batch=20, lr=0.01, betas=(0.99, 0.99),
+                      betas_stl=(0.5, 0.5), bias_correction=False, reset_every=400,
+                      grad_perf="max", grad_stl="max", decide="sample", decide_samples=1,
+                      keep_best=False, cbf_every_step=False, time_scale=1.0, restarts=1,
+                      iters=10000),
+}
+_PAPER_GENERIC = dict(PAPER_PRESETS["unicycle"])
+PRESETS = ("default", "paper")
+#: ``multiplier=None``: the (initial) multiplier per method.
+DEFAULT_MULTIPLIER = {"paper": 0.0, "lagrangian": 1.0, "primal-dual": 10.0}
+
+
+def initial_multiplier(o: TrainOptions) -> float:
+    """The multiplier ``w`` at iteration 0 (the Lagrangian's fixed one)."""
+    return DEFAULT_MULTIPLIER[o.method] if o.multiplier is None else float(o.multiplier)
+
+
+def make_options(spec: Spec | None = None, preset: str | None = None, **overrides: Any
+                 ) -> TrainOptions:
+    """Options from a preset (``default`` or ``paper``, the latter per dynamics) plus overrides.
+
+    Raises:
+        UsageError: an unknown preset, option name or option value.
+    """
+    names = {f.name for f in fields(TrainOptions)}
+    unknown = [k for k in overrides if k not in names]
+    if unknown:
+        raise UsageError(f'Unknown training option "{unknown[0]}".'
+                         f"{did_you_mean(unknown[0], names)} Options: {', '.join(sorted(names))}.")
+    base: dict[str, Any] = {}
+    if preset not in (None, "default"):
+        if preset != "paper":
+            raise UsageError(f'Unknown preset "{preset}".{did_you_mean(preset, PRESETS)} '
+                             f"Choose one of: {', '.join(PRESETS)}.")
+        dyn = spec.dynamics if spec is not None else None
+        base = dict(PAPER_PRESETS.get(dyn or "", _PAPER_GENERIC))
+    opts = TrainOptions(**{**base, **{k: v for k, v in overrides.items() if v is not None}})
+    check_options(opts)
+    return opts
+
+
+def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise UsageError(f'Invalid {name} "{value}".{did_you_mean(str(value), allowed)} '
+                         f"Must be one of: {', '.join(allowed)}.")
+
+
+def check_options(o: TrainOptions) -> None:
+    """:class:`UsageError` naming the first bad option value."""
+    def need(ok: bool, msg: str) -> None:
+        if not ok:
+            raise UsageError(msg)
+
+    _choice("method", o.method, METHODS)
+    _choice("grad_perf", o.grad_perf, GRADS)
+    _choice("grad_stl", o.grad_stl, GRADS)
+    _choice("decide", o.decide, DECIDE)
+    _choice("dtype", o.dtype, ("float32", "float64"))
+    need(math.isfinite(o.rho), f"--rho must be a finite number, got {o.rho}.")
+    need(math.isfinite(o.tau) and o.tau >= 1, f"--tau must be >= 1 (the slow step is the "
+         f"performance step divided by tau), got {o.tau}.")
+    need(o.iters >= 0, f"--iters must be >= 0, got {o.iters}.")
+    need(o.batch >= 1, f"--batch must be >= 1, got {o.batch}.")
+    for name in ("lr", "lr_stl"):
+        v = getattr(o, name)
+        need(v is None or (math.isfinite(v) and v > 0), f"--{name.replace('_', '-')} must be a "
+             f"positive number, got {v}.")
+    for name in ("betas", "betas_stl"):
+        v = getattr(o, name)
+        need(v is None or (len(v) == 2 and all(0 <= b < 1 for b in v)),
+             f"--{name.replace('_', '-')} must be two decay rates in [0, 1), got {v}.")
+    need(o.eps > 0, f"--eps must be positive, got {o.eps}.")
+    need(o.reset_every >= 0, f"--reset-every must be >= 0 (0: never), got {o.reset_every}.")
+    need(0 < o.quantile < 1, f"--quantile must be in (0, 1), got {o.quantile}.")
+    need(o.decide_samples >= 1, f"--decide-samples must be >= 1, got {o.decide_samples}.")
+    need(o.revert_margin is None or (math.isfinite(o.revert_margin) and o.revert_margin >= 0),
+         f"--revert-margin must be a non-negative number, got {o.revert_margin}.")
+    need(o.restarts >= 1 and o.restart_iters >= 1, "--restarts and --restart-iters must be "
+         ">= 1 (--restarts 1: a single start).")
+    need(o.val_every >= 1 and o.val_samples >= 1, "--val-every and --val-samples must be >= 1.")
+    need(o.validation_samples >= 0, "--validation-samples must be >= 0.")
+    need(o.init_scale > 0, f"--init-scale must be positive, got {o.init_scale}.")
+    need(o.time_scale is None or (math.isfinite(o.time_scale) and o.time_scale > 0),
+         f"--time-scale must be positive, got {o.time_scale}.")
+    need(isinstance(o.seed, int) and o.seed >= 0, f"--seed must be a non-negative integer, "
+         f"got {o.seed!r}.")
+    need(o.multiplier is None or (math.isfinite(o.multiplier) and o.multiplier >= 0),
+         f"--multiplier must be a non-negative number, got {o.multiplier}.")
+    need(math.isfinite(o.dual_lr) and o.dual_lr >= 0,
+         f"--dual-lr must be a non-negative number, got {o.dual_lr}.")
+    need(math.isfinite(o.multiplier_max) and o.multiplier_max >= initial_multiplier(o),
+         f"--multiplier-max must be a number >= the initial multiplier "
+         f"{initial_multiplier(o)}, got {o.multiplier_max}.")
+    if o.hidden is not None:
+        need(len(o.hidden) >= 1 and all(int(h) == h and h >= 1 for h in o.hidden),
+             f"--hidden must be positive layer sizes such as 5 or 16,16, got {o.hidden}.")
+
+
+
+def plain_options(o: TrainOptions) -> dict:
+    """The options as plain data (tuples as lists), for model files and logs."""
+    d = asdict(o)
+    for k, v in d.items():
+        if isinstance(v, tuple):
+            d[k] = list(v)
+    return d
