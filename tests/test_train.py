@@ -27,7 +27,8 @@ from stlsynth.train import (
 )
 
 SPEC = "specs/unicycle.stl"
-FAST = dict(compile=False, batch=12, val_samples=64, validation_samples=200, val_every=10)
+FAST = dict(compile=False, batch=12, beta=0.9, val_samples=64, validation_samples=200,
+            val_every=10, certify_samples=100)
 
 
 @pytest.fixture(scope="module")
@@ -260,28 +261,6 @@ def test_multistart_continues_the_best_candidate(spec, monkeypatch):
     assert same and cand["start"] in (0, 1) and r.iterations == 12
 
 
-def test_revert_returns_to_the_best_iterate_on_collapse(spec, monkeypatch):
-    import stlsynth.train.loop as T
-
-    calls = {"n": 0}
-    snaps = []
-
-    def fake_validate(self):
-        calls["n"] += 1
-        if calls["n"] > 1:
-            snaps.append(self.theta.clone())  # the state just before the check
-        stat = 1.0 if calls["n"] == 1 else -100.0  # feasible once, then collapsed
-        return {"val_performance": 1.0, "val_J": stat, "val_stat": stat,
-                "val_robustness": stat, "val_satisfied": 1.0}
-
-    monkeypatch.setattr(T._Trainer, "_validate_small", fake_validate)
-    r = train(spec, iters=30, revert_margin=0.5, restarts=1, **FAST)
-    assert r.metrics["reverts"] == 2 and r.best_iteration == 10
-    best = FlatLayout.of(dict(r.controller.named_parameters())).flatten(
-        dict(r.controller.named_parameters()))
-    assert not torch.equal(snaps[0], best)  # it had moved on, and was sent back
-
-
 def test_lagrangian_runs(spec):
     r = train(spec, iters=30, method="lagrangian", multiplier=5.0, **FAST)
     assert r.branches == {"perf": 0, "stl": 0, "slow": 0, "lagrangian": 30}
@@ -294,7 +273,7 @@ def test_lagrangian_runs(spec):
 def test_primal_dual_step_moves_the_multiplier_by_the_margin(spec, delta, want):
     """w rises while the statistic is below rho, falls when above, never below 0; the primal
     step is the Lagrangian's with the current w (before the dual update)."""
-    kw = dict(method="primal-dual", multiplier=3.0, dual_lr=0.5, seed=5)
+    kw = dict(method="primal-dual", multiplier=3.0, dual_lr=0.5, seed=5, dtype="float64")
     prob, tr, x0, p, xd, pd = _setup(spec, **kw)
     n = len(x0)
     J = prob.evaluate(tr.theta[None].expand(n, -1), tr.phi[None].expand(n, -1), x0, p)[1]
@@ -328,7 +307,7 @@ def test_paper_preset_sets_the_authors_settings(spec):
     o = make_options(spec, "paper")
     assert (o.method, o.lr, o.tau, o.batch, o.grad_perf, o.decide, o.bias_correction) == \
         ("paper", 0.1, 100.0, 60, "max", "sample", False)
-    assert make_options(spec).method == "primal-dual"  # the default
+    assert make_options(spec).method == "tail"  # the default
     q = make_options(load_spec("specs/quadrotor.stl"), "paper", tau=10.0)
     assert (q.lr, q.batch, q.betas_stl, q.reset_every, q.tau) == (0.01, 20, (0.5, 0.5), 400, 10.0)
 
@@ -422,8 +401,9 @@ def test_cli_missing_spec_exits_2(tmp_path):
 
 def test_cli_json_summary(tmp_path):
     out = tmp_path / "m.pt"
-    res = runner.invoke(app, ["train", SPEC, "--iters", "5", "--batch", "8", "--no-compile",
-                              "--validation-samples", "50", "--out", str(out), "--json",
+    res = runner.invoke(app, ["train", SPEC, "--iters", "5", "--batch", "8", "--beta", "0.8",
+                              "--validation-samples", "50", "--certify-samples", "100",
+                              "--out", str(out), "--json",
                               "--plot", str(tmp_path / "figs")])
     assert res.exit_code == 0, res.output
     s = json.loads(res.stdout)

@@ -8,19 +8,25 @@ from collections.abc import Callable
 import torch
 
 from stlsynth.train.problem import Problem
-from stlsynth.train.step import StepOut, adam, all_finite, per_sample_grads
+from stlsynth.train.step import StepOut, adam, all_finite
 
 
 def lagrangian_update(prob: Problem, theta, phi, m2, v2, w, t, x0, p):
-    """One Adam step along ``mean(G1) + w * mean(G2)``: ``(theta, phi, m2, v2, perf, J,
-    ok)``."""
+    """One Adam step along ``grad(mean(perf) + w * mean(J))`` w.r.t. ``(theta, phi)``, one
+    plain backward pass over the batch (the mean of the per-sample gradients, without
+    computing them one by one): ``(theta, phi, m2, v2, perf, J, ok)``."""
     o = prob.opts
-    P, Q = prob.theta_layout.size, prob.phi_layout.size
-    G1, G2, perf, J = per_sample_grads(prob, theta, phi, x0, p)
-    d = torch.cat([G1.mean(0), G1.new_zeros(Q)]) + w * G2.mean(0)
+    P = prob.theta_layout.size
+    with torch.enable_grad():
+        th = theta.detach().requires_grad_(True)
+        ph = phi.detach().requires_grad_(True)
+        perf, J, _ = prob.evaluate(th, ph, x0, p)
+        gt, gp = torch.autograd.grad(perf.mean() + w * J.mean(), (th, ph))
+    d = torch.cat([gt, gp])
     m2, v2, st = adam(o, m2, v2, d, o.betas[0], o.betas[1], t)
     new_theta, new_phi = theta + o.lr * st[:P], phi + o.lr * st[P:]
-    return new_theta, new_phi, m2, v2, perf, J, all_finite(G1, G2, perf, J, new_theta, new_phi)
+    perf, J = perf.detach(), J.detach()
+    return new_theta, new_phi, m2, v2, perf, J, all_finite(d, perf, J, new_theta, new_phi)
 
 
 def build(prob: Problem) -> Callable[..., StepOut]:

@@ -4,6 +4,8 @@ checkpoints and resume (bit-for-bit), the log, Ctrl-C and NaN handling; :func:`t
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
@@ -27,7 +29,7 @@ from stlsynth.train.options import (
     make_options,
     plain_options,
 )
-from stlsynth.train.problem import Problem, _feasible_stat, validate
+from stlsynth.train.problem import Problem, certify, feasible_stat, validate
 from stlsynth.train.step import compiled_step
 
 
@@ -136,7 +138,6 @@ class _Trainer:
         self.branches = dict.fromkeys(BRANCHES, 0)
         self.best: tuple | None = None  # (perf, iteration, theta, phi)
         self.cand: dict | None = None  # best multi-start candidate so far (score + state)
-        self.reverts = 0
         self.runtime_before = 0.0
         self.history: list[dict] = []
         self.fixed: tuple | None = None
@@ -154,7 +155,6 @@ class _Trainer:
              "t": self.t,
              "iteration": self.it, "branches": dict(self.branches),
              "rng": self.prob.gen.get_state(), "runtime_s": self.runtime_before,
-             "reverts": self.reverts,
              "best": None}
         if self.best is not None:
             s["best"] = {"perf": self.best[0], "iteration": self.best[1],
@@ -170,13 +170,11 @@ class _Trainer:
     def _restore(self, s: dict) -> None:
         dev = self.prob.device
         for k in ("theta", "phi", "m1", "v1", "m2", "v2", "w"):
-            if k in s:  # "w": checkpoints of older versions have none (the initial one)
-                setattr(self, k, s[k].to(dev))
+            setattr(self, k, s[k].to(dev))
         self.t, self.it = int(s["t"]), int(s["iteration"])
         self.branches = {k: int(v) for k, v in s["branches"].items()}
         self.prob.gen.set_state(s["rng"])
         self.runtime_before = float(s["runtime_s"])
-        self.reverts = int(s.get("reverts", 0))
         b = s.get("best")
         if b is not None:
             self.best = (float(b["perf"]), int(b["iteration"]), b["theta"].to(dev),
@@ -240,13 +238,11 @@ class _Trainer:
     def _validate_small(self) -> dict:
         prob = self.prob
         x0, p = self.val
-        n = x0.shape[0]
         with torch.no_grad():
-            perf, J, traj = prob.evaluate(self.theta.expand(n, -1), self.phi.expand(n, -1),
-                                          x0, p)
+            perf, J, traj = prob.evaluate(self.theta, self.phi, x0, p)
             rob = prob.rob_fn(traj)
         return {"val_performance": perf.double().mean().item(),
-                "val_J": J.double().mean().item(), "val_stat": _feasible_stat(prob, J),
+                "val_J": J.double().mean().item(), "val_stat": feasible_stat(prob, J, rob),
                 "val_robustness": rob.double().mean().item(),
                 "val_satisfied": (rob > 0).double().mean().item()}
 
@@ -261,14 +257,17 @@ class _Trainer:
         header = {"spec": prob.spec.filename, "options": plain_options(o),
                   "cbf_params": [dict(d, value=None) for d in prob.cbf.describe()],
                   "controller_params": self.prob.theta_layout.size}
-        logger = TrainLog(log, header, append=self.it > 0)
+        logger = TrainLog(log, header, append=self.it > 0)  # opened at its first record
         since = dict.fromkeys(BRANCHES, 0)
         t_start = time.perf_counter()
         interrupted = False
         last_val: dict = {}
         dec_n = o.decide_samples
+        stop = _StopRequest()
         try:
             while self.it < o.iters:
+                if stop.requested:
+                    raise KeyboardInterrupt
                 self._multistart()
                 if o.reset_every and self.it % o.reset_every == 0:
                     for buf in (self.m1, self.v1, self.m2, self.v2):
@@ -295,14 +294,7 @@ class _Trainer:
                     last_val = self._validate_small()
                     if not math.isfinite(last_val["val_J"]):
                         raise _NonFinite(self.it)
-                    if (o.revert_margin is not None and self.best is not None
-                            and last_val["val_stat"] < o.rho - o.revert_margin):
-                        self.theta, self.phi = self.best[2].clone(), self.best[3].clone()
-                        for buf in (self.m1, self.v1, self.m2, self.v2):
-                            buf.zero_()
-                        self.t = 0
-                        self.reverts += 1
-                    elif (o.keep_best and last_val["val_stat"] >= o.rho
+                    if (o.keep_best and last_val["val_stat"] >= o.rho
                             and (self.best is None or last_val["val_performance"] > self.best[0])):
                         self.best = (last_val["val_performance"], self.it, self.theta.clone(),
                                      self.phi.clone())
@@ -331,6 +323,7 @@ class _Trainer:
                     self.save(checkpoint, {}, with_state=True)
         except KeyboardInterrupt:
             interrupted = True
+            stop.restore()
         except _NonFinite as exc:
             self.runtime_before += time.perf_counter() - t_start
             logger.close()
@@ -346,14 +339,18 @@ class _Trainer:
                 "--dtype float64, or check the spec's barriers and reward for overflow "
                 "(e.g. exp of a large number).") from None
         finally:
+            stop.restore()
             logger.close()
         runtime = self.runtime_before + time.perf_counter() - t_start
         self.runtime_before = runtime
         theta, phi, best_it = self.returned()
         prob.load_flat(theta, phi)
         metrics = validate(prob, theta, phi, o.validation_samples, o.validation_seed)
+        if o.certify_samples != 0:
+            metrics["certificate"] = certify(prob, theta, phi, feasible_found=(
+                self.best is not None or not o.keep_best))
         metrics.update({"runtime_s": runtime, "iterations": self.it, "best_iteration": best_it,
-                        "interrupted": interrupted, "reverts": self.reverts,
+                        "interrupted": interrupted,
                         "compile": step.status() if hasattr(step, "status") else "eager"})
         if out is not None:
             self.save(out, metrics, with_state=interrupted)
@@ -362,6 +359,31 @@ class _Trainer:
                            best_iteration=best_it, branches=dict(self.branches),
                            runtime_s=runtime, interrupted=interrupted, out=out,
                            history=self.history)
+
+
+class _StopRequest:
+    """SIGINT and SIGTERM while training: the first one asks the loop to stop after the
+    current iteration (also when it arrives inside a torch.compile, which must not be torn
+    down mid-way); the model is still written. A second one interrupts at once. The previous
+    handlers come back with :meth:`restore` (a no-op outside the main thread)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.saved: dict[int, Any] = {}
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.saved[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def restore(self) -> None:
+        for sig, handler in self.saved.items():
+            signal.signal(sig, handler)
+        self.saved = {}
 
 
 class _NonFinite(Exception):

@@ -10,7 +10,7 @@ from typing import Any
 from stlsynth.errors import UsageError, did_you_mean
 from stlsynth.spec.model import Spec
 
-METHODS = ("paper", "lagrangian", "primal-dual")
+METHODS = ("tail", "paper", "lagrangian", "primal-dual")
 GRADS = ("max", "mean", "violators")
 DECIDE = ("sample", "quantile", "mean")
 BRANCHES = ("perf", "stl", "slow")  # the paper's lines 12 (both improved), 14 (STL), 16 (slow)
@@ -19,6 +19,11 @@ BRANCHES = ("perf", "stl", "slow")  # the paper's lines 12 (both improved), 14 (
 _VAL_SEED_OFFSET = 7_919
 #: Default seed of the final validation samples (independent of the training seed).
 FINAL_VALIDATION_SEED = 2_147_483_647
+#: Default seed of the certification run (distinct from training, validation seeds).
+CERTIFY_SEED = 1_000_000_007
+#: Seeds used by a run are ``seed + offset`` (offsets below 2**40), so ``seed`` stays below
+#: this to keep every one a valid generator seed.
+MAX_TRAIN_SEED = 2**63 - 1 - 2**40
 
 
 @dataclass(frozen=True)
@@ -40,9 +45,6 @@ class TrainOptions:
         decide: what the switching rule judges: sample | quantile | mean.
         decide_samples: fresh initial states for ``decide="sample"`` (the paper: 1).
         quantile: the quantile of the batch's J for ``decide="quantile"``.
-        revert_margin: when the validation statistic falls below ``rho - revert_margin``
-            (a collapse), go back to the best feasible iterate and zero the moment buffers
-            (None: never).
         restarts, restart_iters: multi-start: the first ``restarts * restart_iters``
             iterations train ``restarts`` differently seeded initialisations for
             ``restart_iters`` each; the rest continues the best of them (feasible on the
@@ -67,12 +69,19 @@ class TrainOptions:
         seed: seeds initialisation and every draw.
         device: cpu | cuda | cuda:N.  compile: use torch.compile.  dtype: float32 | float64.
         validation_samples, validation_seed: the final validation.
+        beta, confidence: the requirement ``P(robustness >= rho) >= beta`` (the ``tail``
+            method enforces it on the batch's smooth J; every method's result is certified
+            against it at ``confidence``).
+        certify_samples, certify_seed: the certification run (None: ten times the order-
+            statistic sample size of (beta, confidence), at least 10000; 0: none).
     """
 
     rho: float = 0.3
+    beta: float = 0.99
+    confidence: float = 0.95
     tau: float = 10.0
-    iters: int = 40000
-    batch: int = 60
+    iters: int = 3000
+    batch: int = 1000
     fresh_batch: bool = True
     lr: float = 0.05
     lr_stl: float | None = None
@@ -87,12 +96,11 @@ class TrainOptions:
     decide_samples: int = 1
     quantile: float = 0.03
     keep_best: bool = True
-    revert_margin: float | None = None
     restarts: int = 4
-    restart_iters: int = 2500
+    restart_iters: int = 250
     cbf_every_step: bool = True
     val_every: int = 100
-    val_samples: int = 1000
+    val_samples: int = 2000
     hidden: tuple[int, ...] | None = None
     activation: str = "tanh"
     init_scale: float = 1.0
@@ -101,16 +109,18 @@ class TrainOptions:
     per_operator_lambda: bool = False
     beta_init: float = 1.0
     lam_init: float | None = None
-    method: str = "primal-dual"
+    method: str = "tail"
     multiplier: float | None = None
     dual_lr: float = 1.0
     multiplier_max: float = 1000.0
     seed: int = 0
     device: str = "cpu"
-    compile: bool = True
+    compile: bool = False
     dtype: str = "float32"
     validation_samples: int = 10000
     validation_seed: int = FINAL_VALIDATION_SEED
+    certify_samples: int | None = None
+    certify_seed: int = CERTIFY_SEED
 
 
 #: ``--preset paper``: Algorithm 2 as printed, with the authors' settings (REFERENCE.md).
@@ -128,7 +138,12 @@ PAPER_PRESETS: dict[str, dict[str, Any]] = {
 _PAPER_GENERIC = dict(PAPER_PRESETS["unicycle"])
 PRESETS = ("default", "paper")
 #: ``multiplier=None``: the (initial) multiplier per method.
-DEFAULT_MULTIPLIER = {"paper": 0.0, "lagrangian": 1.0, "primal-dual": 10.0}
+DEFAULT_MULTIPLIER = {"tail": 1.0, "paper": 0.0, "lagrangian": 1.0, "primal-dual": 10.0}
+#: Defaults that differ per method (the dataclass defaults are the ``tail`` method's): the
+#: per-sample methods keep the budget they were tuned on (docs/training.md).
+METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
+    m: dict(iters=40000, batch=60, restart_iters=2500, val_samples=1000, compile=True)
+    for m in ("paper", "lagrangian", "primal-dual")}
 
 
 def initial_multiplier(o: TrainOptions) -> float:
@@ -155,7 +170,9 @@ def make_options(spec: Spec | None = None, preset: str | None = None, **override
                              f"Choose one of: {', '.join(PRESETS)}.")
         dyn = spec.dynamics if spec is not None else None
         base = dict(PAPER_PRESETS.get(dyn or "", _PAPER_GENERIC))
-    opts = TrainOptions(**{**base, **{k: v for k, v in overrides.items() if v is not None}})
+    given = {k: v for k, v in overrides.items() if v is not None}
+    method = given.get("method", base.get("method", TrainOptions.method))
+    opts = TrainOptions(**{**METHOD_DEFAULTS.get(method, {}), **base, **given})
     check_options(opts)
     return opts
 
@@ -178,6 +195,14 @@ def check_options(o: TrainOptions) -> None:
     _choice("decide", o.decide, DECIDE)
     _choice("dtype", o.dtype, ("float32", "float64"))
     need(math.isfinite(o.rho), f"--rho must be a finite number, got {o.rho}.")
+    from stlsynth.risk import check_beta, check_confidence
+
+    check_beta(o.beta)
+    check_confidence(o.confidence)
+    need(o.method != "tail" or o.batch * (1 - o.beta) >= 1,
+         f"--batch {o.batch} is too small for --beta {o.beta}: the tail of the batch that the "
+         f"constraint averages needs at least one sample, batch * (1 - beta) >= 1. Use "
+         f"--batch {math.ceil(1 / (1 - o.beta))} or more.")
     need(math.isfinite(o.tau) and o.tau >= 1, f"--tau must be >= 1 (the slow step is the "
          f"performance step divided by tau), got {o.tau}.")
     need(o.iters >= 0, f"--iters must be >= 0, got {o.iters}.")
@@ -194,17 +219,27 @@ def check_options(o: TrainOptions) -> None:
     need(o.reset_every >= 0, f"--reset-every must be >= 0 (0: never), got {o.reset_every}.")
     need(0 < o.quantile < 1, f"--quantile must be in (0, 1), got {o.quantile}.")
     need(o.decide_samples >= 1, f"--decide-samples must be >= 1, got {o.decide_samples}.")
-    need(o.revert_margin is None or (math.isfinite(o.revert_margin) and o.revert_margin >= 0),
-         f"--revert-margin must be a non-negative number, got {o.revert_margin}.")
     need(o.restarts >= 1 and o.restart_iters >= 1, "--restarts and --restart-iters must be "
          ">= 1 (--restarts 1: a single start).")
     need(o.val_every >= 1 and o.val_samples >= 1, "--val-every and --val-samples must be >= 1.")
-    need(o.validation_samples >= 0, "--validation-samples must be >= 0.")
+    need(isinstance(o.validation_samples, int) and o.validation_samples >= 1,
+         f"--validation-samples must be a whole number >= 1 (the final validation reports the "
+         f"Table I columns on them), got {o.validation_samples!r}.")
     need(o.init_scale > 0, f"--init-scale must be positive, got {o.init_scale}.")
     need(o.time_scale is None or (math.isfinite(o.time_scale) and o.time_scale > 0),
          f"--time-scale must be positive, got {o.time_scale}.")
-    need(isinstance(o.seed, int) and o.seed >= 0, f"--seed must be a non-negative integer, "
-         f"got {o.seed!r}.")
+    for name in ("seed", "validation_seed", "certify_seed"):
+        v = getattr(o, name)
+        need(isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= MAX_TRAIN_SEED,
+             f"--{name.replace('_', '-')} must be a whole number from 0 to {MAX_TRAIN_SEED} "
+             f"(2^63 - 1 - 2^40), got {v!r}.")
+    need(o.certify_seed not in (o.seed, o.seed + 1, o.validation_seed),
+         f"--certify-seed {o.certify_seed} must differ from the training seed, its draw seed "
+         "and --validation-seed, so the certification runs on fresh scenarios.")
+    need(o.certify_samples is None or (isinstance(o.certify_samples, int)
+                                       and o.certify_samples >= 0),
+         f"--certify-samples must be a whole number >= 0 (0: no certification), got "
+         f"{o.certify_samples!r}.")
     need(o.multiplier is None or (math.isfinite(o.multiplier) and o.multiplier >= 0),
          f"--multiplier must be a non-negative number, got {o.multiplier}.")
     need(math.isfinite(o.dual_lr) and o.dual_lr >= 0,
@@ -225,3 +260,71 @@ def plain_options(o: TrainOptions) -> dict:
         if isinstance(v, tuple):
             d[k] = list(v)
     return d
+
+
+#: One line of help per option, shown by ``stlsynth train --help`` (the CLI's flags are
+#: generated from the fields of :class:`TrainOptions` and these texts; a test checks that
+#: every field has one).
+OPTION_HELP: dict[str, str] = {
+    "rho": "The requirement's margin: P(robustness >= rho) >= beta (other methods: the margin "
+           "on the smooth J).",
+    "beta": "The requirement's probability (tail method: the constrained tail of the batch).",
+    "confidence": "Confidence of the final certification statement.",
+    "tau": "paper: slow-down of the performance step while the margin holds (>= 1).",
+    "iters": "Training iterations.",
+    "batch": "Sampled scenarios per iteration.",
+    "fresh_batch": "Draw the batch afresh each iteration, or once.",
+    "lr": "Step size (paper: of the performance update).",
+    "lr_stl": "paper: step size of the STL update (default: --lr).",
+    "betas": 'Adam decay rates, e.g. "0.95,0.95".',
+    "betas_stl": "paper: decay rates of the STL moments (default: --betas).",
+    "eps": "Added to Adam's second moment under the square root.",
+    "bias_correction": "Adam's bias correction.",
+    "reset_every": "Zero the moment buffers every N iterations (0: never).",
+    "grad_perf": "paper: per-sample performance gradients to one: max | mean | violators.",
+    "grad_stl": "paper: per-sample STL gradients to one: max | mean | violators.",
+    "decide": "paper, primal-dual: what the margin is judged on: sample | quantile | mean.",
+    "decide_samples": "Fresh initial states judged by --decide sample (worst of them).",
+    "quantile": "Quantile of J for --decide quantile.",
+    "keep_best": "Return the best validated feasible iterate, or the last one.",
+    "restarts": "Multi-start: initialisations tried, the best on validation continues "
+                "(1: a single start).",
+    "restart_iters": "Iterations per multi-start candidate.",
+    "cbf_every_step": "paper: update lambda and the betas in every iteration, or only in "
+                      "the STL branch (the paper).",
+    "val_every": "Validate (keep-best) every N iterations.",
+    "val_samples": "Validation samples during training.",
+    "hidden": "Hidden sizes, e.g. 5 or 16,16 (default: the plugin's).",
+    "activation": "Hidden activation.",
+    "init_scale": "Initial weights U[-s, s].",
+    "time_scale": "The controller's time input is k * this (default 1/horizon; the "
+                  "authors: 1).",
+    "weights": "Weighted-average form of the smooth semantics (default: the spec's).",
+    "per_operator_lambda": "One smoothing lambda per conjunctive operator.",
+    "beta_init": "Initial value of every beta of the smooth semantics.",
+    "lam_init": "Initial lambda (default: U[-1, 1]).",
+    "method": "tail (P(robustness >= rho) >= beta via the batch's tail, the default) | paper "
+              "(Algorithm 2) | lagrangian (eq. 9, fixed multiplier) | primal-dual.",
+    "multiplier": "Initial multiplier (lagrangian: the fixed one).",
+    "dual_lr": "tail, primal-dual: step of the multiplier's dual ascent.",
+    "multiplier_max": "tail, primal-dual: cap of the multiplier.",
+    "seed": "Seed of initialisation and every draw.",
+    "device": "cpu | cuda | cuda:N.",
+    "compile": "Use torch.compile for the iteration (default: on for the per-sample methods).",
+    "dtype": "float32 | float64.",
+    "validation_samples": "Fresh samples of the final validation.",
+    "validation_seed": "Seed of the final validation.",
+    "certify_samples": "Fresh scenarios of the certification (default: 10x the order-"
+                       "statistic size for beta, confidence; 0: none).",
+    "certify_seed": "Seed of the certification (distinct from the others).",
+}
+
+#: Flag names of the boolean options (``--on/--off``).
+BOOL_FLAGS: dict[str, str] = {
+    "fresh_batch": "--fresh-batch/--fixed-batch",
+    "bias_correction": "--bias-correction/--no-bias-correction",
+    "keep_best": "--keep-best/--keep-last",
+    "cbf_every_step": "--cbf-every-step/--cbf-stl-branch-only",
+    "per_operator_lambda": "--per-operator-lambda/--one-lambda",
+    "compile": "--compile/--no-compile",
+}

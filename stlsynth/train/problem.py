@@ -22,6 +22,9 @@ from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.spec.model import Spec
 from stlsynth.train.options import TrainOptions
 
+#: Seed offset of the scenarios that set the tail method's scales.
+_SCALE_SEED_OFFSET = 3_571
+
 
 @dataclass(frozen=True)
 class FlatLayout:
@@ -73,6 +76,9 @@ class Problem:
         self.dtype = torch.float64 if opts.dtype == "float64" else torch.float32
         self.dynamics = make_dynamics(spec.dynamics, base_dir)
         hidden = opts.hidden or tuple(getattr(self.dynamics, "default_hidden", (16,)))
+        check_training_memory(self.dynamics.n_states, self.dynamics.n_controls, hidden,
+                              spec.horizon, opts, self.device,
+                              torch.empty((), dtype=self.dtype).element_size())
         gen = torch.Generator().manual_seed(opts.seed)
         self.controller = Controller(self.dynamics.n_states, self.dynamics.n_controls, hidden,
                                      opts.activation, time_scale=(
@@ -91,6 +97,26 @@ class Problem:
         self.gen = torch.Generator().manual_seed(opts.seed + 1)
         self._init_ctrl = {k: v.detach().clone() for k, v in self.controller.named_parameters()}
         self._init_cbf = {k: v.detach().clone() for k, v in self.cbf.named_parameters()}
+        self._scales: tuple[float, float] | None = None
+        self._check_controller_matters()
+
+    def _check_controller_matters(self) -> None:
+        """:class:`UsageError` when the smooth J cannot depend on the controller (``spec
+        true``, ``1 > 0``, a predicate on step 0 only): there would be nothing to learn."""
+        x0, p = sample_scenarios(self.spec, self.dynamics, 0, 2, seed=self.opts.seed,
+                                 dtype=self.dtype, device=self.device)
+        theta, phi = self.initial_flat(0)
+        with torch.enable_grad():
+            th = theta.clone().requires_grad_(True)
+            J = self.evaluate(th, phi, x0, p)[1]
+            used = J.requires_grad and torch.autograd.grad(
+                J.sum(), th, allow_unused=True)[0] is not None
+        if not used:
+            raise UsageError("The spec does not depend on the controller: its robustness is "
+                             "the same whatever the controller does (e.g. `spec true`, "
+                             "`1 > 0`, or predicates on step 0 only, which the initial state "
+                             "alone decides), so there is nothing to train. Constrain states "
+                             "at steps >= 1, e.g. `F[1,10] in(Goal)`.")
 
     def initial_flat(self, start: int) -> tuple[Tensor, Tensor]:
         """Flat initial ``(theta, phi)`` of multi-start candidate ``start`` (0: the modules'
@@ -114,6 +140,24 @@ class Problem:
         traj = rollout(self.dynamics, self.controller, x0, p, self.spec.horizon,
                        controller_params=self.theta_layout.views(theta))
         return self.perf_fn(traj), self.cbf(traj, params=self.phi_layout.views(phi)), traj
+
+    def scales(self) -> tuple[float, float]:
+        """``(s_perf, s_J)``: the standard deviations of the performance and of J over
+        ``batch`` seeded scenarios at the initial parameters (floored so neither is 0), the
+        units in which the ``tail`` method weighs reward against the constraint."""
+        if self._scales is None:
+            n = max(self.opts.batch, 100)
+            x0, p = sample_scenarios(self.spec, self.dynamics, 0, n,
+                                     seed=self.opts.seed + _SCALE_SEED_OFFSET,
+                                     dtype=self.dtype, device=self.device)
+            theta, phi = self.initial_flat(0)
+            with torch.no_grad():
+                perf, J, _ = self.evaluate(theta, phi, x0, p)
+            sd = [float(v.double().std()) for v in (perf, J)]
+            mags = [float(v.double().abs().mean()) for v in (perf, J)]
+            self._scales = tuple(s if s > 1e-3 * (m + 1e-12) and s > 1e-12 else max(m, 1.0)
+                                 for s, m in zip(sd, mags, strict=True))
+        return self._scales
 
     def draw(self, n: int) -> tuple[Tensor, dict[str, Tensor]]:
         return sample_batch(self.spec, self.dynamics, n, self.gen, dtype=self.dtype,
@@ -139,8 +183,7 @@ def validate(prob: Problem, theta: Tensor, phi: Tensor, n: int, seed: int,
             b = min(n, a + chunk)
             x0, p = sample_scenarios(prob.spec, prob.dynamics, a, b, seed=seed,
                                      dtype=prob.dtype, device=prob.device)
-            m = b - a
-            perf, J, traj = prob.evaluate(theta.expand(m, -1), phi.expand(m, -1), x0, p)
+            perf, J, traj = prob.evaluate(theta, phi, x0, p)
             perfs.append(perf)
             js.append(J)
             robs.append(prob.rob_fn(traj))
@@ -156,10 +199,114 @@ def validate(prob: Problem, theta: Tensor, phi: Tensor, n: int, seed: int,
             "robustness_min": rob.min().item()}
 
 
-def _feasible_stat(prob: Problem, J: Tensor) -> float:
+def feasible_stat(prob: Problem, J: Tensor, rob: Tensor) -> float:
+    """The statistic keep-best and the multi-start compare with ``rho`` on the validation
+    set (``J``, exact ``rob`` ``[n]``): for ``tail`` the robustness that the certification
+    would state on these samples (:func:`certified_bound`), else the decision statistic of
+    J."""
     o = prob.opts
+    if o.method == "tail":
+        return certified_bound(rob, o.beta, o.confidence)[0]
     if o.decide == "quantile":
         return torch.quantile(J.double(), o.quantile).item()
     return J.double().mean().item()
 
 
+
+
+def certified_bound(rob: Tensor, beta: float, confidence: float) -> tuple[float, int, int]:
+    """``(r, m, n)``: with probability >= ``confidence`` over the draw of the ``n`` samples
+    ``rob [n]``, P(robustness >= r) >= ``beta``, where ``r`` is the m-th smallest robustness
+    and m the risk module's distribution-free rank (:func:`~stlsynth.risk.var_upper_rank`,
+    the VaR upper bound of the losses ``-rob``). ``r = -inf`` (m = 0) when ``n`` is below
+    :func:`~stlsynth.risk.samples_needed`."""
+    from stlsynth.risk import var_upper_rank
+
+    n = int(rob.numel())
+    m = var_upper_rank(n, beta, confidence) or 0
+    if m == 0:
+        return -math.inf, 0, n
+    return float(torch.kthvalue(rob.double().reshape(-1).cpu(), m).values), m, n
+
+
+def check_training_memory(n_states: int, n_controls: int, hidden, horizon: int,
+                          o: TrainOptions, device, item_bytes: int) -> None:
+    """:class:`UsageError` before anything is allocated when training would need more
+    memory than ``device`` has available: the parameters with their Adam moments and
+    candidates, per-sample parameter copies for ``method="paper"`` (``[2N, P]``), and the
+    rollout's saved activations (``[batch, horizon, width]``)."""
+    from stlsynth.risk import memory_available
+
+    shapes = Controller.param_shapes({"n_states": n_states, "n_controls": n_controls,
+                                      "hidden": list(hidden)})
+    P = sum(math.prod(v) for v in shapes.values())
+    width = n_states + 1 + sum(int(h) for h in hidden) + n_controls
+    rows = max(o.batch, o.val_samples)
+    need = item_bytes * (16 * P + 8 * rows * (horizon + 1) * width)
+    if o.method == "paper":
+        need += item_bytes * 8 * o.batch * P
+    avail = memory_available(device)
+    if avail is not None and need > 0.8 * avail:
+        gib = 2.0**30
+        raise UsageError(f"Training a controller with hidden sizes {list(hidden)} ({P:,} "
+                         f"weights) on batches of {o.batch} needs about {need / gib:.1f} GiB "
+                         f"but only {avail / gib:.1f} GiB are available. Choose smaller "
+                         "--hidden sizes (e.g. 16,16) or a smaller --batch.")
+
+
+def certification_samples(o: TrainOptions) -> int:
+    """The certification run's size: ``certify_samples``, or (None) ten times the
+    order-statistic sample size of ``(beta, confidence)`` (:func:`~stlsynth.risk.
+    samples_needed`, the smallest n whose largest loss bounds VaR_beta), at least 10000."""
+    from stlsynth.risk import samples_needed
+
+    if o.certify_samples is not None:
+        return int(o.certify_samples)
+    return max(10_000, 10 * samples_needed(o.beta, o.confidence))
+
+
+def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = True,
+            chunk: int = 2**15) -> dict:
+    """Whether ``P(robustness >= rho) >= beta`` holds, at ``confidence``, on fresh scenarios
+    (seed ``certify_seed``, distinct from training and validation).
+
+    The statement is distribution-free: with n samples and m the risk module's rank
+    (:func:`~stlsynth.risk.var_upper_rank`), the m-th smallest exact robustness ``r`` is,
+    with probability >= confidence, a value that robustness reaches with probability >= beta;
+    the requirement is certified when ``r >= rho``.
+
+    Returns plain data: ``holds`` (bool), ``bound`` (r), ``rank`` (m), ``samples``, ``seed``,
+    ``rho``, ``beta``, ``confidence``, ``below_rho`` (how many of the n samples have
+    robustness < rho), ``statement`` (one sentence).
+    """
+    o = prob.opts
+    n = certification_samples(o)
+    robs = []
+    with torch.no_grad():
+        for a in range(0, n, chunk):
+            b = min(n, a + chunk)
+            x0, p = sample_scenarios(prob.spec, prob.dynamics, a, b, seed=o.certify_seed,
+                                     dtype=prob.dtype, device=prob.device)
+            robs.append(prob.rob_fn(prob.evaluate(theta, phi, x0, p)[2]))
+    rob = torch.cat(robs).double()
+    r, m, _ = certified_bound(rob, o.beta, o.confidence)
+    holds = bool(math.isfinite(r) and r >= o.rho)
+    req = f"P(robustness >= {o.rho:g}) >= {o.beta:g}"
+    below = int((rob < o.rho).sum())
+    if holds:
+        text = (f"Certified: {req} holds with confidence {o.confidence:g} ({n} fresh "
+                f"scenarios, seed {o.certify_seed}: the {m}-th smallest robustness is "
+                f"{r:.4f} >= {o.rho:g}).")
+    else:
+        tried = (f"{o.restarts} start(s), {o.iters} iterations, method {o.method}, batch "
+                 f"{o.batch}")
+        found = ("" if feasible_found else " No iterate met it on the validation set "
+                 "during training either.")
+        text = (f"NOT certified: {req} at confidence {o.confidence:g} needs the {m}-th "
+                f"smallest robustness of {n} fresh scenarios (seed {o.certify_seed}) to be >= "
+                f"{o.rho:g}; it is {r:.4f} ({below} of {n} below {o.rho:g}).{found} Tried: "
+                f"{tried}. A smaller --rho or --beta, more --iters, a larger --batch or "
+                "--hidden may reach it.")
+    return {"holds": holds, "bound": r, "rank": m, "samples": n, "seed": o.certify_seed,
+            "rho": o.rho, "beta": o.beta, "confidence": o.confidence, "below_rho": below,
+            "feasible_found": feasible_found, "statement": text}

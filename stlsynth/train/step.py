@@ -103,9 +103,9 @@ def all_finite(*ts: Tensor) -> Tensor:
 
 def make_step(prob: Problem) -> Callable[..., StepOut]:
     """The iteration function of ``prob.opts.method`` (pure: tensors in, tensors out)."""
-    from stlsynth.train import lagrangian, paper, primal_dual
+    from stlsynth.train import lagrangian, paper, primal_dual, tail
 
-    builders = {"paper": paper.build, "lagrangian": lagrangian.build,
+    builders = {"tail": tail.build, "paper": paper.build, "lagrangian": lagrangian.build,
                 "primal-dual": primal_dual.build}
     return builders[prob.opts.method](prob)
 

@@ -1,0 +1,76 @@
+"""``method="tail"`` (the default): maximise the mean performance subject to a constraint on
+the ``beta``-tail of the smooth robustness J over the batch,
+
+    maximise   mean_i perf_i
+    subject to T_beta(J) >= rho,   T_beta(J) = mean of the k smallest J_i
+                                   (k = N - ceil(beta N) + 1, so T_beta(J) = -CVaR_beta(-J)),
+
+which is sound for the user's requirement ``P(robustness >= rho) >= beta``: J is a lower
+bound of the exact robustness, and ``-CVaR_beta`` a lower bound of ``-VaR_beta``. The
+constraint is handled by a primal-dual (augmented-Lagrangian style) scheme with the
+multiplier ``w`` as training state:
+
+    c      = (rho - T_beta(J)) / s_J                     (the normalised violation)
+    w'     = clamp(w + dual_lr * c, 0, multiplier_max)   (dual ascent)
+    ascent = grad( mean(perf) / s_perf + w' * T_beta(J) / s_J )
+
+one scalar, one plain backward pass over the whole batch (no per-sample gradients), then one
+Adam step on ``(theta, phi)``. ``s_perf`` and ``s_J`` are the spreads (standard deviations)
+of the performance and J over a seeded batch at the initial parameters
+(:meth:`~stlsynth.train.problem.Problem.scales`), so the reward and J enter on comparable
+scales whatever the problem's units.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from stlsynth.train.problem import Problem
+from stlsynth.train.step import StepOut, adam, all_finite
+
+
+def tail_count(n: int, beta: float) -> int:
+    """``k``: the number of worst samples the tail mean of ``n`` J values runs over (the
+    risk module's :func:`~stlsynth.risk.tail_size`: VaR_beta is the k-th largest loss)."""
+    from stlsynth.risk import tail_size
+
+    return tail_size(n, beta)
+
+
+def tail_mean(J: Tensor, k: int) -> Tensor:
+    """Mean of the ``k`` smallest entries of ``J [N]`` (0-dim; differentiable: each of them
+    gets gradient 1/k)."""
+    return -torch.topk(-J, k, sorted=False).values.mean()
+
+
+def build(prob: Problem) -> Callable[..., StepOut]:
+    """The tail-constrained step (see :mod:`stlsynth.train.step` for the signature)."""
+    o = prob.opts
+    P = prob.theta_layout.size
+    k = tail_count(o.batch, o.beta)
+    s_perf, s_J = prob.scales()
+    rho, b1, b2 = o.rho, o.betas[0], o.betas[1]
+
+    def step(theta, phi, m1, v1, m2, v2, w, t, x0, p, xd, pd) -> StepOut:
+        with torch.enable_grad():
+            th = theta.detach().requires_grad_(True)
+            ph = phi.detach().requires_grad_(True)
+            perf, J, _ = prob.evaluate(th, ph, x0, p)
+            tail = tail_mean(J, k)
+            c = (rho - tail.detach()) / s_J
+            w = (w + o.dual_lr * c).clamp(0.0, o.multiplier_max)
+            objective = perf.mean() / s_perf + w * tail / s_J
+            gt, gp = torch.autograd.grad(objective, (th, ph))
+        d = torch.cat([gt, gp])
+        m2, v2, st = adam(o, m2, v2, d, b1, b2, t)
+        new_theta, new_phi = theta + o.lr * st[:P], phi + o.lr * st[P:]
+        perf, J = perf.detach(), J.detach()
+        ok = all_finite(d, perf, J, new_theta, new_phi)
+        zero = torch.zeros((), dtype=torch.long)
+        return StepOut(new_theta, new_phi, m1, v1, m2, v2, w, zero, ok, perf.mean(), J.mean(),
+                       (J < rho).to(J.dtype).mean(), tail.detach())
+
+    return step
