@@ -21,7 +21,8 @@ def lagrangian_update(prob: Problem, theta, phi, m2, v2, w, t, x0, p):
         th = theta.detach().requires_grad_(True)
         ph = phi.detach().requires_grad_(True)
         perf, J, _ = prob.evaluate(th, ph, x0, p)
-        gt, gp = torch.autograd.grad(perf.mean() + w * J.mean(), (th, ph))
+        gt, gp = torch.autograd.grad(perf.mean() + w * J.mean(), (th, ph), allow_unused=True,
+                                         materialize_grads=True)
     d = torch.cat([gt, gp])
     m2, v2, st = adam(o, m2, v2, d, o.betas[0], o.betas[1], t)
     new_theta, new_phi = theta + o.lr * st[:P], phi + o.lr * st[P:]

@@ -349,7 +349,8 @@ class _Trainer:
         if o.certify_samples != 0:
             metrics["certificate"] = certify(prob, theta, phi, feasible_found=(
                 self.best is not None or not o.keep_best))
-        metrics.update({"runtime_s": runtime, "iterations": self.it, "best_iteration": best_it,
+        metrics.update({"multiplier": self.w.item(), "runtime_s": runtime,
+                        "iterations": self.it, "best_iteration": best_it,
                         "interrupted": interrupted,
                         "compile": step.status() if hasattr(step, "status") else "eager"})
         if out is not None:

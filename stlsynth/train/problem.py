@@ -103,14 +103,15 @@ class Problem:
     def _check_controller_matters(self) -> None:
         """:class:`UsageError` when the smooth J cannot depend on the controller (``spec
         true``, ``1 > 0``, a predicate on step 0 only): there would be nothing to learn."""
-        x0, p = sample_scenarios(self.spec, self.dynamics, 0, 2, seed=self.opts.seed,
+        x0, p = sample_scenarios(self.spec, self.dynamics, 0, 4, seed=self.opts.seed,
                                  dtype=self.dtype, device=self.device)
         theta, phi = self.initial_flat(0)
         with torch.enable_grad():
             th = theta.clone().requires_grad_(True)
             J = self.evaluate(th, phi, x0, p)[1]
-            used = J.requires_grad and torch.autograd.grad(
-                J.sum(), th, allow_unused=True)[0] is not None
+            g = (torch.autograd.grad(J.sum(), th, allow_unused=True)[0] if J.requires_grad
+                 else None)
+            used = g is not None and bool((g != 0).any())
         if not used:
             raise UsageError("The spec does not depend on the controller: its robustness is "
                              "the same whatever the controller does (e.g. `spec true`, "
@@ -295,16 +296,17 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
     below = int((rob < o.rho).sum())
     if holds:
         text = (f"Certified: {req} holds with confidence {o.confidence:g} ({n} fresh "
-                f"scenarios, seed {o.certify_seed}: the {m}-th smallest robustness is "
+                f"scenarios, seed {o.certify_seed}: the smallest robustness but {m - 1} is "
                 f"{r:.4f} >= {o.rho:g}).")
     else:
         tried = (f"{o.restarts} start(s), {o.iters} iterations, method {o.method}, batch "
                  f"{o.batch}")
         found = ("" if feasible_found else " No iterate met it on the validation set "
                  "during training either.")
-        text = (f"NOT certified: {req} at confidence {o.confidence:g} needs the {m}-th "
-                f"smallest robustness of {n} fresh scenarios (seed {o.certify_seed}) to be >= "
-                f"{o.rho:g}; it is {r:.4f} ({below} of {n} below {o.rho:g}).{found} Tried: "
+        text = (f"NOT certified: {req} at confidence {o.confidence:g} needs the robustness "
+                f"of all but {max(m - 1, 0)} of {n} fresh scenarios (seed {o.certify_seed}) to "
+                f"be >= {o.rho:g}; the smallest such value is {r:.4f} ({below} of {n} below "
+                f"{o.rho:g}).{found} Tried: "
                 f"{tried}. A smaller --rho or --beta, more --iters, a larger --batch or "
                 "--hidden may reach it.")
     return {"holds": holds, "bound": r, "rank": m, "samples": n, "seed": o.certify_seed,

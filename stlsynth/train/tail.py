@@ -63,7 +63,8 @@ def build(prob: Problem) -> Callable[..., StepOut]:
             c = (rho - tail.detach()) / s_J
             w = (w + o.dual_lr * c).clamp(0.0, o.multiplier_max)
             objective = perf.mean() / s_perf + w * tail / s_J
-            gt, gp = torch.autograd.grad(objective, (th, ph))
+            gt, gp = torch.autograd.grad(objective, (th, ph), allow_unused=True,
+                                         materialize_grads=True)
         d = torch.cat([gt, gp])
         m2, v2, st = adam(o, m2, v2, d, b1, b2, t)
         new_theta, new_phi = theta + o.lr * st[:P], phi + o.lr * st[P:]

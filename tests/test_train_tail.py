@@ -1,0 +1,284 @@
+"""The default training method (``tail``): its step against a brute-force oracle, the
+multiplier through resume, the certification statement against a hand-computed order
+statistic, ``--strict`` exit codes, and the regression tests of issue 11's training items
+(signals, exit 130, the log, seeds, sizes, a spec the controller cannot influence)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import threading
+
+import pytest
+import torch
+from scipy.stats import binom
+from typer.testing import CliRunner
+
+from stlsynth.cli import app
+from stlsynth.errors import UsageError
+from stlsynth.modelfile import load_model
+from stlsynth.spec import load_spec, spec_from_text
+from stlsynth.train import Problem, _Trainer, make_options, make_step, train
+from stlsynth.train.problem import certified_bound, certify
+from stlsynth.train.tail import tail_count, tail_mean
+
+SPEC = "specs/unicycle.stl"
+FAST = dict(compile=False, batch=20, beta=0.8, val_samples=64, validation_samples=200,
+            val_every=10, certify_samples=300, restarts=1)
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return load_spec(SPEC)
+
+
+# --------------------------------------------------------------------------- the step
+
+
+def test_tail_mean_is_the_mean_of_the_worst_k():
+    J = torch.tensor([0.5, -1.0, 2.0, 0.1, -0.3, 0.9])
+    assert tail_count(6, 0.5) == 4  # 6 - ceil(3) + 1: VaR is the 4th largest loss
+    assert tail_mean(J, 2).item() == pytest.approx((-1.0 - 0.3) / 2)
+
+
+@pytest.mark.parametrize("rho, w0", [(5.0, 0.5), (-100.0, 0.5), (-100.0, 0.0)])
+def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0):
+    """One sample at a time: its own gradients of perf and J; the k worst J by sorting;
+    the ascent direction mean(G_perf) / s_perf + w' * mean over the k worst of G_J / s_J,
+    w' = clamp(w + dual_lr (rho - tail) / s_J, 0, cap); then the Adam step."""
+    o = make_options(spec, **FAST, rho=rho, multiplier=w0, dual_lr=0.7, dtype="float64",
+                     seed=4)
+    prob = Problem(spec, o)
+    tr = _Trainer(prob, None)
+    x0, p = prob.draw(o.batch)
+    out = make_step(prob)(tr.theta, tr.phi, tr.m1, tr.v1, tr.m2, tr.v2, tr.w,
+                          torch.tensor(1.0, dtype=torch.float64), x0, p, x0[:1],
+                          {k: v[:1] for k, v in p.items()})
+    perfs, Js, gperf, gJ = [], [], [], []
+    for i in range(o.batch):
+        th = tr.theta.clone().requires_grad_(True)
+        ph = tr.phi.clone().requires_grad_(True)
+        perf, J, _ = prob.evaluate(th, ph, x0[i:i + 1], {k: v[i:i + 1] for k, v in p.items()})
+        g = torch.autograd.grad(perf[0], (th, ph), allow_unused=True, retain_graph=True)
+        gperf.append(torch.cat([g[0], torch.zeros_like(tr.phi) if g[1] is None else g[1]]))
+        gJ.append(torch.cat(torch.autograd.grad(J[0], (th, ph))))
+        perfs.append(perf.item())
+        Js.append(J.item())
+    k = tail_count(o.batch, o.beta)
+    worst = sorted(range(o.batch), key=lambda i: Js[i])[:k]
+    tail = sum(Js[i] for i in worst) / k
+    s_perf, s_J = prob.scales()
+    w = min(max(w0 + o.dual_lr * (rho - tail) / s_J, 0.0), o.multiplier_max)
+    d = torch.stack(gperf).mean(0) / s_perf + w * torch.stack([gJ[i] for i in worst]).mean(0) / s_J
+    m = (1 - o.betas[0]) * d
+    v = (1 - o.betas[1]) * d * d
+    st = (m / (1 - o.betas[0])) / torch.sqrt(v / (1 - o.betas[1]) + o.eps)
+    P = prob.theta_layout.size
+    assert bool(out.ok)
+    assert out.w.item() == pytest.approx(w, rel=1e-9, abs=1e-12)
+    assert out.stat.item() == pytest.approx(tail, rel=1e-9)
+    torch.testing.assert_close(out.theta, tr.theta + o.lr * st[:P], rtol=1e-7, atol=1e-9)
+    torch.testing.assert_close(out.phi, tr.phi + o.lr * st[P:], rtol=1e-7, atol=1e-9)
+    if rho > 0:
+        assert w > w0  # below the margin: the multiplier rises
+    else:
+        assert w < w0 or w == 0.0
+
+
+def test_tail_multiplier_through_resume_bit_for_bit(spec, tmp_path):
+    kw = dict(FAST, seed=2, restarts=2, restart_iters=6, reset_every=5, dual_lr=2.0,
+              rho=0.6)
+    full_log, part_log = tmp_path / "full.jsonl", tmp_path / "part.jsonl"
+    full = train(spec, iters=24, log=full_log, log_every=2, **kw)
+    ck = tmp_path / "ck.pt"
+    train(spec, iters=14, checkpoint=ck, checkpoint_every=14, log=part_log, log_every=2, **kw)
+    state = load_model(ck).extra["train_state"]
+    assert state["w"].dtype == torch.float32 and state["w"].dim() == 0
+    resumed = train(spec, iters=24, resume=ck, log=part_log, log_every=2)
+    assert resumed.metrics["multiplier"] == full.metrics["multiplier"]
+    for a, b in zip(full.controller.parameters(), resumed.controller.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+    def multipliers(path):
+        return [json.loads(x)["multiplier"] for x in path.read_text().splitlines()[1:]]
+
+    assert multipliers(full_log) == multipliers(part_log)
+    assert len(set(multipliers(full_log))) > 3  # it moved
+
+
+# --------------------------------------------------------------------------- certification
+
+
+def test_certified_bound_is_the_hand_computed_order_statistic():
+    rob = torch.linspace(-1.0, 1.0, 1000)[torch.randperm(1000, generator=torch.Generator()
+                                                          .manual_seed(0))]
+    beta, conf = 0.99, 0.95
+    # by hand: the largest m with P(Binomial(1000, 0.01) < m) <= 0.05
+    m = max(j for j in range(1, 50) if binom.cdf(j - 1, 1000, 0.01) <= 0.05)
+    r, rank, n = certified_bound(rob, beta, conf)
+    assert (rank, n) == (m, 1000) and m == 5
+    assert r == pytest.approx(sorted(rob.tolist())[m - 1])
+    r2, rank2, _ = certified_bound(rob[:200], beta, conf)  # below samples_needed (299)
+    assert (r2, rank2) == (-math.inf, 0)
+
+
+@pytest.mark.parametrize("rho, holds", [(-1e6, True), (50.0, False)])
+def test_certificate_statement(spec, rho, holds):
+    o = make_options(spec, **FAST, rho=rho)
+    prob = Problem(spec, o)
+    theta, phi = prob.initial_flat(0)
+    c = certify(prob, theta, phi)
+    assert c["holds"] is holds and c["samples"] == 300 and c["seed"] == o.certify_seed
+    from stlsynth.sampling import sample_scenarios
+
+    x0, p = sample_scenarios(spec, prob.dynamics, 0, 300, seed=o.certify_seed)
+    rob = prob.rob_fn(prob.evaluate(theta, phi, x0, p)[2]).double()
+    m = max(j for j in range(1, 300) if binom.cdf(j - 1, 300, 1 - o.beta) <= 0.05)
+    assert c["rank"] == m and c["bound"] == pytest.approx(sorted(rob.tolist())[m - 1])
+    assert c["below_rho"] == int((rob < rho).sum())
+    assert c["statement"].startswith("Certified" if holds else "NOT certified")
+    if not holds:
+        assert "Tried:" in c["statement"]
+
+
+def test_default_certification_size_comes_from_the_order_statistic(spec):
+    from stlsynth.risk import samples_needed
+    from stlsynth.train.problem import certification_samples
+
+    o = make_options(spec, beta=0.999)
+    assert certification_samples(o) == max(10_000, 10 * samples_needed(0.999, 0.95))
+
+
+@pytest.mark.parametrize("rho, strict, code", [(-1e6, True, 0), (50.0, True, 1),
+                                              (50.0, False, 0)])
+def test_strict_exit_codes(tmp_path, rho, strict, code):
+    out = tmp_path / "m.pt"
+    args = ["train", SPEC, "--iters", "3", "--batch", "20", "--beta", "0.8", "--restarts", "1",
+            "--validation-samples", "50", "--certify-samples", "300", "--rho", str(rho),
+            "--out", str(out), "--json", *(["--strict"] if strict else [])]
+    res = runner.invoke(app, args)
+    assert res.exit_code == code, res.output
+    s = json.loads(res.stdout)
+    assert s["requirement_met"] is (rho < 0) and s["certificate"]["holds"] is (rho < 0)
+    assert load_model(out).metrics["certificate"]["holds"] is (rho < 0)
+
+
+def test_cli_options_are_the_dataclass_fields():
+    from dataclasses import fields
+
+    from stlsynth.train.options import OPTION_HELP, TrainOptions
+
+    assert set(OPTION_HELP) == {f.name for f in fields(TrainOptions)}
+    res = runner.invoke(app, ["train", "--help"], env={"COLUMNS": "200"})
+    for f in fields(TrainOptions):
+        if f.type != "bool":
+            assert f"--{f.name.replace('_', '-')}" in res.stdout, f.name
+
+
+# --------------------------------------------------------------------------- issue 11
+
+
+def test_sigterm_is_handled_like_ctrl_c_and_writes_the_model(spec, tmp_path):
+    out = tmp_path / "m.pt"
+
+    def progress(d):
+        if d["iteration"] == 6:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    r = train(spec, iters=200, out=out, progress=progress, progress_every=2, **FAST)
+    assert r.interrupted and r.iterations in (6, 7)
+    assert load_model(out).metrics["interrupted"] is True
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # restored
+
+
+def test_a_signal_during_the_first_step_stops_cleanly_after_it(spec, tmp_path, monkeypatch):
+    # SIGINT during torch.compile aborted in C++: the first signal only asks the loop to stop
+    import stlsynth.train.loop as L
+
+    real = L.compiled_step
+
+    def slow_compile(prob):
+        step, flag = real(prob)
+
+        def first(*args):
+            signal.raise_signal(signal.SIGINT)  # arrives "inside the compiler"
+            return step(*args)
+        return first, flag
+
+    monkeypatch.setattr(L, "compiled_step", slow_compile)
+    r = train(spec, iters=50, out=tmp_path / "m.pt", **FAST)
+    assert r.interrupted and r.iterations == 1
+
+
+def test_cli_interrupt_exits_130_with_the_model_written(tmp_path, monkeypatch):
+    import stlsynth.train.loop as L
+
+    real = L._Trainer._validate_small
+
+    def interrupting(self):
+        if self.it >= 4:
+            signal.raise_signal(signal.SIGINT)
+        return real(self)
+
+    monkeypatch.setattr(L._Trainer, "_validate_small", interrupting)
+    out = tmp_path / "m.pt"
+    res = runner.invoke(app, ["train", SPEC, "--iters", "100", "--batch", "20", "--beta",
+                              "0.8", "--val-every", "2", "--restarts", "1",
+                              "--validation-samples", "50", "--certify-samples", "300",
+                              "--out", str(out), "--json"])
+    assert res.exit_code == 130, res.output
+    assert load_model(out).metrics["interrupted"] is True
+
+
+def test_a_failed_run_leaves_an_existing_log_alone(tmp_path):
+    log = tmp_path / "old.jsonl"
+    log.write_text("precious\n")
+    bad = tmp_path / "const.stl"
+    bad.write_text(open(SPEC).read().replace(
+        "spec (F[1,10] in(E1) | F[1,10] in(E2)) & G[1,20] !in(E3)", "spec x > 0"))
+    res = runner.invoke(app, ["train", str(bad), "--log", str(log), "--out",
+                              str(tmp_path / "m.pt")])
+    assert res.exit_code == 2
+    assert log.read_text() == "precious\n"
+    assert not (tmp_path / "m.pt").exists()
+
+
+@pytest.mark.parametrize("formula", ["true", "1 > 0", "x > 0", "false", "G[0,0] x < 5"])
+def test_a_spec_the_controller_cannot_influence_is_refused(spec, formula):
+    text = spec.source.replace("spec (F[1,10] in(E1) | F[1,10] in(E2)) & G[1,20] !in(E3)",
+                               f"spec {formula}")
+    with pytest.raises(UsageError, match="does not depend on the controller"):
+        train(spec_from_text(text), iters=2, **FAST)
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--seed", str(2**70)], "--seed must be a whole number from 0 to"),
+    (["--validation-samples", "0"], "--validation-samples must be a whole number >= 1"),
+    (["--hidden", "30000,30000", "--batch", "1000"], "needs about"),
+    (["--batch", "50", "--beta", "0.99"], "--batch 50 is too small for --beta 0.99"),
+    (["--certify-seed", "0"], "--certify-seed 0 must differ"),
+])
+def test_bad_training_inputs_exit_2_before_anything_is_written(tmp_path, args, match):
+    out = tmp_path / "m.pt"
+    out.write_bytes(b"keep me")
+    res = runner.invoke(app, ["train", SPEC, "--out", str(out), "--log",
+                              str(tmp_path / "l.jsonl"), *args])
+    assert res.exit_code == 2, res.output
+    assert match in " ".join(res.output.split()), res.output
+    assert "Traceback" not in res.output
+    assert out.read_bytes() == b"keep me" and not (tmp_path / "l.jsonl").exists()
+
+
+def test_signal_handlers_are_not_installed_off_the_main_thread(spec):
+    box = {}
+
+    def run():
+        box["r"] = train(spec, iters=2, **FAST)
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join()
+    assert box["r"].iterations == 2
