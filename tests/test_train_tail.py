@@ -94,7 +94,14 @@ def test_tail_multiplier_through_resume_bit_for_bit(spec, tmp_path):
     full_log, part_log = tmp_path / "full.jsonl", tmp_path / "part.jsonl"
     full = train(spec, iters=24, log=full_log, log_every=2, **kw)
     ck = tmp_path / "ck.pt"
-    train(spec, iters=14, checkpoint=ck, checkpoint_every=14, log=part_log, log_every=2, **kw)
+
+    def stop_at_14(d):
+        if d["iteration"] == 14:
+            raise KeyboardInterrupt
+
+    part = train(spec, iters=24, out=ck, progress=stop_at_14, progress_every=2, log=part_log,
+                 log_every=2, **kw)
+    assert part.interrupted and part.iterations == 14
     state = load_model(ck).extra["train_state"]
     assert state["w"].dtype == torch.float32 and state["w"].dim() == 0
     resumed = train(spec, iters=24, resume=ck, log=part_log, log_every=2)

@@ -135,6 +135,7 @@ class _Trainer:
         self.m2, self.v2 = torch.zeros(D2, **zeros), torch.zeros(D2, **zeros)
         self.w = torch.tensor(initial_multiplier(o), **zeros)  # the multiplier (0-dim)
         self.t, self.it = 0, 0
+        self.perf_on = not o.robustness_first
         self.branches = dict.fromkeys(BRANCHES, 0)
         self.best: tuple | None = None  # (perf, iteration, theta, phi)
         self.cand: dict | None = None  # best multi-start candidate so far (score + state)
@@ -152,7 +153,7 @@ class _Trainer:
     def snapshot(self) -> dict:
         s = {"theta": self.theta.cpu(), "phi": self.phi.cpu(), "m1": self.m1.cpu(),
              "v1": self.v1.cpu(), "m2": self.m2.cpu(), "v2": self.v2.cpu(), "w": self.w.cpu(),
-             "t": self.t,
+             "t": self.t, "perf_on": self.perf_on,
              "iteration": self.it, "branches": dict(self.branches),
              "rng": self.prob.gen.get_state(), "runtime_s": self.runtime_before,
              "best": None}
@@ -172,6 +173,7 @@ class _Trainer:
         for k in ("theta", "phi", "m1", "v1", "m2", "v2", "w"):
             setattr(self, k, s[k].to(dev))
         self.t, self.it = int(s["t"]), int(s["iteration"])
+        self.perf_on = bool(s["perf_on"])
         self.branches = {k: int(v) for k, v in s["branches"].items()}
         self.prob.gen.set_state(s["rng"])
         self.runtime_before = float(s["runtime_s"])
@@ -220,21 +222,34 @@ class _Trainer:
             self.cand = {"score": score, "start": self.it // R - 1, "theta": self.theta.clone(),
                          "phi": self.phi.clone(), "m1": self.m1.clone(), "v1": self.v1.clone(),
                          "m2": self.m2.clone(), "v2": self.v2.clone(), "w": self.w.clone(),
-                         "t": self.t}
+                         "t": self.t, "perf_on": self.perf_on}
         if self.it < K * R:
             self.theta, self.phi = self.prob.initial_flat(self.it // R)
             for buf in (self.m1, self.v1, self.m2, self.v2):
                 buf.zero_()
             self.w.fill_(initial_multiplier(self.prob.opts))
             self.t = 0
+            self.perf_on = not o.robustness_first
         else:
             c = self.cand
             self.theta, self.phi = c["theta"].clone(), c["phi"].clone()
             self.m1, self.v1, self.m2, self.v2, self.w = (c[k].clone() for k in (
                 "m1", "v1", "m2", "v2", "w"))
             self.t = int(c["t"])
+            self.perf_on = bool(c["perf_on"])
 
     # ----------------------------------------------------------------- loop
+    def _tail_controls(self) -> dict:
+        """The tail step's ``perf_weight`` (0 during the robustness-first phase) and
+        ``lr_scale`` (the schedule after the multi-start)."""
+        o = self.prob.opts
+        scale = 1.0
+        start = o.restarts * o.restart_iters if o.restarts > 1 else 0
+        if o.lr_schedule == "cosine" and self.it >= start and o.iters > start:
+            frac = (self.it - start) / (o.iters - start)
+            scale = o.lr_final + (1 - o.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
+        return {"perf_weight": 1.0 if self.perf_on else 0.0, "lr_scale": scale}
+
     def _validate_small(self) -> dict:
         prob = self.prob
         x0, p = self.val
@@ -276,12 +291,16 @@ class _Trainer:
                 x0, p = self.fixed if self.fixed is not None else prob.draw(o.batch)
                 xd, pd = prob.draw(dec_n) if o.decide == "sample" else (x0[:1], _first(p))
                 self.t += 1
+                extra = self._tail_controls() if o.method == "tail" else {}
                 so = step(self.theta, self.phi, self.m1, self.v1, self.m2, self.v2, self.w,
-                          torch.tensor(float(self.t), dtype=prob.dtype), x0, p, xd, pd)
+                          torch.tensor(float(self.t), dtype=prob.dtype), x0, p, xd, pd,
+                          **extra)
                 if not bool(so.ok):
                     raise _NonFinite(self.it)
                 self.theta, self.phi = so.theta, so.phi
                 self.m1, self.v1, self.m2, self.v2, self.w = so.m1, so.v1, so.m2, so.v2, so.w
+                if not self.perf_on and float(so.stat) >= o.rho:
+                    self.perf_on = True  # the robustness-first phase ends
                 self.it += 1
                 b = BRANCHES[int(so.branch)] if o.method == "paper" else o.method
                 self.branches[b] = self.branches.get(b, 0) + 1

@@ -13,6 +13,7 @@ from stlsynth.spec.model import Spec
 METHODS = ("tail", "paper", "lagrangian", "primal-dual")
 GRADS = ("max", "mean", "violators")
 DECIDE = ("sample", "quantile", "mean")
+SCHEDULES = ("constant", "cosine")
 BRANCHES = ("perf", "stl", "slow")  # the paper's lines 12 (both improved), 14 (STL), 16 (slow)
 
 #: Seed offset of the fixed validation set used during training (keep-best, progress).
@@ -55,6 +56,12 @@ class TrainOptions:
         keep_best: return the best validated feasible iterate (the decision statistic on the
             validation set >= rho, highest mean performance); False: the last iterate.
         val_every, val_samples: validation period (iterations) and size during training.
+        normalize: train the controller on normalised states (:meth:`~stlsynth.train.
+            problem.Problem.controller_views`; default on for ``tail``).
+        robustness_first: ``tail``: the performance term is off until the batch first meets
+            the tail constraint (again for each multi-start candidate).
+        lr_schedule, lr_final: ``tail``: the step size after the multi-start, ``constant``
+            or ``cosine`` from ``lr`` down to ``lr_final * lr`` at the last iteration.
         hidden, activation, init_scale, time_scale: the controller (hidden None: the
             plugin's ``default_hidden``; init U[-init_scale, init_scale]; time input
             ``k * time_scale``, None: ``1 / horizon`` so it stays in [0, 1), the authors
@@ -101,6 +108,10 @@ class TrainOptions:
     cbf_every_step: bool = True
     val_every: int = 100
     val_samples: int = 2000
+    normalize: bool = True
+    robustness_first: bool = True
+    lr_schedule: str = "cosine"
+    lr_final: float = 0.1
     hidden: tuple[int, ...] | None = None
     activation: str = "tanh"
     init_scale: float = 1.0
@@ -142,7 +153,8 @@ DEFAULT_MULTIPLIER = {"tail": 1.0, "paper": 0.0, "lagrangian": 1.0, "primal-dual
 #: Defaults that differ per method (the dataclass defaults are the ``tail`` method's): the
 #: per-sample methods keep the budget they were tuned on (docs/training.md).
 METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
-    m: dict(iters=40000, batch=60, restart_iters=2500, val_samples=1000, compile=True)
+    m: dict(iters=40000, batch=60, restart_iters=2500, val_samples=1000, compile=True,
+         normalize=False)
     for m in ("paper", "lagrangian", "primal-dual")}
 
 
@@ -194,6 +206,9 @@ def check_options(o: TrainOptions) -> None:
     _choice("grad_stl", o.grad_stl, GRADS)
     _choice("decide", o.decide, DECIDE)
     _choice("dtype", o.dtype, ("float32", "float64"))
+    _choice("lr_schedule", o.lr_schedule, SCHEDULES)
+    need(math.isfinite(o.lr_final) and 0 < o.lr_final <= 1,
+         f"--lr-final must be in (0, 1] (a fraction of --lr), got {o.lr_final}.")
     need(math.isfinite(o.rho), f"--rho must be a finite number, got {o.rho}.")
     from stlsynth.risk import check_beta, check_confidence
 
@@ -294,6 +309,12 @@ OPTION_HELP: dict[str, str] = {
                       "the STL branch (the paper).",
     "val_every": "Validate (keep-best) every N iterations.",
     "val_samples": "Validation samples during training.",
+    "normalize": "Feed the controller states normalised by the mean and spread they have "
+                 "in rollouts of the initial controller (folded into the first layer).",
+    "robustness_first": "tail: ignore the performance until the batch meets the tail "
+                        "constraint (per multi-start candidate).",
+    "lr_schedule": "Step-size schedule after the multi-start: constant | cosine (tail).",
+    "lr_final": "cosine: the final step size as a fraction of --lr.",
     "hidden": "Hidden sizes, e.g. 5 or 16,16 (default: the plugin's).",
     "activation": "Hidden activation.",
     "init_scale": "Initial weights U[-s, s].",
@@ -326,5 +347,7 @@ BOOL_FLAGS: dict[str, str] = {
     "keep_best": "--keep-best/--keep-last",
     "cbf_every_step": "--cbf-every-step/--cbf-stl-branch-only",
     "per_operator_lambda": "--per-operator-lambda/--one-lambda",
+    "normalize": "--normalize/--no-normalize",
+    "robustness_first": "--robustness-first/--no-robustness-first",
     "compile": "--compile/--no-compile",
 }

@@ -98,6 +98,10 @@ class Problem:
         self._init_ctrl = {k: v.detach().clone() for k, v in self.controller.named_parameters()}
         self._init_cbf = {k: v.detach().clone() for k, v in self.cbf.named_parameters()}
         self._scales: tuple[float, float] | None = None
+        self.in_shift: Tensor | None = None
+        self.in_scale: Tensor | None = None
+        if opts.normalize:
+            self.in_shift, self.in_scale = self._input_normalisation()
         self._check_controller_matters()
 
     def _check_controller_matters(self) -> None:
@@ -135,12 +139,49 @@ class Problem:
                 self.phi_layout.flatten(dict(cbf.named_parameters())).to(self.device,
                                                                          self.dtype))
 
-    # per-sample forward: flat [M, P], [M, Q] -> perf [M], J [M], traj
     def evaluate(self, theta: Tensor, phi: Tensor, x0: Tensor, p: Mapping[str, Tensor]
                  ) -> tuple[Tensor, Tensor, Tensor]:
+        """``perf [N]``, ``J [N]``, ``traj [N, H+1, n]`` from scenarios ``x0 [N, n]``, ``p``
+        with the trainer's flat parameters, shared (``theta [P]``, ``phi [Q]``) or per
+        sample (``[N, P]``, ``[N, Q]``)."""
         traj = rollout(self.dynamics, self.controller, x0, p, self.spec.horizon,
-                       controller_params=self.theta_layout.views(theta))
+                       controller_params=self.controller_views(theta))
         return self.perf_fn(traj), self.cbf(traj, params=self.phi_layout.views(phi)), traj
+
+    def controller_views(self, theta: Tensor) -> dict[str, Tensor]:
+        """The controller's parameters from the trainer's flat ``theta [*lead, P]``.
+
+        With ``normalize`` the trainer's first layer acts on normalised states
+        ``(x - shift) / scale``; it is folded into the plain first layer here
+        (``W = W' / scale``, ``b = b' - W' (shift / scale)``), so the controller (and the model
+        file) needs no normalisation of its own and the map is exact and differentiable.
+        """
+        views = self.theta_layout.views(theta)
+        if self.in_shift is None:
+            return views
+        n = self.dynamics.n_states
+        W, b = views["layers.0.weight"], views["layers.0.bias"]
+        Wx = W[..., :n] / self.in_scale
+        views["layers.0.weight"] = torch.cat([Wx, W[..., n:]], -1)
+        views["layers.0.bias"] = b - (Wx * self.in_shift).sum(-1)
+        return views
+
+    def _input_normalisation(self) -> tuple[Tensor, Tensor]:
+        """``(shift, scale)`` per state: the mean and standard deviation of the states over
+        every step of seeded rollouts of the initial controller (the initial set and the
+        ranges the closed loop visits); a state that does not vary keeps scale 1."""
+        n = max(self.opts.batch, 256)
+        x0, p = sample_scenarios(self.spec, self.dynamics, 0, n,
+                                 seed=self.opts.seed + _SCALE_SEED_OFFSET, dtype=self.dtype,
+                                 device=self.device)
+        with torch.no_grad():
+            traj = rollout(self.dynamics, self.controller, x0, p, self.spec.horizon)
+        flat = traj.double().reshape(-1, traj.shape[-1])
+        shift, sd = flat.mean(0), flat.std(0)
+        ok = torch.isfinite(sd) & (sd > 1e-9 * (shift.abs() + 1))
+        scale = torch.where(ok, sd, torch.ones_like(sd))
+        shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+        return shift.to(self.dtype), scale.to(self.dtype)
 
     def scales(self) -> tuple[float, float]:
         """``(s_perf, s_J)``: the standard deviations of the performance and of J over
@@ -165,9 +206,10 @@ class Problem:
                             device=self.device)
 
     def load_flat(self, theta: Tensor, phi: Tensor) -> None:
-        """Copy flat vectors into the controller and CBF modules."""
+        """Copy the trainer's flat vectors into the controller (normalisation folded in) and
+        CBF modules."""
         with torch.no_grad():
-            for name, v in self.theta_layout.views(theta).items():
+            for name, v in self.controller_views(theta).items():
                 self.controller.get_parameter(name).copy_(v)
             for name, v in self.phi_layout.views(phi).items():
                 self.cbf.get_parameter(name).copy_(v)

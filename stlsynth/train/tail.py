@@ -14,6 +14,7 @@ multiplier ``w`` as training state:
     w'     = clamp(w + dual_lr * c, 0, multiplier_max)   (dual ascent)
     ascent = grad( mean(perf) / s_perf + w' * T_beta(J) / s_J )
 
+(``perf_weight`` 0 during the robustness-first phase, see :mod:`~stlsynth.train.loop`),
 one scalar, one plain backward pass over the whole batch (no per-sample gradients), then one
 Adam step on ``(theta, phi)``. ``s_perf`` and ``s_J`` are the spreads (standard deviations)
 of the performance and J over a seeded batch at the initial parameters
@@ -54,7 +55,8 @@ def build(prob: Problem) -> Callable[..., StepOut]:
     s_perf, s_J = prob.scales()
     rho, b1, b2 = o.rho, o.betas[0], o.betas[1]
 
-    def step(theta, phi, m1, v1, m2, v2, w, t, x0, p, xd, pd) -> StepOut:
+    def step(theta, phi, m1, v1, m2, v2, w, t, x0, p, xd, pd, perf_weight=1.0, lr_scale=1.0
+             ) -> StepOut:
         with torch.enable_grad():
             th = theta.detach().requires_grad_(True)
             ph = phi.detach().requires_grad_(True)
@@ -62,12 +64,13 @@ def build(prob: Problem) -> Callable[..., StepOut]:
             tail = tail_mean(J, k)
             c = (rho - tail.detach()) / s_J
             w = (w + o.dual_lr * c).clamp(0.0, o.multiplier_max)
-            objective = perf.mean() / s_perf + w * tail / s_J
+            objective = perf_weight * perf.mean() / s_perf + w * tail / s_J
             gt, gp = torch.autograd.grad(objective, (th, ph), allow_unused=True,
                                          materialize_grads=True)
         d = torch.cat([gt, gp])
         m2, v2, st = adam(o, m2, v2, d, b1, b2, t)
-        new_theta, new_phi = theta + o.lr * st[:P], phi + o.lr * st[P:]
+        lr = o.lr * lr_scale
+        new_theta, new_phi = theta + lr * st[:P], phi + lr * st[P:]
         perf, J = perf.detach(), J.detach()
         ok = all_finite(d, perf, J, new_theta, new_phi)
         zero = torch.zeros((), dtype=torch.long)
