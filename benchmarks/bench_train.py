@@ -1,99 +1,118 @@
-"""Milliseconds per training iteration on the unicycle (batch 60), stlsynth's loop against a
-plain eager loop with ``torch.func.vmap(grad)`` per-sample gradients, in the same run, and
-the projected time of 40000 iterations (the paper's budget; it took 1048 s).
+"""The default training against the previous default's step, in the same run (unicycle).
 
-    python benchmarks/bench_train.py [--iters 2000] [--baseline-iters 200] [--threads 1]
+    python benchmarks/bench_train.py [--rho 0.3] [--seed 0] [--baseline-iters 300]
+                                     [--compile-baseline] [--json out.json]
 
-stlsynth's loop is :func:`stlsynth.train.train` itself (validation every 100 iterations
-included); the compile time (once per process, cached on disk by the compiler) is reported
-apart. The baseline computes the same per-sample gradients with vmap(grad) over a
-single-trajectory function, then the same max-norm selection, Adam candidates and
-switching rule, eagerly.
+1. ``stlsynth.train.train(spec, rho=...)`` with default options (the ``tail`` method, eager,
+   batch 1000): wall time of the whole call (set-up, multi-start, validation, the final
+   validation and certification included), ms per iteration of the loop, and the first
+   validated iteration at which the requirement P(robustness >= rho) >= beta held on the
+   validation set (the statistic keep-best uses).
+2. The previous default's step (``primal-dual`` on per-sample gradients: parameters expanded
+   to ``[2N, P]``, batch 60, then averaged), rebuilt from the same pieces
+   (:func:`stlsynth.train.step.per_sample_grads`, the same Adam), timed eagerly (and with
+   ``torch.compile`` under ``--compile-baseline``, compile time reported apart).
+
+Ratios are per iteration and per scenario-gradient (one scenario's gradient costs the
+baseline 1/60 of its step, the default 1/1000 of its own). Run it under ``/work/bin/heavy``
+(one thread); numbers are of this machine and this run only.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import torch
 
 from stlsynth.spec import load_spec
-from stlsynth.train import Problem, make_options, switching_rule, train
+from stlsynth.train import Problem, _Trainer, make_options, train
+from stlsynth.train.step import adam, per_sample_grads, statistic
 
 
-def vmap_baseline(spec, iters: int, batch: int) -> float:
-    """Seconds per iteration of the plain eager vmap(grad) loop."""
-    prob = Problem(spec, make_options(spec, "paper", compile=False, batch=batch))
+def previous_default_step(prob: Problem):
+    """The step ``method="primal-dual"`` had before this version: per-sample gradients
+    ``G1 [N, P]``, ``G2 [N, P+Q]`` from the expanded batch, averaged, one Adam step, the dual
+    update on the batch's J quantile."""
     o = prob.opts
-    P = prob.theta_layout.size
-    theta = prob.theta_layout.flatten(dict(prob.controller.named_parameters()))
-    phi = prob.phi_layout.flatten(dict(prob.cbf.named_parameters()))
-    m1, v1 = torch.zeros(P), torch.zeros(P)
-    m2, v2 = torch.zeros(P + len(phi)), torch.zeros(P + len(phi))
+    P, Q = prob.theta_layout.size, prob.phi_layout.size
 
-    def single(th, ph, x, p, which):
-        perf, J, _ = prob.evaluate(th[None], ph[None], x[None], {k: v[None] for k, v in
-                                                                 p.items()})
-        return (perf if which == 0 else J)[0]
+    def step(theta, phi, m2, v2, w, t, x0, p):
+        G1, G2, perf, J = per_sample_grads(prob, theta, phi, x0, p)
+        d = torch.cat([G1.mean(0), G1.new_zeros(Q)]) + w * G2.mean(0)
+        m2, v2, st = adam(o, m2, v2, d, o.betas[0], o.betas[1], t)
+        s0 = statistic(J, o.decide, o.quantile)
+        w = (w + o.dual_lr * (o.rho - s0)).clamp(0.0, o.multiplier_max)
+        return theta + o.lr * st[:P], phi + o.lr * st[P:], m2, v2, w
 
-    g_perf = torch.func.vmap(torch.func.grad(lambda t, f, x, p: single(t, f, x, p, 0)),
-                             in_dims=(None, None, 0, 0))
-    g_stl = torch.func.vmap(torch.func.grad(lambda t, f, x, p: single(t, f, x, p, 1),
-                                            argnums=(0, 1)), in_dims=(None, None, 0, 0))
-    b1, b2 = o.betas
+    return step
+
+
+def time_baseline(spec, iters: int, compiled: bool) -> tuple[float, float]:
+    """``(seconds per iteration, compile seconds)`` of the previous default step."""
+    prob = Problem(spec, make_options(spec, method="primal-dual", batch=60, compile=False))
+    tr = _Trainer(prob, None)
+    step = previous_default_step(prob)
+    if compiled:
+        step = torch.compile(step, dynamic=False)
+    state = [tr.theta, tr.phi, tr.m2, tr.v2, tr.w]
     t0 = time.perf_counter()
-    for _ in range(iters):
-        x0, p = prob.draw(batch)
-        G1 = g_perf(theta, phi, x0, p)
-        G2 = torch.cat(g_stl(theta, phi, x0, p), 1)
-        d1 = G1[G1.norm(dim=1).argmax()]
-        d2 = G2[G2.norm(dim=1).argmax()]
-        m1, v1 = b1 * m1 + (1 - b1) * d1, b2 * v1 + (1 - b2) * d1 * d1
-        m2, v2 = b1 * m2 + (1 - b1) * d2, b2 * v2 + (1 - b2) * d2 * d2
-        s1, s2 = m1 / torch.sqrt(v1 + o.eps), m2 / torch.sqrt(v2 + o.eps)
-        xd, pd = prob.draw(1)
-        with torch.no_grad():
-            j0 = prob.evaluate(theta[None], phi[None], xd, pd)[1][0]
-            j1 = prob.evaluate((theta + o.lr * s1)[None], phi[None], xd, pd)[1][0]
-        branch = int(switching_rule(j0, j1, o.rho))
-        if branch == 0:
-            theta = theta + o.lr * s1
-        elif branch == 1:
-            theta, phi = theta + o.lr * s2[:P], phi + o.lr * s2[P:]
-        else:
-            theta = theta + o.lr / o.tau * s1
-    return (time.perf_counter() - t0) / iters
+    state = list(step(*state, torch.tensor(1.0), *prob.draw(60)))
+    compile_s = time.perf_counter() - t0 if compiled else 0.0
+    t0 = time.perf_counter()
+    for i in range(iters):
+        state = list(step(*state, torch.tensor(float(i + 2)), *prob.draw(60)))
+    return (time.perf_counter() - t0) / iters, compile_s
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--iters", type=int, default=2000)
-    ap.add_argument("--baseline-iters", type=int, default=200)
-    ap.add_argument("--batch", type=int, default=60)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--rho", type=float, default=0.3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--baseline-iters", type=int, default=300)
+    ap.add_argument("--compile-baseline", action="store_true")
+    ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(1)
     spec = load_spec("specs/unicycle.stl")
-    common = dict(batch=args.batch, validation_samples=0, seed=0)
+    reached: list[int] = []
 
-    t = time.perf_counter()
-    train(spec, iters=1, compile=True, **common)
-    compile_s = time.perf_counter() - t
-    rows = []
-    r = train(spec, iters=args.iters, compile=True, **common)
-    rows.append(("stlsynth train, torch.compile", r.runtime_s / args.iters))
-    n_eager = max(args.iters // 10, 50)
-    r = train(spec, iters=n_eager, compile=False, **common)
-    rows.append(("stlsynth train, eager", r.runtime_s / n_eager))
-    rows.append(("plain eager loop, vmap(grad)", vmap_baseline(spec, args.baseline_iters,
-                                                               args.batch)))
-    base = rows[-1][1]
-    print(f"unicycle, batch {args.batch}, {args.threads} thread(s), torch {torch.__version__}")
-    print(f"one-off compile (this process, on-disk cache as found): {compile_s:.1f} s")
-    print(f"{'loop':34s} {'ms/iter':>9s} {'x faster':>9s} {'40000 iters':>12s}")
-    for name, sec in rows:
-        print(f"{name:34s} {sec * 1e3:9.2f} {base / sec:9.1f} {sec * 40000:10.0f} s")
+    def progress(d: dict) -> None:
+        if not reached and d["val_stat"] >= args.rho:
+            reached.append(d["iteration"])
+
+    t0 = time.perf_counter()
+    r = train(spec, rho=args.rho, seed=args.seed, progress=progress)
+    wall = time.perf_counter() - t0
+    o = make_options(spec)
+    ms_default = 1e3 * r.runtime_s / r.iterations
+    base, base_compile = time_baseline(spec, args.baseline_iters, False)
+    rows = {"default_wall_s": wall, "default_loop_s": r.runtime_s,
+            "default_iterations": r.iterations, "default_batch": o.batch,
+            "default_ms_per_iter": ms_default,
+            "iterations_to_requirement": reached[0] if reached else None,
+            "certified": r.metrics["certificate"]["holds"],
+            "certificate": r.metrics["certificate"]["statement"],
+            "E_performance": r.metrics["E_performance"],
+            "E_robustness": r.metrics["E_robustness"],
+            "baseline_ms_per_iter_eager": 1e3 * base}
+    if args.compile_baseline:
+        cbase, ccomp = time_baseline(spec, args.baseline_iters, True)
+        rows.update(baseline_ms_per_iter_compiled=1e3 * cbase, baseline_compile_s=ccomp)
+    print(f"unicycle rho {args.rho}, seed {args.seed}, torch {torch.__version__}, 1 thread")
+    print(f"default train(): {wall:.1f} s wall ({r.iterations} iterations of batch {o.batch}, "
+          f"{ms_default:.1f} ms/iteration), requirement first met on validation at iteration "
+          f"{rows['iterations_to_requirement']}; {rows['certificate']}")
+    print(f"previous default step (primal-dual, per-sample, batch 60), eager: {1e3 * base:.1f} "
+          f"ms/iteration: the default's step costs {ms_default / (1e3 * base):.2f}x per "
+          f"iteration and {(ms_default / o.batch) / (1e3 * base / 60):.3f}x per scenario")
+    if args.compile_baseline:
+        print(f"previous default step compiled: {rows['baseline_ms_per_iter_compiled']:.2f} "
+              f"ms/iteration after a {rows['baseline_compile_s']:.0f} s compile")
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(rows, fh, indent=1)
 
 
 if __name__ == "__main__":

@@ -61,7 +61,8 @@ def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0):
     for i in range(o.batch):
         th = tr.theta.clone().requires_grad_(True)
         ph = tr.phi.clone().requires_grad_(True)
-        perf, J, _ = prob.evaluate(th, ph, x0[i:i + 1], {k: v[i:i + 1] for k, v in p.items()})
+        perf, J, _ = prob.evaluate(prob.plain(th), ph, x0[i:i + 1],
+                                   {k: v[i:i + 1] for k, v in p.items()})
         g = torch.autograd.grad(perf[0], (th, ph), allow_unused=True, retain_graph=True)
         gperf.append(torch.cat([g[0], torch.zeros_like(tr.phi) if g[1] is None else g[1]]))
         gJ.append(torch.cat(torch.autograd.grad(J[0], (th, ph))))
@@ -137,6 +138,7 @@ def test_certificate_statement(spec, rho, holds):
     o = make_options(spec, **FAST, rho=rho)
     prob = Problem(spec, o)
     theta, phi = prob.initial_flat(0)
+    theta = prob.plain(theta)
     c = certify(prob, theta, phi)
     assert c["holds"] is holds and c["samples"] == 300 and c["seed"] == o.certify_seed
     from stlsynth.sampling import sample_scenarios
@@ -149,6 +151,26 @@ def test_certificate_statement(spec, rho, holds):
     assert c["statement"].startswith("Certified" if holds else "NOT certified")
     if not holds:
         assert "Tried:" in c["statement"]
+
+
+def test_normalisation_is_folded_into_the_saved_controller(spec, tmp_path):
+    from stlsynth.rollout import rollout
+    from stlsynth.sampling import sample_scenarios
+
+    out = tmp_path / "m.pt"
+    r = train(spec, iters=5, out=out, **FAST)
+    prob = Problem(spec, make_options(spec, **FAST))
+    assert prob.in_scale is not None and bool((prob.in_scale != 1).any())
+    model = load_model(out)
+    x0, p = sample_scenarios(spec, prob.dynamics, 0, 50, seed=9)
+    with torch.no_grad():
+        traj = rollout(prob.dynamics, model.controller, x0, p, spec.horizon)
+        rob = prob.rob_fn(traj)
+    # the plain controller in the file, simulated on its own, gives the validated numbers
+    theta = prob.theta_layout.flatten(dict(model.controller.named_parameters()))
+    phi = prob.phi_layout.flatten(dict(model.cbf.named_parameters()))
+    torch.testing.assert_close(prob.rob_fn(prob.evaluate(theta, phi, x0, p)[2]), rob)
+    assert r.metrics["E_robustness"] == model.metrics["E_robustness"]
 
 
 def test_default_certification_size_comes_from_the_order_statistic(spec):
@@ -210,9 +232,9 @@ def test_a_signal_during_the_first_step_stops_cleanly_after_it(spec, tmp_path, m
     def slow_compile(prob):
         step, flag = real(prob)
 
-        def first(*args):
+        def first(*args, **kw):
             signal.raise_signal(signal.SIGINT)  # arrives "inside the compiler"
-            return step(*args)
+            return step(*args, **kw)
         return first, flag
 
     monkeypatch.setattr(L, "compiled_step", slow_compile)

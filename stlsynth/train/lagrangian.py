@@ -20,7 +20,7 @@ def lagrangian_update(prob: Problem, theta, phi, m2, v2, w, t, x0, p):
     with torch.enable_grad():
         th = theta.detach().requires_grad_(True)
         ph = phi.detach().requires_grad_(True)
-        perf, J, _ = prob.evaluate(th, ph, x0, p)
+        perf, J, _ = prob.evaluate(prob.plain(th), ph, x0, p)
         gt, gp = torch.autograd.grad(perf.mean() + w * J.mean(), (th, ph), allow_unused=True,
                                          materialize_grads=True)
     d = torch.cat([gt, gp])

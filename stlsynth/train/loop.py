@@ -198,6 +198,7 @@ class _Trainer:
 
         prob = self.prob
         theta, phi, best_it = self.returned()
+        theta = prob.plain(theta)
         prob.load_flat(theta, phi)
         extra = {"best_iteration": best_it, "iterations": self.it,
                  "branches": dict(self.branches)}
@@ -254,7 +255,7 @@ class _Trainer:
         prob = self.prob
         x0, p = self.val
         with torch.no_grad():
-            perf, J, traj = prob.evaluate(self.theta, self.phi, x0, p)
+            perf, J, traj = prob.evaluate(prob.plain(self.theta), self.phi, x0, p)
             rob = prob.rob_fn(traj)
         return {"val_performance": perf.double().mean().item(),
                 "val_J": J.double().mean().item(), "val_stat": feasible_stat(prob, J, rob),
@@ -363,6 +364,7 @@ class _Trainer:
         runtime = self.runtime_before + time.perf_counter() - t_start
         self.runtime_before = runtime
         theta, phi, best_it = self.returned()
+        theta = prob.plain(theta)
         prob.load_flat(theta, phi)
         metrics = validate(prob, theta, phi, o.validation_samples, o.validation_seed)
         if o.certify_samples != 0:

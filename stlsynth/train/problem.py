@@ -102,6 +102,8 @@ class Problem:
         self.in_scale: Tensor | None = None
         if opts.normalize:
             self.in_shift, self.in_scale = self._input_normalisation()
+            theta, phi = self.initial_flat(0)
+            self.load_flat(self.plain(theta), phi)  # the module: the plain initial controller
         self._check_controller_matters()
 
     def _check_controller_matters(self) -> None:
@@ -112,7 +114,7 @@ class Problem:
         theta, phi = self.initial_flat(0)
         with torch.enable_grad():
             th = theta.clone().requires_grad_(True)
-            J = self.evaluate(th, phi, x0, p)[1]
+            J = self.evaluate(self.plain(th), phi, x0, p)[1]
             g = (torch.autograd.grad(J.sum(), th, allow_unused=True)[0] if J.requires_grad
                  else None)
             used = g is not None and bool((g != 0).any())
@@ -142,29 +144,32 @@ class Problem:
     def evaluate(self, theta: Tensor, phi: Tensor, x0: Tensor, p: Mapping[str, Tensor]
                  ) -> tuple[Tensor, Tensor, Tensor]:
         """``perf [N]``, ``J [N]``, ``traj [N, H+1, n]`` from scenarios ``x0 [N, n]``, ``p``
-        with the trainer's flat parameters, shared (``theta [P]``, ``phi [Q]``) or per
-        sample (``[N, P]``, ``[N, Q]``)."""
+        with flat controller parameters ``theta`` (plain: the controller's own, as in a model
+        file) and CBF parameters ``phi``, shared (``[P]``, ``[Q]``) or per sample
+        (``[N, P]``, ``[N, Q]``)."""
         traj = rollout(self.dynamics, self.controller, x0, p, self.spec.horizon,
-                       controller_params=self.controller_views(theta))
+                       controller_params=self.theta_layout.views(theta))
         return self.perf_fn(traj), self.cbf(traj, params=self.phi_layout.views(phi)), traj
 
-    def controller_views(self, theta: Tensor) -> dict[str, Tensor]:
-        """The controller's parameters from the trainer's flat ``theta [*lead, P]``.
+    def plain(self, theta: Tensor) -> Tensor:
+        """The controller's own flat parameters ``[*lead, P]`` from the trainer's.
 
         With ``normalize`` the trainer's first layer acts on normalised states
-        ``(x - shift) / scale``; it is folded into the plain first layer here
-        (``W = W' / scale``, ``b = b' - W' (shift / scale)``), so the controller (and the model
-        file) needs no normalisation of its own and the map is exact and differentiable.
+        ``(x - shift) / scale``; it is folded into the plain first layer
+        (``W = W' / scale``, ``b = b' - W' (shift / scale)``), exactly and differentiably, so
+        the controller (and the model file) needs no normalisation of its own. The identity
+        without ``normalize``.
         """
-        views = self.theta_layout.views(theta)
         if self.in_shift is None:
-            return views
+            return theta
         n = self.dynamics.n_states
+        views = self.theta_layout.views(theta)
         W, b = views["layers.0.weight"], views["layers.0.bias"]
         Wx = W[..., :n] / self.in_scale
         views["layers.0.weight"] = torch.cat([Wx, W[..., n:]], -1)
         views["layers.0.bias"] = b - (Wx * self.in_shift).sum(-1)
-        return views
+        lead = theta.shape[:-1]
+        return torch.cat([views[k].reshape(*lead, -1) for k in self.theta_layout.names], -1)
 
     def _input_normalisation(self) -> tuple[Tensor, Tensor]:
         """``(shift, scale)`` per state: the mean and standard deviation of the states over
@@ -194,7 +199,7 @@ class Problem:
                                      dtype=self.dtype, device=self.device)
             theta, phi = self.initial_flat(0)
             with torch.no_grad():
-                perf, J, _ = self.evaluate(theta, phi, x0, p)
+                perf, J, _ = self.evaluate(self.plain(theta), phi, x0, p)
             sd = [float(v.double().std()) for v in (perf, J)]
             mags = [float(v.double().abs().mean()) for v in (perf, J)]
             self._scales = tuple(s if s > 1e-3 * (m + 1e-12) and s > 1e-12 else max(m, 1.0)
@@ -206,10 +211,9 @@ class Problem:
                             device=self.device)
 
     def load_flat(self, theta: Tensor, phi: Tensor) -> None:
-        """Copy the trainer's flat vectors into the controller (normalisation folded in) and
-        CBF modules."""
+        """Copy plain flat vectors into the controller and CBF modules."""
         with torch.no_grad():
-            for name, v in self.controller_views(theta).items():
+            for name, v in self.theta_layout.views(theta).items():
                 self.controller.get_parameter(name).copy_(v)
             for name, v in self.phi_layout.views(phi).items():
                 self.cbf.get_parameter(name).copy_(v)

@@ -69,7 +69,7 @@ def per_sample_grads(prob: Problem, theta: Tensor, phi: Tensor, x0: Tensor, p: d
     x2 = torch.cat([x0, x0])
     p2 = {k: torch.cat([v, v]) for k, v in p.items()}
     with torch.enable_grad():
-        perf, J, _ = prob.evaluate(TH, PH, x2, p2)
+        perf, J, _ = prob.evaluate(prob.plain(TH), PH, x2, p2)
         gt, gp = torch.autograd.grad(perf[:n].sum() + J[n:].sum(), (TH, PH))
     G1 = gt[:n]
     G2 = torch.cat([gt[n:], gp[n:]], 1)
@@ -77,9 +77,10 @@ def per_sample_grads(prob: Problem, theta: Tensor, phi: Tensor, x0: Tensor, p: d
 
 
 def J_at(prob: Problem, theta: Tensor, phi: Tensor, x0: Tensor, p: dict) -> Tensor:
-    """Smooth J ``[N]`` of the shared parameters on scenarios ``x0 [N, n]``."""
+    """Smooth J ``[N]`` of the shared (trainer's) parameters on scenarios ``x0 [N, n]``."""
     n = x0.shape[0]
-    return prob.evaluate(theta.unsqueeze(0).expand(n, -1), phi.unsqueeze(0).expand(n, -1),
+    return prob.evaluate(prob.plain(theta).unsqueeze(0).expand(n, -1),
+                         phi.unsqueeze(0).expand(n, -1),
                          x0, p)[1]
 
 

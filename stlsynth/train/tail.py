@@ -60,7 +60,7 @@ def build(prob: Problem) -> Callable[..., StepOut]:
         with torch.enable_grad():
             th = theta.detach().requires_grad_(True)
             ph = phi.detach().requires_grad_(True)
-            perf, J, _ = prob.evaluate(th, ph, x0, p)
+            perf, J, _ = prob.evaluate(prob.plain(th), ph, x0, p)
             tail = tail_mean(J, k)
             c = (rho - tail.detach()) / s_J
             w = (w + o.dual_lr * c).clamp(0.0, o.multiplier_max)
