@@ -5,11 +5,13 @@
     python benchmarks/reproduce_paper.py --quick         # reduced budget, writes docs/quick/
     python benchmarks/reproduce_paper.py --only quadrotor_rho0.1 --skip-train
 
-Rows: the three of the paper's Table I (``unicycle_rho0.3``, ``unicycle_rho0.5``,
-``quadrotor_rho0.1``, models ``models/<row>.pt``) and the Lagrangian baseline of eq. (9) on the
-unicycle with multipliers 1, 10 and 100 (``unicycle_rho0.3_lagrangian``, ``..._w10``,
-``..._w100``: same options, seed and budget as ``unicycle_rho0.3`` but
-``method="lagrangian"``; models ``<out>/baselines/<row>.pt``).
+Rows: the three of the paper's Table I trained by the default command (``unicycle_rho0.3``,
+``unicycle_rho0.5``, ``quadrotor_rho0.1``: ``stlsynth train SPEC --rho R``, method tail), the
+same three with the paper's Algorithm 2 (``<row>_paper``, ``--method paper``), models
+``models/<row>.pt``, and the Lagrangian baseline of eq. (9) on the unicycle with multipliers
+1, 10 and 100 (``unicycle_rho0.3_lagrangian``, ``..._w10``, ``..._w100``: same options, seed
+and budget as ``unicycle_rho0.3_paper`` but ``method="lagrangian"``; models
+``<out>/baselines/<row>.pt``).
 
 For every row: train (:func:`stlsynth.train.train`) with the options and seed recorded in the
 existing model file (the library defaults with the row's rho when there is none), validate on
@@ -67,28 +69,44 @@ class Row:
         return self.base is None
 
 
-ROWS: dict[str, Row] = {r.name: r for r in (
-    Row("unicycle_rho0.3", "specs/unicycle.stl", 0.3, "Fig. 3b", "Fig. 1b", "Fig. 5a",
+_PAPER_ROWS = {  # Table I / III numbers of each example
+    "unicycle_rho0.3": dict(
         paper=dict(tau=1e2, net="[4,5,2,2] tanh", iters=40000, runtime_s=1048,
                    E_performance=35.3430, E_J=0.6108, E_robustness=0.6109),
         paper_risk={0.95: (0.246, 0.132), 0.98: (0.133, 0.036), 0.99: (0.059, -0.027),
                     0.999: (-0.133, -0.191)}),
-    Row("unicycle_rho0.5", "specs/unicycle.stl", 0.5, "Fig. 3c", "Fig. 1a",
+    "unicycle_rho0.5": dict(
         paper=dict(tau=1e2, net="[4,5,2,2] tanh", iters=40000, runtime_s=1067,
                    E_performance=33.3528, E_J=0.8456, E_robustness=0.8518),
         paper_risk={0.95: (0.540, 0.417), 0.98: (0.421, 0.311), 0.99: (0.336, 0.239),
                     0.999: (0.121, 0.067)}),
-    Row("quadrotor_rho0.1", "specs/quadrotor.stl", 0.1, "Fig. 4a-d", "Fig. 2", "Fig. 5b",
+    "quadrotor_rho0.1": dict(
         paper=dict(tau=5e4, net="[7,10,3,3] tanh", iters=10000, runtime_s=155,
                    E_performance=24.3024, E_J=0.6729, E_robustness=0.7516),
         paper_risk={0.95: (0.527, 0.455), 0.98: (0.452, 0.395), 0.99: (0.406, 0.360),
                     0.999: (0.305, 0.284)}),
+}
+# The shipped rows: what the default command makes (``<row>``, method tail) and the paper's
+# Algorithm 2 (``<row>_paper``, --method paper), each with the paper's numbers.
+ROWS: dict[str, Row] = {r.name: r for r in (
+    Row("unicycle_rho0.3", "specs/unicycle.stl", 0.3, "Fig. 3b", "Fig. 1b", "Fig. 5a",
+        method="tail", **_PAPER_ROWS["unicycle_rho0.3"]),
+    Row("unicycle_rho0.5", "specs/unicycle.stl", 0.5, "Fig. 3c", "Fig. 1a", method="tail",
+        **_PAPER_ROWS["unicycle_rho0.5"]),
+    Row("quadrotor_rho0.1", "specs/quadrotor.stl", 0.1, "Fig. 4a-d", "Fig. 2", "Fig. 5b",
+        method="tail", **_PAPER_ROWS["quadrotor_rho0.1"]),
+    Row("unicycle_rho0.3_paper", "specs/unicycle.stl", 0.3, "Fig. 3b", "Fig. 1b", "Fig. 5a",
+        **_PAPER_ROWS["unicycle_rho0.3"]),
+    Row("unicycle_rho0.5_paper", "specs/unicycle.stl", 0.5, "Fig. 3c", "Fig. 1a",
+        **_PAPER_ROWS["unicycle_rho0.5"]),
+    Row("quadrotor_rho0.1_paper", "specs/quadrotor.stl", 0.1, "Fig. 4a-d", "Fig. 2", "Fig. 5b",
+        **_PAPER_ROWS["quadrotor_rho0.1"]),
     Row("unicycle_rho0.3_lagrangian", "specs/unicycle.stl", 0.3, method="lagrangian",
-        base="unicycle_rho0.3", overrides={"multiplier": 1.0}),
+        base="unicycle_rho0.3_paper", overrides={"multiplier": 1.0}),
     Row("unicycle_rho0.3_lagrangian_w10", "specs/unicycle.stl", 0.3, method="lagrangian",
-        base="unicycle_rho0.3", overrides={"multiplier": 10.0}),
+        base="unicycle_rho0.3_paper", overrides={"multiplier": 10.0}),
     Row("unicycle_rho0.3_lagrangian_w100", "specs/unicycle.stl", 0.3, method="lagrangian",
-        base="unicycle_rho0.3", overrides={"multiplier": 100.0}),
+        base="unicycle_rho0.3_paper", overrides={"multiplier": 100.0}),
 )}
 UNTRAINED_FIGURE = {"unicycle": "Fig. 3a", "quadrotor": "Fig. 4e"}
 
@@ -651,8 +669,9 @@ def table_one(entries: list[dict]) -> list[str]:
         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for e in entries:
         v, p = e["validation"], e.get("paper")
-        label = e["dynamics"] + (f" (Lagrangian, w = {e['options'].get('multiplier', 1.0):g})"
-                                 if e["method"] == "lagrangian" else "")
+        label = e["dynamics"] + {
+            "lagrangian": f" (Lagrangian, w = {e['options'].get('multiplier', 1.0):g})",
+            "paper": " (--method paper: the paper's Algorithm 2)"}.get(e["method"], "")
         if p:
             lines.append(f"| {label} | {e['rho']:g} | paper | {p['net']} | {p['iters']} | "
                          f"{p['runtime_s']} s | {p['E_performance']:.4f} | {p['E_J']:.4f} | "
@@ -824,10 +843,10 @@ def write_markdown(s: Settings, mach: dict, entries: list[dict], started: str,
           "is at least beta.", ""]
     for e in entries:
         L += table_three(e) + [""]
-    lags = [e for e in entries if e.get("baseline_of") == "unicycle_rho0.3"]
-    if lags and "unicycle_rho0.3" in by:
+    lags = [e for e in entries if e.get("baseline_of") == "unicycle_rho0.3_paper"]
+    if lags and "unicycle_rho0.3_paper" in by:
         L += ["## The Lagrangian baseline (eq. 9) against Algorithm 2", ""]
-        L += lagrangian_verdict(by["unicycle_rho0.3"], lags)
+        L += lagrangian_verdict(by["unicycle_rho0.3_paper"], lags)
         L += [""]
     L += ["## Figures", ""]
     out_dir = s.out.resolve()

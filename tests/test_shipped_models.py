@@ -37,10 +37,14 @@ from scipy.stats import binom, norm
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "docs" / "results.json"
 MARKDOWN = ROOT / "docs" / "results.md"
-SHIPPED = {  # row -> (dynamics, spec file, rho)
-    "unicycle_rho0.3": ("unicycle", "specs/unicycle.stl", 0.3),
-    "unicycle_rho0.5": ("unicycle", "specs/unicycle.stl", 0.5),
-    "quadrotor_rho0.1": ("quadrotor", "specs/quadrotor.stl", 0.1),
+SHIPPED = {  # row -> (dynamics, spec file, rho, method): the default command's models and
+    # the paper's Algorithm 2 (--method paper) on the same rows
+    "unicycle_rho0.3": ("unicycle", "specs/unicycle.stl", 0.3, "tail"),
+    "unicycle_rho0.5": ("unicycle", "specs/unicycle.stl", 0.5, "tail"),
+    "quadrotor_rho0.1": ("quadrotor", "specs/quadrotor.stl", 0.1, "tail"),
+    "unicycle_rho0.3_paper": ("unicycle", "specs/unicycle.stl", 0.3, "paper"),
+    "unicycle_rho0.5_paper": ("unicycle", "specs/unicycle.stl", 0.5, "paper"),
+    "quadrotor_rho0.1_paper": ("quadrotor", "specs/quadrotor.stl", 0.1, "paper"),
 }
 N = 10_000
 SEED = 424_242  # independent of the results' risk seed
@@ -75,7 +79,7 @@ def test_shipped_model_loads_and_names_its_spec(name):
     from stlsynth.modelfile import load_model
     from stlsynth.spec import format_formula, load_spec
 
-    dyn, spec_file, rho = SHIPPED[name]
+    dyn, spec_file, rho, method = SHIPPED[name]
     model = load_model(_model(name))
     assert model.spec.dynamics == dyn
     assert Path(model.spec.filename).name == Path(spec_file).name
@@ -84,7 +88,14 @@ def test_shipped_model_loads_and_names_its_spec(name):
     assert model.spec.source == shipped.source, (f"{spec_file} changed after the model was "
                                                  "trained; retrain or restore the spec")
     assert format_formula(model.spec.formula) == format_formula(shipped.formula)
-    assert model.options["rho"] == rho and model.options["method"] == "paper"
+    assert model.options["rho"] == rho and model.options["method"] == method
+    if method == "tail":  # the default command, seed 0: the options are the defaults
+        from stlsynth.train import make_options
+
+        defaults = make_options(shipped, rho=rho)
+        for key in ("method", "beta", "batch", "iters", "restarts", "normalize", "seed"):
+            assert model.options[key] == getattr(defaults, key), key
+        assert "certificate" in model.metrics
     assert isinstance(model.seed, int)
     assert model.cbf is not None
     assert (model.controller.n_states, model.controller.n_controls) == (

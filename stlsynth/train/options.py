@@ -87,7 +87,7 @@ class TrainOptions:
     beta: float = 0.99
     confidence: float = 0.95
     tau: float = 10.0
-    iters: int = 3000
+    iters: int = 2000
     batch: int = 1000
     fresh_batch: bool = True
     lr: float = 0.05
@@ -104,7 +104,7 @@ class TrainOptions:
     quantile: float = 0.03
     keep_best: bool = True
     restarts: int = 4
-    restart_iters: int = 250
+    restart_iters: int = 200
     cbf_every_step: bool = True
     val_every: int = 100
     val_samples: int = 2000
