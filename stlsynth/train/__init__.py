@@ -15,31 +15,33 @@ Modules, one job each:
 
 from __future__ import annotations
 
-from stlsynth.train.log import TrainLog
-from stlsynth.train.loop import TrainResult, _Trainer, train
-from stlsynth.train.options import (
-    BRANCHES,
-    DECIDE,
-    DEFAULT_MULTIPLIER,
-    FINAL_VALIDATION_SEED,
-    GRADS,
-    METHODS,
-    PAPER_PRESETS,
-    PRESETS,
-    TrainOptions,
-    check_options,
-    initial_multiplier,
-    make_options,
-    plain_options,
-)
-from stlsynth.train.paper import reduce_grads, switching_rule
-from stlsynth.train.problem import FlatLayout, Problem, validate
-from stlsynth.train.step import StepOut, compiled_step, make_step
+import importlib
+from typing import Any
 
-__all__ = [
-    "BRANCHES", "DECIDE", "DEFAULT_MULTIPLIER", "FINAL_VALIDATION_SEED", "GRADS", "METHODS",
-    "PAPER_PRESETS", "PRESETS", "FlatLayout", "Problem", "StepOut", "TrainLog", "TrainOptions",
-    "TrainResult", "_Trainer", "check_options", "compiled_step", "initial_multiplier",
-    "make_options", "make_step", "plain_options", "reduce_grads", "switching_rule", "train",
-    "validate",
-]
+# Names -> the module that defines them, imported on first use: ``stlsynth.train.options``
+# (which the CLI reads to build its flags) must not pull in torch.
+_NAMES: dict[str, str] = {
+    **dict.fromkeys(("TrainLog",), "log"),
+    **dict.fromkeys(("TrainResult", "_Trainer", "train"), "loop"),
+    **dict.fromkeys(("BRANCHES", "DECIDE", "DEFAULT_MULTIPLIER", "FINAL_VALIDATION_SEED",
+                     "GRADS", "METHODS", "PAPER_PRESETS", "PRESETS", "TrainOptions",
+                     "check_options", "initial_multiplier", "make_options", "plain_options"),
+                    "options"),
+    **dict.fromkeys(("reduce_grads", "switching_rule"), "paper"),
+    **dict.fromkeys(("FlatLayout", "Problem", "validate", "certify"), "problem"),
+    **dict.fromkeys(("StepOut", "compiled_step", "make_step"), "step"),
+}
+
+__all__ = sorted(_NAMES)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _NAMES:
+        value = getattr(importlib.import_module(f"stlsynth.train.{_NAMES[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'stlsynth.train' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(__all__) | set(globals()))
