@@ -311,3 +311,11 @@ def test_signal_handlers_are_not_installed_off_the_main_thread(spec):
     t.start()
     t.join()
     assert box["r"].iterations == 2
+
+
+@pytest.mark.parametrize("beta, batch", [(0.9, 1000), (0.99, 1000), (0.999, 10000),
+                                         (0.9999, 100000)])
+def test_default_batch_keeps_ten_scenarios_in_the_tail(spec, beta, batch):
+    o = make_options(spec, beta=beta)
+    assert o.batch == batch and tail_count(o.batch, beta) >= 10
+    assert make_options(spec, beta=beta, method="paper").batch == 60

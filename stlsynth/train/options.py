@@ -35,7 +35,9 @@ class TrainOptions:
         rho: robustness margin on the smooth CBF J.
         tau: slow-down of the performance step while the margin holds.
         iters: iterations.
-        batch: sampled initial states per iteration (the set I-hat).
+        batch: sampled scenarios per iteration (the set I-hat). None: for ``tail``
+            ``max(1000, ceil(10 / (1 - beta)))``, so the constrained tail holds at least ten
+            scenarios (thousands for beta near 1); 60 for the per-sample methods.
         fresh_batch: draw the batch afresh each iteration (False: once, at the start).
         lr, lr_stl: step sizes of the performance and STL updates (lr_stl None: lr).
         betas, betas_stl: Adam decay rates of the two moment buffers (betas_stl None: betas).
@@ -88,7 +90,7 @@ class TrainOptions:
     confidence: float = 0.95
     tau: float = 10.0
     iters: int = 2000
-    batch: int = 1000
+    batch: int | None = None
     fresh_batch: bool = True
     lr: float = 0.05
     lr_stl: float | None = None
@@ -132,6 +134,17 @@ class TrainOptions:
     validation_seed: int = FINAL_VALIDATION_SEED
     certify_samples: int | None = None
     certify_seed: int = CERTIFY_SEED
+
+
+    def __post_init__(self) -> None:
+        if self.batch is None and isinstance(self.beta, float | int) and 0 < self.beta < 1:
+            object.__setattr__(self, "batch", default_batch(self.beta))
+
+
+def default_batch(beta: float) -> int:
+    """The ``tail`` method's default batch for ``beta``: at least ten scenarios in the
+    constrained tail, at least 1000."""
+    return max(1000, math.ceil(round(10 / (1 - beta), 6)))
 
 
 #: ``--preset paper``: Algorithm 2 as printed, with the authors' settings (REFERENCE.md).
@@ -221,7 +234,8 @@ def check_options(o: TrainOptions) -> None:
     need(math.isfinite(o.tau) and o.tau >= 1, f"--tau must be >= 1 (the slow step is the "
          f"performance step divided by tau), got {o.tau}.")
     need(o.iters >= 0, f"--iters must be >= 0, got {o.iters}.")
-    need(o.batch >= 1, f"--batch must be >= 1, got {o.batch}.")
+    need(isinstance(o.batch, int) and o.batch >= 1, f"--batch must be a whole number >= 1, "
+         f"got {o.batch!r}.")
     for name in ("lr", "lr_stl"):
         v = getattr(o, name)
         need(v is None or (math.isfinite(v) and v > 0), f"--{name.replace('_', '-')} must be a "
