@@ -91,7 +91,7 @@ def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0):
 
 def test_tail_multiplier_through_resume_bit_for_bit(spec, tmp_path):
     kw = dict(FAST, seed=2, restarts=2, restart_iters=6, reset_every=5, dual_lr=2.0,
-              rho=0.6)
+              rho=0.6, robustness_first=False)
     full_log, part_log = tmp_path / "full.jsonl", tmp_path / "part.jsonl"
     full = train(spec, iters=24, log=full_log, log_every=2, **kw)
     ck = tmp_path / "ck.pt"
@@ -311,6 +311,15 @@ def test_signal_handlers_are_not_installed_off_the_main_thread(spec):
     t.start()
     t.join()
     assert box["r"].iterations == 2
+
+
+def test_robustness_first_holds_the_multiplier_until_the_tail_is_met(spec, tmp_path):
+    log = tmp_path / "l.jsonl"
+    r = train(spec, iters=12, rho=100.0, multiplier=2.5, log=log, log_every=3, **FAST)
+    assert [json.loads(x)["multiplier"] for x in log.read_text().splitlines()[1:]] == [2.5] * 4
+    assert r.metrics["multiplier"] == 2.5
+    r = train(spec, iters=12, rho=100.0, multiplier=2.5, robustness_first=False, **FAST)
+    assert r.metrics["multiplier"] > 2.5  # without the phase the dual ascent starts at once
 
 
 @pytest.mark.parametrize("beta, batch", [(0.9, 1000), (0.99, 1000), (0.999, 10000),

@@ -14,8 +14,10 @@ multiplier ``w`` as training state:
     w'     = clamp(w + dual_lr * c, 0, multiplier_max)   (dual ascent)
     ascent = grad( mean(perf) / s_perf + w' * T_beta(J) / s_J )
 
-(``perf_weight`` 0 during the robustness-first phase, see :mod:`~stlsynth.train.loop`),
-one scalar, one plain backward pass over the whole batch (no per-sample gradients), then one
+During the robustness-first phase (``perf_weight`` 0, see :mod:`~stlsynth.train.loop`) the
+ascent direction is ``grad(T_beta(J))`` and the multiplier is held, so it does not grow
+while the performance plays no part and the balance starts from ``multiplier`` when the
+phase ends. One scalar, one plain backward pass over the whole batch (no per-sample gradients), then one
 Adam step on ``(theta, phi)``. ``s_perf`` and ``s_J`` are the spreads (standard deviations)
 of the performance and J over a seeded batch at the initial parameters
 (:meth:`~stlsynth.train.problem.Problem.scales`), so the reward and J enter on comparable
@@ -63,8 +65,11 @@ def build(prob: Problem) -> Callable[..., StepOut]:
             perf, J, _ = prob.evaluate(prob.plain(th), ph, x0, p)
             tail = tail_mean(J, k)
             c = (rho - tail.detach()) / s_J
-            w = (w + o.dual_lr * c).clamp(0.0, o.multiplier_max)
-            objective = perf_weight * perf.mean() / s_perf + w * tail / s_J
+            if perf_weight:  # dual ascent; held during the robustness-first phase
+                w = (w + o.dual_lr * c).clamp(0.0, o.multiplier_max)
+                objective = perf_weight * perf.mean() / s_perf + w * tail / s_J
+            else:
+                objective = tail / s_J
             gt, gp = torch.autograd.grad(objective, (th, ph), allow_unused=True,
                                          materialize_grads=True)
         d = torch.cat([gt, gp])
