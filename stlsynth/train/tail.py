@@ -17,9 +17,9 @@ multiplier ``w`` as training state:
 During the robustness-first phase (``perf_weight`` 0, see :mod:`~stlsynth.train.loop`) the
 ascent direction is ``grad(T_beta(J))`` and the multiplier is held, so it does not grow
 while the performance plays no part and the balance starts from ``multiplier`` when the
-phase ends. One scalar, one plain backward pass over the whole batch (no per-sample gradients), then one
-Adam step on ``(theta, phi)``. ``s_perf`` and ``s_J`` are the spreads (standard deviations)
-of the performance and J over a seeded batch at the initial parameters
+phase ends. One scalar, one plain backward pass over the whole batch (no per-sample
+gradients), then one Adam step on ``(theta, phi)``. ``s_perf`` and ``s_J`` are the spreads
+(standard deviations) of the performance and J over a seeded batch at the initial parameters
 (:meth:`~stlsynth.train.problem.Problem.scales`), so the reward and J enter on comparable
 scales whatever the problem's units.
 """
