@@ -328,3 +328,21 @@ def test_default_batch_keeps_ten_scenarios_in_the_tail(spec, beta, batch):
     o = make_options(spec, beta=beta)
     assert o.batch == batch and tail_count(o.batch, beta) >= 10
     assert make_options(spec, beta=beta, method="paper").batch == 60
+
+
+def test_training_runs_on_one_thread_and_restores_the_count(spec, monkeypatch):
+    import stlsynth.train.loop as L
+
+    seen = []
+    real = L._Trainer.run
+
+    def spy(self, **kw):
+        seen.append(torch.get_num_threads())
+        return real(self, **kw)
+
+    monkeypatch.setattr(L._Trainer, "run", spy)
+    before = torch.get_num_threads()
+    train(spec, iters=2, **FAST)
+    assert seen == [1] and torch.get_num_threads() == before
+    with pytest.raises(UsageError, match="--threads"):
+        make_options(spec, threads=-1)

@@ -113,12 +113,19 @@ def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = Non
                               (log, (".jsonl", ".csv"), "a training log")):
         if p is not None:
             check_output_path(p, suffixes, what)
-    prob = Problem(spec, opts)
-    return _Trainer(prob, state).run(out=Path(out) if out else None,
-                                     log=Path(log) if log else None, log_every=log_every,
-                                     checkpoint=Path(checkpoint) if checkpoint else None,
-                                     checkpoint_every=checkpoint_every, progress=progress,
-                                     progress_every=progress_every)
+    threads = torch.get_num_threads()
+    if opts.threads:
+        torch.set_num_threads(opts.threads)
+    try:
+        prob = Problem(spec, opts)
+        return _Trainer(prob, state).run(out=Path(out) if out else None,
+                                         log=Path(log) if log else None,
+                                         log_every=log_every,
+                                         checkpoint=Path(checkpoint) if checkpoint else None,
+                                         checkpoint_every=checkpoint_every, progress=progress,
+                                         progress_every=progress_every)
+    finally:
+        torch.set_num_threads(threads)
 
 
 class _Trainer:

@@ -77,6 +77,9 @@ class TrainOptions:
         dual_lr, multiplier_max: primal-dual's dual step size and the multiplier's cap.
         seed: seeds initialisation and every draw.
         device: cpu | cuda | cuda:N.  compile: use torch.compile.  dtype: float32 | float64.
+        threads: torch intra-op threads while training (restored after; 0: torch's default).
+            One by default: the iteration is thousands of small operations, which extra
+            threads slow down (eight times on this project's busy 2-core machine).
         validation_samples, validation_seed: the final validation.
         beta, confidence: the requirement ``P(robustness >= rho) >= beta`` (the ``tail``
             method enforces it on the batch's smooth J; every method's result is certified
@@ -130,6 +133,7 @@ class TrainOptions:
     device: str = "cpu"
     compile: bool = False
     dtype: str = "float32"
+    threads: int = 1
     validation_samples: int = 10000
     validation_seed: int = FINAL_VALIDATION_SEED
     certify_samples: int | None = None
@@ -220,6 +224,9 @@ def check_options(o: TrainOptions) -> None:
     _choice("decide", o.decide, DECIDE)
     _choice("dtype", o.dtype, ("float32", "float64"))
     _choice("lr_schedule", o.lr_schedule, SCHEDULES)
+    need(isinstance(o.threads, int) and not isinstance(o.threads, bool) and 0 <= o.threads
+         <= 1024, f"--threads must be a whole number from 0 (torch's default) to 1024, got "
+         f"{o.threads!r}.")
     need(math.isfinite(o.lr_final) and 0 < o.lr_final <= 1,
          f"--lr-final must be in (0, 1] (a fraction of --lr), got {o.lr_final}.")
     need(math.isfinite(o.rho), f"--rho must be a finite number, got {o.rho}.")
@@ -347,6 +354,7 @@ OPTION_HELP: dict[str, str] = {
     "device": "cpu | cuda | cuda:N.",
     "compile": "Use torch.compile for the iteration (default: on for the per-sample methods).",
     "dtype": "float32 | float64.",
+    "threads": "torch threads while training (0: torch's default, all cores).",
     "validation_samples": "Fresh samples of the final validation.",
     "validation_seed": "Seed of the final validation.",
     "certify_samples": "Fresh scenarios of the certification (default: 10x the order-"
