@@ -669,9 +669,11 @@ def table_one(entries: list[dict]) -> list[str]:
         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for e in entries:
         v, p = e["validation"], e.get("paper")
-        label = e["dynamics"] + {
-            "lagrangian": f" (Lagrangian, w = {e['options'].get('multiplier', 1.0):g})",
-            "paper": " (--method paper: the paper's Algorithm 2)"}.get(e["method"], "")
+        label = e["dynamics"]
+        if e["method"] == "lagrangian":
+            label += f" (Lagrangian, w = {e['options'].get('multiplier') or 1.0:g})"
+        elif e["method"] == "paper":
+            label += " (--method paper: the paper's Algorithm 2)"
         if p:
             lines.append(f"| {label} | {e['rho']:g} | paper | {p['net']} | {p['iters']} | "
                          f"{p['runtime_s']} s | {p['E_performance']:.4f} | {p['E_J']:.4f} | "

@@ -204,18 +204,22 @@ def test_reproduce_paper_quick_machinery(tmp_path, capsys):
     script = _script()
     out = tmp_path / "quick"
     assert script.main([*TINY, "--out", str(out), "--only",
-                        "unicycle_rho0.3,unicycle_rho0.3_lagrangian"]) == 0
+                        "unicycle_rho0.3,unicycle_rho0.3_paper,unicycle_rho0.3_lagrangian"]) == 0
     results = json.loads((out / "results.json").read_text())
-    assert list(results["rows"]) == ["unicycle_rho0.3", "unicycle_rho0.3_lagrangian"]
+    assert list(results["rows"]) == ["unicycle_rho0.3", "unicycle_rho0.3_paper",
+                                     "unicycle_rho0.3_lagrangian"]
     assert results["machine"]["nproc"] >= 1 and results["quick"] is True
-    first = results["rows"]["unicycle_rho0.3"]
+    first = results["rows"]["unicycle_rho0.3_paper"]
     assert first["options"]["iters"] == 30 and first["trained_here"]
     assert results["rows"]["unicycle_rho0.3_lagrangian"]["options"]["method"] == "lagrangian"
-    assert (out / "models" / "unicycle_rho0.3.pt").is_file()  # never models/ of the repo
+    assert results["rows"]["unicycle_rho0.3"]["options"]["method"] == "tail"
+    assert first["options"]["method"] == "paper"
+    assert (out / "models" / "unicycle_rho0.3_paper.pt").is_file()  # never models/ of the repo
     assert (out / "baselines" / "unicycle_rho0.3_lagrangian.pt").is_file()
+    figs = {**first["figures"], "untrained": results["rows"]["unicycle_rho0.3"]["figures"][
+        "untrained"]}  # drawn with the first row of each dynamics
     for kind in ("trajectories", "tradeoff", "betas", "risk", "untrained"):
-        png = ROOT / first["figures"][kind] if not Path(first["figures"][kind]).is_absolute() \
-            else Path(first["figures"][kind])
+        png = ROOT / figs[kind] if not Path(figs[kind]).is_absolute() else Path(figs[kind])
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", kind
     md = (out / "results.md").read_text()
     for needle in ("Quick run", "Table I", "Table III", "Lagrangian baseline", "nproc",
@@ -224,11 +228,12 @@ def test_reproduce_paper_quick_machinery(tmp_path, capsys):
     assert [lv["beta"] for lv in first["risk"]["levels"]] == [0.95, 0.98, 0.99, 0.999]
 
     # --skip-train regenerates from the model as it is: same model, same numbers
-    assert script.main([*TINY, "--out", str(out), "--only", "unicycle_rho0.3",
+    assert script.main([*TINY, "--out", str(out), "--only", "unicycle_rho0.3_paper",
                         "--skip-train"]) == 0
     again = json.loads((out / "results.json").read_text())
-    assert list(again["rows"]) == ["unicycle_rho0.3", "unicycle_rho0.3_lagrangian"]  # kept
-    row = again["rows"]["unicycle_rho0.3"]
+    assert list(again["rows"]) == ["unicycle_rho0.3", "unicycle_rho0.3_paper",
+                                   "unicycle_rho0.3_lagrangian"]  # kept
+    row = again["rows"]["unicycle_rho0.3_paper"]
     assert row["sha256"] == first["sha256"] and not row["trained_here"]
     assert row["validation"]["E_robustness"] == first["validation"]["E_robustness"]
     assert row["risk"]["levels"] == first["risk"]["levels"]
@@ -236,18 +241,18 @@ def test_reproduce_paper_quick_machinery(tmp_path, capsys):
 
     # --log: another run's log is refused, not drawn as this model's training
     other = out / "logs" / "unicycle_rho0.3_lagrangian.jsonl"
-    assert script.main([*TINY, "--out", str(out), "--only", "unicycle_rho0.3", "--skip-train",
-                        "--log", f"unicycle_rho0.3={other}"]) == 2
+    assert script.main([*TINY, "--out", str(out), "--only", "unicycle_rho0.3_paper", "--skip-train",
+                        "--log", f"unicycle_rho0.3_paper={other}"]) == 2
     assert "is the log of another run" in capsys.readouterr().err
     # ... also when only the parameters tell (same options: a log edited or of a changed code)
-    lines = (out / "logs" / "unicycle_rho0.3.jsonl").read_text().splitlines()
+    lines = (out / "logs" / "unicycle_rho0.3_paper.jsonl").read_text().splitlines()
     recs = [json.loads(line) for line in lines]
     for rec in recs[1:]:
         rec["params"] = {k: (np.asarray(v) + 0.5).tolist() for k, v in rec["params"].items()}
     forged = tmp_path / "forged.jsonl"
     forged.write_text("\n".join(json.dumps(r) for r in recs) + "\n")
-    assert script.main([*TINY, "--out", str(out), "--only", "unicycle_rho0.3", "--skip-train",
-                        "--log", f"unicycle_rho0.3={forged}"]) == 2
+    assert script.main([*TINY, "--out", str(out), "--only", "unicycle_rho0.3_paper", "--skip-train",
+                        "--log", f"unicycle_rho0.3_paper={forged}"]) == 2
     assert "CBF parameters" in capsys.readouterr().err
 
 
