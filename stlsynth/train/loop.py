@@ -39,13 +39,16 @@ class TrainResult:
 
     Attributes:
         controller, cbf: the trained modules (the returned iterate).
-        metrics: the final validation (Table I columns) plus runtime and iterations.
+        metrics: the final validation (Table I columns), the ``certificate``
+            (:func:`~stlsynth.train.problem.certify`), the final ``multiplier``, runtime and
+            iterations.
         options: the options used (plain data).
         iterations: iterations run in total (resumed runs included).
         best_iteration: the iterate returned (the last one unless ``keep_best``).
-        branches: how often each branch was taken (perf / stl / slow).
+        branches: how often each branch was taken (perf / stl / slow for ``paper``; the
+            method's name for the others).
         runtime_s: wall time of the training loop (this process).
-        interrupted: stopped early by Ctrl-C (the model was still written).
+        interrupted: stopped early by Ctrl-C or SIGTERM (the model was still written).
         out: the model file written (or None).
     """
 

@@ -29,10 +29,12 @@ MAX_TRAIN_SEED = 2**63 - 1 - 2**40
 
 @dataclass(frozen=True)
 class TrainOptions:
-    """Every training option (defaults: what reached the best results, docs/training.md).
+    """Every training option (defaults: the ``tail`` method's; :data:`METHOD_DEFAULTS` holds
+    the per-sample methods' own, docs/training.md).
 
     Attributes:
-        rho: robustness margin on the smooth CBF J.
+        rho: the requirement's margin, P(robustness >= rho) >= beta (the per-sample methods:
+            the margin on the smooth CBF J).
         tau: slow-down of the performance step while the margin holds.
         iters: iterations.
         batch: sampled scenarios per iteration (the set I-hat). None: for ``tail``
@@ -70,11 +72,13 @@ class TrainOptions:
             feed the raw step index, ``time_scale=1``).
         weights: weighted-average form (None: the spec's), per_operator_lambda.
         beta_init, lam_init: initial CBF parameters (lam_init None: U[-1, 1]).
-        method: ``paper`` (Algorithm 2), ``lagrangian`` (eq. 9, fixed multiplier) or
+        method: ``tail`` (the default: the beta-tail constraint, :mod:`stlsynth.train.tail`),
+            ``paper`` (Algorithm 2), ``lagrangian`` (eq. 9, fixed multiplier) or
             ``primal-dual`` (eq. 9 with the multiplier adapted by dual ascent on the margin).
-        multiplier: the Lagrangian's fixed multiplier, or primal-dual's initial one (None:
-            :data:`DEFAULT_MULTIPLIER` of the method).
-        dual_lr, multiplier_max: primal-dual's dual step size and the multiplier's cap.
+        multiplier: the Lagrangian's fixed multiplier, or the initial one of ``tail`` and
+            ``primal-dual`` (None: :data:`DEFAULT_MULTIPLIER` of the method).
+        dual_lr, multiplier_max: the dual step size and the multiplier's cap (``tail``,
+            ``primal-dual``).
         seed: seeds initialisation and every draw.
         device: cpu | cuda | cuda:N.  compile: use torch.compile.  dtype: float32 | float64.
         threads: torch intra-op threads while training (restored after; 0: torch's default).
