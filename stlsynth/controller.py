@@ -13,12 +13,12 @@ the batch and get every sample's gradient from one backward pass.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
 
+from stlsynth.checks import physical_memory
 from stlsynth.errors import UsageError
 
 ACTIVATIONS = {
@@ -40,14 +40,6 @@ def _check_config(n_states: int, n_controls: int, hidden: Sequence[int], activat
     if any(int(h) != h or h < 1 for h in hidden):
         raise UsageError(f"Hidden layer sizes must be positive integers, got {list(hidden)}. "
                          "Give e.g. --hidden 5 or --hidden 16,16.")
-
-
-def _physical_memory() -> float:
-    """Bytes of RAM on this machine (inf where unknown)."""
-    try:
-        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):
-        return math.inf
 
 
 def parse_hidden(text: str) -> tuple[int, ...]:
@@ -92,7 +84,7 @@ class Controller(nn.Module):
         too_big = UsageError(f"A controller with hidden sizes {list(hidden)} has {count:,} "
                              "weights, more than this machine can allocate. Choose smaller "
                              "hidden sizes, e.g. --hidden 16,16.")
-        if count * torch.empty((), dtype=dtype).element_size() > _physical_memory():
+        if count * torch.empty((), dtype=dtype).element_size() > physical_memory():
             raise too_big  # without asking the allocator, which can take seconds to refuse
         try:
             self.layers = nn.ModuleList(nn.Linear(w[1], w[0], dtype=dtype)

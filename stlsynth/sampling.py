@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from stlsynth.checks import check_seed
 from stlsynth.dynamics.base import Dynamics
 from stlsynth.errors import UsageError, did_you_mean
 from stlsynth.spec.model import BallSet, BoxSet, Spec
@@ -87,18 +88,6 @@ def _cast(x0: Tensor, params: Mapping[str, Tensor], dtype: torch.dtype,
           device: torch.device | str) -> tuple[Tensor, dict[str, Tensor]]:
     return (x0.to(device=device, dtype=dtype),
             {k: v.to(device=device, dtype=dtype) for k, v in params.items()})
-
-
-#: Seeds are 0 .. MAX_SEED (what torch.Generator.manual_seed accepts as a signed int).
-MAX_SEED = 2**63 - 1
-
-
-def check_seed(seed: object) -> int:
-    """``seed`` if it is an integer in ``0 .. MAX_SEED``, else :class:`UsageError`."""
-    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= MAX_SEED:
-        raise UsageError(f"The seed must be a whole number from 0 to 2^63 - 1 "
-                         f"({MAX_SEED}), got {seed!r}.")
-    return seed
 
 
 def block_seed(seed: int, block: int) -> int:

@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from stlsynth.checks import check_seed
 from stlsynth.controller import Controller
 from stlsynth.dynamics.base import Dynamics
 from stlsynth.errors import UsageError
 from stlsynth.modelfile import MAGIC, TrainedModel, load_model
 from stlsynth.outputs import check_output_path, write_error
 from stlsynth.rollout import CHUNK, resolve_device, simulate_chunks
-from stlsynth.sampling import check_seed
 from stlsynth.spec.model import Spec
 
 

@@ -1,0 +1,172 @@
+"""Shared checks of the values every command takes: seeds, dtypes, counts, memory.
+
+One owner per check, so ``train``, ``simulate`` and ``risk`` accept and refuse the same
+values with the same words. Errors name the library's keyword argument (``what``), never a
+CLI flag: a command that wants its ``--flag`` named passes that as ``what``.
+
+Importing this module imports no torch; the functions that need it import it on use.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from fractions import Fraction
+from typing import Any
+
+from stlsynth.errors import UsageError
+
+#: Seeds are 0 .. MAX_SEED (what torch.Generator.manual_seed accepts as a signed int).
+MAX_SEED = 2**63 - 1
+#: The simulation dtypes, by name.
+DTYPES = ("float32", "float64")
+
+
+def check_seed(seed: object, what: str = "seed") -> int:
+    """``seed`` if it is an integer in ``0 .. MAX_SEED``, else :class:`UsageError`."""
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= MAX_SEED:
+        shown = repr(seed) if len(repr(seed)) <= 40 else f"a {len(str(seed))}-digit number"
+        raise UsageError(f"The {what} must be a whole number from 0 to 2^63 - 1 "
+                         f"({MAX_SEED}), got {shown}.")
+    return seed
+
+
+def parse_dtype(dtype: Any, what: str = "dtype") -> Any:
+    """``torch.float32``/``torch.float64`` from a ``torch.dtype`` or its name
+    (``"float32"``, ``"float64"``); :class:`UsageError` for anything else."""
+    import torch
+
+    names = {"float32": torch.float32, "float64": torch.float64}
+    if isinstance(dtype, torch.dtype) and dtype in names.values():
+        return dtype
+    if isinstance(dtype, str) and dtype in names:
+        return names[dtype]
+    raise UsageError(f'Unknown {what} "{dtype}". Use float32 or float64.')
+
+
+def dtype_name(dtype: Any) -> str:
+    """``"float32"`` for ``torch.float32`` (the inverse of :func:`parse_dtype`)."""
+    return str(parse_dtype(dtype)).removeprefix("torch.")
+
+
+def check_count(value: Any, what: str, minimum: int = 1, maximum: int | None = None) -> int:
+    """A whole number ``minimum <= value <= maximum`` from an int, an integral float or a
+    string such as ``"1e6"`` or ``"1_000_000"``; :class:`UsageError` naming ``what`` for
+    1.5, values out of range, bools and junk."""
+    if isinstance(value, bool):
+        raise UsageError(f"{what} must be a whole number; got {value!r}.")
+    if isinstance(value, int):
+        n = value
+    else:
+        try:
+            f = Fraction(str(value).strip().replace("_", ""))
+        except (ValueError, ZeroDivisionError, OverflowError):
+            f = None
+        if f is None:
+            raise UsageError(f"{what} must be a whole number such as 1000 or 1e3; got "
+                             f"{value!r}.")
+        if f.denominator != 1:
+            raise UsageError(f"{what} must be a whole number; got {value!r}.")
+        n = int(f)
+    if n < minimum:
+        raise UsageError(f"{what} must be at least {minimum}; got {value!r}.")
+    if maximum is not None and n > maximum:
+        raise UsageError(f"{what} must be at most {maximum:,}; got {value!r}.")
+    return n
+
+
+# ------------------------------------------------------------------------------------------
+# Memory
+# ------------------------------------------------------------------------------------------
+
+GIB = 2.0**30
+
+
+def physical_memory() -> float:
+    """Bytes of RAM on this machine (inf where unknown)."""
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return math.inf
+
+
+def memory_available(device: Any = "cpu") -> int | None:
+    """Bytes available for new allocations on ``device`` (``MemAvailable`` of
+    ``/proc/meminfo`` on the CPU, the free memory of a CUDA device), or None where
+    unknown."""
+    import torch
+
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        free, _total = torch.cuda.mem_get_info(dev)
+        return int(free)
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def node_count(node: Any) -> int:
+    """Nodes in an AST (formula or expression) tree, counted without recursion."""
+    total, stack = 0, [node]
+    while stack:
+        item = stack.pop()
+        fields = getattr(item, "__dataclass_fields__", None)
+        if fields is None:
+            continue
+        total += 1
+        for name in fields:
+            if name != "pos":
+                value = getattr(item, name)
+                stack.extend(value if isinstance(value, tuple) else (value,))
+    return total
+
+
+def bytes_per_scenario(spec: Any, dtype_bytes: int = 4) -> int:
+    """A generous estimate of the peak simulation and robustness memory of one scenario
+    (without the controller's activations, see :func:`controller_bytes`): the states,
+    their stacked trajectory and copies, and two live signals ``[H+1]`` per formula node.
+    Measured on the unicycle: about 750 bytes (float32) and 1300 bytes (float64) per
+    scenario; this gives 3900 and 7700."""
+    steps = spec.horizon + 1
+    return int(dtype_bytes * steps * (4 * len(spec.states) + 2 * node_count(spec.formula)
+                                      + 16))
+
+
+def controller_bytes(n_states: int, n_controls: int, hidden: Sequence[int], batch: int,
+                     dtype_bytes: int = 4, *, grad: bool = False) -> int:
+    """Peak bytes of a controller ``[n_states (+1 time), *hidden, n_controls]`` applied to a
+    batch of ``batch`` states: its weights (three copies with gradients and Adam's moments
+    when ``grad``), and per row the widest two consecutive activations (every activation
+    kept for the backward pass when ``grad``)."""
+    sizes = [n_states + 1, *(int(h) for h in hidden), n_controls]
+    weights = sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+    if grad:
+        rows = 2 * sum(sizes)
+        weights *= 4
+    else:
+        rows = max(a + b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+    return int(dtype_bytes * (weights + batch * rows))
+
+
+def check_memory(need: int, what: str, fix: str, device: Any = "cpu",
+                 fraction: float = 0.8) -> None:
+    """Refuse a computation that needs ``need`` bytes when at most ``fraction`` of the
+    memory available on ``device`` may be used (no check where that is unknown).
+
+    ``what`` says what needs the memory (e.g. ``"hidden=(30000, 30000) with n=500"``) and
+    ``fix`` what to do instead; both go into the :class:`UsageError`."""
+    available = memory_available(device)
+    if available is None:
+        available = physical_memory()
+        if math.isinf(available):
+            return
+    if need <= fraction * available:
+        return
+    raise UsageError(f"{what} needs about {need / GIB:.1f} GiB of memory, but only "
+                     f"{available / GIB:.1f} GiB are available. {fix}")
