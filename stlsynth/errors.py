@@ -37,6 +37,11 @@ class StlsynthError(Exception):
         """The error as text for a person (no traceback)."""
         return self.message
 
+    def render_cli(self) -> str:
+        """The error as the CLI prints it: :meth:`render`, unless the error names keyword
+        arguments that the CLI spells as ``--flags`` (then a subclass says so)."""
+        return self.render()
+
 
 @dataclass(frozen=True, slots=True)
 class Diagnostic:
@@ -87,6 +92,25 @@ class UsageError(StlsynthError):
 
 class ModelFileError(StlsynthError):
     """A model file that is missing, truncated, foreign or unsafe to load."""
+
+
+class UntrustedCodeError(ModelFileError):
+    """A model file whose spec names a dynamics module or file, which was not imported."""
+
+    def __init__(self, path: object, name: str):
+        self.path, self.name = path, name
+        super().__init__(self._text("name the plugin (dynamics=...)",
+                                    "allow the model's own (trust_plugins=True)"))
+
+    def _text(self, name_it: str, trust_it: str) -> str:
+        return (f'Model file "{self.path}": its spec names dynamics "{self.name}", which is '
+                "Python code outside stlsynth and its installed plugins. Loading a model runs "
+                "no such code unless you ask for it, so nothing was imported. If you trust "
+                f"that code, {name_it} or {trust_it}.")
+
+    def render_cli(self) -> str:
+        return self._text(f"name the plugin (--dynamics {self.name})",
+                          "allow the model's own (--trust-plugins)")
 
 
 class TrainingError(StlsynthError):

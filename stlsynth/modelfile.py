@@ -16,17 +16,24 @@ anything in it runs. Keys (format version 1):
                        ``cbf_state``: its state_dict (both None without a CBF)
 ``options``            training options; ``seed``; ``metrics``; ``extra`` (free-form)
 ``versions``           stlsynth, torch, python, numpy; ``created``: ISO time (UTC)
+``digest``             SHA-256 of ``spec_text`` (``spec``) and of the stored weights
+                       (``weights``), checked on load (absent in files written before
+                       digests were recorded)
 =====================  =============================================================
+
+What loading runs: nothing from the file. Tensors load with ``weights_only=True``, and the
+stored spec's ``dynamics`` line may name only a built-in or installed plugin: a spec that
+names a module or a file (``helper.py:Foo``) is refused unless the caller names the plugin
+(``dynamics=``) or trusts the file's code (``trust_plugins=True``). See docs/security.md.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
-import os
+import hashlib
 import pickle
 import platform
 import re
-import tempfile
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -39,8 +46,8 @@ import torch
 from stlsynth import __version__
 from stlsynth.controller import Controller
 from stlsynth.dynamics.base import Dynamics
-from stlsynth.errors import ModelFileError, StlsynthError
-from stlsynth.outputs import check_output_path, write_error
+from stlsynth.errors import ModelFileError, StlsynthError, UntrustedCodeError, UsageError
+from stlsynth.outputs import atomic_write, check_output_path
 from stlsynth.spec.model import Spec
 
 FORMAT = "stlsynth-model"
@@ -66,6 +73,8 @@ class TrainedModel:
     created: str = ""
     extra: dict = field(default_factory=dict)
     path: Path | None = None
+    #: the ``dynamics``/``trust_plugins`` it was loaded with (to load it again the same way)
+    load_options: dict = field(default_factory=dict)
 
 
 def package_versions() -> dict[str, str]:
@@ -91,23 +100,33 @@ def _check_plain(obj: Any, where: str) -> None:
                     "and tensors may be stored (weights_only loading)")
 
 
-def _umask() -> int:
-    """The process umask (read without changing it for longer than the call)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def spec_digest(text: str) -> str:
+    """SHA-256 (hex) of a spec text, as recorded in model files."""
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def weights_digest(controller_state: Mapping, cbf_state: Mapping | None) -> str:
+    """SHA-256 (hex) over the names, dtypes, shapes and bytes of the stored weights."""
+    h = hashlib.sha256()
+    for part, state in (("controller", controller_state), ("cbf", cbf_state or {})):
+        for name in sorted(state):
+            t = state[name].detach().cpu().contiguous().reshape(-1)
+            h.update(f"{part}/{name}/{t.dtype}/{tuple(t.shape)}\n".encode())
+            h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
 
 
 def save_model(path: str | Path, *, spec: Spec, controller: Controller, cbf: Any | None = None,
                cbf_config: Mapping | None = None, options: Mapping | None = None,
                seed: int | None = None, metrics: Mapping | None = None,
                extra: Mapping | None = None) -> Path:
-    """Write a model file atomically (temporary file in the same folder + ``os.replace``).
+    """Write a model file atomically (:func:`stlsynth.outputs.atomic_write`), never over
+    the spec file it was trained on.
 
     ``cbf`` is H2's ``SmoothCBF`` (its ``state_dict`` is stored) and ``cbf_config`` the
     keyword arguments that rebuild it from the spec (default: ``cbf.config()`` if it has one).
     """
-    path = check_output_path(path, None, "a model file")
+    path = check_output_path(path, None, "a model file", inputs=(spec.filename,))
     if cbf is not None and cbf_config is None:
         cbf_config = cbf.config() if hasattr(cbf, "config") else {}
     data = {
@@ -124,22 +143,11 @@ def save_model(path: str | Path, *, spec: Spec, controller: Controller, cbf: Any
         "extra": dict(extra or {}), "versions": package_versions(),
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
+    data["digest"] = {"spec": spec_digest(data["spec_text"]),
+                      "weights": weights_digest(data["controller_state"], data["cbf_state"])}
     _check_plain(data, "model")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as exc:
-        raise write_error(path, "a model file", exc) from None
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(data, fh)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give what open() would
-        os.replace(tmp, path)
-    except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
-        raise write_error(path, "a model file", exc) from None
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "a model file") as fh:
+        torch.save(data, fh)
     return path
 
 
@@ -186,7 +194,7 @@ def _read(path: Path, map_location: Any) -> dict:
         raise ModelFileError(f'"{path}" is a "{data["format"]}" file, not a stlsynth model '
                              "file. Give a file written by stlsynth train.")
     version = data.get("format_version")
-    if not isinstance(version, int) or version > FORMAT_VERSION or version < 1:
+    if type(version) is not int or version > FORMAT_VERSION or version < 1:  # not True
         raise ModelFileError(f'"{path}" has model format version {version!r}; this stlsynth '
                              f"({__version__}) reads version {FORMAT_VERSION}. Use the stlsynth "
                              "that wrote it, or retrain.")
@@ -221,6 +229,7 @@ _FIELD_TYPES: dict[str, tuple[tuple[type, ...], str]] = {
     "extra": ((Mapping, type(None)), "a mapping or None"),
     "versions": ((Mapping,), "a mapping of package versions"),
     "created": ((str,), "a time stamp"),
+    "digest": ((Mapping, type(None)), "a mapping of SHA-256 digests"),
 }
 
 
@@ -239,11 +248,54 @@ def _check_weights(path: Path, key: str, state: Mapping) -> None:
                                  "meaningless. Retrain (or use an earlier checkpoint).")
 
 
-def _recheck_spec(text: str, filename: str | None, base_dir: Path | None) -> Spec:
-    """The stored spec text, parsed and checked again (H1's front end)."""
-    from stlsynth.spec import spec_from_text
+def _check_digests(path: Path, data: dict) -> None:
+    """The recorded digests (if any) match the stored spec text and weights."""
+    digest = data.get("digest")
+    if digest is None:
+        return  # written before digests were recorded
+    if digest.get("spec") != spec_digest(data["spec_text"]):
+        raise ModelFileError(f'Model file "{path}": its spec text was changed after training '
+                             "(the SHA-256 recorded at save time differs), so the stored "
+                             "controller and metrics describe another problem. Restore the "
+                             "file, or retrain on the edited spec.")
+    if digest.get("weights") != weights_digest(data["controller_state"], data["cbf_state"]):
+        raise ModelFileError(f'Model file "{path}": its weights were changed after training '
+                             "(the SHA-256 recorded at save time differs), so the stored "
+                             "metrics do not describe them. Restore the file, or retrain.")
 
-    return spec_from_text(text, filename, base_dir)
+
+def _declared_dynamics(specfile: Any) -> str | None:
+    from stlsynth.spec import ast
+
+    names = [d.name for d in specfile.decls if isinstance(d, ast.DynamicsDecl)]
+    return names[0] if names else None
+
+
+def _recheck_spec(path: Path, data: dict, base_dir: Path | None, dynamics: str | None,
+                  trust_plugins: bool) -> Spec:
+    """The stored spec text, parsed and checked again, with its plugin vetted: only an
+    installed plugin loads unless the caller named one (``dynamics``) or ``trust_plugins``."""
+    from stlsynth.dynamics.registry import UntrustedPluginError
+    from stlsynth.spec import check_spec, parse_spec
+
+    text, filename = data["spec_text"], data["spec_filename"]
+    try:
+        specfile = parse_spec(text, filename)
+        declared = _declared_dynamics(specfile)
+        if data["dynamics"] != declared:
+            raise ModelFileError(
+                f'Model file "{path}": its "dynamics" field says {data["dynamics"]!r} but its '
+                f"spec text declares {declared!r}; the file was edited or damaged. Retrain.")
+        return check_spec(specfile, text, filename, base_dir, allow_code=trust_plugins,
+                          dynamics=dynamics)
+    except UntrustedPluginError as exc:
+        raise UntrustedCodeError(path, exc.name) from None
+    except StlsynthError as exc:
+        if isinstance(exc, ModelFileError):
+            raise
+        raise ModelFileError(f'The spec stored in model file "{path}" no longer checks:\n'
+                             f"{exc.render()}\nRestore what it refers to (e.g. a dynamics "
+                             "plugin file), or retrain.") from None
 
 
 def _build_cbf(spec: Spec, config: Mapping) -> Any:
@@ -253,12 +305,23 @@ def _build_cbf(spec: Spec, config: Mapping) -> Any:
     return SmoothCBF(spec, **dict(config))
 
 
-def load_model(path: str | Path, map_location: Any = "cpu") -> TrainedModel:
-    """Load and validate a model file (always ``weights_only=True``).
+def load_model(path: str | Path, map_location: Any = "cpu", *, dynamics: str | None = None,
+               trust_plugins: bool = False) -> TrainedModel:
+    """Load and validate a model file (always ``weights_only=True``); runs no code from it.
+
+    Args:
+        path: the model file.
+        map_location: where the tensors load (``torch.load``'s argument).
+        dynamics: the dynamics plugin to use instead of the one the stored spec names (any
+            form :func:`stlsynth.dynamics.registry.lookup` takes, relative paths from the
+            working directory); needed when that one is a module or file.
+        trust_plugins: let the stored spec's ``dynamics`` line import the module or file it
+            names (only for files you trust: that code runs).
 
     Raises:
-        ModelFileError: missing, truncated, foreign, wrong-version or hostile file, or one
-            whose stored spec / weights no longer fit together.
+        ModelFileError: missing, truncated, foreign, wrong-version, hostile or edited file,
+            a stored spec naming code that was not allowed, or one whose stored spec /
+            weights no longer fit together.
     """
     path = Path(path)
     data = _read(path, map_location)
@@ -267,18 +330,14 @@ def load_model(path: str | Path, map_location: Any = "cpu") -> TrainedModel:
         if cand and Path(cand).is_dir():
             base_dir = Path(cand)
             break
-    try:
-        spec = _recheck_spec(data["spec_text"], data["spec_filename"], base_dir)
-    except StlsynthError as exc:
-        raise ModelFileError(f'The spec stored in model file "{path}" no longer checks:\n'
-                             f"{exc.render()}\nRestore what it refers to (e.g. a dynamics "
-                             "plugin file), or retrain.") from None
+    spec = _recheck_spec(path, data, base_dir, dynamics, trust_plugins)
     if spec.dynamics is None:
         raise ModelFileError(f'The spec stored in "{path}" names no dynamics; a model needs one.')
     from stlsynth.dynamics.registry import make
 
-    try:
-        dynamics = make(spec.dynamics, base_dir)
+    try:  # already looked up (and vetted) by the check: this only constructs it
+        plugin = make(spec.dynamics, None if dynamics is not None else base_dir,
+                      allow_code=trust_plugins or dynamics is not None)
     except StlsynthError as exc:
         raise ModelFileError(f'Model file "{path}": its dynamics cannot be loaded: '
                              f"{exc.message}") from None
@@ -295,11 +354,11 @@ def load_model(path: str | Path, map_location: Any = "cpu") -> TrainedModel:
         raise ModelFileError(f'Model file "{path}": the controller weights do not fit its '
                              f"config ({type(exc).__name__}: {exc}). The file is damaged; "
                              "retrain.") from None
-    if (controller.n_states, controller.n_controls) != (dynamics.n_states, dynamics.n_controls):
+    if (controller.n_states, controller.n_controls) != (plugin.n_states, plugin.n_controls):
         raise ModelFileError(f'Model file "{path}": the controller has {controller.n_states} '
                              f"inputs and {controller.n_controls} outputs, but dynamics "
-                             f'"{spec.dynamics}" has {dynamics.n_states} states and '
-                             f"{dynamics.n_controls} controls. Retrain for this dynamics.")
+                             f'"{spec.dynamics}" has {plugin.n_states} states and '
+                             f"{plugin.n_controls} controls. Retrain for this dynamics.")
     cbf = None
     if data["cbf_state"] is not None:
         try:
@@ -308,7 +367,49 @@ def load_model(path: str | Path, map_location: Any = "cpu") -> TrainedModel:
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise ModelFileError(f'Model file "{path}": the stored CBF parameters do not fit '
                                  f"its spec ({type(exc).__name__}: {exc}). Retrain.") from None
-    return TrainedModel(spec=spec, dynamics=dynamics, controller=controller.eval(), cbf=cbf,
+    _check_digests(path, data)  # last: a damaged file gets the more specific message above
+    return TrainedModel(spec=spec, dynamics=plugin, controller=controller.eval(), cbf=cbf,
                         options=data["options"], seed=data["seed"], metrics=data["metrics"],
                         versions=data["versions"], created=data["created"],
-                        extra=data.get("extra") or {}, path=path)
+                        extra=data.get("extra") or {}, path=path,
+                        load_options={"dynamics": dynamics, "trust_plugins": trust_plugins})
+
+
+def is_model_file(path: str | Path) -> bool:
+    """Whether ``path`` looks like a model file (by suffix, else by its first bytes)."""
+    p = Path(path)
+    if p.suffix == ".stl":
+        return False
+    if p.suffix in (".pt", ".pth"):
+        return True
+    if not p.is_file():
+        return False
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(4)
+    except OSError:
+        return False
+    return head.startswith(MAGIC)
+
+
+def load_model_or_spec(target: TrainedModel | Spec | str | Path, *, dynamics: str | None = None,
+                       trust_plugins: bool = False) -> TrainedModel | Spec:
+    """A loaded model (:func:`load_model` with ``dynamics`` and ``trust_plugins``) or a
+    checked spec from a path, or the object itself."""
+    if isinstance(target, TrainedModel | Spec):
+        return target
+    p = Path(target)
+    if not p.exists():
+        raise UsageError(f'"{p}" not found. Give a model file (.pt) or a spec file (.stl).')
+    if is_model_file(p):
+        return load_model(p, dynamics=dynamics, trust_plugins=trust_plugins)
+    from stlsynth.spec import load_spec, read_spec_text
+
+    if p.suffix.lower() != ".stl":
+        try:
+            read_spec_text(p)
+        except UsageError:
+            raise UsageError(f'"{p}" is neither a model file (a torch archive written by '
+                             "stlsynth train) nor a spec file (.stl text). Give one of those."
+                             ) from None
+    return load_spec(p)

@@ -727,7 +727,7 @@ class _Runner:
 _WORKER: _Runner | None = None
 
 
-def _init_worker(path: str, seed: int, chunk: int, device: str, dtype: str,
+def _init_worker(path: str, load_options: dict, seed: int, chunk: int, device: str, dtype: str,
                  capacity: int) -> None:
     import torch
 
@@ -735,7 +735,8 @@ def _init_worker(path: str, seed: int, chunk: int, device: str, dtype: str,
 
     global _WORKER
     torch.set_num_threads(1)
-    _WORKER = _Runner(load_model(path), seed, chunk, device, _parse_dtype(dtype), capacity)
+    _WORKER = _Runner(load_model(path, **load_options), seed, chunk, device,
+                      _parse_dtype(dtype), capacity)
 
 
 def _work(start: int, stop: int) -> RiskAccumulator:
@@ -903,14 +904,17 @@ def _run_workers(trained: Any, n: int, seed: int, chunk: int, workers: int, devi
 
     tasks = _split(n, chunk, workers)
     with tempfile.TemporaryDirectory(prefix="stlsynth-risk-") as tmp:
+        load_options = getattr(trained, "load_options", {})  # as the model was loaded here
         if trained.path is not None and Path(trained.path).is_file():
             path = str(trained.path)
         else:  # an in-memory model: hand it to the workers through a model file
             path = str(save_model(Path(tmp) / "model.pt", spec=trained.spec,
                                   controller=trained.controller))
+            load_options = {"trust_plugins": True}  # its plugin was vetted when it was built
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(path, seed, chunk, device, dtype, capacity)) as pool:
+                                 initargs=(path, load_options, seed, chunk, device, dtype,
+                                           capacity)) as pool:
             futures = [pool.submit(_work, a, b) for a, b in tasks]
             acc = RiskAccumulator(capacity)
             done = 0

@@ -6,18 +6,25 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from stlsynth.checks import check_seed
+from stlsynth.checks import (
+    check_count,
+    check_memory,
+    check_seed,
+    controller_bytes,
+    parse_dtype,
+)
 from stlsynth.controller import Controller
 from stlsynth.dynamics.base import Dynamics
 from stlsynth.errors import UsageError
-from stlsynth.modelfile import MAGIC, TrainedModel, load_model
-from stlsynth.outputs import check_output_path, write_error
+from stlsynth.modelfile import TrainedModel, load_model_or_spec
+from stlsynth.outputs import atomic_write, check_output_path
 from stlsynth.rollout import CHUNK, resolve_device, simulate_chunks
 from stlsynth.spec.model import Spec
 
@@ -46,42 +53,6 @@ class SimulationResult:
     summary: dict = field(default_factory=dict)
 
 
-def is_model_file(path: str | Path) -> bool:
-    """Whether ``path`` looks like a model file (by suffix, else by its first bytes)."""
-    p = Path(path)
-    if p.suffix == ".stl":
-        return False
-    if p.suffix in (".pt", ".pth"):
-        return True
-    try:
-        with open(p, "rb") as fh:
-            head = fh.read(4)
-    except OSError:
-        return False
-    return head.startswith(MAGIC)
-
-
-def load_model_or_spec(target: TrainedModel | Spec | str | Path) -> TrainedModel | Spec:
-    """A loaded model or checked spec from a path (or the object itself)."""
-    if isinstance(target, TrainedModel | Spec):
-        return target
-    p = Path(target)
-    if not p.exists():
-        raise UsageError(f'"{p}" not found. Give a model file (.pt) or a spec file (.stl).')
-    if is_model_file(p):
-        return load_model(p)
-    if p.is_file() and p.suffix.lower() != ".stl":
-        try:
-            p.read_bytes().decode("utf-8")
-        except UnicodeDecodeError:
-            raise UsageError(f'"{p}" is neither a model file (a torch archive written by '
-                             "stlsynth train) nor a spec file (.stl text). Give one of those."
-                             ) from None
-    from stlsynth.spec import load_spec
-
-    return load_spec(p)
-
-
 def fresh_controller(dynamics: Dynamics, hidden: tuple[int, ...] | None = None,
                      activation: str = "tanh", seed: int = 0) -> Controller:
     """An untrained controller with the plugin's default hidden sizes, seeded by ``seed``."""
@@ -92,39 +63,60 @@ def fresh_controller(dynamics: Dynamics, hidden: tuple[int, ...] | None = None,
 
 def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed: int = 0,
              device: str | torch.device = "cpu", *, hidden: tuple[int, ...] | None = None,
-             activation: str = "tanh", controller_seed: int | None = None,
-             chunk_size: int = CHUNK, dtype: torch.dtype | None = None) -> SimulationResult:
+             activation: str | None = None, controller_seed: int | None = None,
+             chunk_size: int = CHUNK, dtype: torch.dtype | str | None = None,
+             dynamics: str | None = None, trust_plugins: bool = False) -> SimulationResult:
     """Sample ``n`` scenarios (seeded) and simulate them in closed loop.
 
     Args:
         model_or_spec: a model file / :class:`TrainedModel` (its trained controller), or a
-            spec file / :class:`Spec` (a fresh controller: ``hidden``, ``activation``,
-            initialised from ``controller_seed``, default ``seed``).
+            spec file / :class:`Spec` (a fresh controller: ``hidden`` (default: the plugin's),
+            ``activation`` (default tanh), initialised from ``controller_seed``, default
+            ``seed``; these three are refused for a model, whose controller is fixed).
         n: number of trajectories.
         seed: scenario seed (scenario i depends only on (seed, i)).
         device: ``cpu`` or ``cuda[:N]``.
         dtype: simulation dtype (default: the model's, float32 for a fresh controller).
+        dynamics, trust_plugins: how a model file's plugin may load
+            (:func:`stlsynth.modelfile.load_model`); ``dynamics`` is refused for a spec.
     """
-    if n < 1:
-        raise UsageError(f"--n must be at least 1, got {n}.")
+    n = check_count(n, "n")
     dev = resolve_device(device)
-    obj = load_model_or_spec(model_or_spec)
+    dtype = parse_dtype(dtype) if dtype is not None else None
+    obj = load_model_or_spec(model_or_spec, dynamics=dynamics, trust_plugins=trust_plugins)
     from stlsynth.dynamics.registry import make
     from stlsynth.semantics.exact import exact_robustness
     from stlsynth.semantics.reward import performance
 
     if isinstance(obj, TrainedModel):
-        spec, dynamics, controller = obj.spec, obj.dynamics, obj.controller
+        given = [k for k, v in (("hidden", hidden), ("activation", activation),
+                                ("controller_seed", controller_seed)) if v is not None]
+        if given:
+            raise UsageError(f"{', '.join(given)} {'applies' if len(given) == 1 else 'apply'} "
+                             "only to a spec's fresh controller; a model file's controller is "
+                             f"the trained one. Leave out {', '.join(given)}, or simulate the "
+                             "spec file instead.")
+        spec, plugin, controller = obj.spec, obj.dynamics, obj.controller
         source = {"kind": "model", "path": str(obj.path) if obj.path else None}
     else:
         spec = obj
+        if dynamics is not None:
+            raise UsageError("dynamics applies only to a model file; a spec file names its "
+                             'plugin on its own "dynamics" line. Edit that line instead.')
         if spec.dynamics is None:
             raise UsageError("This spec declares signals, not dynamics, so there is nothing to "
                              "simulate. Use stlsynth eval on recorded traces instead.")
         base = Path(spec.filename).parent if spec.filename else None
-        dynamics = make(spec.dynamics, base)
+        plugin = make(spec.dynamics, base)
         cseed = seed if controller_seed is None else controller_seed
-        controller = fresh_controller(dynamics, hidden, activation, cseed)
+        layers = tuple(hidden) if hidden else tuple(plugin.default_hidden)
+        item = torch.empty((), dtype=dtype or torch.float32).element_size()
+        check_memory(controller_bytes(plugin.n_states, plugin.n_controls, layers,
+                                      min(n, chunk_size), item),
+                     f"A controller with hidden sizes {list(layers)} simulating "
+                     f"{min(n, chunk_size):,} trajectories at once", "Choose smaller hidden "
+                     "sizes (e.g. hidden=(16, 16)) or a smaller n.", dev)
+        controller = fresh_controller(plugin, layers, activation or "tanh", cseed)
         source = {"kind": "spec (untrained controller)", "path": spec.filename,
                   "controller_seed": cseed, "hidden": list(controller.hidden)}
     controller = controller.to(device=dev, dtype=dtype or next(controller.parameters()).dtype)
@@ -132,7 +124,7 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
     rob_fn = exact_robustness(spec)
     perf_fn = performance(spec) if spec.reward is not None else None
     trajs, robs, perfs, x0s, pars = [], [], [], [], []
-    for ch in simulate_chunks(spec, dynamics, controller, n, seed=seed, chunk_size=chunk_size):
+    for ch in simulate_chunks(spec, plugin, controller, n, seed=seed, chunk_size=chunk_size):
         trajs.append(ch.traj.cpu())
         robs.append(rob_fn(ch.traj).cpu())
         if perf_fn is not None:
@@ -142,6 +134,8 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
     rob = torch.cat(robs).double().numpy()
     _check_finite(spec, trajs, rob)
     perf = torch.cat(perfs).double().numpy() if perf_fn is not None else None
+    if perf is not None:
+        nonfinite_fault(perf, "performance")
     sat = rob >= 0
     summary = {
         "source": source, "dynamics": spec.dynamics, "n": n, "seed": seed,
@@ -155,14 +149,14 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
                           if spec.reward is not None else None),
     }
     return SimulationResult(
-        spec=spec, dynamics=dynamics, trajectories=torch.cat(trajs).numpy(), robustness=rob,
+        spec=spec, dynamics=plugin, trajectories=torch.cat(trajs).numpy(), robustness=rob,
         performance=perf, satisfied=sat, x0=torch.cat(x0s).numpy(),
         params={k: torch.cat([p[k] for p in pars]).numpy() for k in pars[0]}, summary=summary)
 
 
 def _check_memory(spec: Spec, n: int, chunk_size: int, dtype: torch.dtype) -> None:
     """Refuse ``n`` whose kept trajectories (every one is returned) would not fit in RAM."""
-    from stlsynth.risk import bytes_per_scenario, memory_available
+    from stlsynth.checks import bytes_per_scenario, memory_available
 
     item = torch.empty((), dtype=dtype).element_size()
     # trajectories twice (chunks + their concatenation), x0 and parameters, scores (float64)
@@ -193,35 +187,54 @@ def _check_finite(spec: Spec, trajs: list[torch.Tensor], rob: np.ndarray) -> Non
                          f'trajectory {first[0]} at step {first[1]}, state "{first[2]}"). The '
                          "dynamics plugin's step is undefined there; bound its inputs or fix "
                          "the step.")
-    bad = np.flatnonzero(~np.isfinite(rob))
-    if len(bad):
-        raise UsageError(f"The robustness of {len(bad)} of {len(rob)} trajectories is NaN "
-                         f"(first: trajectory {int(bad[0])}): an expression of the spec is "
-                         "undefined on them (log or sqrt of a negative number, 0/0, ...). Guard "
-                         "the expression, e.g. sqrt(abs(x)).")
+    nonfinite_fault(rob, "robustness")
 
 
-def check_save_path(path: str | Path) -> Path:
-    """The path if trajectories can be saved there (``.npy``/``.csv``, writable folder)."""
-    return check_output_path(path, (".npy", ".csv"), "trajectories")
+def nonfinite_fault(values: np.ndarray, what: str, item: str = "trajectory",
+                    ids: list[str] | None = None) -> None:
+    """:class:`UsageError` if ``values`` ``[N]`` (computed from finite states) holds NaN or
+    infinite entries: the spec's expressions are undefined or overflow there. ``what`` is
+    ``"robustness"`` or ``"performance"``; ``item`` what an entry is (``"trace"``...),
+    ``ids`` their names (default: their index)."""
+    values = np.asarray(values, dtype=np.float64)
+    nan, inf = np.isnan(values), np.isinf(values)
+    bad = nan | inf
+    if not bad.any():
+        return
+    first = int(np.flatnonzero(bad)[0])
+    name = ids[first] if ids is not None else str(first)
+    kind = "NaN or infinite" if nan.any() and inf.any() else "NaN" if nan.any() else "infinite"
+    where = "the reward" if what == "performance" else "an expression of the spec"
+    if kind == "infinite":
+        cause = (f"{where} overflows or divides by zero on them (1/0, exp of a large "
+                 "number, ...). Guard it, e.g. 1/max(abs(d), 1e-9).")
+    else:
+        cause = (f"{where} is undefined on them (log or sqrt of a negative number, 0/0, "
+                 "inf - inf, ...). Guard it, e.g. sqrt(abs(x)).")
+    plural = "trajectories" if item == "trajectory" else f"{item}s"
+    raise UsageError(f"The {what} of {int(bad.sum())} of {len(values)} {plural} is {kind} "
+                     f"(first: {item} {name}) although their states are finite: {cause}")
+
+
+def check_save_path(path: str | Path, inputs: Iterable[str | Path | None] = ()) -> Path:
+    """The path if trajectories can be saved there (``.npy``/``.csv``, writable folder,
+    none of ``inputs``)."""
+    return check_output_path(path, (".npy", ".csv"), "trajectories", inputs)
 
 
 def save_trajectories(result: SimulationResult, path: str | Path) -> Path:
     """Write ``result.trajectories`` as ``.npy`` ``[N, H+1, n]`` or ``.csv`` (columns
     ``trace, step, <states>``), the formats ``stlsynth eval`` reads."""
-    p = check_save_path(path)
-    try:
-        _write_trajectories(result, p)
-    except OSError as exc:
-        raise write_error(p, "trajectories", exc) from None
+    p = check_save_path(path, (result.summary.get("source", {}).get("path"),))
+    with atomic_write(p, "trajectories") as fh:
+        _write_trajectories(result, p.suffix.lower(), fh)
     return p
 
 
-def _write_trajectories(result: SimulationResult, p: Path) -> None:
+def _write_trajectories(result: SimulationResult, suffix: str, fh) -> None:
     traj = result.trajectories
-    if p.suffix.lower() == ".npy":
-        with open(p, "wb") as fh:  # np.save would append .npy to an upper-case suffix
-            np.save(fh, traj)
+    if suffix == ".npy":
+        np.save(fh, traj)
     else:
         n, t, s = traj.shape
         trace = np.repeat(np.arange(n), t)
@@ -229,4 +242,4 @@ def _write_trajectories(result: SimulationResult, p: Path) -> None:
         table = np.column_stack((trace, step, traj.reshape(n * t, s)))
         header = ",".join(("trace", "step", *result.spec.states))
         fmt = ["%d", "%d"] + ["%.9g"] * s
-        np.savetxt(p, table, delimiter=",", header=header, comments="", fmt=fmt)
+        np.savetxt(fh, table, delimiter=",", header=header, comments="", fmt=fmt)

@@ -9,10 +9,10 @@ import pytest
 import torch
 
 from stlsynth.errors import UsageError
-from stlsynth.modelfile import save_model
+from stlsynth.modelfile import is_model_file, save_model
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.semantics.reward import performance
-from stlsynth.simulate import fresh_controller, is_model_file, save_trajectories, simulate
+from stlsynth.simulate import fresh_controller, save_trajectories, simulate
 from stlsynth.spec import load_spec
 from stlsynth.traces import load_traces
 

@@ -31,6 +31,13 @@ def risk(
     json_out: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
     plot: Annotated[Path | None, typer.Option(help="Write a robustness histogram with the "
                                               "VaR/CVaR lines (.png/.pdf/.svg).")] = None,
+    dynamics_opt: Annotated[str | None, typer.Option(
+        "--dynamics", help="The dynamics plugin to use (e.g. path/to/file.py:Class) instead of "
+        "the one the model's spec names. Loading a model imports no module or file it names "
+        "unless you name it here or pass --trust-plugins.")] = None,
+    trust_plugins: Annotated[bool, typer.Option(
+        "--trust-plugins", help="Let the model's spec import the dynamics module or file it "
+        "names (that code runs; only for models you trust).")] = False,
 ) -> None:
     """Risk of a trained controller: VaR and CVaR of -robustness, exactly, in bounded memory."""
     with handle_errors():
@@ -38,7 +45,11 @@ def risk(
         from stlsynth.risk import DEFAULT_BETAS, estimate_risk
 
         if plot is not None:
-            check_plot_path(plot)
+            check_plot_path(plot, inputs=(model,))
+        if dynamics_opt is not None or trust_plugins:
+            from stlsynth.modelfile import load_model
+
+            model = load_model(model, dynamics=dynamics_opt, trust_plugins=trust_plugins)
         with _ProgressBar(enabled=err_console.is_terminal) as progress:
             report = estimate_risk(model, n=n, betas=tuple(beta) if beta else DEFAULT_BETAS,
                                    seed=seed, confidence=confidence, chunk=chunk,

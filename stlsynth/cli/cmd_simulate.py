@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from stlsynth.cli.app import app
-from stlsynth.cli.common import console, emit_json, handle_errors
+from stlsynth.cli.common import console, emit_json, handle_errors, refuse_inapplicable
 
 
 @app.command()
@@ -25,22 +25,35 @@ def simulate(
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
     hidden: Annotated[str | None, typer.Option(help="Hidden sizes of the fresh controller "
                                                "(spec only), e.g. 5 or 16,16.")] = None,
-    activation: Annotated[str, typer.Option(help="Activation of the fresh controller "
-                                            "(spec only).")] = "tanh",
+    activation: Annotated[str | None, typer.Option(help="Activation of the fresh controller "
+                                                   "(spec only; default tanh).")] = None,
+    dynamics_opt: Annotated[str | None, typer.Option(
+        "--dynamics", help="Model only: the dynamics plugin to use (e.g. path/to/file.py:Class) "
+        "instead of the one its spec names. Loading a model imports no module or file it "
+        "names unless you name it here or pass --trust-plugins.")] = None,
+    trust_plugins: Annotated[bool, typer.Option(
+        "--trust-plugins", help="Model only: let the model's spec import the dynamics module "
+        "or file it names (that code runs; only for models you trust).")] = False,
 ) -> None:
     """Simulate a trained model (or a spec with an untrained controller) in closed loop."""
     with handle_errors():
         from stlsynth.controller import parse_hidden
+        from stlsynth.modelfile import is_model_file
         from stlsynth.plots.common import check_plot_path
         from stlsynth.simulate import check_save_path, save_trajectories
         from stlsynth.simulate import simulate as run
 
+        model_only = {"--dynamics": dynamics_opt, "--trust-plugins": trust_plugins or None}
+        spec_only = {"--hidden": hidden, "--activation": activation}
+        refuse_inapplicable(spec_only if is_model_file(target) else model_only,
+                            "a model file" if is_model_file(target) else "a spec file")
         if plot is not None:
-            check_plot_path(plot)
+            check_plot_path(plot, inputs=(target,))
         if save is not None:
-            check_save_path(save)
+            check_save_path(save, inputs=(target, plot))
         res = run(target, n=n, seed=seed, device=device,
-                  hidden=parse_hidden(hidden) if hidden else None, activation=activation)
+                  hidden=parse_hidden(hidden) if hidden else None, activation=activation,
+                  dynamics=dynamics_opt, trust_plugins=trust_plugins)
         s = dict(res.summary)
         if save is not None:
             s["saved"] = str(save_trajectories(res, save))

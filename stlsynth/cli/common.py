@@ -18,7 +18,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from stlsynth.errors import StlsynthError
+from stlsynth.errors import StlsynthError, UsageError
 
 console = Console()
 err_console = Console(stderr=True)
@@ -46,7 +46,7 @@ def handle_errors() -> Iterator[None]:
     except StlsynthError as exc:
         if STATE.debug:
             raise
-        err_console.print(f"[bold red]error:[/] {escape(exc.render())}", highlight=False,
+        err_console.print(f"[bold red]error:[/] {escape(exc.render_cli())}", highlight=False,
                           markup=True, soft_wrap=True)
         raise typer.Exit(exc.exit_code) from None
     except KeyboardInterrupt:
@@ -60,6 +60,18 @@ def handle_errors() -> Iterator[None]:
                           "for the traceback and report it.", highlight=False, markup=True,
                           soft_wrap=True)
         raise typer.Exit(1) from None
+
+
+def refuse_inapplicable(options: dict[str, Any], target: str) -> None:
+    """:class:`UsageError` naming the ``--flags`` among ``options`` (flag -> value, None
+    when not given) that were given although they do not apply to ``target`` (e.g.
+    ``"a model file"``)."""
+    given = [flag for flag, value in options.items() if value is not None]
+    if given:
+        names = " and ".join(given)
+        verb, it = ("does", "it") if len(given) == 1 else ("do", "they")
+        raise UsageError(f"{names} {verb} not apply to {target}, so {it} would be ignored. "
+                         f"Leave out {names}.")
 
 
 def _clean(obj: Any) -> Any:

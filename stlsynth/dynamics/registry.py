@@ -9,6 +9,11 @@ Forms accepted by :func:`lookup` (and by a spec's ``dynamics`` line):
 * a name registered by an installed package in the entry-point group ``stlsynth.dynamics``
   (read lazily; never shadows a built-in).
 
+The first and last forms are *installed* plugins; the two ``:`` forms import code named by
+the text. :func:`lookup` and :func:`make` take ``allow_code``: with ``allow_code=False``
+(how a model file's stored spec is loaded) only installed plugins load, and anything else
+raises :class:`UntrustedPluginError` before a file is read or a module imported.
+
 Importing this module imports no plugin and no torch.
 """
 
@@ -34,6 +39,14 @@ _BUILTINS: dict[str, str] = {
 }
 
 
+class UntrustedPluginError(UsageError):
+    """A dynamics name that would import code nobody vouched for (``allow_code=False``)."""
+
+    def __init__(self, message: str, name: str):
+        super().__init__(message)
+        self.name = name
+
+
 def register(name: str, entry_point: str) -> None:
     """Register a built-in-style name for ``module:ClassName`` (imported on first lookup)."""
     _BUILTINS[name] = entry_point
@@ -48,6 +61,27 @@ def _plugin_entry_points() -> dict[str, str]:
 def available() -> dict[str, str]:
     """Name -> ``module:ClassName`` of every built-in and entry-point plugin."""
     return {**_BUILTINS, **_plugin_entry_points()}
+
+
+def is_installed(name: str) -> bool:
+    """Whether ``name`` is a built-in or registered name, an installed entry point, or the
+    ``module:ClassName`` target of one of those (nothing else is imported by
+    ``allow_code=False``)."""
+    names = available()
+    return name in names or name in names.values()
+
+
+def check_allowed(name: str, allow_code: bool) -> None:
+    """:class:`UntrustedPluginError` if ``name`` would import code and ``allow_code`` is
+    False (see the module docstring)."""
+    if allow_code or is_installed(name):
+        return
+    kind = "file" if (":" in name and (name.rsplit(":", 1)[0].endswith(".py")
+                                       or "/" in name or "\\" in name)) else "module"
+    raise UntrustedPluginError(
+        f'dynamics "{name}" names a Python {kind}, not a built-in or installed plugin, and '
+        "was not imported: loading it would run its code. Name the plugin yourself "
+        "(dynamics=...) or allow the code (trust_plugins=True) if you trust it.", name)
 
 
 def _load_file(path: Path, attr: str, spec_text: str) -> object:
@@ -171,17 +205,21 @@ def _class_fault(cls: type[Dynamics]) -> str | None:
     return None
 
 
-def lookup(name: str, base_dir: str | Path | None = None) -> type[Dynamics]:
-    """The plugin class for ``name`` (see module docstring); :class:`UsageError` if unknown."""
+def lookup(name: str, base_dir: str | Path | None = None, *,
+           allow_code: bool = True) -> type[Dynamics]:
+    """The plugin class for ``name`` (see module docstring); :class:`UsageError` if unknown,
+    :class:`UntrustedPluginError` if it would import code and ``allow_code`` is False."""
+    check_allowed(name, allow_code)
     return _lookup_cached(name, str(base_dir) if base_dir is not None else None)
 
 
 lookup.cache_clear = _lookup_cached.cache_clear  # type: ignore[attr-defined]
 
 
-def make(name: str, base_dir: str | Path | None = None) -> Dynamics:
-    """An instance of the plugin named ``name`` (a failing constructor is a UsageError)."""
-    cls = lookup(name, base_dir)
+def make(name: str, base_dir: str | Path | None = None, *, allow_code: bool = True) -> Dynamics:
+    """An instance of the plugin named ``name`` (a failing constructor is a UsageError;
+    ``allow_code`` as in :func:`lookup`)."""
+    cls = lookup(name, base_dir, allow_code=allow_code)
     try:
         return cls()
     except Exception as exc:  # noqa: BLE001 - user code: any failure is the plugin's

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from stlsynth.outputs import check_output_path, write_error
+from stlsynth.outputs import atomic_write, check_output_path
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -30,16 +31,15 @@ def new_figure(width: float = 7.0, height: float = 6.0) -> Figure:
     return fig
 
 
-def check_plot_path(path: str | Path) -> Path:
-    """The path if a figure can be written there; :class:`UsageError` otherwise."""
-    return check_output_path(path, SUFFIXES, "a plot")
+def check_plot_path(path: str | Path, inputs: Iterable[str | Path | None] = ()) -> Path:
+    """The path if a figure can be written there (and it is none of ``inputs``);
+    :class:`UsageError` otherwise."""
+    return check_output_path(path, SUFFIXES, "a plot", inputs)
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 130) -> Path:
-    """Write ``fig`` to ``path`` (png/pdf/svg by suffix)."""
+    """Write ``fig`` to ``path`` atomically (png/pdf/svg by suffix)."""
     p = check_plot_path(path)
-    try:
-        fig.savefig(p, dpi=dpi)
-    except OSError as exc:
-        raise write_error(p, "a plot", exc) from None
+    with atomic_write(p, "a plot") as fh:
+        fig.savefig(fh, dpi=dpi, format=p.suffix.lower().lstrip("."))
     return p

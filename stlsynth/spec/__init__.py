@@ -38,9 +38,12 @@ def read_spec_text(path: str | Path) -> str:
 
 
 def spec_from_text(text: str, filename: str | None = None,
-                   base_dir: str | Path | None = None) -> Spec:
-    """Parse and check spec source text (e.g. the text stored in a model file)."""
-    return check_spec(parse_spec(text, filename), text, filename, base_dir)
+                   base_dir: str | Path | None = None, *, allow_code: bool = True,
+                   dynamics: str | None = None) -> Spec:
+    """Parse and check spec source text (e.g. the text stored in a model file);
+    ``allow_code`` and ``dynamics`` as in :func:`check_spec`."""
+    return check_spec(parse_spec(text, filename), text, filename, base_dir,
+                      allow_code=allow_code, dynamics=dynamics)
 
 
 def load_spec(path: str | Path) -> Spec:

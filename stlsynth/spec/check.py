@@ -75,9 +75,12 @@ class _EvalError(Exception):
 
 
 class _Checker:
-    def __init__(self, specfile: ast.SpecFile, base_dir: Path | None):
+    def __init__(self, specfile: ast.SpecFile, base_dir: Path | None, allow_code: bool = True,
+                 dynamics: str | None = None):
         self.specfile = specfile
         self.base_dir = base_dir
+        self.allow_code = allow_code
+        self.dynamics_override = dynamics
         self.diags: list[Diagnostic] = []
         self.states: tuple[str, ...] = ()
         self.states_known = True
@@ -487,14 +490,21 @@ class _Checker:
             self.err(later.pos, 'A spec declares either "dynamics" (a control problem) or '
                                 '"signals" (monitoring recorded traces), not both. Remove one.')
         if dyn is not None:
+            from stlsynth.dynamics.registry import UntrustedPluginError, lookup
+
+            # A plugin named by the caller replaces the spec's (and may be code: they named it).
+            name, base = ((self.dynamics_override, None) if self.dynamics_override is not None
+                          else (dyn.name, self.base_dir))
             try:
-                from stlsynth.dynamics.registry import lookup
-                cls = lookup(dyn.name, self.base_dir)
+                cls = lookup(name, base, allow_code=self.allow_code
+                             or self.dynamics_override is not None)
+            except UntrustedPluginError:
+                raise  # a refusal to run code, not a fault of the spec text
             except UsageError as exc:
                 self.err(dyn.pos, exc.message)
                 self.states_known = False
                 return
-            self.dynamics_name = dyn.name
+            self.dynamics_name = name
             self.states = tuple(cls.state_names)
             self.plugin_params = dict(cls.params)
             bad = [s for s in self.states if s in RESERVED or s in ast.BUILTIN_CONSTANTS]
@@ -686,16 +696,23 @@ def ast_depth(node: object) -> int:
 
 
 def check_spec(specfile: ast.SpecFile, source: str = "", filename: str | None = None,
-               base_dir: str | Path | None = None) -> Spec:
+               base_dir: str | Path | None = None, *, allow_code: bool = True,
+               dynamics: str | None = None) -> Spec:
     """Validate a parsed spec and build the :class:`~stlsynth.spec.model.Spec`.
 
     Args:
         specfile: the parsed file.
         source, filename: the text and its name, for error rendering and ``Spec.source``.
         base_dir: where relative ``dynamics path/file.py:Name`` resolve (the spec's folder).
+        allow_code: whether the spec's ``dynamics`` line may import a module or file; False
+            accepts only installed plugins (how a model file's stored spec is checked).
+        dynamics: a plugin name chosen by the caller, used instead of the ``dynamics`` line
+            (it may import code: the caller named it); it resolves against the working
+            directory and becomes ``Spec.dynamics``.
 
     Raises:
         SpecError: every fault found, each with its position.
+        UntrustedPluginError: the ``dynamics`` line names code and ``allow_code`` is False.
     """
     base = Path(base_dir) if base_dir is not None else None
-    return _Checker(specfile, base).run(source, filename)
+    return _Checker(specfile, base, allow_code, dynamics).run(source, filename)
