@@ -5,15 +5,20 @@ values with the same words. Errors name the library's keyword argument (``what``
 CLI flag: a command that wants its ``--flag`` named passes that as ``what``.
 
 Importing this module imports no torch; the functions that need it import it on use.
+``check`` uses it too, so it stays free of torch.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import stat
 from collections.abc import Sequence
 from fractions import Fraction
+from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from stlsynth.errors import UsageError
 
@@ -170,3 +175,74 @@ def check_memory(need: int, what: str, fix: str, device: Any = "cpu",
         return
     raise UsageError(f"{what} needs about {need / GIB:.1f} GiB of memory, but only "
                      f"{available / GIB:.1f} GiB are available. {fix}")
+
+
+# ------------------------------------------------------------------------------------------
+# Input files
+# ------------------------------------------------------------------------------------------
+
+#: The largest spec file read (a spec is hand-written text; this is ~20,000 long lines).
+MAX_SPEC_BYTES = 2**20
+
+
+def check_input_file(path: str | Path, what: str, max_bytes: int | None = None,
+                     expansion: float = 1.0) -> int:
+    """The size in bytes of an existing input file ``path`` (a ``what``, e.g. ``"Spec
+    file"``); :class:`UsageError` if it is no regular file (a device such as /dev/zero, a
+    pipe: stlsynth would read it forever), is larger than ``max_bytes``, or would need more
+    memory than is available when read (``expansion`` bytes of memory per byte of file).
+    A missing file or a folder is left to the caller's own message."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except OSError:
+        return 0
+    if stat.S_ISDIR(st.st_mode):
+        return 0
+    if not stat.S_ISREG(st.st_mode):
+        raise UsageError(f'{what} "{p}" is not a regular file (a device, pipe or socket), '
+                         "which stlsynth does not read: it may never end. Save the data to a "
+                         "file and give that.")
+    if max_bytes is not None and st.st_size > max_bytes:
+        raise UsageError(f'{what} "{p}" is {st.st_size:,} bytes, more than the '
+                         f"{max_bytes:,} stlsynth reads for one. Is it the right file?")
+    if expansion > 0:
+        check_memory(int(st.st_size * expansion), f'Reading {what.lower()} "{p}" '
+                     f"({st.st_size / GIB:.1f} GiB)", "Split it into smaller files.")
+    return int(st.st_size)
+
+
+# ------------------------------------------------------------------------------------------
+# Results
+# ------------------------------------------------------------------------------------------
+
+
+def check_finite_scores(values: Any, what: str, item: str = "trajectory",
+                        ids: Sequence[str] | None = None, *, infinite_ok: bool = False) -> None:
+    """:class:`UsageError` if ``values`` ``[N]`` (computed from finite states) holds NaN or
+    infinite entries: the spec's expressions are undefined or overflow there, and a mean,
+    minimum or satisfied count of them would be meaningless. ``what`` names the score
+    (``"robustness"``, ``"performance"``...), ``item`` an entry (``"trace"``...), ``ids``
+    the entries (default: their index). ``infinite_ok``: only NaN is a fault (the
+    robustness of ``spec true`` is +inf, see
+    :func:`stlsynth.semantics.nnf.constant_value`)."""
+    values = np.asarray(values, dtype=np.float64)
+    nan, inf = np.isnan(values), np.isinf(values)
+    if infinite_ok:
+        inf = np.zeros_like(nan)
+    bad = nan | inf
+    if not bad.any():
+        return
+    first = int(np.flatnonzero(bad)[0])
+    name = ids[first] if ids is not None else str(first)
+    kind = "NaN or infinite" if nan.any() and inf.any() else "NaN" if nan.any() else "infinite"
+    where = "the reward" if what == "performance" else "an expression of the spec"
+    if kind == "infinite":
+        cause = (f"{where} overflows or divides by zero on them (1/0, exp of a large "
+                 "number, ...). Guard it, e.g. 1/max(abs(d), 1e-9).")
+    else:
+        cause = (f"{where} is undefined on them (log or sqrt of a negative number, 0/0, "
+                 "inf - inf, ...). Guard it, e.g. sqrt(abs(x)).")
+    plural = "trajectories" if item == "trajectory" else f"{item}s"
+    raise UsageError(f"The {what} of {int(bad.sum())} of {values.size} {plural} is {kind} "
+                     f"(first: {item} {name}) although their states are finite: {cause}")

@@ -77,6 +77,9 @@ class Controller(nn.Module):
         hidden = tuple(int(h) for h in hidden)
         _check_config(n_states, n_controls, hidden, activation)
         self.n_states, self.n_controls = n_states, n_controls
+        if not math.isfinite(float(time_scale)):
+            raise UsageError(f"time_scale must be a finite number, got {time_scale!r}: every "
+                             "action depends on it (the time input is k * time_scale).")
         self.hidden, self.activation, self.time_scale = hidden, activation, float(time_scale)
         self._act = ACTIVATIONS[activation]
         shapes = self.param_shapes(self.config())

@@ -8,8 +8,45 @@ with status 2. Library code never prints.
 from __future__ import annotations
 
 import difflib
+import unicodedata
 from collections.abc import Iterable
 from dataclasses import dataclass
+
+#: How far a tab in a quoted source line advances (the caret below it is aligned to this).
+TAB_WIDTH = 4
+
+
+def printable(text: str, keep: str = "\n") -> str:
+    """``text`` safe to print on a terminal: control and format characters (escape codes,
+    bidirectional overrides, ...) other than those in ``keep`` are shown as ``\\x1b``,
+    ``\\u202e``, so a file name or spec text can never drive the terminal."""
+    if text.isprintable():
+        return text
+    out = []
+    for ch in text:
+        if ch in keep or ch == " " or unicodedata.category(ch) not in ("Cc", "Cf", "Zl", "Zp"):
+            out.append(ch)
+        else:
+            code = ord(ch)
+            out.append(f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}")
+    return "".join(out)
+
+
+def _display_line(text: str, column: int) -> tuple[str, int]:
+    """A source line as quoted under an error (tabs expanded, control characters escaped)
+    and the display column (0-based) of its 1-based ``column``."""
+    shown, where = [], 0
+    for i, ch in enumerate(text):
+        if i == column - 1:
+            where = len("".join(shown))
+        if ch == "\t":
+            width = TAB_WIDTH - len("".join(shown)) % TAB_WIDTH
+            shown.append(" " * width)
+        else:
+            shown.append(printable(ch, keep=""))
+    if column - 1 >= len(text):
+        where = len("".join(shown)) + (column - 1 - len(text))
+    return "".join(shown), where
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,11 +94,12 @@ class Diagnostic:
         head = f"{where}:{self.pos.line}:{self.pos.column}: {self.message}"
         lines = (source or "").splitlines()
         if 1 <= self.pos.line <= len(lines):
-            text = lines[self.pos.line - 1]
+            raw = lines[self.pos.line - 1]
+            text, start = _display_line(raw, self.pos.column)
             width = 1
             if self.pos.end_column is not None and self.pos.end_column > self.pos.column:
-                width = self.pos.end_column - self.pos.column
-            caret = " " * (self.pos.column - 1) + "^" * width
+                width = max(_display_line(raw, self.pos.end_column)[1] - start, 1)
+            caret = " " * start + "^" * width
             return f"{head}\n    {text}\n    {caret}"
         return head
 

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stlsynth.checks import check_finite_scores
 from stlsynth.errors import UsageError
 from stlsynth.spec import format_formula, load_spec
 from stlsynth.spec.model import Spec
@@ -93,6 +94,7 @@ def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = No
         model_path: take the smooth CBF's parameters from this trained model (implies
             ``smooth``).
     """
+    from stlsynth.semantics import nnf, satisfied
     from stlsynth.semantics.exact import exact_robustness
 
     data = np.asarray(traces, dtype=np.float64)
@@ -108,14 +110,11 @@ def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = No
         cbf = cbf.double().eval()
         smooth_values = _chunked(cbf, data)
     labels = ids if ids is not None else tuple(str(i) for i in range(data.shape[0]))
+    constant = nnf.constant_value(spec) is not None  # spec true / false: +-inf is right
     for what, values in (("robustness", rob), ("smooth CBF value", smooth_values)):
-        if values is not None and np.isnan(values).any():
-            bad = np.flatnonzero(np.isnan(values))
-            raise UsageError(f"The {what} of trace {labels[bad[0]]} is NaN ({bad.size} trace"
-                             f"{'s' if bad.size > 1 else ''} in all): an expression of the spec "
-                             "is undefined there (log or sqrt of a negative number, 0/0, ...). "
-                             "Guard the expression, e.g. sqrt(abs(x)), or drop those traces.")
-    return EvalResult(spec, labels, rob, smooth_values, int((rob >= 0).sum()), source)
+        if values is not None:
+            check_finite_scores(values, what, "trace", labels, infinite_ok=constant)
+    return EvalResult(spec, labels, rob, smooth_values, int(satisfied(rob).sum()), source)
 
 
 def evaluate_traces(spec_path: str | Path, traces_path: str | Path, *, smooth: bool = False,

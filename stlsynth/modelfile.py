@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from stlsynth import __version__
+from stlsynth.checks import check_input_file
 from stlsynth.controller import Controller
 from stlsynth.dynamics.base import Dynamics
 from stlsynth.errors import ModelFileError, StlsynthError, UntrustedCodeError, UsageError
@@ -157,6 +158,7 @@ def _read(path: Path, map_location: Any) -> dict:
                              "by stlsynth train.")
     if path.is_dir():
         raise ModelFileError(f'"{path}" is a folder, not a model file.')
+    check_input_file(path, "Model file", expansion=2.0)
     if path.stat().st_size == 0:
         raise ModelFileError(f'Model file "{path}" is empty (0 bytes): it was never written '
                              "completely. Retrain, or copy the file again.")

@@ -15,6 +15,7 @@ import torch
 
 from stlsynth.checks import (
     check_count,
+    check_finite_scores,
     check_memory,
     check_seed,
     controller_bytes,
@@ -85,6 +86,7 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
     dtype = parse_dtype(dtype) if dtype is not None else None
     obj = load_model_or_spec(model_or_spec, dynamics=dynamics, trust_plugins=trust_plugins)
     from stlsynth.dynamics.registry import make
+    from stlsynth.semantics import satisfied
     from stlsynth.semantics.exact import exact_robustness
     from stlsynth.semantics.reward import performance
 
@@ -135,8 +137,8 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
     _check_finite(spec, trajs, rob)
     perf = torch.cat(perfs).double().numpy() if perf_fn is not None else None
     if perf is not None:
-        nonfinite_fault(perf, "performance")
-    sat = rob >= 0
+        check_finite_scores(perf, "performance")
+    sat = satisfied(rob)
     summary = {
         "source": source, "dynamics": spec.dynamics, "n": n, "seed": seed,
         "horizon": spec.horizon, "device": str(dev),
@@ -187,33 +189,9 @@ def _check_finite(spec: Spec, trajs: list[torch.Tensor], rob: np.ndarray) -> Non
                          f'trajectory {first[0]} at step {first[1]}, state "{first[2]}"). The '
                          "dynamics plugin's step is undefined there; bound its inputs or fix "
                          "the step.")
-    nonfinite_fault(rob, "robustness")
+    from stlsynth.semantics.nnf import constant_value
 
-
-def nonfinite_fault(values: np.ndarray, what: str, item: str = "trajectory",
-                    ids: list[str] | None = None) -> None:
-    """:class:`UsageError` if ``values`` ``[N]`` (computed from finite states) holds NaN or
-    infinite entries: the spec's expressions are undefined or overflow there. ``what`` is
-    ``"robustness"`` or ``"performance"``; ``item`` what an entry is (``"trace"``...),
-    ``ids`` their names (default: their index)."""
-    values = np.asarray(values, dtype=np.float64)
-    nan, inf = np.isnan(values), np.isinf(values)
-    bad = nan | inf
-    if not bad.any():
-        return
-    first = int(np.flatnonzero(bad)[0])
-    name = ids[first] if ids is not None else str(first)
-    kind = "NaN or infinite" if nan.any() and inf.any() else "NaN" if nan.any() else "infinite"
-    where = "the reward" if what == "performance" else "an expression of the spec"
-    if kind == "infinite":
-        cause = (f"{where} overflows or divides by zero on them (1/0, exp of a large "
-                 "number, ...). Guard it, e.g. 1/max(abs(d), 1e-9).")
-    else:
-        cause = (f"{where} is undefined on them (log or sqrt of a negative number, 0/0, "
-                 "inf - inf, ...). Guard it, e.g. sqrt(abs(x)).")
-    plural = "trajectories" if item == "trajectory" else f"{item}s"
-    raise UsageError(f"The {what} of {int(bad.sum())} of {len(values)} {plural} is {kind} "
-                     f"(first: {item} {name}) although their states are finite: {cause}")
+    check_finite_scores(rob, "robustness", infinite_ok=constant_value(spec) is not None)
 
 
 def check_save_path(path: str | Path, inputs: Iterable[str | Path | None] = ()) -> Path:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stlsynth.checks import check_input_file
 from stlsynth.errors import UsageError
 from stlsynth.spec.model import Spec
 
@@ -43,10 +44,12 @@ def load_traces(path: str | Path, spec: Spec) -> np.ndarray:
 def read_traces(path: str | Path, spec: Spec) -> Traces:
     """Like :func:`load_traces`, with trace labels (CSV ids, or ``0..N-1`` for .npy)."""
     p = Path(path)
-    if not p.is_file():
+    if not p.exists() or p.is_dir():
         what = "a folder, not a file" if p.is_dir() else "not found"
         raise UsageError(f'Trace file "{p}" is {what}. Give a .npy or .csv file.')
     suffix = p.suffix.lower()
+    # read whole: CSV text becomes lines, then a float64 table (~6x); .npy float32 -> float64
+    check_input_file(p, "Trace file", expansion=6.0 if suffix == ".csv" else 3.0)
     if suffix == ".npy":
         traces = _read_npy(p, spec)
     elif suffix == ".csv":
@@ -67,6 +70,7 @@ def _read_npy(p: Path, spec: Spec) -> Traces:
                 "empty" if not head else "not in NumPy's .npy format")
         raise UsageError(f'Trace file "{p}" is {kind}: give one array written by numpy.save, '
                          "or a .csv with one column per state.")
+    _check_npy_header(p)
     try:
         arr = np.load(p, allow_pickle=False)
     except ValueError as exc:
@@ -77,7 +81,11 @@ def _read_npy(p: Path, spec: Spec) -> Traces:
                          "another format?") from None
     if not isinstance(arr, np.ndarray):
         raise UsageError(f'Trace file "{p}" holds several arrays (.npz?); give one .npy array.')
-    if arr.dtype.kind not in "fiub":
+    if arr.dtype.kind == "b":
+        raise UsageError(f'Trace file "{p}" holds booleans; trajectories must be real numbers '
+                         "(float32 or float64), and stlsynth does not guess that True means 1. "
+                         "Convert the array with .astype(float) if that is what it records.")
+    if arr.dtype.kind not in "fiu":
         raise UsageError(f'Trace file "{p}" holds {arr.dtype} data; trajectories must be real '
                          "numbers (float32 or float64).")
     if arr.ndim == 2:
@@ -91,6 +99,31 @@ def _read_npy(p: Path, spec: Spec) -> Traces:
                          f"{list(arr.shape)}) but the spec has {n}: "
                          f"{', '.join(spec.states)}. The last axis must hold them in that order.")
     return Traces(arr.astype(np.float64, copy=False), tuple(str(i) for i in range(arr.shape[0])))
+
+
+def _check_npy_header(p: Path) -> None:
+    """Refuse a .npy file whose header claims more data than the file holds (a hostile or
+    truncated header would otherwise make numpy allocate the claimed size)."""
+    try:
+        with p.open("rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                    else np.lib.format.read_array_header_2_0)
+            shape, _fortran, dtype = read(fh)
+            offset = fh.tell()
+    except (ValueError, OSError, EOFError, SyntaxError, TypeError):
+        return  # np.load names the fault
+    if dtype.hasobject:
+        return  # refused by allow_pickle=False
+    claimed = dtype.itemsize
+    for extent in shape:
+        claimed *= int(extent)
+    held = p.stat().st_size - offset
+    if claimed > held:
+        raise UsageError(f'Trace file "{p}": its header claims an array of shape {list(shape)} '
+                         f"({claimed:,} bytes of {dtype}) but the file holds {held:,} bytes of "
+                         "data; it is truncated or damaged. Save the array again with "
+                         "numpy.save.")
 
 
 def _read_csv(p: Path, spec: Spec) -> Traces:

@@ -193,7 +193,7 @@ def test_eval_undefined_expression_is_an_error_not_nan(tmp_path):
     np.save(path, np.array([[[4.0], [9.0]], [[4.0], [-1.0]]]))
     res = run("eval", str(spec), str(path))
     assert res.exit_code == 2
-    assert "The robustness of trace 1 is NaN (1 trace in all)" in res.stderr
+    assert "The robustness of 1 of 2 traces is NaN (first: trace 1)" in res.stderr
 
 
 def test_eval_true_spec_is_infinitely_robust(tmp_path):

@@ -167,7 +167,7 @@ def test_chunk_too_large_for_memory_names_one_that_fits(model_path, monkeypatch)
     assert 0 < fit * bytes_per_scenario(spec, 4) < 200 * 2**20
 
 
-def _model_with_plugin(tmp_path: Path, module: str, cls: str, body: str) -> Path:
+def _model_with_plugin(tmp_path: Path, module: str, cls: str, body: str):
     """A model file whose spec is the unicycle's with ``dynamics module.py:cls``, a Unicycle
     subclass whose class body is ``body``."""
     (tmp_path / f"{module}.py").write_text(
@@ -177,8 +177,9 @@ def _model_with_plugin(tmp_path: Path, module: str, cls: str, body: str) -> Path
     text = (ROOT / "specs" / "unicycle.stl").read_text().replace(
         "dynamics unicycle", f"dynamics {module}.py:{cls}")
     spec = spec_from_text(text, str(tmp_path / f"{module}.stl"), tmp_path)
-    return save_model(tmp_path / f"{module}.pt", spec=spec,
-                      controller=fresh_controller(make("unicycle"), seed=0))
+    return load_model(save_model(tmp_path / f"{module}.pt", spec=spec,  # its plugin: our code
+                                 controller=fresh_controller(make("unicycle"), seed=0)),
+                      trust_plugins=True)
 
 
 def test_nan_robustness_names_the_scenario(tmp_path):

@@ -328,7 +328,7 @@ def test_golden_constant_parts_that_cannot_be_evaluated():
         t.stl:5:23: Division by zero in a constant expression.
             reward sqrt(x) * (1 + 0^-1)
                                   ^^^^
-        t.stl:6:10: Cannot evaluate "exp" here (math range error).
+        t.stl:6:10: "exp" here overflows: its value is too large for a floating-point number (beyond about 1.8e308). Use smaller numbers.
             spec x > exp(1000) | x > -sqrt(4)
                      ^^^^^^^^^
         ''')

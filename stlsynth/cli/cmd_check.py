@@ -13,6 +13,7 @@ from rich.text import Text
 
 from stlsynth.cli.app import app
 from stlsynth.cli.common import console, emit_json, handle_errors
+from stlsynth.errors import printable
 
 _YES, _NO = Text("yes", style="green"), Text("no", style="red")
 
@@ -24,11 +25,13 @@ class _Table(Table):
     def __init__(self, *args, title: str | None = None, caption: str | None = None, **kwargs):
         widest = max(len(title or ""), len(caption or ""))  # neither wraps in a slim table
         kwargs.setdefault("min_width", min(widest + 4, console.width))
-        super().__init__(*args, title=None if title is None else escape(title),
-                         caption=None if caption is None else escape(caption), **kwargs)
+        super().__init__(*args, title=None if title is None else escape(printable(title)),
+                         caption=None if caption is None else escape(printable(caption)),
+                         **kwargs)
 
     def add_row(self, *cells, **kwargs) -> None:
-        super().add_row(*(Text(c) if isinstance(c, str) else c for c in cells), **kwargs)
+        super().add_row(*(Text(printable(c)) if isinstance(c, str) else c for c in cells),
+                        **kwargs)
 
 
 SpecArg = Annotated[Path, typer.Argument(help="Spec file (.stl).", show_default=False)]
@@ -125,11 +128,14 @@ def eval_(
                       f"({100 * res.satisfied / res.n:.1f}%); robustness min {rob.min():.6g}, "
                       f"mean {rob.mean():.6g}, max {rob.max():.6g}", markup=False)
         if res.smooth is not None:
-            console.print(f"smooth CBF ({res.smooth_source}): mean {res.smooth.mean():.6g}",
+            console.print(f"smooth CBF ({printable(res.smooth_source)}): mean "
+                          f"{res.smooth.mean():.6g}",
                           markup=False)
 
 
 def _eval_table(res, rows: int) -> Table:
+    from stlsynth.semantics import satisfied
+
     shown = min(rows, res.n)
     title = f"{res.spec.filename}: robustness of {res.n} trace{'s' if res.n != 1 else ''}"
     caption = (f"first {shown} of {res.n} shown; --rows N or --json for more"
@@ -145,5 +151,5 @@ def _eval_table(res, rows: int) -> Table:
         cells = [res.ids[i], f"{r:.6g}"]
         if res.smooth is not None:
             cells.append(f"{float(res.smooth[i]):.6g}")
-        table.add_row(*cells, _YES if r >= 0 else _NO)
+        table.add_row(*cells, _YES if satisfied(r) else _NO)
     return table

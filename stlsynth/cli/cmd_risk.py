@@ -108,9 +108,11 @@ def _print_report(r: dict) -> None:
     from rich.markup import escape
     from rich.table import Table
 
+    from stlsynth.errors import printable
+
     conf = r["confidence"]
-    t = Table(title=escape(f"risk of {r['model'] or 'model'}: {r['n']:,} scenarios, "
-                          f"seed {r['seed']}"))
+    t = Table(title=escape(printable(f"risk of {r['model'] or 'model'}: {r['n']:,} scenarios, "
+                          f"seed {r['seed']}")))
     for col in ("beta", "VaR", "CVaR", "-VaR", "-CVaR", f"VaR upper ({conf:g})"):
         t.add_column(col, justify="right")
     for lv in r["levels"]:
@@ -133,7 +135,7 @@ def _print_report(r: dict) -> None:
               f"{r['chunk']:,}, {r['workers']} worker(s), "
               f"{r['scenarios_per_second']:,.0f} scenarios/s)")
     if "plot" in r:
-        s.add_row("plot", escape(r["plot"]))
+        s.add_row("plot", escape(printable(r["plot"])))
     console.print(s)
     console.print("-VaR and -CVaR are lower bounds on robustness: P(robustness >= -VaR) >= "
                   "beta. The VaR upper bound holds for the true distribution with the stated "

@@ -68,13 +68,16 @@ def simulate(
 
 
 def _print_summary(s: dict) -> None:
+    from rich.markup import escape
     from rich.table import Table
 
-    t = Table(title=f"simulate: {s['source']['kind']} {s['source'].get('path') or ''}".strip(),
-              show_header=False)
+    from stlsynth.errors import printable
+
+    title = f"simulate: {s['source']['kind']} {s['source'].get('path') or ''}".strip()
+    t = Table(title=escape(printable(title)), show_header=False)
     t.add_column(style="bold")
     t.add_column()
-    t.add_row("dynamics", str(s["dynamics"]))
+    t.add_row("dynamics", escape(printable(str(s["dynamics"]))))
     t.add_row("trajectories", f"{s['n']} (seed {s['seed']}, horizon {s['horizon']})")
     t.add_row("satisfied", f"{s['satisfied_fraction']:.2%} ({s['violations']} violating)")
     t.add_row("robustness mean / min", f"{s['robustness_mean']:.4f} / {s['robustness_min']:.4f}")
@@ -83,7 +86,7 @@ def _print_summary(s: dict) -> None:
         t.add_row("performance mean", f"{s['performance_mean']:.4f} (reward over steps {a}..{b})")
     for key in ("saved", "plot"):
         if key in s:
-            t.add_row(key, s[key])
+            t.add_row(key, escape(printable(s[key])))
     console.print(t)
 
 

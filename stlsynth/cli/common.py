@@ -1,7 +1,8 @@
 """Shared CLI plumbing: consoles, error reporting (exit 2), JSON output.
 
 Commands wrap their body in :func:`handle_errors`; library code raises
-:class:`~stlsynth.errors.StlsynthError` and never prints.
+:class:`~stlsynth.errors.StlsynthError` and never prints. Text that came from the user (file
+names, spec text) goes through :func:`~stlsynth.errors.printable` before it is printed.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from stlsynth.errors import StlsynthError, UsageError
+from stlsynth.errors import StlsynthError, UsageError, printable
 
 console = Console()
 err_console = Console(stderr=True)
@@ -46,8 +47,8 @@ def handle_errors() -> Iterator[None]:
     except StlsynthError as exc:
         if STATE.debug:
             raise
-        err_console.print(f"[bold red]error:[/] {escape(exc.render_cli())}", highlight=False,
-                          markup=True, soft_wrap=True)
+        err_console.print(f"[bold red]error:[/] {escape(printable(exc.render_cli()))}",
+                          highlight=False, markup=True, soft_wrap=True)
         raise typer.Exit(exc.exit_code) from None
     except KeyboardInterrupt:
         err_console.print("[yellow]interrupted[/]")
@@ -56,9 +57,9 @@ def handle_errors() -> Iterator[None]:
         if STATE.debug:
             raise
         err_console.print(f"[bold red]internal error:[/] {escape(type(exc).__name__)}: "
-                          f"{escape(str(exc))}. This is a bug in stlsynth; rerun with --debug "
-                          "for the traceback and report it.", highlight=False, markup=True,
-                          soft_wrap=True)
+                          f"{escape(printable(str(exc)))}. This is a bug in stlsynth; rerun "
+                          "with --debug for the traceback and report it.", highlight=False,
+                          markup=True, soft_wrap=True)
         raise typer.Exit(1) from None
 
 

@@ -21,7 +21,15 @@ _EXPORTS = {
     "performance": "reward",
 }
 
-__all__ = sorted(_EXPORTS)
+__all__ = sorted([*_EXPORTS, "satisfied"])
+
+
+def satisfied(robustness):
+    """Whether exact robustness means "satisfied": ``robustness >= 0`` (a trajectory that
+    touches a boundary, robustness exactly 0, satisfies the spec). The one definition used
+    by ``simulate``, ``eval``, ``risk``, training metrics and the benchmarks; works on a
+    float, a NumPy array or a tensor (elementwise)."""
+    return robustness >= 0
 
 
 def __getattr__(name: str):

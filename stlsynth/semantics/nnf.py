@@ -294,6 +294,22 @@ def make_release(a: int, b: int, left: Node, right: Node, label: str = "") -> No
     return Release(a, b, left, right, label)
 
 
+def constant_value(spec_or_formula: Spec | ast.Formula | Node,
+                   regions: Mapping[str, Region] | None = None) -> float | None:
+    """``+inf`` if the formula folds to ``true``, ``-inf`` if to ``false``, else None.
+
+    Constants fold away everywhere else (:func:`make_and` ...), so only a constant formula
+    has an infinite robustness on finite predicate values; for any other an infinite
+    robustness means a predicate's expression overflowed or divided by zero."""
+    if isinstance(spec_or_formula, Spec):
+        node = to_nnf(spec_or_formula.formula, spec_or_formula.regions)
+    elif isinstance(spec_or_formula, NODE_TYPES):
+        node = spec_or_formula
+    else:
+        node = to_nnf(spec_or_formula, regions)
+    return node.value if isinstance(node, Const) else None
+
+
 # --------------------------------------------------------------------------- problems
 
 

@@ -24,9 +24,12 @@ __all__ = ["check_spec", "format_expr", "format_formula", "format_spec", "load_s
 
 def read_spec_text(path: str | Path) -> str:
     """The text of a spec file; :class:`UsageError` if it cannot be read as UTF-8."""
+    from stlsynth.checks import MAX_SPEC_BYTES, check_input_file
+
     p = Path(path)
     if p.is_dir():
         raise UsageError(f'"{p}" is a folder, not a spec file. Give a .stl file.')
+    check_input_file(p, "Spec file", MAX_SPEC_BYTES, expansion=0)
     try:
         return p.read_text(encoding="utf-8-sig")  # a BOM (Windows editors) is not code
     except FileNotFoundError:

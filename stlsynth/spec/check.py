@@ -74,6 +74,10 @@ class _EvalError(Exception):
         self.message = message
 
 
+_OVERFLOW = ("{what} overflows: its value is too large for a floating-point number (beyond "
+             "about 1.8e308). Use smaller numbers.")
+
+
 class _Checker:
     def __init__(self, specfile: ast.SpecFile, base_dir: Path | None, allow_code: bool = True,
                  dynamics: str | None = None):
@@ -277,14 +281,20 @@ class _Checker:
                 except ZeroDivisionError:
                     raise _EvalError(expr.pos, "Division by zero in a constant expression."
                                      ) from None
-                except (OverflowError, ValueError) as exc:
+                except OverflowError:
+                    raise _EvalError(expr.pos, _OVERFLOW.format(what="This constant "
+                                                                     "expression")) from None
+                except ValueError as exc:
                     raise _EvalError(expr.pos, f"Cannot evaluate this constant expression "
                                                f"({exc}).") from None
             case ast.Call(func=func, args=args):
                 values = [self._eval(a) for a in args]
                 try:
                     return float(_MATH[func](*values))
-                except (OverflowError, ValueError) as exc:
+                except OverflowError:
+                    raise _EvalError(expr.pos, _OVERFLOW.format(what=f'"{func}" here')
+                                     ) from None
+                except ValueError as exc:
                     raise _EvalError(expr.pos, f'Cannot evaluate "{func}" here ({exc}).'
                                      ) from None
         raise TypeError(f"not an expression: {expr!r}")
@@ -476,13 +486,25 @@ class _Checker:
             weights=weights)
 
     def _shallow(self, decl: ast.Decl, formula: ast.Formula | None) -> ast.Formula | None:
-        """``formula`` (named formulas inlined) if it nests at most MAX_DEPTH levels, else
-        None and an error at ``decl``: everything downstream recurses over the tree."""
-        if formula is None or ast_depth(formula) <= MAX_DEPTH:
+        """``formula`` (named formulas inlined) if it nests at most MAX_DEPTH levels and
+        has at most MAX_NODES nodes written out, else None and an error at ``decl``:
+        everything downstream walks the written-out tree."""
+        if formula is None:
             return formula
-        self.err(decl.pos, "This formula, with the named formulas it uses written out, "
-                           + TOO_DEEP.format(depth=MAX_DEPTH))
-        return None
+        depth, size = ast_extent(formula)
+        if depth > MAX_DEPTH:
+            self.err(decl.pos, "This formula, with the named formulas it uses written out, "
+                               + TOO_DEEP.format(depth=MAX_DEPTH))
+            return None
+        if size > MAX_NODES:
+            shown = f"{size:,}" if size < 10**15 else f"about 10^{len(str(size)) - 1}"
+            self.err(decl.pos, "This formula, with the named formulas it uses written out, "
+                               f"has {shown} operators and operands, more than the "
+                               f"{MAX_NODES:,} stlsynth evaluates (a named formula used twice "
+                               "is written out twice, so a chain of f2 = f1 & f1 doubles per "
+                               "line). Simplify it.")
+            return None
+        return formula
 
     def _states(self, dyn, sig) -> None:
         if dyn is not None and sig is not None:
@@ -676,6 +698,37 @@ class _Checker:
 
 #: The longest horizon a spec may declare (steps).
 MAX_HORIZON = 1_000_000
+
+
+#: The most nodes a formula may have with its named formulas written out.
+MAX_NODES = 100_000
+
+
+def ast_extent(node: object) -> tuple[int, int]:
+    """``(depth, size)`` of an AST with shared subtrees (named formulas inlined by
+    reference) written out: levels and node count of the full tree, computed once per
+    distinct node object (linear in the shared graph, not in the written-out tree)."""
+    memo: dict[int, tuple[int, int]] = {}
+    stack: list[tuple[object, bool]] = [(node, False)]
+    while stack:
+        item, expanded = stack.pop()
+        if id(item) in memo:
+            continue
+        fields = getattr(item, "__dataclass_fields__", None)
+        if fields is None:
+            memo[id(item)] = (0, 0)
+            continue
+        children = [child for name in fields if name != "pos"
+                    for child in (getattr(item, name) if isinstance(getattr(item, name), tuple)
+                                  else (getattr(item, name),))]
+        if expanded:
+            parts = [memo[id(c)] for c in children]
+            memo[id(item)] = (1 + max((d for d, _ in parts), default=0),
+                              1 + sum(n for _, n in parts))
+        else:
+            stack.append((item, True))
+            stack.extend((c, False) for c in children if id(c) not in memo)
+    return memo[id(node)]
 
 
 def ast_depth(node: object) -> int:
