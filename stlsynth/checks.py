@@ -96,24 +96,48 @@ def physical_memory() -> float:
         return math.inf
 
 
+def _read_int(path: str) -> int | None:
+    try:
+        with open(path) as fh:
+            return int(fh.read().strip())
+    except (OSError, ValueError):
+        return None  # absent, or "max" (no limit)
+
+
+def _cgroup_headroom() -> int | None:
+    """Bytes left under this process's cgroup memory limit (v2, else v1), None if none."""
+    for limit, usage in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                         ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                          "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        lim, used = _read_int(limit), _read_int(usage)
+        if lim is not None and used is not None and lim < 2**60:
+            return max(lim - used, 0)
+    return None
+
+
 def memory_available(device: Any = "cpu") -> int | None:
-    """Bytes available for new allocations on ``device`` (``MemAvailable`` of
-    ``/proc/meminfo`` on the CPU, the free memory of a CUDA device), or None where
-    unknown."""
+    """Bytes available for new allocations on ``device`` (on the CPU ``MemAvailable`` of
+    ``/proc/meminfo``, or less where a cgroup limit leaves less; the free memory of a CUDA
+    device), or None where unknown."""
     import torch
 
     dev = torch.device(device)
     if dev.type == "cuda":
         free, _total = torch.cuda.mem_get_info(dev)
         return int(free)
+    available = None
     try:
         with open("/proc/meminfo") as fh:
             for line in fh:
                 if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
+                    available = int(line.split()[1]) * 1024
+                    break
     except (OSError, ValueError, IndexError):
-        return None
-    return None
+        available = None
+    headroom = _cgroup_headroom()
+    if headroom is not None:
+        available = headroom if available is None else min(available, headroom)
+    return available
 
 
 def node_count(node: Any) -> int:
@@ -145,17 +169,20 @@ def bytes_per_scenario(spec: Any, dtype_bytes: int = 4) -> int:
 
 def controller_bytes(n_states: int, n_controls: int, hidden: Sequence[int], batch: int,
                      dtype_bytes: int = 4, *, grad: bool = False) -> int:
-    """Peak bytes of a controller ``[n_states (+1 time), *hidden, n_controls]`` applied to a
-    batch of ``batch`` states: its weights (three copies with gradients and Adam's moments
-    when ``grad``), and per row the widest two consecutive activations (every activation
-    kept for the backward pass when ``grad``)."""
+    """Peak bytes of a controller ``[n_states (+1 time), *hidden, n_controls]`` built and
+    applied to a batch of ``batch`` states: its weights eight times over (construction,
+    seeded initialisation and the copies a simulation makes: measured 6.7 times the
+    weights' size at hidden 6000,6000; twelve times with gradients and Adam's moments when
+    ``grad``), and per row the widest two consecutive activations (every activation kept
+    for the backward pass when ``grad``)."""
     sizes = [n_states + 1, *(int(h) for h in hidden), n_controls]
     weights = sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
     if grad:
         rows = 2 * sum(sizes)
-        weights *= 4
+        weights *= 12
     else:
         rows = max(a + b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+        weights *= 8
     return int(dtype_bytes * (weights + batch * rows))
 
 

@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from stlsynth import __version__
-from stlsynth.checks import check_input_file
+from stlsynth.checks import MAX_SPEC_BYTES, check_input_file
 from stlsynth.controller import Controller
 from stlsynth.dynamics.base import Dynamics
 from stlsynth.errors import ModelFileError, StlsynthError, UntrustedCodeError, UsageError
@@ -405,12 +405,13 @@ def load_model_or_spec(target: TrainedModel | Spec | str | Path, *, dynamics: st
         raise UsageError(f'"{p}" not found. Give a model file (.pt) or a spec file (.stl).')
     if is_model_file(p):
         return load_model(p, dynamics=dynamics, trust_plugins=trust_plugins)
-    from stlsynth.spec import load_spec, read_spec_text
+    from stlsynth.spec import load_spec
 
     if p.suffix.lower() != ".stl":
+        check_input_file(p, "Input file", MAX_SPEC_BYTES, expansion=0)
         try:
-            read_spec_text(p)
-        except UsageError:
+            p.read_bytes().decode("utf-8")
+        except UnicodeDecodeError:
             raise UsageError(f'"{p}" is neither a model file (a torch archive written by '
                              "stlsynth train) nor a spec file (.stl text). Give one of those."
                              ) from None

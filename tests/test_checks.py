@@ -37,7 +37,7 @@ def test_check_count_names_the_keyword_and_its_bounds():
 
 def test_controller_bytes_grows_with_the_batch_and_the_layers():
     small = checks.controller_bytes(3, 2, (5,), batch=10)
-    assert small == 4 * ((4 + 1) * 5 + (5 + 1) * 2 + 10 * (4 + 5))
+    assert small == 4 * (8 * ((4 + 1) * 5 + (5 + 1) * 2) + 10 * (4 + 5))
     assert checks.controller_bytes(3, 2, (30000, 30000), batch=65536) > 2**33
     assert checks.controller_bytes(3, 2, (5,), 10, grad=True) > small
 
