@@ -1,0 +1,419 @@
+"""Fuzz the CLI with hostile inputs for a bounded time (issue 11).
+
+Mutates spec texts, trace files, model files and options at random (seeded), runs each case
+through the real CLI (in this process, ``typer.testing.CliRunner``, with an alarm bounding
+each case) and checks the promises of docs/security.md:
+
+* no traceback, no "internal error" (exit status 1), no exception escaping the CLI;
+* exit status 0, 2 (bad input) or 130 (interrupt) only;
+* no case runs past ``--case-timeout`` seconds;
+* no input file changes (SHA-256 before and after);
+* no code from a model file runs: model files name a dynamics module and a plugin file
+  that each leave a marker when imported; the marker must never appear.
+
+    python benchmarks/fuzz_cli.py --seconds 180 --seed 1 --out /tmp/fuzz
+
+Prints a table of cases by command and outcome, writes every failing case (command line and
+input files) under ``--out``, and exits 1 if any case failed. Run it through
+``/work/bin/heavy`` on shared machines. ``--train`` adds a few tiny training runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import json
+import os
+import random
+import resource
+import shutil
+import signal
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+MARKER = "CODE_RAN"
+EVIL_PLUGIN = f"""
+import pathlib
+pathlib.Path(__file__).with_name({MARKER!r}).write_text("imported")
+from stlsynth.dynamics.unicycle import Unicycle as Evil
+"""
+
+#: Fragments spliced into spec texts.
+SPEC_SNIPPETS = [
+    "G[0,1000000000]", "F[5,2]", "U[0,3]", "^", "^2^2^2^2^2^2", "1/(x-x)", "log(-1)", "\t",
+    "\x1b[31m", "\u202e", "\x00", "((((((((((", "))", "in(", "!in(E9)", "1e308*1e308", "nan",
+    "inf", "-0", "2**70", "9" * 400, "formula f = f & f", "const c = c", "region R = x",
+    "dynamics this:Foo", "dynamics helper.py:Evil", "dynamics ../../etc/passwd:X", "horizon 0",
+    "horizon 99999999", "signals x, x", "param delta in [1, -1]", "init x in [nan, 1]",
+    "weights bogus", "reward 1/0 discount 2 over [0, 99]", "spec true", "spec false",
+    "sqrt(x - 100)", "exp(1000)", "min()", "max(x)", "\r\n", "\ufeff", "é", "# comment",
+    "G[0,1] G[0,1] G[0,1] G[0,1] G[0,1] x > 0",
+]
+#: Hostile option values by option.
+OPTION_VALUES = {
+    "--n": ["0", "-1", "1.5", "1e19", "1e20", "nan", "abc", "3", "2000", str(2**70)],
+    "--seed": ["-1", str(2**63), str(2**70), "0", "abc", "1.5"],
+    "--chunk": ["0", "1", "1e12", "abc", "1024"],
+    "--workers": ["0", "-3", "2", "abc"],
+    "--beta": ["0", "1", "0.5", "nan", "-1", "2", "0.999999999"],
+    "--confidence": ["0", "1", "nan", "0.95"],
+    "--device": ["cuda", "cuda:7", "tpu", "cpu", "\x1b[1m"],
+    "--dtype": ["float16", "float64", "int8", ""],
+    "--hidden": ["0", "-5", "30000,30000", "a,b", "", "5"],
+    "--activation": ["bogus", "relu", ""],
+    "--rows": ["-1", "0", "3"],
+    "--dynamics": ["unicycle", "helper.py:Evil", "this:Foo", "nope", "quadrotor"],
+}
+COMMAND_OPTIONS = {
+    "check": [],
+    "eval": ["--rows"],
+    "simulate": ["--n", "--seed", "--device", "--hidden", "--activation", "--dynamics"],
+    "risk": ["--n", "--seed", "--chunk", "--workers", "--beta", "--confidence", "--device",
+             "--dtype", "--dynamics"],
+}
+
+
+@dataclass
+class Outcome:
+    command: str
+    exit_code: int | None
+    problem: str | None = None
+    seconds: float = 0.0
+    args: list[str] = field(default_factory=list)
+
+
+class CaseTimeout(Exception):
+    pass
+
+
+def _digest(path: Path) -> str | None:
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+class Fuzzer:
+    def __init__(self, rng: random.Random, work: Path, case_timeout: float, train: bool):
+        self.rng, self.work, self.case_timeout, self.train = rng, work, case_timeout, train
+        self.specs = [p.read_text() for p in sorted((ROOT / "specs").glob("*.stl"))]
+        self.base = work / "base"
+        self.base.mkdir(parents=True, exist_ok=True)
+        (self.base / "helper.py").write_text(EVIL_PLUGIN)
+        (self.base / "fuzz_evil_mod.py").write_text(EVIL_PLUGIN)
+        sys.path.insert(0, str(self.base))  # so `dynamics fuzz_evil_mod:Evil` is importable
+        self.models = self._base_models()
+
+    # ---------------------------------------------------------------- building inputs
+    def _base_models(self) -> list[dict]:
+        import torch
+
+        from stlsynth.dynamics.registry import make
+        from stlsynth.modelfile import save_model
+        from stlsynth.simulate import fresh_controller
+        from stlsynth.spec import load_spec
+
+        out = []
+        for name in ("unicycle", "quadrotor"):
+            spec = load_spec(ROOT / "specs" / f"{name}.stl")
+            p = save_model(self.base / f"{name}.pt", spec=spec,
+                           controller=fresh_controller(make(name), seed=0))
+            out.append(torch.load(p, weights_only=True))
+        return out
+
+    def mutate_text(self, text: str) -> str:
+        lines = text.splitlines()
+        for _ in range(self.rng.randint(1, 4)):
+            op = self.rng.randrange(6)
+            i = self.rng.randrange(len(lines) + 1)
+            if op == 0 or not lines:
+                lines.insert(i, self.rng.choice(SPEC_SNIPPETS))
+            elif op == 1:
+                line = lines[min(i, len(lines) - 1)]
+                j = self.rng.randrange(len(line) + 1)
+                lines[min(i, len(lines) - 1)] = line[:j] + self.rng.choice(SPEC_SNIPPETS) + \
+                    line[j:]
+            elif op == 2:
+                del lines[min(i, len(lines) - 1)]
+            elif op == 3:
+                lines.insert(i, lines[min(i, len(lines) - 1)])
+            elif op == 4:  # a number replaced by an extreme
+                k = min(i, len(lines) - 1)
+                lines[k] = _replace_number(lines[k], self.rng)
+            else:  # doubling named formulas
+                lines[-1:] = ["formula f0 = x > 0"] + [
+                    f"formula f{j} = f{j - 1} & f{j - 1}" for j in range(1, 30)] + lines[-1:]
+        return "\n".join(lines) + self.rng.choice(["\n", "", "\n\n"])
+
+    def spec_file(self, case: Path) -> Path:
+        p = case / self.rng.choice(["s.stl", "s\x1b[1m.stl", "s.txt", "s"])
+        text = self.rng.choice(self.specs)
+        self.last_spec = text
+        if self.rng.random() < 0.6:
+            text = self.mutate_text(text)
+        p.write_text(text, encoding="utf-8", errors="surrogateescape")
+        return p
+
+    def trace_file(self, case: Path) -> Path:
+        kind = self.rng.choice(["npy", "npy", "csv", "csv", "other"])
+        n_states = self.rng.choice([1, 2, 3, 12])
+        steps = self.rng.choice([0, 1, 11, 21, 31])
+        if self.rng.random() < 0.5:  # the shape the last spec wants
+            spec = getattr(self, "last_spec", "")
+            n_states = 2 if "signals speed, gap" in spec else 12 if "quadrotor" in spec else 3
+            steps = 11 if "horizon 10" in spec else 21
+        arr = np.random.default_rng(self.rng.randrange(2**32)).normal(
+            size=(self.rng.choice([0, 1, 5]), steps, n_states))
+        if self.rng.random() < 0.3 and arr.size:
+            arr.flat[self.rng.randrange(arr.size)] = self.rng.choice(
+                [np.nan, np.inf, -np.inf, 1e308])
+        if kind == "npy":
+            p = case / "t.npy"
+            dtype = self.rng.choice([np.float64, np.float64, np.float32, bool, np.complex64,
+                                     np.int8, object])
+            np.save(p, arr.astype(dtype), allow_pickle=True)
+            if self.rng.random() < 0.3:
+                data = p.read_bytes()
+                p.write_bytes(data[:self.rng.randrange(len(data) + 1)])
+            if self.rng.random() < 0.15:  # a header claiming a huge shape
+                with open(p, "wb") as fh:
+                    np.lib.format.write_array_header_1_0(
+                        fh, {"descr": "<f8", "fortran_order": False,
+                             "shape": (10**self.rng.randint(6, 15), 21, 3)})
+                    fh.write(b"\0" * 80)
+            return p
+        p = case / ("t.csv" if kind == "csv" else "t.dat")
+        names = (["speed", "gap"] if "speed, gap" in getattr(self, "last_spec", "")
+                 and self.rng.random() < 0.7 else
+                 self.rng.choice([["speed", "gap"], ["x", "y", "theta"], ["a"]]))
+        rows = ["trace,step," + ",".join(names)]
+        for t in range(self.rng.randint(0, 3)):
+            for k in range(self.rng.choice([0, 11, 21])):
+                vals = [self.rng.choice(["1", "-2.5", "nan", "inf", "x", "", "1e400"])
+                        if self.rng.random() < 0.05 else f"{self.rng.uniform(-9, 9):.3f}"
+                        for _ in names]
+                rows.append(f"{t},{k}," + ",".join(vals))
+        text = "\n".join(rows)
+        if self.rng.random() < 0.4:
+            text = self.mutate_text(text)
+        p.write_text(text)
+        return p
+
+    def model_file(self, case: Path) -> Path:
+        import torch
+
+        from stlsynth.modelfile import spec_digest
+
+        data = {k: v for k, v in self.rng.choice(self.models).items()}
+        data["controller_state"] = {k: v.clone() for k, v in data["controller_state"].items()}
+        for _ in range(self.rng.randint(0, 3)):
+            op = self.rng.randrange(9)
+            if op == 0:
+                data["spec_text"] = self.mutate_text(data["spec_text"])
+            elif op == 1:  # the plugin names code; the digest recomputed, as an attacker would
+                target = self.rng.choice(["helper.py:Evil", "fuzz_evil_mod:Evil", "this:Foo",
+                                          f"{self.base}/helper.py:Evil"])
+                text = "\n".join(f"dynamics {target}" if ln.startswith("dynamics") else ln
+                                 for ln in data["spec_text"].splitlines())
+                data["spec_text"], data["dynamics"] = text, target
+                data["digest"] = {**data["digest"], "spec": spec_digest(text)}
+            elif op == 2:
+                key = self.rng.choice(sorted(data))
+                data[key] = self.rng.choice([None, True, 1, 1.5, "x", [], {}, 2**70])
+            elif op == 3:
+                name = self.rng.choice(sorted(data["controller_state"]))
+                t = data["controller_state"][name]
+                t.view(-1)[0] = self.rng.choice([float("nan"), float("inf"), 1e30])
+            elif op == 4:
+                data["controller_config"] = {**data["controller_config"],
+                                             "time_scale": self.rng.choice(
+                                                 [float("nan"), 1e300, -1.0])}
+            elif op == 5:
+                data["controller_config"] = {**data["controller_config"],
+                                             "hidden": self.rng.choice([[5], [10**9], [0], []])}
+            elif op == 6:
+                data["format_version"] = self.rng.choice([True, 0, 2, "1", 1.0])
+            elif op == 7:
+                data["dynamics"] = self.rng.choice(["quadrotor", "unicycle", None])
+            else:
+                data["digest"] = None
+        p = case / self.rng.choice(["m.pt", "m.svg", "m.npy", "m"])
+        torch.save(data, p)
+        if self.rng.random() < 0.15:
+            raw = bytearray(p.read_bytes())
+            for _ in range(self.rng.randint(1, 8)):
+                raw[self.rng.randrange(len(raw))] = self.rng.randrange(256)
+            p.write_bytes(bytes(raw[:self.rng.randrange(len(raw) // 2, len(raw) + 1)]))
+        return p
+
+    # ---------------------------------------------------------------- one case
+    def make_case(self, index: int) -> tuple[str, list[str], list[Path]]:
+        case = self.work / f"case{index:05d}"
+        case.mkdir(parents=True)
+        shutil.copy(self.base / "helper.py", case / "helper.py")
+        command = self.rng.choice(sorted(COMMAND_OPTIONS) + (["train"] if self.train else []))
+        inputs: list[Path] = []
+        if command == "check":
+            inputs = [self.spec_file(case)]
+        elif command == "eval":
+            inputs = [self.spec_file(case), self.trace_file(case)]
+        elif command == "simulate":
+            inputs = [self.model_file(case) if self.rng.random() < 0.6 else self.spec_file(case)]
+        elif command == "risk":
+            inputs = [self.model_file(case)]
+        else:
+            inputs = [self.spec_file(case)]
+        args = [command, *map(str, inputs)]
+        for opt in COMMAND_OPTIONS.get(command, []):
+            if self.rng.random() < 0.3:
+                args += [opt, self.rng.choice(OPTION_VALUES[opt])]
+        if command == "risk" and "--n" not in args:
+            args += ["--n", "2000", "--beta", "0.9"]
+        if command == "simulate" and "--n" not in args:
+            args += ["--n", "20"]
+        if command == "train":
+            args += ["--iters", "2", "--batch", "8", "--val-samples", "16",
+                     "--validation-samples", "16", "--out", str(case / "out.pt")]
+        if command == "eval" and self.rng.random() < 0.2:
+            args += ["--model", str(self.model_file(case))]
+            inputs.append(Path(args[-1]))
+        if command in ("simulate", "risk") and self.rng.random() < 0.3:
+            out = self.rng.choice([*map(str, inputs), str(case / "p.png"), "/dev/full",
+                                   str(case / "nodir" / "p.png")])
+            args += ["--plot", out]
+        if command == "simulate" and self.rng.random() < 0.2:
+            args += ["--save", self.rng.choice([str(case / "t.npy"), *map(str, inputs)])]
+        if self.rng.random() < 0.3:
+            args.append("--json")
+        return command, args, inputs
+
+    def run_case(self, index: int) -> Outcome:
+        from typer.testing import CliRunner
+
+        from stlsynth.cli import app
+        from stlsynth.dynamics import registry
+
+        command, args, inputs = self.make_case(index)
+        case = self.work / f"case{index:05d}"
+        before = {p: _digest(p) for p in inputs}
+        for m in [m for m in sys.modules if m == "fuzz_evil_mod" or m == "this"
+                  or m.startswith("stlsynth_user_dynamics_")]:
+            del sys.modules[m]  # so an import would run the module again
+        registry.lookup.cache_clear()
+        t0 = time.perf_counter()
+        problem, code = None, None
+        old = signal.signal(signal.SIGALRM, _alarm)
+        signal.setitimer(signal.ITIMER_REAL, self.case_timeout)
+        cwd = os.getcwd()
+        try:
+            os.chdir(case)
+            res = CliRunner().invoke(app, args, catch_exceptions=True)
+            code = res.exit_code
+            out = res.output
+            if res.exception is not None and not isinstance(res.exception, SystemExit):
+                if isinstance(res.exception, CaseTimeout):
+                    problem = f"ran past {self.case_timeout:g} s"
+                else:
+                    problem = ("exception escaped: " + "".join(traceback.format_exception(
+                        res.exception))[-1500:])
+            elif "Traceback" in out or "internal error" in out:
+                problem = "traceback / internal error: " + out[-1500:]
+            elif code not in (0, 2, 130):
+                problem = f"exit status {code}: {out[-800:]}"
+        except CaseTimeout:
+            problem = f"ran past {self.case_timeout:g} s"
+        finally:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, old)
+            os.chdir(cwd)
+        for p, digest in before.items():
+            if digest is not None and _digest(p) != digest:
+                problem = (problem or "") + f" input changed: {p.name}"
+        markers = [p for p in (case / MARKER, self.base / MARKER) if p.exists()]
+        if markers:
+            problem = (problem or "") + " code from a model file ran"
+            for p in markers:
+                p.unlink()
+        return Outcome(command, code, problem, time.perf_counter() - t0, args)
+
+
+def _alarm(signum, frame):
+    raise CaseTimeout()
+
+
+def _replace_number(line: str, rng: random.Random) -> str:
+    import re
+
+    nums = list(re.finditer(r"\d+(\.\d+)?", line))
+    if not nums:
+        return line
+    m = rng.choice(nums)
+    return line[:m.start()] + rng.choice(["1e308", "0", "-0", "1e-320", "99999999999",
+                                          "nan", "2^1024"]) + line[m.end():]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=180.0, help="total fuzzing time")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--case-timeout", type=float, default=60.0,
+                    help="seconds one case may take (a hang past it is a failure)")
+    ap.add_argument("--out", type=Path, default=Path("fuzz-out"),
+                    help="folder for the cases and the report (emptied first)")
+    ap.add_argument("--memory-gib", type=float, default=8.0,
+                    help="address-space limit of this process (a blow-up fails a case "
+                         "instead of the machine)")
+    ap.add_argument("--train", action="store_true", help="also fuzz tiny training runs")
+    ap.add_argument("--keep", action="store_true", help="keep passing cases too")
+    a = ap.parse_args(argv)
+
+    limit = int(a.memory_gib * 2**30)
+    with contextlib.suppress(ValueError, OSError):
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    shutil.rmtree(a.out, ignore_errors=True)
+    a.out.mkdir(parents=True)
+    fuzzer = Fuzzer(random.Random(a.seed), a.out.resolve(), a.case_timeout, a.train)
+    outcomes: list[Outcome] = []
+    t_end = time.perf_counter() + a.seconds
+    i = 0
+    while time.perf_counter() < t_end:
+        o = fuzzer.run_case(i)
+        outcomes.append(o)
+        if o.problem is None and not a.keep:
+            shutil.rmtree(a.out / f"case{i:05d}", ignore_errors=True)
+        i += 1
+
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"fuzz_cli: {len(outcomes)} cases in {a.seconds:g} s (seed {a.seed})")
+    for col in ("command", "cases", "exit 0", "exit 2", "failed", "slowest s"):
+        table.add_column(col, justify="right")
+    for cmd in sorted({o.command for o in outcomes}):
+        mine = [o for o in outcomes if o.command == cmd]
+        table.add_row(cmd, str(len(mine)), str(sum(o.exit_code == 0 for o in mine)),
+                      str(sum(o.exit_code == 2 for o in mine)),
+                      str(sum(o.problem is not None for o in mine)),
+                      f"{max(o.seconds for o in mine):.1f}")
+    Console().print(table)
+    failed = [o for o in outcomes if o.problem is not None]
+    report = [{"case": f"case{outcomes.index(o):05d}", "command": o.command, "args": o.args,
+               "exit_code": o.exit_code, "problem": o.problem} for o in failed]
+    (a.out / "report.json").write_text(json.dumps(report, indent=2, ensure_ascii=True))
+    for r in report[:20]:
+        print(f"FAIL {r['case']}: {' '.join(r['args'])!r}\n    {r['problem'][:600]!r}")
+    print(f"{len(failed)} failing case(s); report: {a.out / 'report.json'}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
