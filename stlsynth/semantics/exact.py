@@ -111,8 +111,10 @@ class _Lowering:
         if isinstance(node, nnf.Until):
             return _until(node.a, node.b, *kids, torch.cummin, torch.minimum, torch.amax,
                           torch.maximum)
-        return _until(node.a, node.b, *kids, torch.cummax, torch.maximum, torch.amin,
-                      torch.minimum)
+        if isinstance(node, nnf.Release):
+            return _until(node.a, node.b, *kids, torch.cummax, torch.maximum, torch.amin,
+                          torch.minimum)
+        raise nnf.unhandled(node, "exact robustness (semantics/exact.py)")
 
 
 def _reduce(fns: list[NodeFn], pair) -> NodeFn:

@@ -7,7 +7,6 @@ time, so ``2/3*((x-2)^2 + ...)`` costs one multiply by a Python float per evalua
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping, Sequence
 
 import torch
@@ -18,10 +17,10 @@ from stlsynth.spec import ast
 ExprFn = Callable[[torch.Tensor], torch.Tensor]
 _Lowered = float | Callable[["Columns"], torch.Tensor]
 
-_UNARY_TORCH = {"exp": torch.exp, "log": torch.log, "sqrt": torch.sqrt, "sin": torch.sin,
-                "cos": torch.cos, "tan": torch.tan, "tanh": torch.tanh, "abs": torch.abs}
-_UNARY_MATH = {"exp": math.exp, "log": math.log, "sqrt": math.sqrt, "sin": math.sin,
-               "cos": math.cos, "tan": math.tan, "tanh": math.tanh, "abs": abs}
+#: ``torch.<name>`` of every one-argument function of :data:`stlsynth.spec.ast.FUNCTION_TABLE`
+#: (a view of that one table, not a second one).
+_UNARY_TORCH = {name: getattr(torch, name) for name, (arity, _) in ast.FUNCTION_TABLE.items()
+                if arity == 1}
 
 
 def lower_expr(expr: ast.Expr, states: Sequence[str],
@@ -123,7 +122,7 @@ class _Lowering:
 
     def _binop(self, op: str, l: _Lowered, r: _Lowered) -> _Lowered:
         if isinstance(l, float) and isinstance(r, float):
-            return _const(lambda: _FOLD[op](l, r), f"{l} {op} {r}")
+            return _const(lambda: ast.BINARY_OPS[op](l, r), f"{l} {op} {r}")
         if op == "^" and isinstance(r, float):
             if r == 2.0:
                 return lambda C: torch.square(l(C))
@@ -153,7 +152,7 @@ class _Lowering:
         if e.func in _UNARY_TORCH:
             (f,) = args
             if isinstance(f, float):
-                return _const(lambda: _UNARY_MATH[e.func](f), f"{e.func}({f})")
+                return _const(lambda: ast.FUNCTION_TABLE[e.func][1](f), f"{e.func}({f})")
             tf = _UNARY_TORCH[e.func]
             return lambda C: tf(f(C))
         return _minmax(e.func, args)
@@ -162,7 +161,7 @@ class _Lowering:
 def _minmax(func: str, args: list[_Lowered]) -> _Lowered:
     consts = [a for a in args if isinstance(a, float)]
     fns = [a for a in args if not isinstance(a, float)]
-    c = (min if func == "min" else max)(consts) if consts else None
+    c = ast.FUNCTION_TABLE[func][1](*consts) if consts else None
     if not fns:
         return c
     pair = torch.minimum if func == "min" else torch.maximum
@@ -180,8 +179,6 @@ def _minmax(func: str, args: list[_Lowered]) -> _Lowered:
     return lambda C: torch.clamp(tensors(C), min=c)
 
 
-_FOLD = {"+": lambda a, b: a + b, "-": lambda a, b: a - b, "*": lambda a, b: a * b,
-         "/": lambda a, b: a / b, "^": lambda a, b: a ** b}
 
 
 def _const(compute: Callable[[], float], text: str) -> float:

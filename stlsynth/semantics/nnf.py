@@ -122,15 +122,26 @@ TRUE = Const(math.inf, "true")
 FALSE = Const(-math.inf, "false")
 
 
+def unhandled(node: object, where: str) -> TypeError:
+    """The error of a dispatch that met a node type it does not know: every dispatch over
+    core nodes ends with ``raise unhandled(node, "<where>")``, so a new operator fails
+    loudly in each place that must learn it (see docs/semantics.md)."""
+    return TypeError(f"{where} does not handle formula node {type(node).__name__}; a new "
+                     "operator must be added there (docs/semantics.md, adding a temporal "
+                     "operator)")
+
+
 def children(node: Node) -> tuple[Node, ...]:
     """The direct sub-nodes, in a fixed order (left before right)."""
+    if isinstance(node, Atom | Const):
+        return ()
     if isinstance(node, And | Or):
         return node.args
     if isinstance(node, Always | Eventually):
         return (node.arg,)
     if isinstance(node, Until | Release):
         return (node.left, node.right)
-    return ()
+    raise unhandled(node, "nnf.children")
 
 
 def horizon(node: Node) -> int:
@@ -141,20 +152,24 @@ def horizon(node: Node) -> int:
         return max(horizon(c) for c in node.args)
     if isinstance(node, Always | Eventually):
         return node.b + horizon(node.arg)
-    return max(node.b - 1 + horizon(node.left), node.b + horizon(node.right))
+    if isinstance(node, Until | Release):
+        return max(node.b - 1 + horizon(node.left), node.b + horizon(node.right))
+    raise unhandled(node, "nnf.horizon")
 
 
 def child_ranges(node: Node, lo: int, hi: int) -> tuple[tuple[int, int], ...]:
     """Steps ``(lo_i, hi_i)`` (inclusive) each child must be evaluated on so that ``node``
     can be evaluated on steps ``lo .. hi``. Both semantics use this, so each predicate is
     evaluated exactly on the steps it is needed."""
+    if isinstance(node, Atom | Const):
+        return ()
     if isinstance(node, And | Or):
         return tuple((lo, hi) for _ in node.args)
     if isinstance(node, Always | Eventually):
         return ((lo + node.a, hi + node.b),)
     if isinstance(node, Until | Release):
         return ((lo, hi + node.b - 1), (lo + node.a, hi + node.b))
-    return ()
+    raise unhandled(node, "nnf.child_ranges")
 
 
 # --------------------------------------------------------------------------- labels

@@ -16,6 +16,9 @@ Time intervals are discrete and inclusive: ``F[a,b]`` looks at steps ``t+a .. t+
 
 from __future__ import annotations
 
+import math
+import operator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from stlsynth.errors import SourcePos
@@ -70,10 +73,22 @@ class Call:
 
 Expr = Num | Name | Neg | BinOp | Call
 
+#: The one function table: name -> (arity (None: one or more arguments), its value on
+#: floats). The checker folds constant expressions with it; the lowering
+#: (:mod:`stlsynth.semantics.expr`) applies ``torch.<name>`` to tensors (``min``/``max``:
+#: ``torch.minimum``/``maximum``) and folds constant arguments with it. A new function is
+#: one line here (``tests/test_function_table.py`` checks both sides agree).
+FUNCTION_TABLE: dict[str, tuple[int | None, Callable[..., float]]] = {
+    "exp": (1, math.exp), "log": (1, math.log), "sqrt": (1, math.sqrt), "sin": (1, math.sin),
+    "cos": (1, math.cos), "tan": (1, math.tan), "tanh": (1, math.tanh), "abs": (1, abs),
+    "min": (None, lambda *v: min(v)), "max": (None, lambda *v: max(v)),
+}
 #: Functions allowed in expressions, with their arity (None: one or more arguments).
-FUNCTIONS: dict[str, int | None] = {
-    "exp": 1, "log": 1, "sqrt": 1, "sin": 1, "cos": 1, "tan": 1, "tanh": 1, "abs": 1,
-    "min": None, "max": None,
+FUNCTIONS: dict[str, int | None] = {name: arity for name, (arity, _) in FUNCTION_TABLE.items()}
+#: Binary operators of expressions and their value on floats (constant folding).
+BINARY_OPS: dict[str, Callable[[float, float], float]] = {
+    "+": operator.add, "-": operator.sub, "*": operator.mul, "/": operator.truediv,
+    "^": operator.pow,
 }
 
 #: Built-in constants usable in every expression.

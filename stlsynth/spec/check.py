@@ -25,9 +25,6 @@ from stlsynth.spec.parser import MAX_DEPTH, TOO_DEEP
 RESERVED = frozenset({"F", "G", "U", "in", "true", "false"})
 WEIGHT_FORMS = ("squared", "softmax")
 
-_MATH = {"exp": math.exp, "log": math.log, "sqrt": math.sqrt, "sin": math.sin,
-         "cos": math.cos, "tan": math.tan, "tanh": math.tanh, "abs": abs,
-         "min": min, "max": max}
 _SINGLE = {ast.DynamicsDecl: "dynamics", ast.SignalsDecl: "signals", ast.HorizonDecl: "horizon",
            ast.RewardDecl: "reward", ast.WeightsDecl: "weights", ast.SpecDecl: "spec"}
 
@@ -266,15 +263,7 @@ class _Checker:
             case ast.BinOp(op=op, left=left, right=right):
                 a, b = self._eval(left), self._eval(right)
                 try:
-                    if op == "+":
-                        return a + b
-                    if op == "-":
-                        return a - b
-                    if op == "*":
-                        return a * b
-                    if op == "/":
-                        return a / b
-                    value = a ** b
+                    value = ast.BINARY_OPS[op](a, b)
                     if isinstance(value, complex):
                         raise ValueError("a negative number to a fractional power")
                     return float(value)
@@ -290,7 +279,7 @@ class _Checker:
             case ast.Call(func=func, args=args):
                 values = [self._eval(a) for a in args]
                 try:
-                    return float(_MATH[func](*values))
+                    return float(ast.FUNCTION_TABLE[func][1](*values))
                 except OverflowError:
                     raise _EvalError(expr.pos, _OVERFLOW.format(what=f'"{func}" here')
                                      ) from None
