@@ -99,7 +99,9 @@ def test_defaults_and_fixed_values(tmp_path):
 @pytest.mark.parametrize("text, need", [
     ("x > 0", 0), ("F[2,7] x > 0", 7), ("G[1,3] F[0,4] x > 0", 7),
     ("x > 0 U[1,4] F[0,2] x > 0", 6), ("F[0,1] x > 0 | G[0,9] x > 0", 9),
-    ("F[0,3] x > 0 -> G[0,2] x > 0", 3), ("!F[0,5] true", 5),
+    ("F[0,3] x > 0 -> G[0,2] x > 0", 3),
+    # issue 12: constants fold first, as in the semantics (was 5 here, 0 in nnf.horizon)
+    ("!F[0,5] true", 0), ("G[0,5] true", 0), ("x > 0 U[2,5] true", 1),
 ])
 def test_needed_steps(text, need):
     assert needed_steps(parse_formula(text)) == need

@@ -43,7 +43,7 @@ def check(spec: SpecArg, json: JsonOpt = False) -> None:
     """Parse and validate SPEC; print what it states (all errors at once, exit 2)."""
     with handle_errors():
         from stlsynth.spec import load_spec
-        from stlsynth.spec.summary import spec_summary
+        from stlsynth.summary import spec_summary
 
         summary = spec_summary(load_spec(spec))
         if json:

@@ -32,27 +32,28 @@ _SINGLE = {ast.DynamicsDecl: "dynamics", ast.SignalsDecl: "signals", ast.Horizon
 def needed_steps(formula: ast.Formula) -> int:
     """The last step (from 0) that ``formula`` looks at; references must be inlined.
 
-    Predicates need 0; ``F/G[a,b] phi`` need ``b + need(phi)``; ``l U[a,b] r`` needs
-    ``max(b - 1 + need(l), b + need(r))`` (``l`` is looked at on steps ``t .. t+b-1`` only,
-    so ``U[0,0]`` needs ``need(r)``);
-    Boolean operators take the maximum. Agrees with ``stlsynth.semantics.nnf.horizon``.
+    The one definition is :func:`stlsynth.spec.nnf.horizon` of the normalised formula (what
+    the semantics evaluate): predicates need 0; ``F/G[a,b] phi`` need ``b + need(phi)``;
+    ``l U[a,b] r`` needs ``max(b - 1 + need(l), b + need(r))``; Boolean operators take the
+    maximum; ``true``/``false`` fold away first, so ``G[0,5] true`` needs 0 (no step is
+    looked at).
     """
-    match formula:
-        case ast.BoolConst() | ast.Compare() | ast.InRegion():
-            return 0
-        case ast.Not(arg=arg):
-            return needed_steps(arg)
-        case ast.And(args=args) | ast.Or(args=args):
-            return max(needed_steps(a) for a in args)
-        case ast.Implies(left=left, right=right):
-            return max(needed_steps(left), needed_steps(right))
-        case ast.Eventually(b=b, arg=arg) | ast.Always(b=b, arg=arg):
-            return b + needed_steps(arg)
-        case ast.Until(b=b, left=left, right=right):
-            if b == 0:  # U[0,0] is just its right side: the left is never looked at
-                return needed_steps(right)
-            return max(b - 1 + needed_steps(left), b + needed_steps(right))
-    raise TypeError(f"needed_steps: not an inlined formula: {formula!r}")
+    from stlsynth.spec import nnf
+
+    return nnf.horizon(nnf.to_nnf(formula, _AnyRegion()))
+
+
+class _AnyRegion(dict):
+    """Every name is a region (for :func:`needed_steps`, only the steps count)."""
+
+    def __missing__(self, name: str) -> Region:
+        return Region(name, ast.Num(0.0))
+
+    def __contains__(self, name: object) -> bool:
+        return True
+
+    def __bool__(self) -> bool:  # to_nnf's "regions or {}" must keep it
+        return True
 
 
 def _line(pos: SourcePos | None) -> str:
@@ -468,7 +469,8 @@ class _Checker:
             raise SpecError([self.diags[i] for i in order], source, filename)
         return Spec(
             source=source, filename=filename, dynamics=self.dynamics_name, states=self.states,
-            horizon=horizon, needed_steps=needed_steps(formula), formula=formula,
+            horizon=horizon, needed_steps=needed_steps(formula),
+            formula=formula,
             consts=MappingProxyType(dict(self.consts)),
             regions=MappingProxyType(dict(self.regions)), init=tuple(init),
             params=tuple(params), fixed_params=MappingProxyType(fixed), reward=reward,
@@ -678,7 +680,10 @@ class _Checker:
         return Reward(d.expr, discount, start, end)
 
     def _fits(self, d: ast.SpecDecl, formula: ast.Formula, horizon: int) -> None:
-        need = needed_steps(formula)
+        try:
+            need = needed_steps(formula)
+        except UsageError:
+            return  # an unknown region: already reported where it is used
         if horizon >= 1 and need > horizon:
             self.err(d.formula.pos or d.pos,
                      f"The formula looks at steps up to {need} but the horizon is {horizon}. "

@@ -1,4 +1,7 @@
-"""A checked spec as plain data, for ``stlsynth check`` (table or ``--json``). No torch."""
+"""A checked spec as plain data, for ``stlsynth check`` (table or ``--json``). No torch.
+
+It lives above the spec layer because it also reports what the dynamics plugin and the
+smooth CBF's parameter layout say; the spec layer imports neither."""
 
 from __future__ import annotations
 
