@@ -36,13 +36,9 @@ class Traces:
     ids: tuple[str, ...]
 
 
-def load_traces(path: str | Path, spec: Spec) -> np.ndarray:
-    """Trajectories of ``path`` as float64 ``[N, steps, len(spec.states)]``."""
-    return read_traces(path, spec).data
-
-
 def read_traces(path: str | Path, spec: Spec) -> Traces:
-    """Like :func:`load_traces`, with trace labels (CSV ids, or ``0..N-1`` for .npy)."""
+    """The traces of ``path``: ``data`` float64 ``[N, steps, len(spec.states)]`` and their
+    labels (CSV ids, or ``0..N-1`` for .npy)."""
     p = Path(path)
     if not p.exists() or p.is_dir():
         what = "a folder, not a file" if p.is_dir() else "not found"

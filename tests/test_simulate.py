@@ -14,7 +14,7 @@ from stlsynth.semantics.exact import exact_robustness
 from stlsynth.semantics.reward import performance
 from stlsynth.simulate import fresh_controller, save_trajectories, simulate
 from stlsynth.spec import load_spec
-from stlsynth.traces import load_traces
+from stlsynth.traces import read_traces
 
 ROOT = Path(__file__).resolve().parents[1]
 UNI = ROOT / "specs" / "unicycle.stl"
@@ -69,7 +69,7 @@ def test_model_file_simulates_its_controller(tmp_path, uni):
 def test_save_npy_and_csv_round_trip_through_eval_reader(tmp_path, uni):
     for name in ("t.npy", "t.csv"):
         p = save_trajectories(uni, tmp_path / name)
-        back = load_traces(p, uni.spec)
+        back = read_traces(p, uni.spec).data
         assert back.shape == uni.trajectories.shape
         assert np.allclose(back, uni.trajectories, rtol=1e-7, atol=1e-7)
     with pytest.raises(UsageError, match=".npy or .csv"):

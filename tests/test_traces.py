@@ -9,7 +9,7 @@ import pytest
 
 from stlsynth.errors import UsageError
 from stlsynth.spec import spec_from_text
-from stlsynth.traces import load_traces, read_traces
+from stlsynth.traces import read_traces
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = spec_from_text("signals speed, gap\nhorizon 4\nspec F[0,2] speed > gap", "s.stl")
@@ -23,7 +23,7 @@ def write(tmp_path: Path, name: str, text: str) -> Path:
 
 def fails(path: Path, match: str) -> str:
     with pytest.raises(UsageError, match=match) as info:
-        load_traces(path, SPEC)
+        read_traces(path, SPEC)
     return info.value.message
 
 
@@ -32,13 +32,13 @@ def fails(path: Path, match: str) -> str:
 def test_npy_3d_and_2d(tmp_path):
     arr = np.arange(2 * 5 * 2, dtype=np.float32).reshape(2, 5, 2)
     np.save(tmp_path / "t.npy", arr)
-    out = load_traces(tmp_path / "t.npy", SPEC)
+    out = read_traces(tmp_path / "t.npy", SPEC).data
     assert out.dtype == np.float64 and np.array_equal(out, arr)
     np.save(tmp_path / "one.npy", arr[0])
     res = read_traces(tmp_path / "one.npy", SPEC)
     assert res.data.shape == (1, 5, 2) and res.ids == ("0",)
     np.save(tmp_path / "int.npy", np.ones((3, 3, 2), dtype=np.int64))
-    assert load_traces(tmp_path / "int.npy", SPEC).shape == (3, 3, 2)
+    assert read_traces(tmp_path / "int.npy", SPEC).data.shape == (3, 3, 2)
 
 
 def test_npy_wrong_shapes(tmp_path):
