@@ -38,9 +38,11 @@ import shlex
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
+
+from stlsynth.evaluate import training_options, validate_model
 
 ROOT = Path(__file__).resolve().parent.parent
 BETAS = (0.95, 0.98, 0.99, 0.999)
@@ -251,14 +253,6 @@ def rel(path: Path) -> str:
         return str(path)
 
 
-def plain_options(options: dict) -> dict[str, Any]:
-    """Recorded options (lists from the model file) as :class:`TrainOptions` keywords."""
-    from stlsynth.train import TrainOptions
-
-    names = {f.name for f in fields(TrainOptions)}
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in options.items() if k in names}
-
-
 def model_path(row: Row, s: Settings) -> Path:
     return (s.models if row.shipped else s.out / "baselines") / f"{row.name}.pt"
 
@@ -283,7 +277,8 @@ def row_options(row: Row, s: Settings) -> tuple[dict, str]:
     recorded = next((p for p in (model_path(src_row, s), ROOT / "models" / f"{src_row.name}.pt")
                      if p.is_file()), model_path(src_row, s))
     if recorded.is_file():
-        opts, source = plain_options(load_model(recorded).options), f"recorded in {rel(recorded)}"
+        opts = training_options(load_model(recorded).options)
+        source = f"recorded in {rel(recorded)}"
     else:
         opts = asdict(make_options(load_spec(ROOT / row.spec), rho=src_row.rho))
         source = "library defaults"
@@ -297,7 +292,7 @@ def row_options(row: Row, s: Settings) -> tuple[dict, str]:
     if s.compile is not None:
         opts["compile"] = s.compile
     opts["validation_samples"] = s.n_val
-    return plain_options(opts), source
+    return training_options(opts), source
 
 
 # ------------------------------------------------------------------------------- stages
@@ -390,22 +385,6 @@ def missing_model_check(row: Row, s: Settings) -> None:
                          "at the folder that holds it.")
 
 
-def validate_model(model, n: int, seed: int) -> dict:
-    """Table I columns of a loaded model on ``n`` seeded scenarios (the library's
-    :func:`stlsynth.train.validate` on the model's own controller and CBF parameters)."""
-    from stlsynth.train import Problem, make_options, validate
-
-    opts = plain_options(model.options)
-    opts.update(compile=False, device="cpu")
-    prob = Problem(model.spec, make_options(model.spec, **opts))
-    theta = prob.theta_layout.flatten(dict(model.controller.named_parameters()))
-    phi = prob.phi_layout.flatten(dict(model.cbf.named_parameters()))
-    t0 = time.perf_counter()
-    metrics = validate(prob, theta, phi, n, seed)
-    metrics["seconds"] = time.perf_counter() - t0
-    return metrics
-
-
 def initial_model(row: Row, model):
     """The run's untrained starting point (same seed and options as the training): a
     :class:`TrainedModel` holding the freshly initialised controller of
@@ -413,7 +392,7 @@ def initial_model(row: Row, model):
     from stlsynth.modelfile import TrainedModel
     from stlsynth.train import Problem, make_options
 
-    opts = plain_options(model.options)
+    opts = training_options(model.options)
     opts.update(compile=False, device="cpu")
     prob = Problem(model.spec, make_options(model.spec, **opts))
     return TrainedModel(spec=model.spec, dynamics=prob.dynamics, controller=prob.controller,
@@ -437,8 +416,8 @@ def read_matching_log(row: Row, s: Settings, model) -> tuple[Path | None, dict, 
         except StlsynthError as exc:
             tried.append(f"{rel(cand)}: {exc.message}")
             continue
-        logged = plain_options(header.get("options", {}))
-        mine = plain_options(model.options)
+        logged = training_options(header.get("options", {}))
+        mine = training_options(model.options)
         keys = [k for k in mine if k not in ("validation_samples", "compile", "device")]
         differ = [k for k in keys if logged.get(k) != mine[k]]
         if records[-1]["iteration"] != model.extra.get("iterations", records[-1]["iteration"]):
@@ -898,7 +877,7 @@ def train_command(e: dict) -> str:
     from stlsynth.train import TrainOptions
 
     defaults = TrainOptions()
-    opts = plain_options(e["options"])
+    opts = training_options(e["options"])
     flags = {"fresh_batch": ("--fresh-batch", "--fixed-batch"),
              "bias_correction": ("--bias-correction", "--no-bias-correction"),
              "keep_best": ("--keep-best", "--keep-last"), "compile": ("--compile",

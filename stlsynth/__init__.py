@@ -50,6 +50,7 @@ PUBLIC: dict[str, str] = {
     "closed_loop_rollout": "stlsynth.rollout:rollout",
     "evaluate_robustness": "stlsynth.evaluate:evaluate",
     "evaluate_traces": "stlsynth.evaluate:evaluate_traces",
+    "validate_model": "stlsynth.evaluate:validate_model",
     "estimate_risk": "stlsynth.risk:estimate_risk",
     "RiskAccumulator": "stlsynth.risk:RiskAccumulator",
     "save_model": "stlsynth.modelfile:save_model",

@@ -117,6 +117,56 @@ def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = No
     return EvalResult(spec, labels, rob, smooth_values, int(satisfied(rob).sum()), source)
 
 
+def training_options(options: dict) -> dict:
+    """Training options as recorded in a model file (``TrainedModel.options``) as
+    :class:`stlsynth.train.TrainOptions` keywords (lists back to tuples; keys this
+    stlsynth does not know are dropped)."""
+    from dataclasses import fields
+
+    from stlsynth.train import TrainOptions
+
+    names = {f.name for f in fields(TrainOptions)}
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()
+            if k in names}
+
+
+def validate_model(model, n: int = 10_000, seed: int = 2_147_483_647, *,
+                   device: str = "cpu") -> dict[str, float]:
+    """The paper's Table I columns of a trained model on ``n`` seeded scenarios, computed
+    as training's own validation does (:func:`stlsynth.train.validate`) with the model's
+    controller and CBF parameters and its recorded options: ``samples``, ``seed``,
+    ``E_performance``, ``E_J``, ``E_robustness``, ``satisfied`` (fraction), ``J_q<q>``,
+    ``robustness_q0.05``, ``robustness_min`` and ``seconds``.
+
+    Args:
+        model: a :class:`~stlsynth.modelfile.TrainedModel` or a model file path (loaded
+            with :func:`~stlsynth.modelfile.load_model`'s defaults: no plugin code).
+        n: scenarios (scenario i depends only on ``(seed, i)``).
+        seed: scenario seed (default: the one training's final validation uses).
+        device: ``cpu`` or ``cuda[:N]``.
+    """
+    import time
+
+    from stlsynth.checks import check_count, check_seed
+    from stlsynth.modelfile import TrainedModel, load_model
+    from stlsynth.train import Problem, make_options, validate
+
+    n, seed = check_count(n, "n"), check_seed(seed)
+    if not isinstance(model, TrainedModel):
+        model = load_model(model)
+    if model.cbf is None:
+        raise UsageError(f'Model "{model.path}" stores no CBF parameters, so its J cannot be '
+                         "validated; give a model written by stlsynth train.")
+    opts = {**training_options(model.options), "compile": False, "device": device}
+    prob = Problem(model.spec, make_options(model.spec, **opts))
+    theta = prob.theta_layout.flatten(dict(model.controller.named_parameters()))
+    phi = prob.phi_layout.flatten(dict(model.cbf.named_parameters()))
+    t0 = time.perf_counter()
+    metrics = validate(prob, theta, phi, n, seed)
+    metrics["seconds"] = time.perf_counter() - t0
+    return metrics
+
+
 def evaluate_traces(spec_path: str | Path, traces_path: str | Path, *, smooth: bool = False,
                     model_path: str | Path | None = None) -> EvalResult:
     """Load a spec and a trace file (.npy or .csv) and evaluate them (see :func:`evaluate`)."""
