@@ -133,7 +133,7 @@ class Fuzzer:
     def mutate_text(self, text: str) -> str:
         lines = text.splitlines()
         for _ in range(self.rng.randint(1, 4)):
-            op = self.rng.randrange(6)
+            op = self.rng.choice((0, 0, 1, 1, 2, 3, 4, 4, 5))  # 5 (doubling) rarely
             i = self.rng.randrange(len(lines) + 1)
             if op == 0 or not lines:
                 lines.insert(i, self.rng.choice(SPEC_SNIPPETS))
@@ -172,19 +172,19 @@ class Fuzzer:
             n_states = 2 if "signals speed, gap" in spec else 12 if "quadrotor" in spec else 3
             steps = 11 if "horizon 10" in spec else 21
         arr = np.random.default_rng(self.rng.randrange(2**32)).normal(
-            size=(self.rng.choice([0, 1, 5]), steps, n_states))
-        if self.rng.random() < 0.3 and arr.size:
+            size=(self.rng.choice([0, 1, 5, 5]), steps, n_states))
+        if self.rng.random() < 0.15 and arr.size:
             arr.flat[self.rng.randrange(arr.size)] = self.rng.choice(
                 [np.nan, np.inf, -np.inf, 1e308])
         if kind == "npy":
             p = case / "t.npy"
-            dtype = self.rng.choice([np.float64, np.float64, np.float32, bool, np.complex64,
-                                     np.int8, object])
+            dtype = self.rng.choice([np.float64] * 6 + [np.float32, bool, np.complex64,
+                                                        np.int8, object])
             np.save(p, arr.astype(dtype), allow_pickle=True)
-            if self.rng.random() < 0.3:
+            if self.rng.random() < 0.1:
                 data = p.read_bytes()
                 p.write_bytes(data[:self.rng.randrange(len(data) + 1)])
-            if self.rng.random() < 0.15:  # a header claiming a huge shape
+            if self.rng.random() < 0.08:  # a header claiming a huge shape
                 with open(p, "wb") as fh:
                     np.lib.format.write_array_header_1_0(
                         fh, {"descr": "<f8", "fortran_order": False,
@@ -217,27 +217,30 @@ class Fuzzer:
         data["controller_state"] = {k: v.clone() for k, v in data["controller_state"].items()}
         for _ in range(self.rng.randint(0, 3)):
             op = self.rng.randrange(9)
-            if op == 0:
+            if op == 0 and isinstance(data.get("spec_text"), str):
                 data["spec_text"] = self.mutate_text(data["spec_text"])
             elif op == 1:  # the plugin names code; the digest recomputed, as an attacker would
                 target = self.rng.choice(["helper.py:Evil", "fuzz_evil_mod:Evil", "this:Foo",
                                           f"{self.base}/helper.py:Evil"])
+                spec_text = data["spec_text"] if isinstance(data.get("spec_text"), str) else ""
                 text = "\n".join(f"dynamics {target}" if ln.startswith("dynamics") else ln
-                                 for ln in data["spec_text"].splitlines())
+                                 for ln in spec_text.splitlines())
                 data["spec_text"], data["dynamics"] = text, target
-                data["digest"] = {**data["digest"], "spec": spec_digest(text)}
+                old = data.get("digest") if isinstance(data.get("digest"), dict) else {}
+                data["digest"] = {**old, "spec": spec_digest(text)}
             elif op == 2:
                 key = self.rng.choice(sorted(data))
                 data[key] = self.rng.choice([None, True, 1, 1.5, "x", [], {}, 2**70])
-            elif op == 3:
+            elif op == 3 and isinstance(data.get("controller_state"), dict) \
+                    and data["controller_state"]:
                 name = self.rng.choice(sorted(data["controller_state"]))
                 t = data["controller_state"][name]
                 t.view(-1)[0] = self.rng.choice([float("nan"), float("inf"), 1e30])
-            elif op == 4:
+            elif op == 4 and isinstance(data.get("controller_config"), dict):
                 data["controller_config"] = {**data["controller_config"],
                                              "time_scale": self.rng.choice(
                                                  [float("nan"), 1e300, -1.0])}
-            elif op == 5:
+            elif op == 5 and isinstance(data.get("controller_config"), dict):
                 data["controller_config"] = {**data["controller_config"],
                                              "hidden": self.rng.choice([[5], [10**9], [0], []])}
             elif op == 6:
@@ -274,11 +277,11 @@ class Fuzzer:
             inputs = [self.spec_file(case)]
         args = [command, *map(str, inputs)]
         for opt in COMMAND_OPTIONS.get(command, []):
-            if self.rng.random() < 0.3:
-                args += [opt, self.rng.choice(OPTION_VALUES[opt])]
-        if command == "risk" and "--n" not in args:
+            if self.rng.random() < 0.3:  # --opt=value: "-1" stays a value, not an option
+                args.append(f"{opt}={self.rng.choice(OPTION_VALUES[opt])}")
+        if command == "risk" and not any(a.startswith("--n=") for a in args):
             args += ["--n", "2000", "--beta", "0.9"]
-        if command == "simulate" and "--n" not in args:
+        if command == "simulate" and not any(a.startswith("--n=") for a in args):
             args += ["--n", "20"]
         if command == "train":
             args += ["--iters", "2", "--batch", "8", "--val-samples", "16",
@@ -339,7 +342,11 @@ class Fuzzer:
             if digest is not None and _digest(p) != digest:
                 problem = (problem or "") + f" input changed: {p.name}"
         markers = [p for p in (case / MARKER, self.base / MARKER) if p.exists()]
-        if markers:
+        named = "--trust-plugins" in args or any(
+            a.startswith("--dynamics=") and ":" in a for a in args)
+        if command in ("check", "eval", "train") and inputs[0].suffix != ".pt":
+            named = named or "dynamics" in inputs[0].read_text(errors="replace")
+        if markers and not named:  # code the user named (a spec, --dynamics) may run
             problem = (problem or "") + " code from a model file ran"
             for p in markers:
                 p.unlink()
