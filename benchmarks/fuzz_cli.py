@@ -378,14 +378,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="folder for the cases and the report (emptied first)")
     ap.add_argument("--memory-gib", type=float, default=8.0,
                     help="address-space limit of this process (a blow-up fails a case "
-                         "instead of the machine)")
+                         "instead of the machine); 0: none")
     ap.add_argument("--train", action="store_true", help="also fuzz tiny training runs")
     ap.add_argument("--keep", action="store_true", help="keep passing cases too")
     a = ap.parse_args(argv)
 
-    limit = int(a.memory_gib * 2**30)
-    with contextlib.suppress(ValueError, OSError):
-        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    if a.memory_gib > 0:
+        limit = int(a.memory_gib * 2**30)
+        with contextlib.suppress(ValueError, OSError):
+            resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
     shutil.rmtree(a.out, ignore_errors=True)
     a.out.mkdir(parents=True)
     fuzzer = Fuzzer(random.Random(a.seed), a.out.resolve(), a.case_timeout, a.train)
