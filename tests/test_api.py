@@ -23,9 +23,7 @@ def test_unknown_attribute_is_an_attribute_error():
 def test_import_and_load_spec_do_not_import_torch():
     code = ("import sys, stlsynth; stlsynth.load_spec('specs/unicycle.stl'); "
             "print('torch' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, cwd=str(__import__('pathlib').Path(__file__).parents[1]))
-    assert out.stdout.strip() == "False"
+    assert _python(code).stdout.strip() == "False"
 
 
 _CHECK_AFTER_IMPORTING_EVERYTHING = r"""
@@ -71,6 +69,10 @@ def test_public_names_survive_importing_every_submodule():
 def test_submodule_names_are_always_the_modules_even_before_import():
     code = ("import stlsynth, types; print(all(isinstance(getattr(stlsynth, n), "
             "types.ModuleType) for n in ('train', 'simulate', 'evaluate', 'rollout')))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, cwd=str(__import__('pathlib').Path(__file__).parents[1]))
-    assert out.stdout.strip() == "True"
+    assert _python(code).stdout.strip() == "True"
+
+
+def _python(code: str) -> subprocess.CompletedProcess:
+    """``code`` run by a fresh interpreter in the repository root."""
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True, cwd=str(__import__("pathlib").Path(__file__).parents[1]))

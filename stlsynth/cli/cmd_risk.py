@@ -8,7 +8,14 @@ from typing import Annotated
 import typer
 
 from stlsynth.cli.app import app
-from stlsynth.cli.common import console, emit_json, err_console, handle_errors
+from stlsynth.cli.common import (
+    DynamicsOpt,
+    TrustPluginsOpt,
+    console,
+    emit_json,
+    err_console,
+    handle_errors,
+)
 
 
 @app.command()
@@ -31,13 +38,8 @@ def risk(
     json_out: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
     plot: Annotated[Path | None, typer.Option(help="Write a robustness histogram with the "
                                               "VaR/CVaR lines (.png/.pdf/.svg).")] = None,
-    dynamics_opt: Annotated[str | None, typer.Option(
-        "--dynamics", help="The dynamics plugin to use (e.g. path/to/file.py:Class) instead of "
-        "the one the model's spec names. Loading a model imports no module or file it names "
-        "unless you name it here or pass --trust-plugins.")] = None,
-    trust_plugins: Annotated[bool, typer.Option(
-        "--trust-plugins", help="Let the model's spec import the dynamics module or file it "
-        "names (that code runs; only for models you trust).")] = False,
+    dynamics_opt: DynamicsOpt = None,
+    trust_plugins: TrustPluginsOpt = False,
 ) -> None:
     """Risk of a trained controller: VaR and CVaR of -robustness, exactly, in bounded memory."""
     with handle_errors():

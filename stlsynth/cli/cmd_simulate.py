@@ -8,7 +8,14 @@ from typing import Annotated
 import typer
 
 from stlsynth.cli.app import app
-from stlsynth.cli.common import console, emit_json, handle_errors, refuse_inapplicable
+from stlsynth.cli.common import (
+    DynamicsOpt,
+    TrustPluginsOpt,
+    console,
+    emit_json,
+    handle_errors,
+    refuse_inapplicable,
+)
 
 
 @app.command()
@@ -27,13 +34,8 @@ def simulate(
                                                "(spec only), e.g. 5 or 16,16.")] = None,
     activation: Annotated[str | None, typer.Option(help="Activation of the fresh controller "
                                                    "(spec only; default tanh).")] = None,
-    dynamics_opt: Annotated[str | None, typer.Option(
-        "--dynamics", help="Model only: the dynamics plugin to use (e.g. path/to/file.py:Class) "
-        "instead of the one its spec names. Loading a model imports no module or file it "
-        "names unless you name it here or pass --trust-plugins.")] = None,
-    trust_plugins: Annotated[bool, typer.Option(
-        "--trust-plugins", help="Model only: let the model's spec import the dynamics module "
-        "or file it names (that code runs; only for models you trust).")] = False,
+    dynamics_opt: DynamicsOpt = None,
+    trust_plugins: TrustPluginsOpt = False,
 ) -> None:
     """Simulate a trained model (or a spec with an untrained controller) in closed loop."""
     with handle_errors():

@@ -13,7 +13,7 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -61,6 +61,16 @@ def handle_errors() -> Iterator[None]:
                           "with --debug for the traceback and report it.", highlight=False,
                           markup=True, soft_wrap=True)
         raise typer.Exit(1) from None
+
+
+#: ``--dynamics`` and ``--trust-plugins`` of every command that loads a model file.
+DynamicsOpt = Annotated[str | None, typer.Option(
+    "--dynamics", help="The dynamics plugin to use (e.g. path/to/file.py:Class) instead of "
+    "the one the model's spec names. Loading a model imports no module or file it names "
+    "unless you name it here or pass --trust-plugins.")]
+TrustPluginsOpt = Annotated[bool, typer.Option(
+    "--trust-plugins", help="Let the model's spec import the dynamics module or file it "
+    "names (that code runs; only for models you trust).")]
 
 
 def refuse_inapplicable(options: dict[str, Any], target: str) -> None:
