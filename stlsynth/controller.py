@@ -19,7 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from stlsynth.checks import physical_memory
-from stlsynth.errors import UsageError
+from stlsynth.errors import UsageError, arg
 
 ACTIVATIONS = {
     "tanh": torch.tanh,
@@ -39,7 +39,7 @@ def _check_config(n_states: int, n_controls: int, hidden: Sequence[int], activat
         raise UsageError("A controller needs at least one state and one control.")
     if any(int(h) != h or h < 1 for h in hidden):
         raise UsageError(f"Hidden layer sizes must be positive integers, got {list(hidden)}. "
-                         "Give e.g. --hidden 5 or --hidden 16,16.")
+                         "Give sizes such as 5 or 16,16.")
 
 
 def parse_hidden(text: str) -> tuple[int, ...]:
@@ -86,7 +86,7 @@ class Controller(nn.Module):
         count = sum(math.prod(v) for v in shapes.values())
         too_big = UsageError(f"A controller with hidden sizes {list(hidden)} has {count:,} "
                              "weights, more than this machine can allocate. Choose smaller "
-                             "hidden sizes, e.g. --hidden 16,16.")
+                             f"hidden sizes, e.g. {arg('hidden', '16,16')}.")
         if count * torch.empty((), dtype=dtype).element_size() > physical_memory():
             raise too_big  # without asking the allocator, which can take seconds to refuse
         try:

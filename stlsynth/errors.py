@@ -61,23 +61,51 @@ class SourcePos:
         return f"{self.line}:{self.column}"
 
 
+_ARG = "\x00"  # brackets an argument named by arg() inside a message
+
+
+def arg(name: str, value: object = None) -> str:
+    """A keyword argument named in an error message: the library shows ``name`` (or
+    ``name=value``), the CLI its flag ``--name`` (or ``--name value``), ``_`` as ``-``.
+
+        raise UsageError(f"{arg('n')} must be at least 1; use {arg('n', 100)}.")
+    """
+    text = name if value is None else f"{name}={value}"
+    return f"{_ARG}{text}{_ARG}"
+
+
+def _as_library(raw: str) -> str:
+    return raw.replace(_ARG, "")
+
+
+def _as_cli(raw: str) -> str:
+    parts = raw.split(_ARG)
+    for i in range(1, len(parts), 2):  # the bracketed ones
+        name, eq, value = parts[i].partition("=")
+        parts[i] = "--" + name.replace("_", "-") + (f" {value}" if eq else "")
+    return "".join(parts)
+
+
 class StlsynthError(Exception):
     """Base class of every user-facing error (exit status 2 on the CLI)."""
 
     exit_code = 2
 
     def __init__(self, message: str):
+        self._raw = message
+        message = _as_library(message)
         super().__init__(message)
         self.message = message
 
     def render(self, source: str | None = None, filename: str | None = None) -> str:
-        """The error as text for a person (no traceback)."""
+        """The error as text for a person (no traceback); arguments as keywords."""
         return self.message
 
     def render_cli(self) -> str:
-        """The error as the CLI prints it: :meth:`render`, unless the error names keyword
-        arguments that the CLI spells as ``--flags`` (then a subclass says so)."""
-        return self.render()
+        """The error as the CLI prints it: :meth:`render` with the keyword arguments named by
+        :func:`arg` spelled as the CLI's ``--flags``."""
+        raw = getattr(self, "_raw", self.message)
+        return _as_cli(raw) if _ARG in raw else self.render()
 
 
 @dataclass(frozen=True, slots=True)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from stlsynth.checks import check_finite_scores
-from stlsynth.errors import UsageError
+from stlsynth.errors import UsageError, arg
 from stlsynth.spec import format_formula, load_spec
 from stlsynth.spec.model import Spec
 from stlsynth.traces import read_traces
@@ -67,7 +67,7 @@ def _model_cbf(spec: Spec, model_path: str | Path):
     model = load_model(model_path)
     if model.cbf is None:
         raise UsageError(f'Model file "{model_path}" stores no CBF parameters; evaluate with '
-                         "--smooth alone for the default ones.")
+                         f"{arg('smooth')} alone for the default ones.")
     if model.spec.states != spec.states:
         raise UsageError(f'Model file "{model_path}" was trained over the states '
                          f"{', '.join(model.spec.states)} ({model.spec.dynamics}), but this spec "

@@ -14,7 +14,7 @@ from torch import Tensor
 
 from stlsynth.controller import Controller
 from stlsynth.dynamics.base import Dynamics
-from stlsynth.errors import StlsynthError, UsageError
+from stlsynth.errors import StlsynthError, UsageError, arg
 from stlsynth.sampling import sample_scenarios
 from stlsynth.spec.model import Spec
 
@@ -33,7 +33,7 @@ def resolve_device(device: torch.device | str | None) -> torch.device:
     if dev.type == "cuda":
         if not torch.cuda.is_available():
             raise UsageError(f'Device "{device}" asked for, but CUDA is not available here '
-                             "(no GPU, or a CPU-only torch build). Use --device cpu.")
+                             f"(no GPU, or a CPU-only torch build). Use {arg('device', 'cpu')}.")
         if dev.index is not None and dev.index >= torch.cuda.device_count():
             raise UsageError(f'Device "{device}" does not exist: this machine has '
                              f"{torch.cuda.device_count()} CUDA device(s).")

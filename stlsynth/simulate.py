@@ -23,7 +23,7 @@ from stlsynth.checks import (
 )
 from stlsynth.controller import Controller
 from stlsynth.dynamics.base import Dynamics
-from stlsynth.errors import UsageError
+from stlsynth.errors import UsageError, arg
 from stlsynth.modelfile import TrainedModel, load_model_or_spec
 from stlsynth.outputs import atomic_write, check_output_path
 from stlsynth.rollout import CHUNK, resolve_device, simulate_chunks
@@ -81,7 +81,7 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
         dynamics, trust_plugins: how a model file's plugin may load
             (:func:`stlsynth.modelfile.load_model`); ``dynamics`` is refused for a spec.
     """
-    n = check_count(n, "n")
+    n = check_count(n, arg("n"))
     dev = resolve_device(device)
     dtype = parse_dtype(dtype) if dtype is not None else None
     obj = load_model_or_spec(model_or_spec, dynamics=dynamics, trust_plugins=trust_plugins)
@@ -117,7 +117,7 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
                                       min(n, chunk_size), item),
                      f"A controller with hidden sizes {list(layers)} simulating "
                      f"{min(n, chunk_size):,} trajectories at once", "Choose smaller hidden "
-                     "sizes (e.g. hidden=(16, 16)) or a smaller n.", dev)
+                     f"sizes (e.g. {arg('hidden', '16,16')}) or a smaller {arg('n')}.", dev)
         controller = fresh_controller(plugin, layers, activation or "tanh", cseed)
         source = {"kind": "spec (untrained controller)", "path": spec.filename,
                   "controller_seed": cseed, "hidden": list(controller.hidden)}
@@ -169,8 +169,9 @@ def _check_memory(spec: Spec, n: int, chunk_size: int, dtype: torch.dtype) -> No
         return
     fit = max(int((0.8 * available - chunk_size * bytes_per_scenario(spec, item)) // per_traj), 1)
     gib = 2.0**30
-    raise UsageError(f"--n {n} keeps every trajectory in memory, about {need / gib:.1f} GiB, but "
-                     f"only {available / gib:.1f} GiB are available. Use --n {fit} or fewer; for "
+    raise UsageError(f"{arg('n', n)} keeps every trajectory in memory, about "
+                     f"{need / gib:.1f} GiB, but only {available / gib:.1f} GiB are available. "
+                     f"Use {arg('n', fit)} or fewer; for "
                      "statistics over many scenarios use stlsynth risk, which keeps none.")
 
 

@@ -276,7 +276,7 @@ def test_too_many_trajectories_for_memory_are_refused_before_simulating(monkeypa
     import stlsynth.risk
 
     monkeypatch.setattr(stlsynth.risk, "memory_available", lambda device="cpu": 2**30)
-    with pytest.raises(UsageError, match=r"--n 100000000 keeps every trajectory .* Use --n \d+"):
+    with pytest.raises(UsageError, match=r"n=100000000 keeps every trajectory .* Use n=\d+"):
         simulate(UNI, n=10**8)
 
 
