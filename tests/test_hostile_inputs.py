@@ -261,3 +261,12 @@ def test_escape_codes_in_file_names_and_spec_text_are_not_echoed(tmp_path):
     good.write_text("signals x\nhorizon 5\nspec G[0,5] x > 1\n")
     res = run("check", good)
     assert res.exit_code == 0 and "\x1b[1m" not in res.stdout and "ok\\x1b[1m" in res.stdout
+
+
+def test_rows_does_not_apply_to_json_output(tmp_path):
+    res = run("eval", ROOT / "specs" / "monitor_example.stl",
+              ROOT / "specs" / "monitor_example.csv", "--json", "--rows", 3)
+    assert res.exit_code == 2 and "--rows does not apply to --json output" in res.stderr
+    res = run("eval", ROOT / "specs" / "monitor_example.stl",
+              ROOT / "specs" / "monitor_example.csv", "--rows", 1)
+    assert res.exit_code == 0 and "first 1 of" in res.stdout

@@ -12,7 +12,7 @@ from rich.table import Table
 from rich.text import Text
 
 from stlsynth.cli.app import app
-from stlsynth.cli.common import console, emit_json, handle_errors
+from stlsynth.cli.common import console, emit_json, handle_errors, refuse_inapplicable
 from stlsynth.errors import printable
 
 _YES, _NO = Text("yes", style="green"), Text("no", style="red")
@@ -112,17 +112,21 @@ def eval_(
     model: Annotated[Path | None, typer.Option("--model", help="Take the smooth CBF's "
                                                "parameters from this trained model (implies "
                                                "--smooth).")] = None,
-    rows: Annotated[int, typer.Option("--rows", min=0, help="Traces shown in the table.")] = 20,
+    rows: Annotated[int | None, typer.Option("--rows", min=0, help="Traces shown in the table "
+                                              "(default 20; not with --json).")] = None,
 ) -> None:
     """Exact robustness of recorded trajectories; satisfied means robustness >= 0."""
     with handle_errors():
         from stlsynth.evaluate import evaluate_traces
 
+        if json:
+            refuse_inapplicable({"--rows": rows}, "--json output (it lists every trace)")
+
         res = evaluate_traces(spec, traces, smooth=smooth, model_path=model)
         if json:
             emit_json(res.to_json())
             return
-        console.print(_eval_table(res, rows))
+        console.print(_eval_table(res, 20 if rows is None else rows))
         rob = res.robustness
         console.print(f"satisfied {res.satisfied} of {res.n} "
                       f"({100 * res.satisfied / res.n:.1f}%); robustness min {rob.min():.6g}, "

@@ -106,18 +106,25 @@ def dynamics(
             return
         from rich.markup import escape
 
+        from stlsynth.errors import printable
+
         for i, d in enumerate(infos):
-            status = "[red]cannot load[/]" if "error" in d else escape(d["doc"])
-            console.print(("\n" if i else "") + f"[bold]{escape(d['name'])}[/]: {status}",
-                          soft_wrap=False)
+            status = "[red]cannot load[/]" if "error" in d else escape(printable(d["doc"]))
+            console.print(("\n" if i else "") + f"[bold]{escape(printable(d['name']))}[/]: "
+                          f"{status}", soft_wrap=False)
             console.print(_plugin_rows(d))
 
 
 def _plugin_rows(d: dict):
     """A plugin's states, controls, parameters and default hidden sizes (or its load error)
     as an indented two-column grid (readable at 80 columns)."""
-    from rich.markup import escape
+    from rich.markup import escape as _escape
     from rich.table import Table
+
+    from stlsynth.errors import printable
+
+    def escape(text: str) -> str:
+        return _escape(printable(text))
 
     t = Table(show_header=False, box=None, padding=(0, 2), pad_edge=True)
     t.add_column(style="cyan", no_wrap=True)
