@@ -61,10 +61,10 @@ def _chunked(fn, data: np.ndarray) -> np.ndarray:
     return np.concatenate(out)
 
 
-def _model_cbf(spec: Spec, model_path: str | Path):
+def _model_cbf(spec: Spec, model_path: str | Path, load_options: dict | None = None):
     from stlsynth.modelfile import load_model
 
-    model = load_model(model_path)
+    model = load_model(model_path, **(load_options or {}))
     if model.cbf is None:
         raise UsageError(f'Model file "{model_path}" stores no CBF parameters; evaluate with '
                          f"{arg('smooth')} alone for the default ones.")
@@ -81,7 +81,8 @@ def _model_cbf(spec: Spec, model_path: str | Path):
 
 
 def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = None,
-             smooth: bool = False, model_path: str | Path | None = None) -> EvalResult:
+             smooth: bool = False, model_path: str | Path | None = None,
+             dynamics: str | None = None, trust_plugins: bool = False) -> EvalResult:
     """Exact (and optionally smooth) robustness of ``traces`` float ``[N, steps, n]``.
 
     Args:
@@ -93,6 +94,8 @@ def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = No
             from the seeded draw).
         model_path: take the smooth CBF's parameters from this trained model (implies
             ``smooth``).
+        dynamics, trust_plugins: how that model's plugin may load
+            (:func:`stlsynth.modelfile.load_model`).
     """
     from stlsynth.semantics import nnf, satisfied
     from stlsynth.semantics.exact import exact_robustness
@@ -104,7 +107,9 @@ def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = No
         from stlsynth.semantics.smooth import SmoothCBF
 
         if model_path is not None:
-            cbf, source = _model_cbf(spec, model_path), f"model {model_path}"
+            cbf = _model_cbf(spec, model_path, {"dynamics": dynamics,
+                                                "trust_plugins": trust_plugins})
+            source = f"model {model_path}"
         else:
             cbf, source = SmoothCBF(spec), "default (beta = 1, lambda from seed 0)"
         cbf = cbf.double().eval()
@@ -168,8 +173,10 @@ def validate_model(model, n: int = 10_000, seed: int = 2_147_483_647, *,
 
 
 def evaluate_traces(spec_path: str | Path, traces_path: str | Path, *, smooth: bool = False,
-                    model_path: str | Path | None = None) -> EvalResult:
+                    model_path: str | Path | None = None, dynamics: str | None = None,
+                    trust_plugins: bool = False) -> EvalResult:
     """Load a spec and a trace file (.npy or .csv) and evaluate them (see :func:`evaluate`)."""
     spec = load_spec(spec_path)
     traces = read_traces(traces_path, spec)
-    return evaluate(spec, traces.data, ids=traces.ids, smooth=smooth, model_path=model_path)
+    return evaluate(spec, traces.data, ids=traces.ids, smooth=smooth, model_path=model_path,
+                    dynamics=dynamics, trust_plugins=trust_plugins)

@@ -168,3 +168,19 @@ def test_registry_allow_code_false_accepts_only_installed_plugins(tmp_path):
         with pytest.raises(registry.UntrustedPluginError, match="was not imported"):
             registry.make(name, tmp_path, allow_code=False)
     assert not (tmp_path / "IMPORTED").exists()
+
+
+def test_eval_model_loads_plugin_code_only_when_asked(tmp_path):
+    import numpy as np
+
+    path = _model_with_file_plugin(tmp_path)
+    np.save(tmp_path / "t.npy", np.zeros((2, 11, 2)))
+    args = ["eval", str(tmp_path / "di.stl"), str(tmp_path / "t.npy"), "--model", str(path)]
+    (tmp_path / "IMPORTED").unlink(missing_ok=True)
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2 and "--trust-plugins" in res.output
+    res = runner.invoke(app, [*args, "--trust-plugins"])
+    assert res.exit_code == 2 and "stores no CBF parameters" in res.output  # it was loaded
+    res = runner.invoke(app, args[:3] + ["--trust-plugins"])
+    assert res.exit_code == 2 and "--trust-plugins does not apply to eval without --model" \
+        in res.output

@@ -12,7 +12,14 @@ from rich.table import Table
 from rich.text import Text
 
 from stlsynth.cli.app import app
-from stlsynth.cli.common import console, emit_json, handle_errors, refuse_inapplicable
+from stlsynth.cli.common import (
+    DynamicsOpt,
+    TrustPluginsOpt,
+    console,
+    emit_json,
+    handle_errors,
+    refuse_inapplicable,
+)
 from stlsynth.errors import printable
 
 _YES, _NO = Text("yes", style="green"), Text("no", style="red")
@@ -114,6 +121,8 @@ def eval_(
                                                "--smooth).")] = None,
     rows: Annotated[int | None, typer.Option("--rows", min=0, help="Traces shown in the table "
                                               "(default 20; not with --json).")] = None,
+    dynamics_opt: DynamicsOpt = None,
+    trust_plugins: TrustPluginsOpt = False,
 ) -> None:
     """Exact robustness of recorded trajectories; satisfied means robustness >= 0."""
     with handle_errors():
@@ -121,8 +130,13 @@ def eval_(
 
         if json:
             refuse_inapplicable({"--rows": rows}, "--json output (it lists every trace)")
+        if model is None:
+            refuse_inapplicable({"--dynamics": dynamics_opt,
+                                 "--trust-plugins": trust_plugins or None},
+                                "eval without --model (no model file is loaded)")
 
-        res = evaluate_traces(spec, traces, smooth=smooth, model_path=model)
+        res = evaluate_traces(spec, traces, smooth=smooth, model_path=model,
+                              dynamics=dynamics_opt, trust_plugins=trust_plugins)
         if json:
             emit_json(res.to_json())
             return
