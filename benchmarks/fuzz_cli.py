@@ -180,7 +180,8 @@ class Fuzzer:
             p = case / "t.npy"
             dtype = self.rng.choice([np.float64] * 6 + [np.float32, bool, np.complex64,
                                                         np.int8, object])
-            np.save(p, arr.astype(dtype), allow_pickle=True)
+            with np.errstate(all="ignore"):  # nan/inf cast to int8 on purpose
+                np.save(p, arr.astype(dtype), allow_pickle=True)
             if self.rng.random() < 0.1:
                 data = p.read_bytes()
                 p.write_bytes(data[:self.rng.randrange(len(data) + 1)])
