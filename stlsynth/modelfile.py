@@ -281,6 +281,10 @@ def _recheck_spec(path: Path, data: dict, base_dir: Path | None, dynamics: str |
     from stlsynth.spec import check_spec, parse_spec
 
     text, filename = data["spec_text"], data["spec_filename"]
+    if len(text) > MAX_SPEC_BYTES:
+        raise ModelFileError(f'Model file "{path}": its spec text is {len(text):,} characters, '
+                             f"more than the {MAX_SPEC_BYTES:,} a spec file may have; the file "
+                             "is damaged or hostile. Retrain.")
     try:
         specfile = parse_spec(text, filename)
         declared = _declared_dynamics(specfile)

@@ -75,6 +75,9 @@ def _read_npy(p: Path, spec: Spec) -> Traces:
     except (OSError, EOFError) as exc:
         raise UsageError(f'Cannot read trace file "{p}" as .npy: {exc}. Is it truncated or '
                          "another format?") from None
+    except MemoryError:
+        raise UsageError(f'Trace file "{p}" holds more data than fits in memory. Split it into '
+                         "smaller files.") from None
     if not isinstance(arr, np.ndarray):
         raise UsageError(f'Trace file "{p}" holds several arrays (.npz?); give one .npy array.')
     if arr.dtype.kind == "b":

@@ -184,3 +184,14 @@ def test_eval_model_loads_plugin_code_only_when_asked(tmp_path):
     res = runner.invoke(app, args[:3] + ["--trust-plugins"])
     assert res.exit_code == 2 and "--trust-plugins does not apply to eval without --model" \
         in res.output
+
+
+def test_oversized_stored_spec_text_is_refused_before_parsing(tmp_path):
+    from stlsynth.checks import MAX_SPEC_BYTES
+
+    spec = load_spec(ROOT / "specs" / "unicycle.stl")
+    path = save_model(tmp_path / "m.pt", spec=spec,
+                      controller=fresh_controller(registry.make("unicycle")))
+    _tamper(path, spec_text=spec.source + "#" * MAX_SPEC_BYTES)
+    with pytest.raises(ModelFileError, match="more than the 1,048,576 a spec file may have"):
+        load_model(path)
