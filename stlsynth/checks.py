@@ -104,14 +104,30 @@ def _read_int(path: str) -> int | None:
         return None  # absent, or "max" (no limit)
 
 
+def _inactive_file(stat_path: str, key: str) -> int:
+    """Reclaimable page cache counted in a cgroup's usage (0 where unknown)."""
+    try:
+        with open(stat_path) as fh:
+            for line in fh:
+                name, _, value = line.partition(" ")
+                if name == key:
+                    return int(value)
+    except (OSError, ValueError):
+        pass
+    return 0
+
+
 def _cgroup_headroom() -> int | None:
-    """Bytes left under this process's cgroup memory limit (v2, else v1), None if none."""
-    for limit, usage in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
-                         ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
-                          "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
-        lim, used = _read_int(limit), _read_int(usage)
+    """Bytes left under this process's cgroup memory limit (v2, else v1; reclaimable page
+    cache counts as free), None where there is no limit."""
+    for root, limit, usage, key in (
+            ("/sys/fs/cgroup", "memory.max", "memory.current", "inactive_file"),
+            ("/sys/fs/cgroup/memory", "memory.limit_in_bytes", "memory.usage_in_bytes",
+             "total_inactive_file")):
+        lim, used = _read_int(f"{root}/{limit}"), _read_int(f"{root}/{usage}")
         if lim is not None and used is not None and lim < 2**60:
-            return max(lim - used, 0)
+            used -= _inactive_file(f"{root}/memory.stat", key)
+            return max(lim - max(used, 0), 0)
     return None
 
 

@@ -48,3 +48,20 @@ def test_check_memory_refuses_with_what_and_fix(monkeypatch):
     with pytest.raises(UsageError, match=r"^hidden=\(9\) needs about 2.0 GiB .* 1.0 GiB are "
                                          r"available\. Use less\.$"):
         checks.check_memory(2**31, "hidden=(9)", "Use less.")
+
+
+def test_cgroup_limit_caps_the_memory_available(monkeypatch, tmp_path):
+    files = {"/sys/fs/cgroup/memory.max": "1073741824", "/sys/fs/cgroup/memory.current":
+             "805306368"}
+    monkeypatch.setattr(checks, "_read_int", lambda p: int(files[p]) if p in files else None)
+    stat = tmp_path / "memory.stat"
+    stat.write_text("anon 1\ninactive_file 268435456\n")
+    real_open = open
+
+    def fake_open(path, *a, **k):
+        return real_open(stat if path == "/sys/fs/cgroup/memory.stat" else path, *a, **k)
+
+    monkeypatch.setattr("builtins.open", fake_open)
+    # 1 GiB limit, 768 MiB used of which 256 MiB reclaimable cache: 512 MiB left
+    assert checks._cgroup_headroom() == 512 * 2**20
+    assert checks.memory_available("cpu") <= 512 * 2**20
