@@ -15,7 +15,7 @@ and budget as ``unicycle_rho0.3_paper`` but ``method="lagrangian"``; models
 
 For every row: train (:func:`stlsynth.train.train`) with the options and seed recorded in the
 existing model file (the library defaults with the row's rho when there is none), validate on
-``--n-val`` fresh seeded samples (:func:`stlsynth.train.validate`, Table I columns), estimate
+``--n-val`` fresh seeded samples (:func:`stlsynth.validate_model`, Table I columns), estimate
 the risk on ``--n-risk`` scenarios (:func:`stlsynth.risk.estimate_risk`, Table III), and draw
 the figures (closed-loop trajectories after training and, for each dynamics, with the
 untrained initial controller of the run; the training curves and beta weights from the
@@ -26,297 +26,41 @@ training log; the risk histogram). Writes ``<out>/results.md`` (paper vs stlsynt
 ``--quick`` reduces the budget (iterations, samples) and writes models, logs, tables and
 figures under ``docs/quick/`` (or ``--out``), so it never touches ``models/`` or the real
 results. Progress goes to stderr; errors end with a one-paragraph message and exit status 2.
-"""
 
+The script is split by stage: ``paper_setup.py`` (the rows, the command line, a row's paths
+and options), this file (train, validate, risk and figures per row; the driver) and
+``paper_report.py`` (the tables and ``results.md``).
+"""
 from __future__ import annotations
 
-import argparse
 import datetime as dt
-import hashlib
 import json
-import os
-import platform
-import shlex
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parent.parent
-BETAS = (0.95, 0.98, 0.99, 0.999)
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the stage modules beside it
 
+from paper_report import command_line, write_markdown  # noqa: E402
+from paper_setup import (  # noqa: E402
+    ROOT,
+    ROWS,
+    UNTRAINED_FIGURE,
+    Row,
+    Settings,
+    log_candidates,
+    machine,
+    model_path,
+    parse_args,
+    rel,
+    row_options,
+    select_rows,
+    sha256,
+)
 
-@dataclass(frozen=True)
-class Row:
-    """One row of the comparison and the paper's numbers for it (its Tables I and III)."""
-
-    name: str
-    spec: str
-    rho: float
-    figure: str = ""            # the paper's trajectory figure for this row
-    tradeoff_figure: str = ""   # the paper's training-curve figure
-    betas_figure: str = ""      # the paper's beta-evolution figure
-    method: str = "paper"
-    base: str | None = None     # baseline rows copy this row's options
-    overrides: dict = field(default_factory=dict)   # ... and change these
-    paper: dict = field(default_factory=dict)       # Table I
-    paper_risk: dict = field(default_factory=dict)  # Table III: beta -> (-VaR, -CVaR)
-
-    @property
-    def shipped(self) -> bool:
-        return self.base is None
-
-
-_PAPER_ROWS = {  # Table I / III numbers of each example
-    "unicycle_rho0.3": dict(
-        paper=dict(tau=1e2, net="[4,5,2,2] tanh", iters=40000, runtime_s=1048,
-                   E_performance=35.3430, E_J=0.6108, E_robustness=0.6109),
-        paper_risk={0.95: (0.246, 0.132), 0.98: (0.133, 0.036), 0.99: (0.059, -0.027),
-                    0.999: (-0.133, -0.191)}),
-    "unicycle_rho0.5": dict(
-        paper=dict(tau=1e2, net="[4,5,2,2] tanh", iters=40000, runtime_s=1067,
-                   E_performance=33.3528, E_J=0.8456, E_robustness=0.8518),
-        paper_risk={0.95: (0.540, 0.417), 0.98: (0.421, 0.311), 0.99: (0.336, 0.239),
-                    0.999: (0.121, 0.067)}),
-    "quadrotor_rho0.1": dict(
-        paper=dict(tau=5e4, net="[7,10,3,3] tanh", iters=10000, runtime_s=155,
-                   E_performance=24.3024, E_J=0.6729, E_robustness=0.7516),
-        paper_risk={0.95: (0.527, 0.455), 0.98: (0.452, 0.395), 0.99: (0.406, 0.360),
-                    0.999: (0.305, 0.284)}),
-}
-# The shipped rows: what the default command makes (``<row>``, method tail) and the paper's
-# Algorithm 2 (``<row>_paper``, --method paper), each with the paper's numbers.
-ROWS: dict[str, Row] = {r.name: r for r in (
-    Row("unicycle_rho0.3", "specs/unicycle.stl", 0.3, "Fig. 3b", "Fig. 1b", "Fig. 5a",
-        method="tail", **_PAPER_ROWS["unicycle_rho0.3"]),
-    Row("unicycle_rho0.5", "specs/unicycle.stl", 0.5, "Fig. 3c", "Fig. 1a", method="tail",
-        **_PAPER_ROWS["unicycle_rho0.5"]),
-    Row("quadrotor_rho0.1", "specs/quadrotor.stl", 0.1, "Fig. 4a-d", "Fig. 2", "Fig. 5b",
-        method="tail", **_PAPER_ROWS["quadrotor_rho0.1"]),
-    Row("unicycle_rho0.3_paper", "specs/unicycle.stl", 0.3, "Fig. 3b", "Fig. 1b", "Fig. 5a",
-        **_PAPER_ROWS["unicycle_rho0.3"]),
-    Row("unicycle_rho0.5_paper", "specs/unicycle.stl", 0.5, "Fig. 3c", "Fig. 1a",
-        **_PAPER_ROWS["unicycle_rho0.5"]),
-    Row("quadrotor_rho0.1_paper", "specs/quadrotor.stl", 0.1, "Fig. 4a-d", "Fig. 2", "Fig. 5b",
-        **_PAPER_ROWS["quadrotor_rho0.1"]),
-    Row("unicycle_rho0.3_lagrangian", "specs/unicycle.stl", 0.3, method="lagrangian",
-        base="unicycle_rho0.3_paper", overrides={"multiplier": 1.0}),
-    Row("unicycle_rho0.3_lagrangian_w10", "specs/unicycle.stl", 0.3, method="lagrangian",
-        base="unicycle_rho0.3_paper", overrides={"multiplier": 10.0}),
-    Row("unicycle_rho0.3_lagrangian_w100", "specs/unicycle.stl", 0.3, method="lagrangian",
-        base="unicycle_rho0.3_paper", overrides={"multiplier": 100.0}),
-)}
-UNTRAINED_FIGURE = {"unicycle": "Fig. 3a", "quadrotor": "Fig. 4e"}
-
-
-# ------------------------------------------------------------------------------- settings
-
-@dataclass
-class Settings:
-    """What one run of the script does (from the command line)."""
-
-    out: Path
-    models: Path
-    quick: bool
-    skip_train: bool
-    only: tuple[str, ...]
-    seed: int | None
-    iters: int | None
-    n_val: int
-    n_risk: int
-    n_traj: int
-    betas: tuple[float, ...]
-    risk_seed: int
-    traj_seed: int
-    workers: int
-    compile: bool | None
-    log_every: int
-    argv: list[str]
-    logs: dict[str, Path] = field(default_factory=dict)
-
-
-def parse_args(argv: list[str] | None) -> Settings:
-    ap = argparse.ArgumentParser(
-        prog="reproduce_paper.py", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true",
-                    help="reduced budget (iterations, samples); writes under docs/quick/")
-    ap.add_argument("--skip-train", action="store_true",
-                    help="use the existing model files as they are (regenerate tables/figures)")
-    ap.add_argument("--only", action="append", default=None, metavar="ROW",
-                    help=f"run only these rows (repeat or comma-separate): {', '.join(ROWS)}")
-    ap.add_argument("--seed", type=int, default=None,
-                    help="training seed for every row (default: the one recorded in the model)")
-    ap.add_argument("--out", type=Path, default=None,
-                    help="output folder (default docs/, with --quick docs/quick/)")
-    ap.add_argument("--models", type=Path, default=None,
-                    help="folder of the Table I models (default models/, with --quick "
-                         "<out>/models/)")
-    ap.add_argument("--iters", type=int, default=None,
-                    help="training iterations (default: recorded; --quick: 1000)")
-    ap.add_argument("--n-val", type=float, default=None,
-                    help="validation samples (default 1e4; --quick 2000)")
-    ap.add_argument("--n-risk", type=float, default=None,
-                    help="risk scenarios (default 1e6; --quick 2e4)")
-    ap.add_argument("--n-traj", type=int, default=500, help="trajectories per figure")
-    ap.add_argument("--beta", type=float, action="append", default=None,
-                    help=f"risk level (repeat); default {' '.join(map(str, BETAS))}")
-    ap.add_argument("--risk-seed", type=int, default=0, help="scenario seed of the risk runs")
-    ap.add_argument("--traj-seed", type=int, default=0, help="scenario seed of the figures")
-    ap.add_argument("--workers", type=int, default=1, help="processes of the risk runs")
-    ap.add_argument("--compile", dest="compile", action="store_true", default=None,
-                    help="train with torch.compile (default: recorded; --quick: off)")
-    ap.add_argument("--no-compile", dest="compile", action="store_false")
-    ap.add_argument("--log-every", type=int, default=None,
-                    help="iterations between training-log records (default 100; --quick 20)")
-    ap.add_argument("--log", action="append", default=None, metavar="ROW=PATH",
-                    help="the JSONL training log of a row's model (e.g. written by stlsynth "
-                         "train --log); copied to <out>/logs/ when its options match the model")
-    a = ap.parse_args(argv)
-    logs = {}
-    for item in a.log or []:
-        name, sep, path = item.partition("=")
-        if not sep or not path:
-            from stlsynth.errors import UsageError
-
-            raise UsageError(f'--log needs ROW=PATH, e.g. --log unicycle_rho0.3=run.jsonl; got '
-                             f'"{item}".')
-        logs[name.strip()] = Path(path)
-    only: list[str] = []
-    for item in a.only or []:
-        only += [s.strip() for s in item.split(",") if s.strip()]
-    out = a.out or ROOT / ("docs/quick" if a.quick else "docs")
-    models = a.models or (out / "models" if a.quick else ROOT / "models")
-    compile_ = a.compile if a.compile is not None else (False if a.quick else None)
-    return Settings(
-        out=out, models=models, quick=a.quick, skip_train=a.skip_train,
-        only=tuple(only), seed=a.seed, iters=a.iters if a.iters is not None
-        else (1000 if a.quick else None),
-        n_val=_count(a.n_val, 2000 if a.quick else 10_000, "--n-val"),
-        n_risk=_count(a.n_risk, 20_000 if a.quick else 1_000_000, "--n-risk"),
-        n_traj=a.n_traj, betas=tuple(a.beta) if a.beta else BETAS, risk_seed=a.risk_seed,
-        traj_seed=a.traj_seed, workers=a.workers, compile=compile_,
-        log_every=a.log_every or (20 if a.quick else 100),
-        argv=list(sys.argv[1:] if argv is None else argv), logs=logs)
-
-
-def _count(value: float | None, default: int, what: str) -> int:
-    from stlsynth.errors import UsageError
-
-    if value is None:
-        return default
-    if value != int(value) or value < 1:
-        raise UsageError(f"{what} must be a positive whole number such as 10000 or 1e4; got "
-                         f"{value:g}.")
-    return int(value)
-
-
-def select_rows(only: tuple[str, ...]) -> list[Row]:
-    """The rows to run, in table order; :class:`UsageError` for an unknown name."""
-    from stlsynth.errors import UsageError, did_you_mean
-
-    for name in only:
-        if name not in ROWS:
-            raise UsageError(f'Unknown row "{name}".{did_you_mean(name, ROWS)} Choose from: '
-                             f"{', '.join(ROWS)}.")
-    return [r for r in ROWS.values() if not only or r.name in only]
-
-
-# ------------------------------------------------------------------------------- helpers
-
-def machine() -> dict:
-    """nproc, CPU model, memory and package versions of this machine."""
-    import numpy as np
-    import torch
-
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    nproc = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    mem = None
-    try:
-        mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    except (ValueError, OSError, AttributeError):
-        pass
-    from stlsynth import __version__
-
-    return {"nproc": nproc, "cpu": cpu, "memory_gib": round(mem, 1) if mem else None,
-            "torch_threads": torch.get_num_threads(), "python": platform.python_version(),
-            "torch": torch.__version__, "numpy": np.__version__, "stlsynth": __version__,
-            "platform": platform.platform()}
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def rel(path: Path) -> str:
-    """``path`` relative to the repository root when inside it (for tables and JSON)."""
-    try:
-        return str(Path(path).resolve().relative_to(ROOT))
-    except ValueError:
-        return str(path)
-
-
-def plain_options(options: dict) -> dict[str, Any]:
-    """Recorded options (lists from the model file) as :class:`TrainOptions` keywords."""
-    from stlsynth.train import TrainOptions
-
-    names = {f.name for f in fields(TrainOptions)}
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in options.items() if k in names}
-
-
-def model_path(row: Row, s: Settings) -> Path:
-    return (s.models if row.shipped else s.out / "baselines") / f"{row.name}.pt"
-
-
-def log_candidates(row: Row, s: Settings) -> list[Path]:
-    """Where a row's training log may be: this run's logs, else beside the model file."""
-    m = model_path(row, s)
-    return [s.out / "logs" / f"{row.name}.jsonl", m.with_suffix(".jsonl"),
-            m.with_name(m.stem + ".log.jsonl")]
-
-
-def row_options(row: Row, s: Settings) -> tuple[dict, str]:
-    """Training options of a row and where they came from (the recorded model file, or the
-    library defaults with the row's rho), with this run's overrides applied."""
-    from stlsynth.modelfile import load_model
-    from stlsynth.spec import load_spec
-    from stlsynth.train import make_options
-
-    src_row = ROWS[row.base] if row.base else row
-    # this run's model of the row, else the shipped one (--quick and --out keep the options
-    # of the shipped models and reduce only the budget)
-    recorded = next((p for p in (model_path(src_row, s), ROOT / "models" / f"{src_row.name}.pt")
-                     if p.is_file()), model_path(src_row, s))
-    if recorded.is_file():
-        opts, source = plain_options(load_model(recorded).options), f"recorded in {rel(recorded)}"
-    else:
-        opts = asdict(make_options(load_spec(ROOT / row.spec), rho=src_row.rho))
-        source = "library defaults"
-    opts["rho"] = src_row.rho
-    opts["method"] = row.method
-    opts.update(row.overrides)
-    if s.seed is not None:
-        opts["seed"] = s.seed
-    if s.iters is not None:
-        opts["iters"] = s.iters
-    if s.compile is not None:
-        opts["compile"] = s.compile
-    opts["validation_samples"] = s.n_val
-    return plain_options(opts), source
-
+from stlsynth.evaluate import training_options, validate_model  # noqa: E402
 
 # ------------------------------------------------------------------------------- stages
 
@@ -408,22 +152,6 @@ def missing_model_check(row: Row, s: Settings) -> None:
                          "at the folder that holds it.")
 
 
-def validate_model(model, n: int, seed: int) -> dict:
-    """Table I columns of a loaded model on ``n`` seeded scenarios (the library's
-    :func:`stlsynth.train.validate` on the model's own controller and CBF parameters)."""
-    from stlsynth.train import Problem, make_options, validate
-
-    opts = plain_options(model.options)
-    opts.update(compile=False, device="cpu")
-    prob = Problem(model.spec, make_options(model.spec, **opts))
-    theta = prob.theta_layout.flatten(dict(model.controller.named_parameters()))
-    phi = prob.phi_layout.flatten(dict(model.cbf.named_parameters()))
-    t0 = time.perf_counter()
-    metrics = validate(prob, theta, phi, n, seed)
-    metrics["seconds"] = time.perf_counter() - t0
-    return metrics
-
-
 def initial_model(row: Row, model):
     """The run's untrained starting point (same seed and options as the training): a
     :class:`TrainedModel` holding the freshly initialised controller of
@@ -431,7 +159,7 @@ def initial_model(row: Row, model):
     from stlsynth.modelfile import TrainedModel
     from stlsynth.train import Problem, make_options
 
-    opts = plain_options(model.options)
+    opts = training_options(model.options)
     opts.update(compile=False, device="cpu")
     prob = Problem(model.spec, make_options(model.spec, **opts))
     return TrainedModel(spec=model.spec, dynamics=prob.dynamics, controller=prob.controller,
@@ -455,8 +183,8 @@ def read_matching_log(row: Row, s: Settings, model) -> tuple[Path | None, dict, 
         except StlsynthError as exc:
             tried.append(f"{rel(cand)}: {exc.message}")
             continue
-        logged = plain_options(header.get("options", {}))
-        mine = plain_options(model.options)
+        logged = training_options(header.get("options", {}))
+        mine = training_options(model.options)
         keys = [k for k in mine if k not in ("validation_samples", "compile", "device")]
         differ = [k for k in keys if logged.get(k) != mine[k]]
         if records[-1]["iteration"] != model.extra.get("iterations", records[-1]["iteration"]):
@@ -631,319 +359,6 @@ def run_row(row: Row, s: Settings, rep: Reporter, untrained_done: set) -> dict:
              f"{v['E_robustness']:.4f}  satisfied {v['satisfied']:.2%}  -VaR "
              + " ".join(f"{lv['beta']:g}:{lv['rob_var']:.3f}" for lv in r["levels"]))
     return entry
-
-
-# ------------------------------------------------------------------------------- tables
-
-def _f(x: float | None, d: int = 4) -> str:
-    return "n/a" if x is None else f"{x:.{d}f}"
-
-
-def _cmp(mine: float, paper: float, d: int = 4) -> str:
-    diff = mine - paper
-    return f"meets ({diff:+.{d}f})" if diff >= 0 else f"**behind** ({diff:+.{d}f})"
-
-
-def _net(entry: dict) -> str:
-    from stlsynth.dynamics.registry import make
-
-    dyn = make(entry["dynamics"])
-    sizes = [dyn.n_states + 1, *entry["hidden"], dyn.n_controls, dyn.n_controls]
-    return f"[{','.join(map(str, sizes))}] {entry['activation']}"
-
-
-def _runtime(entry: dict) -> float | None:
-    m = entry.get("recorded_metrics") or {}
-    return m.get("runtime_s")
-
-
-def _iters(entry: dict) -> int | None:
-    m = entry.get("recorded_metrics") or {}
-    return m.get("iterations", entry["options"].get("iters"))
-
-
-def table_one(entries: list[dict]) -> list[str]:
-    lines = [
-        "| example | rho | source | net | iters | training time | E[perf] | E[J] | "
-        "E[robustness] | satisfied | vs paper |",
-        "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for e in entries:
-        v, p = e["validation"], e.get("paper")
-        label = e["dynamics"]
-        if e["method"] == "lagrangian":
-            label += f" (Lagrangian, w = {e['options'].get('multiplier') or 1.0:g})"
-        elif e["method"] == "paper":
-            label += " (--method paper: the paper's Algorithm 2)"
-        if p:
-            lines.append(f"| {label} | {e['rho']:g} | paper | {p['net']} | {p['iters']} | "
-                         f"{p['runtime_s']} s | {p['E_performance']:.4f} | {p['E_J']:.4f} | "
-                         f"{p['E_robustness']:.4f} | not given | |")
-        verdict = ""
-        if p:
-            verdict = (f"perf {_cmp(v['E_performance'], p['E_performance'], 2)}; "
-                       f"rob {_cmp(v['E_robustness'], p['E_robustness'])}")
-        rt = _runtime(e)
-        rt_text = "n/a" if rt is None else f"{rt:.0f} s"
-        if rt and p:
-            ratio = p["runtime_s"] / rt
-            rt_text += f" ({ratio:.1f}x faster)" if ratio >= 1 else f" ({1 / ratio:.1f}x slower)"
-        lines.append(f"| {label} | {e['rho']:g} | stlsynth | {_net(e)} | {_iters(e)} | "
-                     f"{rt_text} | {v['E_performance']:.4f} | "
-                     f"{v['E_J']:.4f} | {v['E_robustness']:.4f} | {v['satisfied']:.2%} | "
-                     f"{verdict} |")
-    return lines
-
-
-def table_three(e: dict) -> list[str]:
-    lines = [f"**{e['name']}** ({e['risk']['n']:,} scenarios, seed {e['risk']['seed']}, "
-             f"{e['risk']['seconds']:.1f} s)", "",
-             "| beta | paper -VaR | stlsynth -VaR | paper -CVaR | stlsynth -CVaR | "
-             f"-VaR bound ({e['risk']['confidence']:g} conf.) | vs paper (-VaR / -CVaR) |",
-             "|---|---|---|---|---|---|---|"]
-    paper = e.get("paper_risk") or {}
-    for lv in e["risk"]["levels"]:
-        pr = paper.get(str(lv["beta"]))
-        pv, pc = (pr["rob_var"], pr["rob_cvar"]) if pr else (None, None)
-        verdict = (f"{_cmp(lv['rob_var'], pv, 3)} / {_cmp(lv['rob_cvar'], pc, 3)}"
-                   if pr else "")
-        lines.append(f"| {lv['beta']:g} | {_f(pv, 3)} | {lv['rob_var']:.3f} | {_f(pc, 3)} | "
-                     f"{lv['rob_cvar']:.3f} | {_f(lv['rob_var_bound'], 3)} | {verdict} |")
-    viol = e["risk"]["violation"]
-    lines += ["", f"P(robustness < 0) = {viol['p']:.3g} ({viol['count']:,} of {viol['n']:,}; "
-              f"{viol['confidence']:g} Clopper-Pearson [{viol['ci_low']:.3g}, "
-              f"{viol['ci_high']:.3g}]); robustness mean {e['risk']['robustness_mean']:.4f}, "
-              f"min {e['risk']['robustness_min']:.4f}."]
-    return lines
-
-
-def _compare(base: dict, lag: dict) -> tuple[str, bool]:
-    """How a baseline compares with Algorithm 2: a phrase, and whether it matches or beats
-    Algorithm 2 on both safety (-VaR at every beta, violation probability) and performance."""
-    b_levels = {x["beta"]: x["rob_var"] for x in base["risk"]["levels"]}
-    l_levels = {x["beta"]: x["rob_var"] for x in lag["risk"]["levels"]}
-    common = [b for b in b_levels if b in l_levels]
-    worse = [b for b in common if l_levels[b] < b_levels[b]]
-    bp, lp = base["risk"]["violation"]["p"], lag["risk"]["violation"]["p"]
-    dperf = lag["validation"]["E_performance"] - base["validation"]["E_performance"]
-    if len(worse) == len(common) and lp >= bp:
-        safety = "less safe at every beta"
-    elif not worse and lp <= bp:
-        safety = "at least as safe at every beta"
-    else:
-        safety = (f"less safe at beta {', '.join(f'{b:g}' for b in worse)}, not at the others"
-                  if worse else "as safe by -VaR but with a higher violation probability")
-    matches = not worse and lp <= bp and dperf >= 0
-    return f"{safety}, E[perf] {dperf:+.2f}", matches
-
-
-def lagrangian_verdict(base: dict, lags: list[dict]) -> list[str]:
-    """What the baselines show, from the numbers: does some fixed multiplier match Algorithm 2
-    on safety and performance at once (then the paper's claim fails on this run)?"""
-    bv = base["validation"]
-    rho = base["rho"]
-    qkey = next((k for k in bv if k.startswith("J_q")), None)
-    cols = [base] + lags
-    head = ["Algorithm 2"] + [f"Lagrangian, w = {e['options'].get('multiplier', 1.0):g}"
-                              for e in lags]
-    lines = [
-        f"Same options, seed and budget ({_iters(base)} iterations) as {base['name']}, but the "
-        "fixed-multiplier objective E[perf] + w * E[J] of eq. (9), one Adam optimiser; the "
-        "returned iterate is chosen by the same keep-best rule.", "",
-        "| | " + " | ".join(head) + " |", "|---" * (len(cols) + 1) + "|"]
-
-    def row(label: str, fn) -> None:
-        lines.append(f"| {label} | " + " | ".join(fn(e) for e in cols) + " |")
-
-    row("E[perf]", lambda e: f"{e['validation']['E_performance']:.3f}")
-    row(f"E[J] (margin rho = {rho:g})", lambda e: f"{e['validation']['E_J']:.4f}")
-    if qkey and all(qkey in e["validation"] for e in cols):
-        row(qkey.replace("J_q", "J quantile "), lambda e: f"{e['validation'][qkey]:.4f}")
-    row("E[robustness]", lambda e: f"{e['validation']['E_robustness']:.4f}")
-    row("satisfied", lambda e: f"{e['validation']['satisfied']:.2%}")
-    row(f"P(violation), {base['risk']['n']:,} scenarios",
-        lambda e: f"{e['risk']['violation']['p']:.3g}")
-    for i, lv in enumerate(base["risk"]["levels"]):
-        row(f"-VaR {lv['beta']:g} / -CVaR {lv['beta']:g}",
-            lambda e, i=i: f"{e['risk']['levels'][i]['rob_var']:.3f} / "
-                           f"{e['risk']['levels'][i]['rob_cvar']:.3f}")
-    verdicts = [(e, *_compare(base, e)) for e in lags]
-    summary = "; ".join(f"w = {e['options'].get('multiplier', 1.0):g}: {text}"
-                        for e, text, _ in verdicts)
-    winners = [e for e, _, m in verdicts if m]
-    if winners:
-        ws = ", ".join(f"{e['options'].get('multiplier', 1.0):g}" for e in winners)
-        verdict = (f"**The paper's claim does not hold on this run**: the Lagrangian with "
-                   f"w = {ws} is at least as safe at every beta and at least as performant "
-                   f"as Algorithm 2 ({summary}).")
-    else:
-        verdict = ("**The paper's claim holds on this run**: no fixed multiplier tried gives "
-                   "a controller at least as safe (-VaR at every beta, violation probability) "
-                   f"and at least as performant as Algorithm 2 ({summary}).")
-    caveat = ("One seed per row, on stlsynth's trainer (multi-start, keep-best and Adam "
-              "shared by both methods), not the authors' code.")
-    return lines + ["", verdict + " " + caveat]
-
-
-def command_line(s: Settings) -> str:
-    return " ".join(["python benchmarks/reproduce_paper.py", *map(shlex.quote, s.argv)])
-
-
-def write_markdown(s: Settings, mach: dict, entries: list[dict], started: str,
-                   seconds: float) -> Path:
-    by = {e["name"]: e for e in entries}
-    cmd = command_line(s)
-    L = ["# stlsynth vs the paper: Table I, Table III and the figures", "",
-         "Generated by `benchmarks/reproduce_paper.py` (do not edit by hand; rerun it). "
-         "Paper: Hashemi et al., *Risk-Awareness in Learning Neural Controllers for Temporal "
-         "Logic Objectives*; its numbers are quoted from its Table I and Table III.", ""]
-    if s.quick:
-        L += ["> **Quick run**: reduced budget (iterations and samples); these numbers are a "
-              "smoke test of the pipeline, not the reproduction.", ""]
-    earlier = {}
-    for e in entries:
-        made = e.get("made_by") or {}
-        if made and made["command"] != cmd:
-            earlier.setdefault((made["command"], made["generated"]), []).append(e["name"])
-    L += ["## How this was made", "",
-          f"- command: `{cmd}` ({started}, {seconds:.0f} s in all)"]
-    L += [f"- rows {', '.join(names)} kept from an earlier run: `{c}` ({when})"
-          for (c, when), names in earlier.items()]
-    L += [
-          f"- machine: {mach['nproc']} cores (`nproc`), {mach['cpu']}, "
-          f"{mach['memory_gib']} GiB; {mach['platform']}",
-          f"- software: stlsynth {mach['stlsynth']}, torch {mach['torch']} "
-          f"({mach['torch_threads']} threads), numpy {mach['numpy']}, "
-          f"Python {mach['python']}",
-          f"- validation: {s.n_val:,} fresh seeded samples per model (the library's final "
-          "validation seed, independent of training); risk: "
-          f"{s.n_risk:,} scenarios, seed {s.risk_seed}; figures: {s.n_traj} trajectories, "
-          f"seed {s.traj_seed}",
-          "- E[perf] is the discounted reward over steps 1..20 (the spec's `over [1, 20]`, as "
-          "in the authors' code; the paper's eq. (2) says 0..H). Satisfied: robustness > 0.",
-          ""]
-    L += ["Each row on its own, with the CLI:", "", "```"]
-    for e in entries:
-        src = e["model"]
-        L.append(train_command(e))
-        L.append(f"stlsynth risk {src} --n {s.n_risk} --seed {s.risk_seed}")
-        L.append(f"stlsynth simulate {src} --n {s.n_traj} --seed {s.traj_seed} --plot "
-                 f"{e['name']}.png")
-    L += ["```", ""]
-    L += ["## Table I: training and validation", ""] + table_one(entries) + [""]
-    if any(not e["trained_here"] for e in entries):
-        L += ["Training times of models used as they are (`--skip-train`) are the ones recorded "
-              "in the model files.", ""]
-    L += ["Training times: wall-clock, stlsynth on the machine above (when other jobs share "
-          "its cores they are upper bounds), the paper's on the authors' machine (MATLAB). "
-          "Multi-start runs spend their first restarts x restart_iters iterations on several "
-          "initialisations and return the best validated iterate (keep-best); see the "
-          "options in `results.json`.", ""]
-    L += ["## Table III: risk (lower bounds on robustness)", "",
-          "-VaR_beta: at least a fraction beta of the scenarios have robustness >= -VaR; "
-          "-CVaR: the mean robustness of the worst (1 - beta) fraction. The bound column is "
-          "distribution-free: with the stated confidence, the *true* P(robustness >= bound) "
-          "is at least beta.", ""]
-    for e in entries:
-        L += table_three(e) + [""]
-    lags = [e for e in entries if e.get("baseline_of") == "unicycle_rho0.3_paper"]
-    if lags and "unicycle_rho0.3_paper" in by:
-        L += ["## The Lagrangian baseline (eq. 9) against Algorithm 2", ""]
-        L += lagrangian_verdict(by["unicycle_rho0.3_paper"], lags)
-        L += [""]
-    L += ["## Figures", ""]
-    out_dir = s.out.resolve()
-    for e in entries:
-        f = e["figures"]
-        for kind, caption in (
-                ("untrained", f"{e['dynamics']}, untrained controller "
-                 f"({UNTRAINED_FIGURE.get(e['dynamics'], '')})"),
-                ("trajectories", f"{e['name']} after training "
-                 f"({ROWS[e['name']].figure or 'baseline'})"),
-                ("tradeoff", f"{e['name']}: performance vs robustness over training "
-                 f"({ROWS[e['name']].tradeoff_figure or 'baseline'}; log axis)"),
-                ("betas", f"{e['name']}: disjunction weights over training "
-                 f"({ROWS[e['name']].betas_figure or 'not in the paper'})"),
-                ("risk", f"{e['name']}: robustness histogram of the risk run with -VaR/-CVaR"),
-                ("distributions", "unicycle, rho 0.3 vs 0.5: distributions of performance "
-                 "and robustness (Fig. 6)")):
-            if kind == "distributions" and e["name"] != "unicycle_rho0.5":
-                continue
-            restarts = int(e["options"].get("restarts", 1) or 1)
-            if kind in ("tradeoff", "betas") and restarts > 1:
-                r_it = int(e["options"]["restart_iters"])
-                caption += (f". Iterations 1..{restarts * r_it} are {restarts} starts of "
-                            f"{r_it} iterations each (multi-start); the best one continues")
-            best = (e.get("recorded_metrics") or {}).get("best_iteration")
-            if kind == "tradeoff" and best is not None and best != _iters(e):
-                caption += (f". The model is the iterate of iteration {best} (keep-best: the "
-                            "best validated one that keeps the margin), not the last")
-            if kind in f:
-                L += [f"**{caption}**", "",
-                      f"![{caption}]({os.path.relpath(ROOT / f[kind], out_dir)})", ""]
-            elif f"{kind}_missing" in f:
-                L += [f"**{caption}**: not drawn: {f[kind + '_missing']}.", ""]
-    L += ["## Where stlsynth stands", ""] + standing(entries) + [""]
-    path = s.out / "results.md"
-    path.write_text("\n".join(L), encoding="utf-8")
-    return path
-
-
-def standing(entries: list[dict]) -> list[str]:
-    """One bullet per row: which paper numbers stlsynth meets and where it is behind."""
-    out = []
-    for e in entries:
-        p, v = e.get("paper"), e["validation"]
-        if not p:
-            continue
-        behind = [k for k, mine, ref in (
-            ("E[perf]", v["E_performance"], p["E_performance"]),
-            ("E[robustness]", v["E_robustness"], p["E_robustness"])) if mine < ref]
-        pr = e.get("paper_risk") or {}
-        rb = [f"-VaR {lv['beta']:g}" for lv in e["risk"]["levels"]
-              if str(lv["beta"]) in pr and lv["rob_var"] < pr[str(lv["beta"])]["rob_var"]]
-        rb += [f"-CVaR {lv['beta']:g}" for lv in e["risk"]["levels"]
-               if str(lv["beta"]) in pr and lv["rob_cvar"] < pr[str(lv["beta"])]["rob_cvar"]]
-        if not behind and not rb:
-            out.append(f"- {e['name']}: meets or beats every paper number of Table I and "
-                       "Table III.")
-        else:
-            n_all = 2 + 2 * sum(str(lv["beta"]) in pr for lv in e["risk"]["levels"])
-            rest = "; meets the rest." if len(behind + rb) < n_all else " (every number compared)."
-            out.append(f"- {e['name']}: **behind the paper** on {', '.join(behind + rb)}{rest}")
-    return out
-
-
-def train_command(e: dict) -> str:
-    """The ``stlsynth train`` command line for a row's options (those the CLI exposes and
-    that differ from the library defaults)."""
-    from stlsynth.train import TrainOptions
-
-    defaults = TrainOptions()
-    opts = plain_options(e["options"])
-    flags = {"fresh_batch": ("--fresh-batch", "--fixed-batch"),
-             "bias_correction": ("--bias-correction", "--no-bias-correction"),
-             "keep_best": ("--keep-best", "--keep-last"), "compile": ("--compile",
-                                                                      "--no-compile")}
-    cli = {"rho", "tau", "iters", "batch", "lr", "lr_stl", "betas", "betas_stl", "reset_every",
-           "grad_perf", "grad_stl", "decide", "quantile", "hidden", "activation", "weights",
-           "method", "multiplier", "seed", "device", "dtype", "validation_samples"}
-    parts = ["stlsynth", "train", e["spec"]]
-    other = []
-    for k in sorted(opts):
-        v, d = opts[k], getattr(defaults, k)
-        if v == d and k not in ("rho", "seed", "iters"):
-            continue
-        if k in flags:
-            parts.append(flags[k][0] if v else flags[k][1])
-        elif k in cli and v is not None:
-            text = ",".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v) \
-                if isinstance(v, tuple) else (f"{v:g}" if isinstance(v, float) else str(v))
-            parts += [f"--{k.replace('_', '-')}", text]
-        else:
-            other.append(f"{k}={v!r}")
-    parts += ["--out", e["model"], "--log", f"{Path(e['model']).stem}.jsonl"]
-    line = " ".join(shlex.quote(p) for p in parts)
-    return line + (f"   # library-only options: {', '.join(other)}" if other else "")
 
 
 # ------------------------------------------------------------------------------- main

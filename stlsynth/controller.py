@@ -13,13 +13,13 @@ the batch and get every sample's gradient from one backward pass.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
 
-from stlsynth.errors import UsageError
+from stlsynth.checks import physical_memory
+from stlsynth.errors import UsageError, arg
 
 ACTIVATIONS = {
     "tanh": torch.tanh,
@@ -39,15 +39,7 @@ def _check_config(n_states: int, n_controls: int, hidden: Sequence[int], activat
         raise UsageError("A controller needs at least one state and one control.")
     if any(int(h) != h or h < 1 for h in hidden):
         raise UsageError(f"Hidden layer sizes must be positive integers, got {list(hidden)}. "
-                         "Give e.g. --hidden 5 or --hidden 16,16.")
-
-
-def _physical_memory() -> float:
-    """Bytes of RAM on this machine (inf where unknown)."""
-    try:
-        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):
-        return math.inf
+                         "Give sizes such as 5 or 16,16.")
 
 
 def parse_hidden(text: str) -> tuple[int, ...]:
@@ -85,14 +77,17 @@ class Controller(nn.Module):
         hidden = tuple(int(h) for h in hidden)
         _check_config(n_states, n_controls, hidden, activation)
         self.n_states, self.n_controls = n_states, n_controls
+        if not math.isfinite(float(time_scale)):
+            raise UsageError(f"time_scale must be a finite number, got {time_scale!r}: every "
+                             "action depends on it (the time input is k * time_scale).")
         self.hidden, self.activation, self.time_scale = hidden, activation, float(time_scale)
         self._act = ACTIVATIONS[activation]
         shapes = self.param_shapes(self.config())
         count = sum(math.prod(v) for v in shapes.values())
         too_big = UsageError(f"A controller with hidden sizes {list(hidden)} has {count:,} "
                              "weights, more than this machine can allocate. Choose smaller "
-                             "hidden sizes, e.g. --hidden 16,16.")
-        if count * torch.empty((), dtype=dtype).element_size() > _physical_memory():
+                             f"hidden sizes, e.g. {arg('hidden', '16,16')}.")
+        if count * torch.empty((), dtype=dtype).element_size() > physical_memory():
             raise too_big  # without asking the allocator, which can take seconds to refuse
         try:
             self.layers = nn.ModuleList(nn.Linear(w[1], w[0], dtype=dtype)

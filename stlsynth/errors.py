@@ -8,8 +8,45 @@ with status 2. Library code never prints.
 from __future__ import annotations
 
 import difflib
+import unicodedata
 from collections.abc import Iterable
 from dataclasses import dataclass
+
+#: How far a tab in a quoted source line advances (the caret below it is aligned to this).
+TAB_WIDTH = 4
+
+
+def printable(text: str, keep: str = "\n") -> str:
+    """``text`` safe to print on a terminal: control and format characters (escape codes,
+    bidirectional overrides, ...) other than those in ``keep`` are shown as ``\\x1b``,
+    ``\\u202e``, so a file name or spec text can never drive the terminal."""
+    if text.isprintable():
+        return text
+    out = []
+    for ch in text:
+        if ch in keep or ch == " " or unicodedata.category(ch) not in ("Cc", "Cf", "Zl", "Zp"):
+            out.append(ch)
+        else:
+            code = ord(ch)
+            out.append(f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}")
+    return "".join(out)
+
+
+def _display_line(text: str, column: int) -> tuple[str, int]:
+    """A source line as quoted under an error (tabs expanded, control characters escaped)
+    and the display column (0-based) of its 1-based ``column``."""
+    shown, where = [], 0
+    for i, ch in enumerate(text):
+        if i == column - 1:
+            where = len("".join(shown))
+        if ch == "\t":
+            width = TAB_WIDTH - len("".join(shown)) % TAB_WIDTH
+            shown.append(" " * width)
+        else:
+            shown.append(printable(ch, keep=""))
+    if column - 1 >= len(text):
+        where = len("".join(shown)) + (column - 1 - len(text))
+    return "".join(shown), where
 
 
 @dataclass(frozen=True, slots=True)
@@ -24,18 +61,51 @@ class SourcePos:
         return f"{self.line}:{self.column}"
 
 
+_ARG = "\x00"  # brackets an argument named by arg() inside a message
+
+
+def arg(name: str, value: object = None) -> str:
+    """A keyword argument named in an error message: the library shows ``name`` (or
+    ``name=value``), the CLI its flag ``--name`` (or ``--name value``), ``_`` as ``-``.
+
+        raise UsageError(f"{arg('n')} must be at least 1; use {arg('n', 100)}.")
+    """
+    text = name if value is None else f"{name}={value}"
+    return f"{_ARG}{text}{_ARG}"
+
+
+def _as_library(raw: str) -> str:
+    return raw.replace(_ARG, "")
+
+
+def _as_cli(raw: str) -> str:
+    parts = raw.split(_ARG)
+    for i in range(1, len(parts), 2):  # the bracketed ones
+        name, eq, value = parts[i].partition("=")
+        parts[i] = "--" + name.replace("_", "-") + (f" {value}" if eq else "")
+    return "".join(parts)
+
+
 class StlsynthError(Exception):
     """Base class of every user-facing error (exit status 2 on the CLI)."""
 
     exit_code = 2
 
     def __init__(self, message: str):
+        self._raw = message
+        message = _as_library(message)
         super().__init__(message)
         self.message = message
 
     def render(self, source: str | None = None, filename: str | None = None) -> str:
-        """The error as text for a person (no traceback)."""
+        """The error as text for a person (no traceback); arguments as keywords."""
         return self.message
+
+    def render_cli(self) -> str:
+        """The error as the CLI prints it: :meth:`render` with the keyword arguments named by
+        :func:`arg` spelled as the CLI's ``--flags``."""
+        raw = getattr(self, "_raw", self.message)
+        return _as_cli(raw) if _ARG in raw else self.render()
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,11 +122,12 @@ class Diagnostic:
         head = f"{where}:{self.pos.line}:{self.pos.column}: {self.message}"
         lines = (source or "").splitlines()
         if 1 <= self.pos.line <= len(lines):
-            text = lines[self.pos.line - 1]
+            raw = lines[self.pos.line - 1]
+            text, start = _display_line(raw, self.pos.column)
             width = 1
             if self.pos.end_column is not None and self.pos.end_column > self.pos.column:
-                width = self.pos.end_column - self.pos.column
-            caret = " " * (self.pos.column - 1) + "^" * width
+                width = max(_display_line(raw, self.pos.end_column)[1] - start, 1)
+            caret = " " * start + "^" * width
             return f"{head}\n    {text}\n    {caret}"
         return head
 
@@ -87,6 +158,25 @@ class UsageError(StlsynthError):
 
 class ModelFileError(StlsynthError):
     """A model file that is missing, truncated, foreign or unsafe to load."""
+
+
+class UntrustedCodeError(ModelFileError):
+    """A model file whose spec names a dynamics module or file, which was not imported."""
+
+    def __init__(self, path: object, name: str):
+        self.path, self.name = path, name
+        super().__init__(self._text("name the plugin (dynamics=...)",
+                                    "allow the model's own (trust_plugins=True)"))
+
+    def _text(self, name_it: str, trust_it: str) -> str:
+        return (f'Model file "{self.path}": its spec names dynamics "{self.name}", which is '
+                "Python code outside stlsynth and its installed plugins. Loading a model runs "
+                "no such code unless you ask for it, so nothing was imported. If you trust "
+                f"that code, {name_it} or {trust_it}.")
+
+    def render_cli(self) -> str:
+        return self._text(f"name the plugin (--dynamics {self.name})",
+                          "allow the model's own (--trust-plugins)")
 
 
 class TrainingError(StlsynthError):

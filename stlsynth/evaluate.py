@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stlsynth.errors import UsageError
+from stlsynth.checks import check_finite_scores
+from stlsynth.errors import UsageError, arg
 from stlsynth.spec import format_formula, load_spec
 from stlsynth.spec.model import Spec
 from stlsynth.traces import read_traces
@@ -60,13 +61,13 @@ def _chunked(fn, data: np.ndarray) -> np.ndarray:
     return np.concatenate(out)
 
 
-def _model_cbf(spec: Spec, model_path: str | Path):
+def _model_cbf(spec: Spec, model_path: str | Path, load_options: dict | None = None):
     from stlsynth.modelfile import load_model
 
-    model = load_model(model_path)
+    model = load_model(model_path, **(load_options or {}))
     if model.cbf is None:
         raise UsageError(f'Model file "{model_path}" stores no CBF parameters; evaluate with '
-                         "--smooth alone for the default ones.")
+                         f"{arg('smooth')} alone for the default ones.")
     if model.spec.states != spec.states:
         raise UsageError(f'Model file "{model_path}" was trained over the states '
                          f"{', '.join(model.spec.states)} ({model.spec.dynamics}), but this spec "
@@ -80,7 +81,8 @@ def _model_cbf(spec: Spec, model_path: str | Path):
 
 
 def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = None,
-             smooth: bool = False, model_path: str | Path | None = None) -> EvalResult:
+             smooth: bool = False, model_path: str | Path | None = None,
+             dynamics: str | None = None, trust_plugins: bool = False) -> EvalResult:
     """Exact (and optionally smooth) robustness of ``traces`` float ``[N, steps, n]``.
 
     Args:
@@ -92,7 +94,10 @@ def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = No
             from the seeded draw).
         model_path: take the smooth CBF's parameters from this trained model (implies
             ``smooth``).
+        dynamics, trust_plugins: how that model's plugin may load
+            (:func:`stlsynth.modelfile.load_model`).
     """
+    from stlsynth.semantics import nnf, satisfied
     from stlsynth.semantics.exact import exact_robustness
 
     data = np.asarray(traces, dtype=np.float64)
@@ -102,25 +107,76 @@ def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = No
         from stlsynth.semantics.smooth import SmoothCBF
 
         if model_path is not None:
-            cbf, source = _model_cbf(spec, model_path), f"model {model_path}"
+            cbf = _model_cbf(spec, model_path, {"dynamics": dynamics,
+                                                "trust_plugins": trust_plugins})
+            source = f"model {model_path}"
         else:
             cbf, source = SmoothCBF(spec), "default (beta = 1, lambda from seed 0)"
         cbf = cbf.double().eval()
         smooth_values = _chunked(cbf, data)
     labels = ids if ids is not None else tuple(str(i) for i in range(data.shape[0]))
+    constant = nnf.constant_value(spec) is not None  # spec true / false: +-inf is right
     for what, values in (("robustness", rob), ("smooth CBF value", smooth_values)):
-        if values is not None and np.isnan(values).any():
-            bad = np.flatnonzero(np.isnan(values))
-            raise UsageError(f"The {what} of trace {labels[bad[0]]} is NaN ({bad.size} trace"
-                             f"{'s' if bad.size > 1 else ''} in all): an expression of the spec "
-                             "is undefined there (log or sqrt of a negative number, 0/0, ...). "
-                             "Guard the expression, e.g. sqrt(abs(x)), or drop those traces.")
-    return EvalResult(spec, labels, rob, smooth_values, int((rob >= 0).sum()), source)
+        if values is not None:
+            check_finite_scores(values, what, "trace", labels, infinite_ok=constant)
+    return EvalResult(spec, labels, rob, smooth_values, int(satisfied(rob).sum()), source)
+
+
+def training_options(options: dict) -> dict:
+    """Training options as recorded in a model file (``TrainedModel.options``) as
+    :class:`stlsynth.train.TrainOptions` keywords (lists back to tuples; keys this
+    stlsynth does not know are dropped)."""
+    from dataclasses import fields
+
+    from stlsynth.train import TrainOptions
+
+    names = {f.name for f in fields(TrainOptions)}
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()
+            if k in names}
+
+
+def validate_model(model, n: int = 10_000, seed: int = 2_147_483_647, *,
+                   device: str = "cpu") -> dict[str, float]:
+    """The paper's Table I columns of a trained model on ``n`` seeded scenarios, computed
+    as training's own validation does (:func:`stlsynth.train.validate`) with the model's
+    controller and CBF parameters and its recorded options: ``samples``, ``seed``,
+    ``E_performance``, ``E_J``, ``E_robustness``, ``satisfied`` (fraction), ``J_q<q>``,
+    ``robustness_q0.05``, ``robustness_min`` and ``seconds``.
+
+    Args:
+        model: a :class:`~stlsynth.modelfile.TrainedModel` or a model file path (loaded
+            with :func:`~stlsynth.modelfile.load_model`'s defaults: no plugin code).
+        n: scenarios (scenario i depends only on ``(seed, i)``).
+        seed: scenario seed (default: the one training's final validation uses).
+        device: ``cpu`` or ``cuda[:N]``.
+    """
+    import time
+
+    from stlsynth.checks import check_count, check_seed
+    from stlsynth.modelfile import TrainedModel, load_model
+    from stlsynth.train import Problem, make_options, validate
+
+    n, seed = check_count(n, "n"), check_seed(seed)
+    if not isinstance(model, TrainedModel):
+        model = load_model(model)
+    if model.cbf is None:
+        raise UsageError(f'Model "{model.path}" stores no CBF parameters, so its J cannot be '
+                         "validated; give a model written by stlsynth train.")
+    opts = {**training_options(model.options), "compile": False, "device": device}
+    prob = Problem(model.spec, make_options(model.spec, **opts))
+    theta = prob.theta_layout.flatten(dict(model.controller.named_parameters()))
+    phi = prob.phi_layout.flatten(dict(model.cbf.named_parameters()))
+    t0 = time.perf_counter()
+    metrics = validate(prob, theta, phi, n, seed)
+    metrics["seconds"] = time.perf_counter() - t0
+    return metrics
 
 
 def evaluate_traces(spec_path: str | Path, traces_path: str | Path, *, smooth: bool = False,
-                    model_path: str | Path | None = None) -> EvalResult:
+                    model_path: str | Path | None = None, dynamics: str | None = None,
+                    trust_plugins: bool = False) -> EvalResult:
     """Load a spec and a trace file (.npy or .csv) and evaluate them (see :func:`evaluate`)."""
     spec = load_spec(spec_path)
     traces = read_traces(traces_path, spec)
-    return evaluate(spec, traces.data, ids=traces.ids, smooth=smooth, model_path=model_path)
+    return evaluate(spec, traces.data, ids=traces.ids, smooth=smooth, model_path=model_path,
+                    dynamics=dynamics, trust_plugins=trust_plugins)

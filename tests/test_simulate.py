@@ -9,12 +9,12 @@ import pytest
 import torch
 
 from stlsynth.errors import UsageError
-from stlsynth.modelfile import save_model
+from stlsynth.modelfile import is_model_file, save_model
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.semantics.reward import performance
-from stlsynth.simulate import fresh_controller, is_model_file, save_trajectories, simulate
+from stlsynth.simulate import fresh_controller, save_trajectories, simulate
 from stlsynth.spec import load_spec
-from stlsynth.traces import load_traces
+from stlsynth.traces import read_traces
 
 ROOT = Path(__file__).resolve().parents[1]
 UNI = ROOT / "specs" / "unicycle.stl"
@@ -69,7 +69,7 @@ def test_model_file_simulates_its_controller(tmp_path, uni):
 def test_save_npy_and_csv_round_trip_through_eval_reader(tmp_path, uni):
     for name in ("t.npy", "t.csv"):
         p = save_trajectories(uni, tmp_path / name)
-        back = load_traces(p, uni.spec)
+        back = read_traces(p, uni.spec).data
         assert back.shape == uni.trajectories.shape
         assert np.allclose(back, uni.trajectories, rtol=1e-7, atol=1e-7)
     with pytest.raises(UsageError, match=".npy or .csv"):
@@ -276,7 +276,7 @@ def test_too_many_trajectories_for_memory_are_refused_before_simulating(monkeypa
     import stlsynth.risk
 
     monkeypatch.setattr(stlsynth.risk, "memory_available", lambda device="cpu": 2**30)
-    with pytest.raises(UsageError, match=r"--n 100000000 keeps every trajectory .* Use --n \d+"):
+    with pytest.raises(UsageError, match=r"n=100000000 keeps every trajectory .* Use n=\d+"):
         simulate(UNI, n=10**8)
 
 

@@ -12,7 +12,15 @@ from rich.table import Table
 from rich.text import Text
 
 from stlsynth.cli.app import app
-from stlsynth.cli.common import console, emit_json, handle_errors
+from stlsynth.cli.common import (
+    DynamicsOpt,
+    TrustPluginsOpt,
+    console,
+    emit_json,
+    handle_errors,
+    refuse_inapplicable,
+)
+from stlsynth.errors import printable
 
 _YES, _NO = Text("yes", style="green"), Text("no", style="red")
 
@@ -24,11 +32,13 @@ class _Table(Table):
     def __init__(self, *args, title: str | None = None, caption: str | None = None, **kwargs):
         widest = max(len(title or ""), len(caption or ""))  # neither wraps in a slim table
         kwargs.setdefault("min_width", min(widest + 4, console.width))
-        super().__init__(*args, title=None if title is None else escape(title),
-                         caption=None if caption is None else escape(caption), **kwargs)
+        super().__init__(*args, title=None if title is None else escape(printable(title)),
+                         caption=None if caption is None else escape(printable(caption)),
+                         **kwargs)
 
     def add_row(self, *cells, **kwargs) -> None:
-        super().add_row(*(Text(c) if isinstance(c, str) else c for c in cells), **kwargs)
+        super().add_row(*(Text(printable(c)) if isinstance(c, str) else c for c in cells),
+                        **kwargs)
 
 
 SpecArg = Annotated[Path, typer.Argument(help="Spec file (.stl).", show_default=False)]
@@ -40,7 +50,7 @@ def check(spec: SpecArg, json: JsonOpt = False) -> None:
     """Parse and validate SPEC; print what it states (all errors at once, exit 2)."""
     with handle_errors():
         from stlsynth.spec import load_spec
-        from stlsynth.spec.summary import spec_summary
+        from stlsynth.summary import spec_summary
 
         summary = spec_summary(load_spec(spec))
         if json:
@@ -109,27 +119,41 @@ def eval_(
     model: Annotated[Path | None, typer.Option("--model", help="Take the smooth CBF's "
                                                "parameters from this trained model (implies "
                                                "--smooth).")] = None,
-    rows: Annotated[int, typer.Option("--rows", min=0, help="Traces shown in the table.")] = 20,
+    rows: Annotated[int | None, typer.Option("--rows", min=0, help="Traces shown in the table "
+                                              "(default 20; not with --json).")] = None,
+    dynamics_opt: DynamicsOpt = None,
+    trust_plugins: TrustPluginsOpt = False,
 ) -> None:
     """Exact robustness of recorded trajectories; satisfied means robustness >= 0."""
     with handle_errors():
         from stlsynth.evaluate import evaluate_traces
 
-        res = evaluate_traces(spec, traces, smooth=smooth, model_path=model)
+        if json:
+            refuse_inapplicable({"--rows": rows}, "--json output (it lists every trace)")
+        if model is None:
+            refuse_inapplicable({"--dynamics": dynamics_opt,
+                                 "--trust-plugins": trust_plugins or None},
+                                "eval without --model (no model file is loaded)")
+
+        res = evaluate_traces(spec, traces, smooth=smooth, model_path=model,
+                              dynamics=dynamics_opt, trust_plugins=trust_plugins)
         if json:
             emit_json(res.to_json())
             return
-        console.print(_eval_table(res, rows))
+        console.print(_eval_table(res, 20 if rows is None else rows))
         rob = res.robustness
         console.print(f"satisfied {res.satisfied} of {res.n} "
                       f"({100 * res.satisfied / res.n:.1f}%); robustness min {rob.min():.6g}, "
                       f"mean {rob.mean():.6g}, max {rob.max():.6g}", markup=False)
         if res.smooth is not None:
-            console.print(f"smooth CBF ({res.smooth_source}): mean {res.smooth.mean():.6g}",
+            console.print(f"smooth CBF ({printable(res.smooth_source)}): mean "
+                          f"{res.smooth.mean():.6g}",
                           markup=False)
 
 
 def _eval_table(res, rows: int) -> Table:
+    from stlsynth.semantics import satisfied
+
     shown = min(rows, res.n)
     title = f"{res.spec.filename}: robustness of {res.n} trace{'s' if res.n != 1 else ''}"
     caption = (f"first {shown} of {res.n} shown; --rows N or --json for more"
@@ -145,5 +169,5 @@ def _eval_table(res, rows: int) -> Table:
         cells = [res.ids[i], f"{r:.6g}"]
         if res.smooth is not None:
             cells.append(f"{float(res.smooth[i]):.6g}")
-        table.add_row(*cells, _YES if r >= 0 else _NO)
+        table.add_row(*cells, _YES if satisfied(r) else _NO)
     return table

@@ -8,7 +8,14 @@ from typing import Annotated
 import typer
 
 from stlsynth.cli.app import app
-from stlsynth.cli.common import console, emit_json, err_console, handle_errors
+from stlsynth.cli.common import (
+    DynamicsOpt,
+    TrustPluginsOpt,
+    console,
+    emit_json,
+    err_console,
+    handle_errors,
+)
 
 
 @app.command()
@@ -31,6 +38,8 @@ def risk(
     json_out: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
     plot: Annotated[Path | None, typer.Option(help="Write a robustness histogram with the "
                                               "VaR/CVaR lines (.png/.pdf/.svg).")] = None,
+    dynamics_opt: DynamicsOpt = None,
+    trust_plugins: TrustPluginsOpt = False,
 ) -> None:
     """Risk of a trained controller: VaR and CVaR of -robustness, exactly, in bounded memory."""
     with handle_errors():
@@ -38,7 +47,11 @@ def risk(
         from stlsynth.risk import DEFAULT_BETAS, estimate_risk
 
         if plot is not None:
-            check_plot_path(plot)
+            check_plot_path(plot, inputs=(model,))
+        if dynamics_opt is not None or trust_plugins:
+            from stlsynth.modelfile import load_model
+
+            model = load_model(model, dynamics=dynamics_opt, trust_plugins=trust_plugins)
         with _ProgressBar(enabled=err_console.is_terminal) as progress:
             report = estimate_risk(model, n=n, betas=tuple(beta) if beta else DEFAULT_BETAS,
                                    seed=seed, confidence=confidence, chunk=chunk,
@@ -97,9 +110,11 @@ def _print_report(r: dict) -> None:
     from rich.markup import escape
     from rich.table import Table
 
+    from stlsynth.errors import printable
+
     conf = r["confidence"]
-    t = Table(title=escape(f"risk of {r['model'] or 'model'}: {r['n']:,} scenarios, "
-                          f"seed {r['seed']}"))
+    t = Table(title=escape(printable(f"risk of {r['model'] or 'model'}: {r['n']:,} scenarios, "
+                          f"seed {r['seed']}")))
     for col in ("beta", "VaR", "CVaR", "-VaR", "-CVaR", f"VaR upper ({conf:g})"):
         t.add_column(col, justify="right")
     for lv in r["levels"]:
@@ -122,7 +137,7 @@ def _print_report(r: dict) -> None:
               f"{r['chunk']:,}, {r['workers']} worker(s), "
               f"{r['scenarios_per_second']:,.0f} scenarios/s)")
     if "plot" in r:
-        s.add_row("plot", escape(r["plot"]))
+        s.add_row("plot", escape(printable(r["plot"])))
     console.print(s)
     console.print("-VaR and -CVaR are lower bounds on robustness: P(robustness >= -VaR) >= "
                   "beta. The VaR upper bound holds for the true distribution with the stated "

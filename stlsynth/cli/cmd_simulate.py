@@ -8,7 +8,14 @@ from typing import Annotated
 import typer
 
 from stlsynth.cli.app import app
-from stlsynth.cli.common import console, emit_json, handle_errors
+from stlsynth.cli.common import (
+    DynamicsOpt,
+    TrustPluginsOpt,
+    console,
+    emit_json,
+    handle_errors,
+    refuse_inapplicable,
+)
 
 
 @app.command()
@@ -25,22 +32,30 @@ def simulate(
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
     hidden: Annotated[str | None, typer.Option(help="Hidden sizes of the fresh controller "
                                                "(spec only), e.g. 5 or 16,16.")] = None,
-    activation: Annotated[str, typer.Option(help="Activation of the fresh controller "
-                                            "(spec only).")] = "tanh",
+    activation: Annotated[str | None, typer.Option(help="Activation of the fresh controller "
+                                                   "(spec only; default tanh).")] = None,
+    dynamics_opt: DynamicsOpt = None,
+    trust_plugins: TrustPluginsOpt = False,
 ) -> None:
     """Simulate a trained model (or a spec with an untrained controller) in closed loop."""
     with handle_errors():
         from stlsynth.controller import parse_hidden
+        from stlsynth.modelfile import is_model_file
         from stlsynth.plots.common import check_plot_path
         from stlsynth.simulate import check_save_path, save_trajectories
         from stlsynth.simulate import simulate as run
 
+        model_only = {"--dynamics": dynamics_opt, "--trust-plugins": trust_plugins or None}
+        spec_only = {"--hidden": hidden, "--activation": activation}
+        refuse_inapplicable(spec_only if is_model_file(target) else model_only,
+                            "a model file" if is_model_file(target) else "a spec file")
         if plot is not None:
-            check_plot_path(plot)
+            check_plot_path(plot, inputs=(target,))
         if save is not None:
-            check_save_path(save)
+            check_save_path(save, inputs=(target, plot))
         res = run(target, n=n, seed=seed, device=device,
-                  hidden=parse_hidden(hidden) if hidden else None, activation=activation)
+                  hidden=parse_hidden(hidden) if hidden else None, activation=activation,
+                  dynamics=dynamics_opt, trust_plugins=trust_plugins)
         s = dict(res.summary)
         if save is not None:
             s["saved"] = str(save_trajectories(res, save))
@@ -55,13 +70,16 @@ def simulate(
 
 
 def _print_summary(s: dict) -> None:
+    from rich.markup import escape
     from rich.table import Table
 
-    t = Table(title=f"simulate: {s['source']['kind']} {s['source'].get('path') or ''}".strip(),
-              show_header=False)
+    from stlsynth.errors import printable
+
+    title = f"simulate: {s['source']['kind']} {s['source'].get('path') or ''}".strip()
+    t = Table(title=escape(printable(title)), show_header=False)
     t.add_column(style="bold")
     t.add_column()
-    t.add_row("dynamics", str(s["dynamics"]))
+    t.add_row("dynamics", escape(printable(str(s["dynamics"]))))
     t.add_row("trajectories", f"{s['n']} (seed {s['seed']}, horizon {s['horizon']})")
     t.add_row("satisfied", f"{s['satisfied_fraction']:.2%} ({s['violations']} violating)")
     t.add_row("robustness mean / min", f"{s['robustness_mean']:.4f} / {s['robustness_min']:.4f}")
@@ -70,7 +88,7 @@ def _print_summary(s: dict) -> None:
         t.add_row("performance mean", f"{s['performance_mean']:.4f} (reward over steps {a}..{b})")
     for key in ("saved", "plot"):
         if key in s:
-            t.add_row(key, s[key])
+            t.add_row(key, escape(printable(s[key])))
     console.print(t)
 
 
@@ -88,18 +106,25 @@ def dynamics(
             return
         from rich.markup import escape
 
+        from stlsynth.errors import printable
+
         for i, d in enumerate(infos):
-            status = "[red]cannot load[/]" if "error" in d else escape(d["doc"])
-            console.print(("\n" if i else "") + f"[bold]{escape(d['name'])}[/]: {status}",
-                          soft_wrap=False)
+            status = "[red]cannot load[/]" if "error" in d else escape(printable(d["doc"]))
+            console.print(("\n" if i else "") + f"[bold]{escape(printable(d['name']))}[/]: "
+                          f"{status}", soft_wrap=False)
             console.print(_plugin_rows(d))
 
 
 def _plugin_rows(d: dict):
     """A plugin's states, controls, parameters and default hidden sizes (or its load error)
     as an indented two-column grid (readable at 80 columns)."""
-    from rich.markup import escape
+    from rich.markup import escape as _escape
     from rich.table import Table
+
+    from stlsynth.errors import printable
+
+    def escape(text: str) -> str:
+        return _escape(printable(text))
 
     t = Table(show_header=False, box=None, padding=(0, 2), pad_edge=True)
     t.add_column(style="cyan", no_wrap=True)

@@ -1,7 +1,8 @@
 """Shared CLI plumbing: consoles, error reporting (exit 2), JSON output.
 
 Commands wrap their body in :func:`handle_errors`; library code raises
-:class:`~stlsynth.errors.StlsynthError` and never prints.
+:class:`~stlsynth.errors.StlsynthError` and never prints. Text that came from the user (file
+names, spec text) goes through :func:`~stlsynth.errors.printable` before it is printed.
 """
 
 from __future__ import annotations
@@ -12,13 +13,13 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.markup import escape
 
-from stlsynth.errors import StlsynthError
+from stlsynth.errors import StlsynthError, UsageError, printable
 
 console = Console()
 err_console = Console(stderr=True)
@@ -46,8 +47,8 @@ def handle_errors() -> Iterator[None]:
     except StlsynthError as exc:
         if STATE.debug:
             raise
-        err_console.print(f"[bold red]error:[/] {escape(exc.render())}", highlight=False,
-                          markup=True, soft_wrap=True)
+        err_console.print(f"[bold red]error:[/] {escape(printable(exc.render_cli()))}",
+                          highlight=False, markup=True, soft_wrap=True)
         raise typer.Exit(exc.exit_code) from None
     except KeyboardInterrupt:
         err_console.print("[yellow]interrupted[/]")
@@ -56,10 +57,32 @@ def handle_errors() -> Iterator[None]:
         if STATE.debug:
             raise
         err_console.print(f"[bold red]internal error:[/] {escape(type(exc).__name__)}: "
-                          f"{escape(str(exc))}. This is a bug in stlsynth; rerun with --debug "
-                          "for the traceback and report it.", highlight=False, markup=True,
-                          soft_wrap=True)
+                          f"{escape(printable(str(exc)))}. This is a bug in stlsynth; rerun "
+                          "with --debug for the traceback and report it.", highlight=False,
+                          markup=True, soft_wrap=True)
         raise typer.Exit(1) from None
+
+
+#: ``--dynamics`` and ``--trust-plugins`` of every command that loads a model file.
+DynamicsOpt = Annotated[str | None, typer.Option(
+    "--dynamics", help="The dynamics plugin to use (e.g. path/to/file.py:Class) instead of "
+    "the one the model's spec names. Loading a model imports no module or file it names "
+    "unless you name it here or pass --trust-plugins.")]
+TrustPluginsOpt = Annotated[bool, typer.Option(
+    "--trust-plugins", help="Let the model's spec import the dynamics module or file it "
+    "names (that code runs; only for models you trust).")]
+
+
+def refuse_inapplicable(options: dict[str, Any], target: str) -> None:
+    """:class:`UsageError` naming the ``--flags`` among ``options`` (flag -> value, None
+    when not given) that were given although they do not apply to ``target`` (e.g.
+    ``"a model file"``)."""
+    given = [flag for flag, value in options.items() if value is not None]
+    if given:
+        names = " and ".join(given)
+        verb, it = ("does", "it") if len(given) == 1 else ("do", "they")
+        raise UsageError(f"{names} {verb} not apply to {target}, so {it} would be ignored. "
+                         f"Leave out {names}.")
 
 
 def _clean(obj: Any) -> Any:

@@ -25,9 +25,6 @@ from stlsynth.spec.parser import MAX_DEPTH, TOO_DEEP
 RESERVED = frozenset({"F", "G", "U", "in", "true", "false"})
 WEIGHT_FORMS = ("squared", "softmax")
 
-_MATH = {"exp": math.exp, "log": math.log, "sqrt": math.sqrt, "sin": math.sin,
-         "cos": math.cos, "tan": math.tan, "tanh": math.tanh, "abs": abs,
-         "min": min, "max": max}
 _SINGLE = {ast.DynamicsDecl: "dynamics", ast.SignalsDecl: "signals", ast.HorizonDecl: "horizon",
            ast.RewardDecl: "reward", ast.WeightsDecl: "weights", ast.SpecDecl: "spec"}
 
@@ -35,27 +32,28 @@ _SINGLE = {ast.DynamicsDecl: "dynamics", ast.SignalsDecl: "signals", ast.Horizon
 def needed_steps(formula: ast.Formula) -> int:
     """The last step (from 0) that ``formula`` looks at; references must be inlined.
 
-    Predicates need 0; ``F/G[a,b] phi`` need ``b + need(phi)``; ``l U[a,b] r`` needs
-    ``max(b - 1 + need(l), b + need(r))`` (``l`` is looked at on steps ``t .. t+b-1`` only,
-    so ``U[0,0]`` needs ``need(r)``);
-    Boolean operators take the maximum. Agrees with ``stlsynth.semantics.nnf.horizon``.
+    The one definition is :func:`stlsynth.spec.nnf.horizon` of the normalised formula (what
+    the semantics evaluate): predicates need 0; ``F/G[a,b] phi`` need ``b + need(phi)``;
+    ``l U[a,b] r`` needs ``max(b - 1 + need(l), b + need(r))``; Boolean operators take the
+    maximum; ``true``/``false`` fold away first, so ``G[0,5] true`` needs 0 (no step is
+    looked at).
     """
-    match formula:
-        case ast.BoolConst() | ast.Compare() | ast.InRegion():
-            return 0
-        case ast.Not(arg=arg):
-            return needed_steps(arg)
-        case ast.And(args=args) | ast.Or(args=args):
-            return max(needed_steps(a) for a in args)
-        case ast.Implies(left=left, right=right):
-            return max(needed_steps(left), needed_steps(right))
-        case ast.Eventually(b=b, arg=arg) | ast.Always(b=b, arg=arg):
-            return b + needed_steps(arg)
-        case ast.Until(b=b, left=left, right=right):
-            if b == 0:  # U[0,0] is just its right side: the left is never looked at
-                return needed_steps(right)
-            return max(b - 1 + needed_steps(left), b + needed_steps(right))
-    raise TypeError(f"needed_steps: not an inlined formula: {formula!r}")
+    from stlsynth.spec import nnf
+
+    return nnf.horizon(nnf.to_nnf(formula, _AnyRegion()))
+
+
+class _AnyRegion(dict):
+    """Every name is a region (for :func:`needed_steps`, only the steps count)."""
+
+    def __missing__(self, name: str) -> Region:
+        return Region(name, ast.Num(0.0))
+
+    def __contains__(self, name: object) -> bool:
+        return True
+
+    def __bool__(self) -> bool:  # to_nnf's "regions or {}" must keep it
+        return True
 
 
 def _line(pos: SourcePos | None) -> str:
@@ -74,10 +72,17 @@ class _EvalError(Exception):
         self.message = message
 
 
+_OVERFLOW = ("{what} overflows: its value is too large for a floating-point number (beyond "
+             "about 1.8e308). Use smaller numbers.")
+
+
 class _Checker:
-    def __init__(self, specfile: ast.SpecFile, base_dir: Path | None):
+    def __init__(self, specfile: ast.SpecFile, base_dir: Path | None, allow_code: bool = True,
+                 dynamics: str | None = None):
         self.specfile = specfile
         self.base_dir = base_dir
+        self.allow_code = allow_code
+        self.dynamics_override = dynamics
         self.diags: list[Diagnostic] = []
         self.states: tuple[str, ...] = ()
         self.states_known = True
@@ -259,29 +264,27 @@ class _Checker:
             case ast.BinOp(op=op, left=left, right=right):
                 a, b = self._eval(left), self._eval(right)
                 try:
-                    if op == "+":
-                        return a + b
-                    if op == "-":
-                        return a - b
-                    if op == "*":
-                        return a * b
-                    if op == "/":
-                        return a / b
-                    value = a ** b
+                    value = ast.BINARY_OPS[op](a, b)
                     if isinstance(value, complex):
                         raise ValueError("a negative number to a fractional power")
                     return float(value)
                 except ZeroDivisionError:
                     raise _EvalError(expr.pos, "Division by zero in a constant expression."
                                      ) from None
-                except (OverflowError, ValueError) as exc:
+                except OverflowError:
+                    raise _EvalError(expr.pos, _OVERFLOW.format(what="This constant "
+                                                                     "expression")) from None
+                except ValueError as exc:
                     raise _EvalError(expr.pos, f"Cannot evaluate this constant expression "
                                                f"({exc}).") from None
             case ast.Call(func=func, args=args):
                 values = [self._eval(a) for a in args]
                 try:
-                    return float(_MATH[func](*values))
-                except (OverflowError, ValueError) as exc:
+                    return float(ast.FUNCTION_TABLE[func][1](*values))
+                except OverflowError:
+                    raise _EvalError(expr.pos, _OVERFLOW.format(what=f'"{func}" here')
+                                     ) from None
+                except ValueError as exc:
                     raise _EvalError(expr.pos, f'Cannot evaluate "{func}" here ({exc}).'
                                      ) from None
         raise TypeError(f"not an expression: {expr!r}")
@@ -466,20 +469,33 @@ class _Checker:
             raise SpecError([self.diags[i] for i in order], source, filename)
         return Spec(
             source=source, filename=filename, dynamics=self.dynamics_name, states=self.states,
-            horizon=horizon, needed_steps=needed_steps(formula), formula=formula,
+            horizon=horizon, needed_steps=needed_steps(formula),
+            formula=formula,
             consts=MappingProxyType(dict(self.consts)),
             regions=MappingProxyType(dict(self.regions)), init=tuple(init),
             params=tuple(params), fixed_params=MappingProxyType(fixed), reward=reward,
             weights=weights)
 
     def _shallow(self, decl: ast.Decl, formula: ast.Formula | None) -> ast.Formula | None:
-        """``formula`` (named formulas inlined) if it nests at most MAX_DEPTH levels, else
-        None and an error at ``decl``: everything downstream recurses over the tree."""
-        if formula is None or ast_depth(formula) <= MAX_DEPTH:
+        """``formula`` (named formulas inlined) if it nests at most MAX_DEPTH levels and
+        has at most MAX_NODES nodes written out, else None and an error at ``decl``:
+        everything downstream walks the written-out tree."""
+        if formula is None:
             return formula
-        self.err(decl.pos, "This formula, with the named formulas it uses written out, "
-                           + TOO_DEEP.format(depth=MAX_DEPTH))
-        return None
+        depth, size = ast_extent(formula)
+        if depth > MAX_DEPTH:
+            self.err(decl.pos, "This formula, with the named formulas it uses written out, "
+                               + TOO_DEEP.format(depth=MAX_DEPTH))
+            return None
+        if size > MAX_NODES:
+            shown = f"{size:,}" if size < 10**15 else f"about 10^{len(str(size)) - 1}"
+            self.err(decl.pos, "This formula, with the named formulas it uses written out, "
+                               f"has {shown} operators and operands, more than the "
+                               f"{MAX_NODES:,} stlsynth evaluates (a named formula used twice "
+                               "is written out twice, so a chain of f2 = f1 & f1 doubles per "
+                               "line). Simplify it.")
+            return None
+        return formula
 
     def _states(self, dyn, sig) -> None:
         if dyn is not None and sig is not None:
@@ -487,14 +503,21 @@ class _Checker:
             self.err(later.pos, 'A spec declares either "dynamics" (a control problem) or '
                                 '"signals" (monitoring recorded traces), not both. Remove one.')
         if dyn is not None:
+            from stlsynth.dynamics.registry import UntrustedPluginError, lookup
+
+            # A plugin named by the caller replaces the spec's (and may be code: they named it).
+            name, base = ((self.dynamics_override, None) if self.dynamics_override is not None
+                          else (dyn.name, self.base_dir))
             try:
-                from stlsynth.dynamics.registry import lookup
-                cls = lookup(dyn.name, self.base_dir)
+                cls = lookup(name, base, allow_code=self.allow_code
+                             or self.dynamics_override is not None)
+            except UntrustedPluginError:
+                raise  # a refusal to run code, not a fault of the spec text
             except UsageError as exc:
                 self.err(dyn.pos, exc.message)
                 self.states_known = False
                 return
-            self.dynamics_name = dyn.name
+            self.dynamics_name = name
             self.states = tuple(cls.state_names)
             self.plugin_params = dict(cls.params)
             bad = [s for s in self.states if s in RESERVED or s in ast.BUILTIN_CONSTANTS]
@@ -657,7 +680,10 @@ class _Checker:
         return Reward(d.expr, discount, start, end)
 
     def _fits(self, d: ast.SpecDecl, formula: ast.Formula, horizon: int) -> None:
-        need = needed_steps(formula)
+        try:
+            need = needed_steps(formula)
+        except UsageError:
+            return  # an unknown region: already reported where it is used
         if horizon >= 1 and need > horizon:
             self.err(d.formula.pos or d.pos,
                      f"The formula looks at steps up to {need} but the horizon is {horizon}. "
@@ -666,6 +692,37 @@ class _Checker:
 
 #: The longest horizon a spec may declare (steps).
 MAX_HORIZON = 1_000_000
+
+
+#: The most nodes a formula may have with its named formulas written out.
+MAX_NODES = 100_000
+
+
+def ast_extent(node: object) -> tuple[int, int]:
+    """``(depth, size)`` of an AST with shared subtrees (named formulas inlined by
+    reference) written out: levels and node count of the full tree, computed once per
+    distinct node object (linear in the shared graph, not in the written-out tree)."""
+    memo: dict[int, tuple[int, int]] = {}
+    stack: list[tuple[object, bool]] = [(node, False)]
+    while stack:
+        item, expanded = stack.pop()
+        if id(item) in memo:
+            continue
+        fields = getattr(item, "__dataclass_fields__", None)
+        if fields is None:
+            memo[id(item)] = (0, 0)
+            continue
+        children = [child for name in fields if name != "pos"
+                    for child in (getattr(item, name) if isinstance(getattr(item, name), tuple)
+                                  else (getattr(item, name),))]
+        if expanded:
+            parts = [memo[id(c)] for c in children]
+            memo[id(item)] = (1 + max((d for d, _ in parts), default=0),
+                              1 + sum(n for _, n in parts))
+        else:
+            stack.append((item, True))
+            stack.extend((c, False) for c in children if id(c) not in memo)
+    return memo[id(node)]
 
 
 def ast_depth(node: object) -> int:
@@ -686,16 +743,23 @@ def ast_depth(node: object) -> int:
 
 
 def check_spec(specfile: ast.SpecFile, source: str = "", filename: str | None = None,
-               base_dir: str | Path | None = None) -> Spec:
+               base_dir: str | Path | None = None, *, allow_code: bool = True,
+               dynamics: str | None = None) -> Spec:
     """Validate a parsed spec and build the :class:`~stlsynth.spec.model.Spec`.
 
     Args:
         specfile: the parsed file.
         source, filename: the text and its name, for error rendering and ``Spec.source``.
         base_dir: where relative ``dynamics path/file.py:Name`` resolve (the spec's folder).
+        allow_code: whether the spec's ``dynamics`` line may import a module or file; False
+            accepts only installed plugins (how a model file's stored spec is checked).
+        dynamics: a plugin name chosen by the caller, used instead of the ``dynamics`` line
+            (it may import code: the caller named it); it resolves against the working
+            directory and becomes ``Spec.dynamics``.
 
     Raises:
         SpecError: every fault found, each with its position.
+        UntrustedPluginError: the ``dynamics`` line names code and ``allow_code`` is False.
     """
     base = Path(base_dir) if base_dir is not None else None
-    return _Checker(specfile, base).run(source, filename)
+    return _Checker(specfile, base, allow_code, dynamics).run(source, filename)
