@@ -8,7 +8,7 @@ import pytest
 
 import stlsynth
 
-MODEL = Path(__file__).resolve().parents[1] / "models" / "unicycle_rho0.3.pt"
+MODEL = Path(__file__).resolve().parents[1] / "models" / "unicycle_rho0.3_paper.pt"
 
 
 def test_validate_model_agrees_with_simulate_on_the_same_scenarios():
