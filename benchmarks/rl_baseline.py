@@ -1,0 +1,315 @@
+"""PPO (stable-baselines3) on the stlsynth Gymnasium environment against ``stlsynth train``.
+
+    python benchmarks/rl_baseline.py run --problem unicycle --seed 0 --multiples 0.25,0.5,1,2,5,10
+    python benchmarks/rl_baseline.py report    # markdown tables, docs/figures/rl_baseline.png
+    python benchmarks/rl_baseline.py bench-env # seconds for 1e5 scenarios x H steps
+
+``run`` trains PPO with stable-baselines3's default hyperparameters (MlpPolicy 64x64,
+n_steps 2048, batch 64, 10 epochs, lr 3e-4) except ``gamma = 1`` (the spec's reward already
+carries its discount; REFERENCE.md's measurement used the same), 8 environments, one torch
+thread, on :class:`stlsynth.gym.SpecVectorEnv` with 8 episodes stepped as one tensor op
+(:class:`SB3Adapter`: the same MDP as 8 :class:`stlsynth.gym.SpecEnv`, without 8 Python
+round trips per step). The training clock stops while the policy is evaluated: at each
+multiple of the budget (``--budget``, default the ``runtime_s`` recorded in the problem's
+shipped model, i.e. the wall clock of the ``stlsynth train`` that produced it) the
+deterministic policy runs on ``--eval-n`` fresh scenarios (seed ``EVAL_SEED``, the same
+scenarios for every run and for the stlsynth controller). PPO's schedule does not depend on
+the total budget (constant learning rate), so the 1x point of a 10x run is a 1x run.
+
+``report`` evaluates the shipped models (models/*.pt) on the same scenarios through the same
+vector env (their raw outputs unclipped, as in ``stlsynth simulate``), reads every run file,
+prints the tables of docs/rl-baseline.md and draws satisfied fraction against wall time.
+Run it through /work/bin/heavy (timings): ``heavy python benchmarks/rl_baseline.py run ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+RUNS = ROOT / "docs" / "rl_baseline_runs"
+FIGURE = ROOT / "docs" / "figures" / "rl_baseline.png"
+EVAL_SEED = 20261215
+PROBLEMS = {  # spec, the shipped stlsynth model it is compared with, raw-action bound
+    "unicycle": ("specs/unicycle.stl", "models/unicycle_rho0.3.pt", 10.0),
+    "quadrotor": ("specs/quadrotor.stl", "models/quadrotor_rho0.1.pt", 30.0),
+}
+
+
+def _sb3():
+    try:
+        import stable_baselines3
+        from stable_baselines3.common.vec_env import VecEnv
+    except ModuleNotFoundError:
+        raise SystemExit("benchmarks/rl_baseline.py needs stable-baselines3: "
+                         "pip install 'stlsynth[rl]'.") from None
+    return stable_baselines3, VecEnv
+
+
+def make_adapter(spec: str, num_envs: int, robustness_weight: float, action_bound: float):
+    """An SB3 ``VecEnv`` over :class:`stlsynth.gym.SpecVectorEnv` (SB3's autoreset: the
+    terminal observation goes to ``infos[i]["terminal_observation"]``)."""
+    from stlsynth.gym import SpecVectorEnv
+
+    _, VecEnv = _sb3()
+
+    class SB3Adapter(VecEnv):
+        def __init__(self):
+            self.venv = SpecVectorEnv(spec, num_envs, robustness_weight=robustness_weight,
+                                      action_bound=action_bound)
+            super().__init__(num_envs, self.venv.single_observation_space,
+                             self.venv.single_action_space)
+            self._actions = None
+
+        def reset(self):
+            seed = self._seeds[0] if getattr(self, "_seeds", None) else None
+            obs, _ = self.venv.reset(seed=seed)
+            self._reset_seeds()
+            return obs
+
+        def step_async(self, actions):
+            self._actions = np.asarray(actions, dtype=np.float32)
+
+        def step_wait(self):
+            obs, reward, term, trunc, info = self.venv.step(self._actions)
+            dones = term | trunc
+            infos = [{} for _ in range(self.num_envs)]
+            if dones.all():
+                for i in range(self.num_envs):
+                    infos[i] = {"terminal_observation": obs[i], "TimeLimit.truncated": False,
+                                "robustness": float(info["robustness"][i])}
+                obs, _ = self.venv.reset()
+            return obs, reward.astype(np.float32), dones, infos
+
+        def close(self):
+            pass
+
+        def get_attr(self, attr_name, indices=None):
+            return [getattr(self.venv, attr_name)] * len(self._idx(indices))
+
+        def set_attr(self, attr_name, value, indices=None):
+            setattr(self.venv, attr_name, value)
+
+        def env_method(self, method_name, *args, indices=None, **kwargs):
+            return [getattr(self.venv, method_name)(*args, **kwargs)] * len(self._idx(indices))
+
+        def env_is_wrapped(self, wrapper_class, indices=None):
+            return [False] * len(self._idx(indices))
+
+        def _idx(self, indices):
+            if indices is None:
+                return range(self.num_envs)
+            return [indices] if isinstance(indices, int) else list(indices)
+
+    return SB3Adapter()
+
+
+def evaluate(policy, spec: str, n: int, robustness_weight: float, action_bound: float,
+             seed: int = EVAL_SEED, chunk: int = 100_000) -> dict:
+    """Run ``policy(obs [M, n+1] float32, k) -> raw actions [M, m]`` on ``n`` scenarios of the
+    vector env (``chunk`` at a time, chunk c reset with seed ``seed + c``); satisfied
+    fraction, E[perf], E[robustness] and -VaR_0.99 (stlsynth.risk, exact)."""
+    from stlsynth.gym import SpecVectorEnv
+    from stlsynth.risk import RiskAccumulator, tail_capacity, var_cvar
+
+    acc = RiskAccumulator(tail_capacity(n, [0.99], 0.95))
+    perf, rob = [], []
+    t0 = time.perf_counter()
+    for c, start in enumerate(range(0, n, chunk)):
+        m = min(chunk, n - start)
+        env = SpecVectorEnv(spec, m, robustness_weight=robustness_weight,
+                            action_bound=action_bound)
+        obs, _ = env.reset(seed=seed + c)
+        for k in range(env.episodes.horizon):
+            with torch.no_grad():
+                obs, _, _, _, info = env.step(policy(obs, k))
+        rob.append(info["robustness"])
+        perf.append(info["performance"])
+        acc.update(info["robustness"])
+    rob_all, perf_all = np.concatenate(rob), np.concatenate(perf)
+    risk = var_cvar(acc, [0.99])[0]
+    return {"n": n, "satisfied": float((rob_all >= 0).mean()),
+            "E_performance": float(perf_all.mean()), "E_robustness": float(rob_all.mean()),
+            "rob_var_0.99": float(risk.rob_var), "robustness_min": float(rob_all.min()),
+            "eval_s": time.perf_counter() - t0}
+
+
+def ppo_policy(model):
+    return lambda obs, k: model.predict(obs, deterministic=True)[0]
+
+
+def stlsynth_policy(controller):
+    return lambda obs, k: controller(torch.from_numpy(obs[:, :-1]), k)
+
+
+def run(args) -> None:
+    sb3, _ = _sb3()
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from stlsynth.modelfile import load_model
+
+    torch.set_num_threads(1)
+    spec, model_path, bound = PROBLEMS[args.problem]
+    bound = args.action_bound or bound
+    budget = args.budget or float(load_model(ROOT / model_path).metrics["runtime_s"])
+    marks = sorted(float(m) for m in args.multiples.split(","))
+    out = Path(args.out or RUNS / f"{args.problem}_seed{args.seed}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    record = {"problem": args.problem, "seed": args.seed, "budget_s": budget,
+              "robustness_weight": args.robustness_weight, "action_bound": bound,
+              "num_envs": args.num_envs, "gamma": 1.0, "eval_n": args.eval_n,
+              "eval_seed": EVAL_SEED, "sb3": sb3.__version__, "torch": torch.__version__,
+              "points": []}
+
+    class Budget(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.start = time.perf_counter()
+            self.paused = 0.0
+            self.next = 0
+
+        def _on_step(self) -> bool:
+            elapsed = time.perf_counter() - self.start - self.paused
+            if elapsed < marks[self.next] * budget:
+                return True
+            t = time.perf_counter()
+            res = evaluate(ppo_policy(self.model), ROOT / spec, args.eval_n,
+                           args.robustness_weight, bound)
+            res.update(multiple=marks[self.next], train_s=elapsed,
+                       env_steps=int(self.num_timesteps))
+            record["points"].append(res)
+            out.write_text(json.dumps(record, indent=1))
+            print(json.dumps(res), flush=True)
+            self.paused += time.perf_counter() - t
+            self.next += 1
+            return self.next < len(marks)
+
+    venv = make_adapter(str(ROOT / spec), args.num_envs, args.robustness_weight, bound)
+    model = sb3.PPO("MlpPolicy", venv, gamma=1.0, seed=args.seed, device="cpu", verbose=0)
+    model.learn(total_timesteps=10**12, callback=Budget())
+    print(f"wrote {out}")
+
+
+def report(args) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from stlsynth.modelfile import load_model
+
+    torch.set_num_threads(1)
+    runs = [json.loads(p.read_text()) for p in sorted(RUNS.glob("*.json"))]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, (problem, (spec, model_path, bound)) in zip(axes, PROBLEMS.items(), strict=True):
+        mine = [r for r in runs if r["problem"] == problem]
+        weight = mine[0]["robustness_weight"] if mine else args.robustness_weight
+        trained = load_model(ROOT / model_path)
+        ref = evaluate(stlsynth_policy(trained.controller), ROOT / spec, args.eval_n, weight,
+                       bound)
+        rt = float(trained.metrics["runtime_s"])
+        print(f"\n### {problem}: stlsynth {model_path} (method {trained.options.get('method')},"
+              f" stlsynth {trained.versions.get('stlsynth')}, trained {trained.created}, "
+              f"train runtime {rt:.0f} s)\n")
+        print("| method | seed | budget | wall s | env steps | satisfied | E[perf] | "
+              "E[rob] | -VaR_0.99 |\n|---|---|---|---|---|---|---|---|---|")
+        print(f"| stlsynth train ({trained.options.get('method')}) | {trained.seed} | 1x | "
+              f"{rt:.0f} | - | {ref['satisfied']:.4%} | {ref['E_performance']:.2f} | "
+              f"{ref['E_robustness']:.3f} | {ref['rob_var_0.99']:.3f} |")
+        for r in mine:
+            for p in r["points"]:
+                print(f"| PPO | {r['seed']} | {p['multiple']:g}x | {p['train_s']:.0f} | "
+                      f"{p['env_steps']:,} | {p['satisfied']:.4%} | {p['E_performance']:.2f} | "
+                      f"{p['E_robustness']:.3f} | {p['rob_var_0.99']:.3f} |")
+            ax.plot([p["train_s"] for p in r["points"]], [p["satisfied"] for p in r["points"]],
+                    "o-", alpha=0.8, label=f"PPO seed {r['seed']}")
+        ax.plot([rt], [ref["satisfied"]], "k*", ms=14, label="stlsynth train (shipped model)")
+        ax.set_xscale("log")
+        ax.set_xlabel("training wall time [s] (1 CPU thread)")
+        ax.set_ylabel(f"satisfied fraction ({args.eval_n:,} scenarios)")
+        ax.set_title(f"{problem} (stlsynth rho {trained.options.get('rho')})")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    FIGURE.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(FIGURE, dpi=130)
+    print(f"\nwrote {FIGURE}")
+
+
+def bench_env(args) -> None:
+    """Time :class:`stlsynth.gym.SpecVectorEnv`: reset + H steps of ``--n`` scenarios with
+    random raw actions (median of ``--repeats``), against the library's own closed-loop
+    :func:`stlsynth.rollout.simulate_chunks` of the shipped controller on as many scenarios
+    (the same dynamics, bounding and sampling, without the env's per-step reward)."""
+    from stlsynth.gym import SpecVectorEnv
+    from stlsynth.modelfile import load_model
+    from stlsynth.rollout import simulate_chunks
+
+    torch.set_num_threads(1)
+    for problem, (spec, model_path, bound) in PROBLEMS.items():
+        env = SpecVectorEnv(ROOT / spec, args.n, action_bound=bound)
+        gen = torch.Generator().manual_seed(0)
+        acts = [torch.randn(args.n, env.episodes.n_controls, generator=gen) * bound / 3
+                for _ in range(env.episodes.horizon)]
+        times = []
+        for r in range(args.repeats):
+            t = time.perf_counter()
+            env.reset(seed=r)
+            for a in acts:
+                env.step(a)
+            times.append(time.perf_counter() - t)
+        trained = load_model(ROOT / model_path)
+        ref = []
+        for r in range(args.repeats):
+            t = time.perf_counter()
+            for _ in simulate_chunks(trained.spec, trained.dynamics, trained.controller,
+                                     args.n, seed=r, chunk_size=args.n):
+                pass
+            ref.append(time.perf_counter() - t)
+        env_s, ref_s = float(np.median(times)), float(np.median(ref))
+        print(f"{problem}: SpecVectorEnv {args.n:,} scenarios x {env.episodes.horizon} steps "
+              f"(reset, reward, robustness): {env_s:.3f} s; simulate_chunks (controller "
+              f"rollout, no reward): {ref_s:.3f} s; ratio {env_s / ref_s:.2f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="train PPO on one problem and seed, evaluating at budgets")
+    r.add_argument("--problem", choices=sorted(PROBLEMS), required=True)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--budget", type=float, default=None,
+                   help="1x wall clock [s] (default: the shipped model's recorded runtime_s)")
+    r.add_argument("--multiples", default="0.25,0.5,1",
+                   help="evaluate at these multiples of the budget; stop at the last")
+    r.add_argument("--robustness-weight", type=float, default=10.0)
+    r.add_argument("--action-bound", type=float, default=None)
+    r.add_argument("--num-envs", type=int, default=8)
+    r.add_argument("--eval-n", type=int, default=100_000)
+    r.add_argument("--out", default=None)
+    p = sub.add_parser("report", help="evaluate the shipped models; tables and the figure")
+    p.add_argument("--eval-n", type=int, default=100_000)
+    p.add_argument("--robustness-weight", type=float, default=10.0)
+    b = sub.add_parser("bench-env", help="time the vector env on 1e5 scenarios")
+    b.add_argument("--n", type=int, default=100_000)
+    b.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    if args.cmd == "bench-env":
+        bench_env(args)
+    elif args.cmd == "run":
+        if not math.isfinite(args.robustness_weight):
+            raise SystemExit("--robustness-weight must be finite")
+        run(args)
+    else:
+        report(args)
+
+
+if __name__ == "__main__":
+    main()
