@@ -244,39 +244,57 @@ def report(args) -> None:
 
 
 def bench_env(args) -> None:
-    """Time :class:`stlsynth.gym.SpecVectorEnv`: reset + H steps of ``--n`` scenarios with
-    random raw actions (median of ``--repeats``), against the library's own closed-loop
-    :func:`stlsynth.rollout.simulate_chunks` of the shipped controller on as many scenarios
-    (the same dynamics, bounding and sampling, without the env's per-step reward)."""
+    """Time :class:`stlsynth.gym.SpecVectorEnv`: reset + H steps of ``--n`` scenarios
+    (median of ``--repeats``) with (a) random raw actions (normal, sd = bound / 3: states
+    wander far, where the spec's exp() terms underflow to subnormal floats, the slow case on
+    CPUs) and (b) the shipped stlsynth controller in the loop (its forward pass included),
+    against the library's own :func:`stlsynth.rollout.simulate_chunks` of that controller
+    (the same sampling, bounding and dynamics, without the env's reward and robustness)."""
+    torch.set_num_threads(1)
+    for problem, (spec, model_path, bound) in PROBLEMS.items():
+        rand_s, ctrl_s, lib_s = _bench_problem(spec, model_path, bound, args.n, args.repeats)
+        print(f"{problem}: SpecVectorEnv {args.n:,} scenarios x H steps (reset, reward, "
+              f"robustness): random actions {rand_s:.3f} s, shipped controller in the loop "
+              f"{ctrl_s:.3f} s; simulate_chunks of that controller (no reward, no "
+              f"robustness) {lib_s:.3f} s")
+
+
+def _bench_problem(spec: str, model_path: str, bound: float, n: int, repeats: int):
     from stlsynth.gym import SpecVectorEnv
     from stlsynth.modelfile import load_model
     from stlsynth.rollout import simulate_chunks
 
-    torch.set_num_threads(1)
-    for problem, (spec, model_path, bound) in PROBLEMS.items():
-        env = SpecVectorEnv(ROOT / spec, args.n, action_bound=bound)
-        gen = torch.Generator().manual_seed(0)
-        acts = [torch.randn(args.n, env.episodes.n_controls, generator=gen) * bound / 3
-                for _ in range(env.episodes.horizon)]
+    env = SpecVectorEnv(ROOT / spec, n, action_bound=bound)
+    trained = load_model(ROOT / model_path)
+    gen = torch.Generator().manual_seed(0)
+    acts = [torch.randn(n, env.episodes.n_controls, generator=gen) * bound / 3
+            for _ in range(env.episodes.horizon)]
+
+    def random_actions(r):
+        env.reset(seed=r)
+        for a in acts:
+            env.step(a)
+
+    def controller(r):
+        obs, _ = env.reset(seed=r)
+        with torch.no_grad():
+            for k in range(env.episodes.horizon):
+                obs = env.step(trained.controller(torch.from_numpy(obs[:, :-1]), k))[0]
+
+    def library(r):
+        for _ in simulate_chunks(trained.spec, trained.dynamics, trained.controller, n,
+                                 seed=r, chunk_size=n):
+            pass
+
+    def median_time(fn) -> float:
         times = []
-        for r in range(args.repeats):
+        for r in range(repeats):
             t = time.perf_counter()
-            env.reset(seed=r)
-            for a in acts:
-                env.step(a)
+            fn(r)
             times.append(time.perf_counter() - t)
-        trained = load_model(ROOT / model_path)
-        ref = []
-        for r in range(args.repeats):
-            t = time.perf_counter()
-            for _ in simulate_chunks(trained.spec, trained.dynamics, trained.controller,
-                                     args.n, seed=r, chunk_size=args.n):
-                pass
-            ref.append(time.perf_counter() - t)
-        env_s, ref_s = float(np.median(times)), float(np.median(ref))
-        print(f"{problem}: SpecVectorEnv {args.n:,} scenarios x {env.episodes.horizon} steps "
-              f"(reset, reward, robustness): {env_s:.3f} s; simulate_chunks (controller "
-              f"rollout, no reward): {ref_s:.3f} s; ratio {env_s / ref_s:.2f}")
+        return float(np.median(times))
+
+    return median_time(random_actions), median_time(controller), median_time(library)
 
 
 def main() -> None:
