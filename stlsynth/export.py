@@ -48,8 +48,11 @@ from stlsynth.outputs import check_output_path, write_error
 
 #: Differences above this (float32 graphs) make an export fail instead of being written.
 TOLERANCE = 1e-5
-#: The ONNX operator set the graph is exported with (ONNX Runtime >= 1.17 runs it).
+#: The ONNX operator set the graph is exported with (ONNX Runtime >= 1.17 runs it), and
+#: the range accepted: the graph needs opset 13's Slice/Gemm forms, and torch's
+#: TorchScript-based exporter writes at most opset 20.
 OPSET = 17
+MIN_OPSET, MAX_OPSET = 13, 20
 METADATA_FILE = "stlsynth.json"
 
 
@@ -199,6 +202,15 @@ def _reference(net: DeployedController, x: Tensor, k: Tensor) -> Tensor:
         return net(x, k)
 
 
+def _untranslatable(fmt: str, model: TrainedModel, exc: Exception) -> UsageError:
+    first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:300]
+    return UsageError(f'The {fmt} exporter cannot translate the controller of "{model.path}" '
+                      f'(dynamics "{model.spec.dynamics}"): {type(exc).__name__}: {first} The '
+                      "bounding layer of the dynamics plugin likely uses an operation it does "
+                      "not support; write bound() with plain tensor operations (stlsynth "
+                      "--debug shows the traceback).")
+
+
 def _verify(diff: float, fmt: str, path: Path) -> None:
     if not diff <= TOLERANCE:
         raise UsageError(f'The {fmt} export of "{path}" differs from the torch controller by '
@@ -219,6 +231,10 @@ def export_onnx(model: TrainedModel | str | Path, path: str | Path, *,
         ModelFileError: the model file cannot be loaded.
     """
     require_onnx()
+    if isinstance(opset, bool) or not isinstance(opset, int) \
+            or not MIN_OPSET <= opset <= MAX_OPSET:
+        raise UsageError(f"opset must be a whole number from {MIN_OPSET} to {MAX_OPSET} (the "
+                         f"default {OPSET} runs on ONNX Runtime 1.17 and later), got {opset!r}.")
     t0 = time.perf_counter()
     model = _load(model)
     out = _check_target(path, (".onnx",), "an ONNX controller", model)
@@ -229,11 +245,14 @@ def export_onnx(model: TrainedModel | str | Path, path: str | Path, *,
     n = model.dynamics.n_states
     example = (torch.zeros(2, n), torch.zeros(2, dtype=torch.int64))
     buf = io.BytesIO()
-    with warnings.catch_warnings():  # the TorchScript-based exporter's deprecation notice
-        warnings.simplefilter("ignore")
-        torch.onnx.export(net, example, buf, dynamo=False, input_names=["x", "k"],
-                          output_names=["u"], opset_version=opset,
-                          dynamic_axes={"x": {0: "N"}, "k": {0: "K"}, "u": {0: "N"}})
+    try:
+        with warnings.catch_warnings():  # the TorchScript-based exporter's deprecation notice
+            warnings.simplefilter("ignore")
+            torch.onnx.export(net, example, buf, dynamo=False, input_names=["x", "k"],
+                              output_names=["u"], opset_version=opset,
+                              dynamic_axes={"x": {0: "N"}, "k": {0: "K"}, "u": {0: "N"}})
+    except Exception as exc:  # noqa: BLE001 - the exporter raises many kinds for one fault
+        raise _untranslatable("ONNX", model, exc) from exc
     proto = onnx.load_from_string(buf.getvalue())
     meta = metadata(model)
     proto.doc_string = f"stlsynth {__version__} controller for {model.spec.dynamics}"
@@ -269,9 +288,12 @@ def export_torchscript(model: TrainedModel | str | Path, path: str | Path) -> Ex
     net = DeployedController(model)
     n = model.dynamics.n_states
     example = (torch.zeros(2, n), torch.zeros(2, dtype=torch.int64))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        traced = torch.jit.trace(net, example, check_trace=False)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            traced = torch.jit.trace(net, example, check_trace=False)
+    except Exception as exc:  # noqa: BLE001 - tracing user plugin code: any failure
+        raise _untranslatable("TorchScript", model, exc) from exc
     meta = metadata(model)
     buf = io.BytesIO()
     with warnings.catch_warnings():  # torch.jit's deprecation notice (libtorch still loads it)
