@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import time
 from pathlib import Path
 
@@ -158,11 +159,13 @@ def run(args) -> None:
     torch.set_num_threads(1)
     spec, model_path, bound = PROBLEMS[args.problem]
     bound = args.action_bound or bound
-    budget = args.budget or float(load_model(ROOT / model_path).metrics["runtime_s"])
+    source = Path(args.budget_model) if args.budget_model else ROOT / model_path
+    budget = args.budget or float(load_model(source).metrics["runtime_s"])
     marks = sorted(float(m) for m in args.multiples.split(","))
     out = Path(args.out or RUNS / f"{args.problem}_seed{args.seed}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     record = {"problem": args.problem, "seed": args.seed, "budget_s": budget,
+              "budget_from": "--budget" if args.budget else str(source.relative_to(ROOT)),
               "robustness_weight": args.robustness_weight, "action_bound": bound,
               "num_envs": args.num_envs, "gamma": 1.0, "eval_n": args.eval_n,
               "eval_seed": EVAL_SEED, "sb3": sb3.__version__, "torch": torch.__version__,
@@ -197,49 +200,87 @@ def run(args) -> None:
     print(f"wrote {out}")
 
 
+def _stlsynth_rows(problem: str, spec: str, model_path: str, bound: float, weight: float,
+                   eval_n: int) -> list[dict]:
+    """The shipped model and (if trained) the default-method model of ``problem``, each
+    evaluated on the PPO evaluation scenarios."""
+    from stlsynth.modelfile import load_model
+
+    rows = []
+    for label, path in (("shipped", ROOT / model_path),
+                        ("default", RUNS / f"{problem}_default_seed0.pt")):
+        if not path.exists():
+            continue
+        trained = load_model(path)
+        res = evaluate(stlsynth_policy(trained.controller), ROOT / spec, eval_n, weight, bound)
+        res.update(label=label, path=str(path.relative_to(ROOT)),
+                   method=trained.options.get("method"), seed=trained.seed,
+                   runtime_s=float(trained.metrics["runtime_s"]),
+                   iterations=trained.metrics.get("iterations"),
+                   version=trained.versions.get("stlsynth"), created=trained.created,
+                   rho=trained.options.get("rho"))
+        rows.append(res)
+    return rows
+
+
 def report(args) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from stlsynth.modelfile import load_model
-
     torch.set_num_threads(1)
-    runs = [json.loads(p.read_text()) for p in sorted(RUNS.glob("*.json"))]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    for ax, (problem, (spec, model_path, bound)) in zip(axes, PROBLEMS.items(), strict=True):
+    runs = [json.loads(p.read_text()) for p in sorted(RUNS.glob("*.json"))
+            if re.fullmatch(r"[a-z]+_seed\d+\.json", p.name)]
+    fig, axes = plt.subplots(3, 2, figsize=(11, 10), sharex="col")
+    markers = {"shipped": ("D", "tab:gray"), "default": ("*", "k")}
+    for col, (problem, (spec, model_path, bound)) in enumerate(PROBLEMS.items()):
         mine = [r for r in runs if r["problem"] == problem]
         weight = mine[0]["robustness_weight"] if mine else args.robustness_weight
-        trained = load_model(ROOT / model_path)
-        ref = evaluate(stlsynth_policy(trained.controller), ROOT / spec, args.eval_n, weight,
-                       bound)
-        rt = float(trained.metrics["runtime_s"])
-        print(f"\n### {problem}: stlsynth {model_path} (method {trained.options.get('method')},"
-              f" stlsynth {trained.versions.get('stlsynth')}, trained {trained.created}, "
-              f"train runtime {rt:.0f} s)\n")
-        print("| method | seed | budget | wall s | env steps | satisfied | E[perf] | "
-              "E[rob] | -VaR_0.99 |\n|---|---|---|---|---|---|---|---|---|")
-        print(f"| stlsynth train ({trained.options.get('method')}) | {trained.seed} | 1x | "
-              f"{rt:.0f} | - | {ref['satisfied']:.4%} | {ref['E_performance']:.2f} | "
-              f"{ref['E_robustness']:.3f} | {ref['rob_var_0.99']:.3f} |")
+        ref = _stlsynth_rows(problem, spec, model_path, bound, weight, args.eval_n)
+        base = next((r["runtime_s"] for r in ref if r["label"] == "default"),
+                    ref[0]["runtime_s"])
+        print(f"\n### {problem} (1x = {base:.0f} s, the wall clock of the default "
+              "stlsynth train)\n")
+        print("| method | seed | wall s | x default train | iterations / env steps | "
+              "satisfied | E[perf] | E[rob] | -VaR_0.99 |\n|---|---|---|---|---|---|---|---|---|")
+        for r in ref:
+            print(f"| stlsynth train --method {r['method']} ({r['label']}: {r['path']}, "
+                  f"stlsynth {r['version']}) | {r['seed']} | {r['runtime_s']:.0f} | "
+                  f"{r['runtime_s'] / base:.2f} | {r['iterations']} it | "
+                  f"{r['satisfied']:.3%} | {r['E_performance']:.2f} | "
+                  f"{r['E_robustness']:.3f} | {r['rob_var_0.99']:.3f} |")
         for r in mine:
             for p in r["points"]:
-                print(f"| PPO | {r['seed']} | {p['multiple']:g}x | {p['train_s']:.0f} | "
-                      f"{p['env_steps']:,} | {p['satisfied']:.4%} | {p['E_performance']:.2f} | "
-                      f"{p['E_robustness']:.3f} | {p['rob_var_0.99']:.3f} |")
-            ax.plot([p["train_s"] for p in r["points"]], [p["satisfied"] for p in r["points"]],
-                    "o-", alpha=0.8, label=f"PPO seed {r['seed']}")
-        ax.plot([rt], [ref["satisfied"]], "k*", ms=14, label="stlsynth train (shipped model)")
-        ax.set_xscale("log")
-        ax.set_xlabel("training wall time [s] (1 CPU thread)")
-        ax.set_ylabel(f"satisfied fraction ({args.eval_n:,} scenarios)")
-        ax.set_title(f"{problem} (stlsynth rho {trained.options.get('rho')})")
-        ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=8, loc="lower right")
+                print(f"| PPO | {r['seed']} | {p['train_s']:.0f} | {p['train_s'] / base:.2f} | "
+                      f"{p['env_steps']:,} steps | {p['satisfied']:.3%} | "
+                      f"{p['E_performance']:.2f} | {p['E_robustness']:.3f} | "
+                      f"{p['rob_var_0.99']:.3f} |")
+        for row, key in enumerate(("satisfied", "E_performance", "rob_var_0.99")):
+            ax = axes[row, col]
+            for r in mine:
+                ax.plot([p["train_s"] for p in r["points"]], [p[key] for p in r["points"]],
+                        "o-", alpha=0.8, label=f"PPO seed {r['seed']}")
+            for r in ref:
+                m, c = markers[r["label"]]
+                ax.plot([r["runtime_s"]], [r[key]], m, color=c, ms=12 if m == "*" else 8,
+                        label=f"stlsynth train --method {r['method']}")
+            ax.axvline(base, color="k", lw=0.6, ls=":")
+            ax.axvline(10 * base, color="k", lw=0.6, ls=":")
+            ax.set_xscale("log")
+            ax.grid(alpha=0.3, which="both")
+            ax.set_ylabel((f"satisfied fraction ({args.eval_n:,} scenarios)",
+                           "E[perf] (reward over steps 1..20)",
+                           "-VaR_0.99 (1% quantile of robustness)")[row])
+            if row == 0:
+                rho = ref[0]["rho"] if ref else ""
+                ax.set_title(f"{problem} (stlsynth rho {rho}); dotted: 1x and 10x budget")
+                ax.legend(fontsize=7, loc="lower right")
+            if row == 2:
+                ax.set_xlabel("training wall time [s] (1 CPU thread, shared machine)")
     fig.tight_layout()
     FIGURE.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(FIGURE, dpi=130)
+    fig.savefig(FIGURE, dpi=120)
     print(f"\nwrote {FIGURE}")
 
 
@@ -305,6 +346,8 @@ def main() -> None:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--budget", type=float, default=None,
                    help="1x wall clock [s] (default: the shipped model's recorded runtime_s)")
+    r.add_argument("--budget-model", default=None,
+                   help="take the 1x budget from this model file's recorded runtime_s")
     r.add_argument("--multiples", default="0.25,0.5,1",
                    help="evaluate at these multiples of the budget; stop at the last")
     r.add_argument("--robustness-weight", type=float, default=10.0)
