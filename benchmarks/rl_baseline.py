@@ -38,6 +38,11 @@ ROOT = Path(__file__).resolve().parent.parent
 RUNS = ROOT / "docs" / "rl_baseline_runs"
 FIGURE = ROOT / "docs" / "figures" / "rl_baseline.png"
 EVAL_SEED = 20261215
+#: Wall clock [s] of a default ``stlsynth train`` (primal-dual, one thread, this 2-core
+#: machine): the mean over seeds 0-2 in docs/training.md (128/125/125 s unicycle rho 0.3,
+#: 71/70/68 s quadrotor rho 0.1 with --iters 10000). A default-method model trained into
+#: docs/rl_baseline_runs/<problem>_default_seed0.pt takes precedence (its runtime_s).
+DEFAULT_TRAIN_S = {"unicycle": 126.0, "quadrotor": 70.0}
 PROBLEMS = {  # spec, the shipped stlsynth model it is compared with, raw-action bound
     "unicycle": ("specs/unicycle.stl", "models/unicycle_rho0.3.pt", 10.0),
     "quadrotor": ("specs/quadrotor.stl", "models/quadrotor_rho0.1.pt", 30.0),
@@ -239,7 +244,7 @@ def report(args) -> None:
         weight = mine[0]["robustness_weight"] if mine else args.robustness_weight
         ref = _stlsynth_rows(problem, spec, model_path, bound, weight, args.eval_n)
         base = next((r["runtime_s"] for r in ref if r["label"] == "default"),
-                    ref[0]["runtime_s"])
+                    DEFAULT_TRAIN_S[problem])
         print(f"\n### {problem} (1x = {base:.0f} s, the wall clock of the default "
               "stlsynth train)\n")
         print("| method | seed | wall s | x default train | iterations / env steps | "
