@@ -198,6 +198,8 @@ class SpecEnv(gymnasium.Env):
         robustness_weight: W: the last step's reward adds ``W * exact robustness``.
         action_bound: the action space is ``Box(-b, b, (m,))`` over the raw outputs (the
             bounding layer maps them to the plugin's control ranges); ``inf`` allowed.
+            Actions outside the Box are used as given (not clipped): any finite raw output
+            is a valid control after the bounding layer.
         dtype: simulation dtype (observations are float32 either way).
 
     Observation ``[n+1]`` float32: the state, then ``k / H``. Final ``info``:
