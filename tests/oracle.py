@@ -133,8 +133,22 @@ def softmin(values: list[float], eta: float) -> float:
     return m - math.log(sum(math.exp(-eta * (v - m)) for v in values)) / eta
 
 
-def wavg(values: list[float], betas: list[float], form: str) -> float:
-    """Eq. (5) (squared, uniform when every beta is 0) or eq. (6) (softmax) average."""
+def wavg(values: list[float], betas: list[float], form: str, k: float | None = None) -> float:
+    """Eq. (5) (squared, uniform when every beta is 0) or eq. (6) (softmax) average; the
+    value-dependent forms with sharpness ``k``: ``boltzmann`` (weights softmax(beta + k v))
+    and ``lse`` (log sum softmax(beta)_i exp(k v_i) / k), written out from their definitions."""
+    if form == "boltzmann":
+        logits = [b + k * v for b, v in zip(betas, values, strict=True)]
+        top = max(logits)
+        w = [math.exp(x - top) for x in logits]
+        return sum(wi * v for wi, v in zip(w, values, strict=True)) / sum(w)
+    if form == "lse":
+        top_b = max(betas)
+        prior = [math.exp(b - top_b) for b in betas]
+        prior = [q / sum(prior) for q in prior]
+        m = max(values)
+        return m + math.log(sum(q * math.exp(k * (v - m))
+                                for q, v in zip(prior, values, strict=True))) / k
     if form == "softmax":
         top = max(betas)
         w = [math.exp(b - top) for b in betas]
@@ -148,20 +162,31 @@ def wavg(values: list[float], betas: list[float], form: str) -> float:
 
 def smooth_robustness(node, trace: list[list[float]], t: int, states: tuple[str, ...],
                       params: dict[str, object], lam_of: dict, beta_of: dict, form: str,
-                      consts: dict | None = None, path: tuple[int, ...] = ()) -> float:
+                      consts: dict | None = None, path: tuple[int, ...] = (),
+                      k_of: dict | None = None) -> float:
     """Algorithm 1 on a core (negation normal form) node, loops only.
 
     ``params`` maps parameter names to floats (lambda) or lists (beta); ``lam_of`` /
     ``beta_of`` map a node's path (child indices from the root) to its parameter names; a
-    node with no own lambda uses ``"lam"``.
+    node with no own lambda uses ``"lam"``; ``k_of`` maps a node's path to its sharpness
+    parameter (``k = softplus(kappa)``) for the value-dependent forms.
     """
     from stlsynth.semantics import nnf  # the core node classes only
 
     consts = consts or {}
+    k_of = k_of or {}
 
     def rec(child, k: int, j: int) -> float:
         return smooth_robustness(child, trace, k, states, params, lam_of, beta_of, form,
-                                 consts, (*path, j))
+                                 consts, (*path, j), k_of)
+
+    sharp = None
+    if path in k_of:
+        kappa = float(params[k_of[path]])
+        sharp = max(kappa, 0.0) + math.log1p(math.exp(-abs(kappa)))   # softplus
+
+    def wavg_here(values, betas):
+        return wavg(values, betas, form, sharp)
 
     if isinstance(node, nnf.And | nnf.Always | nnf.Until | nnf.Release):
         eta = float(params[lam_of.get(path, "lam")]) ** 2 + 1
@@ -173,11 +198,11 @@ def smooth_robustness(node, trace: list[list[float]], t: int, states: tuple[str,
     if isinstance(node, nnf.And):
         return softmin([rec(c, t, j) for j, c in enumerate(node.args)], eta)
     if isinstance(node, nnf.Or):
-        return wavg([rec(c, t, j) for j, c in enumerate(node.args)], betas, form)
+        return wavg_here([rec(c, t, j) for j, c in enumerate(node.args)], betas)
     if isinstance(node, nnf.Always):
         return softmin([rec(node.arg, t + k, 0) for k in range(node.a, node.b + 1)], eta)
     if isinstance(node, nnf.Eventually):
-        return wavg([rec(node.arg, t + k, 0) for k in range(node.a, node.b + 1)], betas, form)
+        return wavg_here([rec(node.arg, t + k, 0) for k in range(node.a, node.b + 1)], betas)
     values = []
     for k in range(node.a, node.b + 1):
         right = rec(node.right, t + k, 1)
@@ -185,7 +210,7 @@ def smooth_robustness(node, trace: list[list[float]], t: int, states: tuple[str,
         if isinstance(node, nnf.Until):
             values.append(softmin([right, *lefts], eta))
         else:
-            values.append(wavg([right, *lefts], betas[:k + 1], form))
+            values.append(wavg_here([right, *lefts], betas[:k + 1]))
     if isinstance(node, nnf.Until):
-        return wavg(values, betas, form)
+        return wavg_here(values, betas)
     return softmin(values, eta)

@@ -15,10 +15,13 @@ from stlsynth.semantics.exact import exact_robustness
 from stlsynth.semantics.layout import cbf_layout
 from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.spec import ast
+from stlsynth.spec.model import WEIGHT_FORMS
 from tests import oracle
 from tests.semantics_cases import STRATEGY_REGIONS, X, Y, num, unicycle_spec
 from tests.strategies import STATES, atoms, formulas, intervals
 
+FORMS = list(WEIGHT_FORMS)
+SHARP_FORMS = [f for f, info in WEIGHT_FORMS.items() if info.sharpness]
 SETTINGS = settings(max_examples=150, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])
 
@@ -39,6 +42,8 @@ def _random_params(draw, cbf: SmoothCBF) -> dict[str, torch.Tensor]:
         if s.kind == "lambda":
             out[s.name] = torch.tensor(draw(st.floats(0.05, 30.0)) * draw(st.sampled_from([-1, 1])),
                                        dtype=torch.float64)
+        elif s.kind == "sharpness":   # k = softplus(kappa) from about 0.05 to 30
+            out[s.name] = torch.tensor(draw(st.floats(-3.0, 30.0)), dtype=torch.float64)
         else:
             vals = draw(st.lists(st.one_of(st.just(0.0), st.floats(-4, 4)), min_size=s.size,
                                  max_size=s.size))
@@ -47,7 +52,7 @@ def _random_params(draw, cbf: SmoothCBF) -> dict[str, torch.Tensor]:
 
 
 @SETTINGS
-@given(f=formulas(max_leaves=6, with_bool=True), form=st.sampled_from(["squared", "softmax"]),
+@given(f=formulas(max_leaves=6, with_bool=True), form=st.sampled_from(FORMS),
        per_op=st.booleans(), extra=st.integers(0, 2), data=st.data())
 def test_smooth_never_exceeds_exact(f, form, per_op, extra, data):
     cbf = _cbf(f, weights=form, per_operator_lambda=per_op)
@@ -61,7 +66,7 @@ def test_smooth_never_exceeds_exact(f, form, per_op, extra, data):
 
 
 @SETTINGS
-@given(f=formulas(max_leaves=6), form=st.sampled_from(["squared", "softmax"]),
+@given(f=formulas(max_leaves=6), form=st.sampled_from(FORMS),
        per_op=st.booleans(), data=st.data())
 def test_batched_matches_the_algorithm_1_oracle(f, form, per_op, data):
     cbf = _cbf(f, weights=form, per_operator_lambda=per_op)
@@ -70,9 +75,11 @@ def test_batched_matches_the_algorithm_1_oracle(f, form, per_op, data):
     got = cbf(traj, params).tolist()
     lam_of = {s.path: s.name for s in cbf.slots if s.kind == "lambda" and s.path is not None}
     beta_of = {s.path: s.name for s in cbf.slots if s.kind == "beta"}
+    k_of = {s.path: s.name for s in cbf.slots if s.kind == "sharpness"}
     plain = {n: v.tolist() for n, v in params.items()}
     for i, trace in enumerate(traj.tolist()):
-        want = oracle.smooth_robustness(cbf.node, trace, 0, STATES, plain, lam_of, beta_of, form)
+        want = oracle.smooth_robustness(cbf.node, trace, 0, STATES, plain, lam_of, beta_of, form,
+                                        k_of=k_of)
         assert math.isclose(got[i], want, rel_tol=1e-8, abs_tol=1e-8), (i, got[i], want)
 
 
@@ -188,7 +195,7 @@ def _gradcheck_case(f, **kw):
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5)
 
 
-@pytest.mark.parametrize("form", ["squared", "softmax"])
+@pytest.mark.parametrize("form", FORMS)
 def test_gradcheck_every_operator(form):
     p, q = ast.InRegion("A"), ast.Not(ast.InRegion("B"))
     f = ast.And((ast.Or((ast.Eventually(0, 2, p), ast.Until(1, 2, q, p))),
@@ -210,7 +217,7 @@ def test_gradcheck_unicycle():
     assert torch.autograd.gradcheck(fn, (traj.requires_grad_(), *ps), eps=1e-6, atol=1e-5)
 
 
-@pytest.mark.parametrize("form", ["squared", "softmax"])
+@pytest.mark.parametrize("form", FORMS)
 @pytest.mark.parametrize("lam", [0.0, 1.0, 100.0])       # eta = 1, 2, 1e4 + 1
 @pytest.mark.parametrize("beta", [0.0, 1.0, 1e3])
 def test_float32_stays_finite(form, lam, beta):
@@ -222,7 +229,8 @@ def test_float32_stays_finite(form, lam, beta):
     g = torch.Generator().manual_seed(6)
     traj = ((torch.rand(64, cbf.horizon + 1, 2, generator=g) * 2 - 1) * 30).requires_grad_()
     value = cbf(traj)                                # region A's barrier reaches about -1e3
-    assert value.abs().max() > 100
+    # (the value-dependent forms are tighter, so their values stay nearer the exact ones)
+    assert value.abs().max() > (1 if WEIGHT_FORMS[form].sharpness else 100)
     value.sum().backward()
     assert torch.isfinite(value).all()
     assert torch.isfinite(traj.grad).all()
@@ -355,3 +363,152 @@ def test_non_finite_initial_parameters_are_refused(kw):
     # lam_init=nan was accepted and made every smooth value NaN
     with pytest.raises(UsageError, match="not finite"):
         SmoothCBF(unicycle_spec(), **kw)
+
+
+# --------------------------------------------------------------------------- value-dependent forms
+
+
+def _softplus(x: float) -> float:
+    return math.log1p(math.exp(x))
+
+
+def test_value_dependent_forms_by_hand():
+    a, b = ast.Compare(">=", X, num(0)), ast.Compare(">=", Y, num(0))
+    traj = torch.tensor([[[0.5, -1.0]]], dtype=torch.float64)       # a = 0.5, b = -1
+    kappa = 1.2
+    k = _softplus(kappa)
+    params = {"beta0_or": torch.tensor([1.0, 2.0], dtype=torch.float64),
+              "kappa0_or": torch.tensor(kappa, dtype=torch.float64)}
+    got = _cbf(ast.Or((a, b)), weights="boltzmann")(traj, params).item()
+    wa, wb = math.exp(1 + k * 0.5), math.exp(2 - k)
+    assert got == pytest.approx((wa * 0.5 - wb) / (wa + wb))
+    got = _cbf(ast.Or((a, b)), weights="lse")(traj, params).item()
+    pa, pb = math.exp(1) / (math.exp(1) + math.exp(2)), math.exp(2) / (math.exp(1) + math.exp(2))
+    assert got == pytest.approx(math.log(pa * math.exp(k * 0.5) + pb * math.exp(-k)) / k)
+    # equal betas: lse is LSE_k(v) - log(n)/k
+    params["beta0_or"] = torch.zeros(2, dtype=torch.float64)
+    got = _cbf(ast.Or((a, b)), weights="lse")(traj, params).item()
+    assert got == pytest.approx(math.log(math.exp(k * 0.5) + math.exp(-k)) / k - math.log(2) / k)
+
+
+@pytest.mark.parametrize("form", SHARP_FORMS)
+def test_sharpness_moves_the_bound_between_the_prior_average_and_the_max(form):
+    f = ast.Eventually(0, 4, ast.Compare(">=", X, num(0)))
+    g = torch.Generator().manual_seed(8)
+    traj = torch.randn(50, 5, 2, generator=g, dtype=torch.float64)
+    cbf = _cbf(f, weights=form)
+    exact = exact_robustness(f, states=STATES)(traj)
+    prior = _cbf(f, weights="softmax")(traj)            # beta = 1: the uniform average
+    values = [cbf(traj, {"kappa0_F": torch.tensor(kp, dtype=torch.float64)})
+              for kp in (-8.0, 0.0, 3.0, 60.0)]
+    torch.testing.assert_close(values[0], prior, atol=2e-3, rtol=0)   # k -> 0
+    for lo, hi in zip(values, values[1:], strict=False):
+        assert (lo <= hi + 1e-12).all()                  # monotone in k
+    torch.testing.assert_close(values[-1], exact, atol=0.03, rtol=0)  # k -> inf: the max
+    assert (values[-1] <= exact + 1e-12).all()
+
+
+@pytest.mark.parametrize("form", SHARP_FORMS)
+@pytest.mark.parametrize("k_init", [1e-2, 5.0, 1e3])
+def test_value_dependent_forms_stay_finite_in_float32(form, k_init):
+    p, q = ast.InRegion("A"), ast.InRegion("B")
+    f = ast.And((ast.Or((p, ast.Until(1, 3, q, p), ast.Eventually(0, 3, q))),
+                 ast.Not(ast.Until(0, 3, p, q))))
+    cbf = SmoothCBF(f, states=STATES, regions=STRATEGY_REGIONS, weights=form, k_init=k_init,
+                    beta_init=1e3)
+    g = torch.Generator().manual_seed(6)
+    traj = ((torch.rand(64, cbf.horizon + 1, 2, generator=g) * 2 - 1) * 30).requires_grad_()
+    value = cbf(traj)
+    assert value.abs().max() > 1
+    value.sum().backward()
+    assert torch.isfinite(value).all() and torch.isfinite(traj.grad).all()
+    for _, prm in cbf.named_parameters():
+        assert prm.grad is None or torch.isfinite(prm.grad).all()
+
+
+def test_sharpness_parameters_are_described_and_laid_out():
+    spec = unicycle_spec()
+    cbf = SmoothCBF(spec, weights="boltzmann", k_init=5.0)
+    rows = {r["name"]: r for r in cbf.describe()}
+    assert [n for n in rows if n.startswith("kappa")] == ["kappa0_or", "kappa1_F", "kappa2_F"]
+    r = rows["kappa1_F"]
+    assert r["kind"] == "sharpness" and r["shape"] == [] and r["k"] == pytest.approx(5.0)
+    assert r["formula"] == rows["beta1_F"]["formula"]
+    assert "softplus(kappa1_F)" in r["description"] and "boltzmann" in r["description"]
+    assert cbf.sharpness == pytest.approx({"kappa0_or": 5.0, "kappa1_F": 5.0, "kappa2_F": 5.0})
+    layout = cbf_layout(spec, weights="boltzmann")
+    assert [n for n, _, _ in layout] == [s.name for s in cbf.slots]
+    assert "kappa0_or" not in {n for n, _, _ in cbf_layout(spec)}   # the spec's own form
+    assert "kappa" not in "".join(r["name"] for r in SmoothCBF(spec).describe())
+    fresh = SmoothCBF(spec, **cbf.config())
+    fresh.load_state_dict(cbf.state_dict())
+
+
+@pytest.mark.parametrize("form", SHARP_FORMS)
+def test_per_sample_sharpness_matches_individual_evaluations(form):
+    cbf = SmoothCBF(unicycle_spec(), weights=form).double()
+    g = torch.Generator().manual_seed(2)
+    traj = torch.rand(3, 21, 3, generator=g, dtype=torch.float64) * 10
+    params = cbf.expand_params(3)
+    with torch.no_grad():
+        params["kappa1_F"].copy_(torch.tensor([-1.0, 0.5, 4.0]))
+        params["beta1_F"][1] += 1.0
+    got = cbf(traj, params)
+    for i in range(3):
+        one = {n: v[i] for n, v in params.items()}
+        torch.testing.assert_close(got[i], cbf(traj[i:i + 1], one)[0])
+    got.sum().backward()
+    assert params["kappa1_F"].grad.abs().min() > 0
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf"), "5"])
+def test_bad_k_init_is_refused(bad):
+    with pytest.raises(UsageError, match="k_init"):
+        SmoothCBF(unicycle_spec(), weights="lse", k_init=bad)
+
+
+def test_unknown_weight_form_names_every_form():
+    with pytest.raises(UsageError) as err:
+        SmoothCBF(unicycle_spec(), weights="boltzman")
+    assert 'Did you mean "boltzmann"' in str(err.value)
+    for name in WEIGHT_FORMS:
+        assert name in str(err.value)
+
+
+def test_every_dispatch_is_exhaustive():
+    """A node type or form nobody handles raises in every walker instead of being lowered
+    as another one (issue 12)."""
+    from dataclasses import dataclass
+
+    from stlsynth.semantics import layout, smooth
+
+    @dataclass(frozen=True)
+    class Next:      # a new temporal operator somebody forgot to lower
+        arg: object
+        label: str = "X a"
+
+    with pytest.raises(TypeError, match="Next"):
+        layout.roles(Next(nnf.TRUE))
+    with pytest.raises(TypeError, match="Next"):
+        layout._entries(Next(nnf.TRUE), False)
+    with pytest.raises(TypeError, match="Next"):
+        layout._summary(Next(nnf.TRUE), False)
+    problem = nnf.resolve(ast.Compare(">=", X, num(0)), STATES, None, None)
+    lowering = smooth._Lowering(problem, (), "squared")
+    orig = nnf.children
+    try:
+        nnf.children = lambda n: () if isinstance(n, Next) else orig(n)
+        with pytest.raises(TypeError, match="no lowering for Next"):
+            lowering.run(Next(nnf.TRUE), 0, 0, ())
+    finally:
+        nnf.children = orig
+    v = torch.zeros(2, 3)
+    with pytest.raises(ValueError, match="weight form 'mean'"):
+        smooth.disjoin(v, torch.zeros(3), "mean", None)
+    with pytest.raises(ValueError, match="mean"):
+        smooth.weights_of(torch.zeros(3), "mean")
+    with pytest.raises(ValueError, match="mean"):
+        layout.param_layout(problem.node, weights="mean")
+    slot = layout.ParamSlot("x", "temperature", (), None, "a", ())
+    with pytest.raises(TypeError, match="temperature"):
+        SmoothCBF._initial(slot, None, 1.0, torch.Generator(), 5.0)

@@ -153,7 +153,7 @@ spec true
         t.stl:6:27: The discount must lie in (0, 1], got 1.5.
             reward exp(x, y) discount 1.5 over [1, 25]
                                       ^^^
-        t.stl:7:1: Unknown weights form "sqared". Did you mean "squared"? Use squared (the paper's eq. 5, beta^2) or softmax (eq. 6).
+        t.stl:7:1: Unknown weight form "sqared". Did you mean "squared"? Use one of squared, softmax, boltzmann, lse (docs/semantics.md, "Weight forms").
             weights sqared
             ^^^^^^^^^^^^^^
         t.stl:8:13: Empty interval [5, 2]: the first bound must not exceed the second. Write [2, 5]?

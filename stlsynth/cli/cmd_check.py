@@ -13,6 +13,7 @@ from rich.text import Text
 
 from stlsynth.cli.app import app
 from stlsynth.cli.common import console, emit_json, handle_errors
+from stlsynth.spec.model import WEIGHT_FORMS
 
 _YES, _NO = Text("yes", style="green"), Text("no", style="red")
 
@@ -81,8 +82,7 @@ def _check_table(s: dict) -> Table:
     elif s["dynamics"] is not None:
         table.add_row("reward", "none (simulate and risk work; stlsynth train needs one)")
     table.add_row("formula", s["formula"])
-    form = "eq. 5, beta^2" if s["weights"] == "squared" else "eq. 6, softmax"
-    table.add_row("weights", f"{s['weights']} ({form})")
+    table.add_row("weights", f"{s['weights']}: {WEIGHT_FORMS[s['weights']].formula}")
     table.add_row("CBF parameters", f"{s['n_cbf_params']} ({s['n_beta']} beta weights)")
     return table
 

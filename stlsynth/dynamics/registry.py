@@ -2,7 +2,7 @@
 
 Forms accepted by :func:`lookup` (and by a spec's ``dynamics`` line):
 
-* a built-in name (``unicycle``, ``quadrotor``);
+* a built-in name (``unicycle``, ``quadrotor``, ``double_integrator``, ``pendulum``);
 * ``package.module:ClassName`` (imported);
 * ``path/to/file.py:ClassName`` (loaded from the file; relative paths resolve against
   ``base_dir``, the spec file's folder, then the working directory);
@@ -31,6 +31,8 @@ _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _BUILTINS: dict[str, str] = {
     "unicycle": "stlsynth.dynamics.unicycle:Unicycle",
     "quadrotor": "stlsynth.dynamics.quadrotor:Quadrotor",
+    "double_integrator": "stlsynth.dynamics.double_integrator:DoubleIntegrator",
+    "pendulum": "stlsynth.dynamics.pendulum:Pendulum",
 }
 
 

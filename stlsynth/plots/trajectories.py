@@ -1,18 +1,26 @@
 """The paper's Fig. 3 / Fig. 4: closed-loop trajectories over the spec's regions.
 
-Regions are drawn as barrier level sets evaluated from the spec (solid: ``inside = 0``,
-dashed: ``outside = 0`` where declared), over a grid of the plugin's position states (other
-states held at the mean initial state). Satisfying trajectories are green, darker for
-higher performance; violating ones red, drawn above them (when few, also above the region
-outlines, thicker and white-edged; when the count is capped, every violating one is drawn);
-the initial set dark blue. With three position states: a 3-D view (regions as level
-surfaces, found along rays from each region's deepest grid point, so star-shaped regions
-are drawn exactly) plus the X-Y, Y-Z and X-Z projections (the shadow of each region: max
-of ``inside`` over the hidden axis).
+Every shape the formula gives a meaning on the drawn position states is drawn as a filled
+level set over a grid of the plugin's position states (other states held at the centre of
+the initial set, which the title says): declared regions (solid: ``inside = 0``, dashed:
+``outside = 0`` where declared), named formulas without temporal operators (boxes written
+as conjunctions of linear predicates, half-planes, discs, Boolean combinations: the set
+where their exact robustness is >= 0), and such unnamed state-only sub-formulas of the spec.
+Each is coloured by its role (:func:`shape_roles`, from the polarity in negation normal
+form): a goal where it occurs positively, an obstacle (grey, hatched, "(avoid)") where it
+occurs only under negation; labelled by name (unnamed ones by their text).
+
+Satisfying trajectories are green, darker for higher performance; violating ones red,
+drawn above them (when few, also above the region outlines, thicker and white-edged; when
+the count is capped, every violating one is drawn); the initial set dark blue. With three
+position states: a 3-D view (regions as level surfaces, found along rays from each region's
+deepest grid point, so star-shaped regions are drawn exactly) plus the X-Y, Y-Z and X-Z
+projections (the shadow of each region: max of ``inside`` over the hidden axis).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -29,7 +37,11 @@ from stlsynth.plots.common import (
     new_figure,
     save_figure,
 )
+from stlsynth.spec import ast
 from stlsynth.spec.model import BallSet, BoxSet
+
+#: Colour of obstacles (shapes that occur only under negation); goals cycle REGION_COLORS.
+OBSTACLE = "#4d4d4d"
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -52,7 +64,7 @@ class _Scene:
         self.sat = result.satisfied[keep]
         self.x0 = result.x0[keep][..., self.idx]
         self.dot = float(np.clip(600 / len(keep), 0.5, 3.0))  # initial-state marker size
-        self.ref = result.x0.mean(axis=0).astype(np.float64)
+        self.ref = init_centre(spec)
         base = matplotlib.colormaps[SATISFIED_CMAP]
         cmap = matplotlib.colors.ListedColormap(base(np.linspace(0.35, 1.0, 256)))
         perf = result.performance[keep] if result.performance is not None else None
@@ -65,26 +77,53 @@ class _Scene:
             shade = np.full(len(keep), 0.55)
         self.cmap = cmap
         self.colors = [cmap(s) if ok else VIOLATED for s, ok in zip(shade, self.sat, strict=True)]
-        self.regions = self._lower_regions()
-        roles = region_roles(spec.formula)
-        self.avoid = {name for name, role in roles.items() if role == "avoid"}
+        roles = shape_roles(spec.formula, spec.formulas)
+        self.regions = self._lower_regions(roles)
+        self.avoid = {label for (kind, label), role in roles.items()
+                      if role == "obstacle"}
+        goals = [name for name, _, _ in self.regions if name not in self.avoid]
+        self._colors = {name: (OBSTACLE if name in self.avoid else
+                               REGION_COLORS[goals.index(name) % len(REGION_COLORS)])
+                        for name, _, _ in self.regions}
+        hidden = [n for n in spec.states if n not in self.pos_names]
+        self.caption = ("other states at the initial set's centre: " + ", ".join(
+            f"{n} = {self.ref[spec.state_index[n]]:.3g}" for n in hidden)) if hidden else ""
         self.grids: tuple | None = None
         self.lo, self.hi = self._extent()
 
     def label(self, name: str) -> str:
-        """A region's label: its name, with "(avoid)" where the formula only excludes it."""
+        """A shape's label: its name, with "(avoid)" where the formula only excludes it."""
         return f"{name} (avoid)" if name in self.avoid else name
 
-    def _lower_regions(self) -> list[tuple[str, object, object | None]]:
+    def color(self, name: str) -> str:
+        """A shape's colour: :data:`OBSTACLE` for obstacles, else a region colour."""
+        return self._colors[name]
+
+    def _lower_regions(self, roles: dict) -> list[tuple[str, object, object | None]]:
+        """``(label, inside, outside)`` of every drawable shape: declared regions, then the
+        formula's state-only shapes over the position states (``inside`` maps states
+        ``[..., n]`` to a value >= 0 inside)."""
+        from stlsynth.semantics.exact import exact_robustness
         from stlsynth.semantics.expr import lower_expr
 
-        consts = dict(self.spec.consts)
+        spec = self.spec
+        consts = dict(spec.consts)
         out = []
-        for name, reg in self.spec.regions.items():
-            inside = lower_expr(reg.inside, self.spec.states, consts)
-            outside = (lower_expr(reg.outside, self.spec.states, consts)
+        for name, reg in spec.regions.items():
+            inside = lower_expr(reg.inside, spec.states, consts)
+            outside = (lower_expr(reg.outside, spec.states, consts)
                        if reg.outside is not None else None)
             out.append((name, inside, outside))
+        nodes = _shape_nodes(spec.formula, spec.formulas)
+        for (kind, label) in roles:
+            if kind == "region":
+                continue
+            node = nodes[(kind, label)]
+            if not _states_of(node, spec) & set(self.pos_names):
+                continue      # says nothing about the drawn plane
+            rob = exact_robustness(node, states=spec.states, consts=consts,
+                                   regions=dict(spec.regions))
+            out.append((label, lambda X, rob=rob: rob(X.unsqueeze(-2)), None))
         return out
 
     def eval(self, fn, pts: np.ndarray) -> np.ndarray:
@@ -174,17 +213,65 @@ def drawn_subset(satisfied: np.ndarray, max_traj: int | None) -> np.ndarray:
     return np.sort(np.concatenate((bad, even(good, max_traj - bad.size))))
 
 
-def region_roles(formula) -> dict[str, str]:
-    """``"avoid"`` for each region the formula uses only as ``!in(R)`` (after pushing
-    negations down: ``!``, and the left side of ``->``, flip), ``"use"`` otherwise."""
-    from stlsynth.spec import ast
+def init_centre(spec) -> np.ndarray:
+    """The centre of the initial set, one value per state ``[n]`` (box midpoints, ball
+    centres, fixed values)."""
+    ref = np.zeros(len(spec.states))
+    for item in spec.init:
+        centre = (item.center if isinstance(item, BallSet)
+                  else [(lo + hi) / 2 for lo, hi in zip(item.lo, item.hi, strict=True)])
+        for name, c in zip(item.names, centre, strict=True):
+            ref[spec.state_index[name]] = c
+    return ref
 
-    signs: dict[str, set[bool]] = {}
+
+def _temporal(f) -> bool:
+    return isinstance(f, ast.Eventually | ast.Always | ast.Until)
+
+
+def _state_only(f) -> bool:
+    """Whether formula ``f`` has no temporal operator (a set of states)."""
+    match f:
+        case ast.Not(arg=arg):
+            return _state_only(arg)
+        case ast.Implies(left=left, right=right):
+            return _state_only(left) and _state_only(right)
+        case ast.And(args=args) | ast.Or(args=args):
+            return all(_state_only(a) for a in args)
+        case ast.Compare() | ast.InRegion() | ast.BoolConst():
+            return True
+        case ast.Eventually() | ast.Always() | ast.Until():
+            return False
+    raise TypeError(f"_state_only: unknown formula node {type(f).__name__}.")
+
+
+def _polarity_walk(formula, formulas, visit) -> None:
+    """Call ``visit(kind, label, node, positive)`` for every shape of ``formula`` with its
+    polarity (after pushing negations down: ``!``, and the left side of ``->``, flip):
+    ``("region", R)`` for ``in(R)``, ``("formula", NAME)`` where a state-only sub-formula is
+    a named formula's body, ``("predicate", text)`` for a maximal state-only sub-formula
+    that contains neither (drawn as a whole)."""
+    from stlsynth.spec import format_formula
+
+    named = [(n, b) for n, b in formulas.items() if _state_only(b)]
+
+    def has_named(f) -> bool:
+        if isinstance(f, ast.InRegion) or any(f == b for _, b in named):
+            return True
+        return any(has_named(c) for c in _children(f))
 
     def walk(f, positive: bool) -> None:
+        if _state_only(f):
+            for name, body in named:
+                if f == body:
+                    visit("formula", name, f, positive)
+                    return
+            if not has_named(f) and not isinstance(f, ast.Not | ast.BoolConst):
+                visit("predicate", format_formula(f), f, positive)
+                return
         match f:
             case ast.InRegion(region=name):
-                signs.setdefault(name, set()).add(positive)
+                visit("region", name, f, positive)
             case ast.Not(arg=arg):
                 walk(arg, not positive)
             case ast.Implies(left=left, right=right):
@@ -198,9 +285,78 @@ def region_roles(formula) -> dict[str, str]:
             case ast.Until(left=left, right=right):
                 walk(left, positive)
                 walk(right, positive)
+            case ast.BoolConst() | ast.Compare():
+                pass
+            case _:
+                raise TypeError(f"_polarity_walk: unknown formula node {type(f).__name__}.")
 
     walk(formula, True)
-    return {name: "avoid" if s == {False} else "use" for name, s in signs.items()}
+
+
+def _children(f) -> tuple:
+    match f:
+        case ast.Not(arg=arg) | ast.Eventually(arg=arg) | ast.Always(arg=arg):
+            return (arg,)
+        case ast.Implies(left=left, right=right) | ast.Until(left=left, right=right):
+            return (left, right)
+        case ast.And(args=args) | ast.Or(args=args):
+            return tuple(args)
+    return ()
+
+
+def shape_roles(formula, formulas=None) -> dict[tuple[str, str], str]:
+    """``(kind, label) -> "goal" | "obstacle"`` for every shape of ``formula`` (see
+    :func:`_polarity_walk`; ``formulas``: the spec's named formulas): an obstacle where it
+    occurs only under negation, a goal where it occurs positively. The one owner of roles."""
+    signs: dict[tuple[str, str], set[bool]] = {}
+    _polarity_walk(formula, formulas or {},
+                   lambda kind, label, node, positive:
+                   signs.setdefault((kind, label), set()).add(positive))
+    return {key: "obstacle" if s == {False} else "goal" for key, s in signs.items()}
+
+
+def _shape_nodes(formula, formulas) -> dict[tuple[str, str], object]:
+    nodes: dict[tuple[str, str], object] = {}
+    _polarity_walk(formula, formulas, lambda kind, label, node, positive:
+                   nodes.setdefault((kind, label), node))
+    return nodes
+
+
+def region_roles(formula) -> dict[str, str]:
+    """``"avoid"`` for each region the formula uses only as ``!in(R)``, ``"use"`` otherwise
+    (a view of :func:`shape_roles`)."""
+    return {label: "avoid" if role == "obstacle" else "use"
+            for (kind, label), role in shape_roles(formula).items() if kind == "region"}
+
+
+def _states_of(f, spec) -> set[str]:
+    """State names a formula (with its regions' barriers) reads."""
+    found: set[str] = set()
+
+    def expr(e) -> None:
+        if isinstance(e, ast.Name):
+            if e.id in spec.state_index:
+                found.add(e.id)
+            return
+        for v in (getattr(e, f.name) for f in dataclasses.fields(e)):
+            for item in (v if isinstance(v, tuple) else (v,)):
+                if dataclasses.is_dataclass(item) and not isinstance(item, type):
+                    expr(item)
+
+    def form(g) -> None:
+        if isinstance(g, ast.InRegion):
+            reg = spec.regions[g.region]
+            expr(reg.inside)
+            if reg.outside is not None:
+                expr(reg.outside)
+        elif isinstance(g, ast.Compare):
+            expr(g.left)
+            expr(g.right)
+        for c in _children(g):
+            form(c)
+
+    form(f)
+    return found
 
 
 def _sphere_dirs(d: int, n: int) -> np.ndarray:
@@ -293,8 +449,8 @@ def _contours_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
     axes, vals = _region_grids(scene)
     hidden = tuple(i for i in range(len(axes)) if i not in dims)
     a, b = axes[dims[0]], axes[dims[1]]
-    for k, ((name, _, _), (vin, vout)) in enumerate(zip(scene.regions, vals, strict=True)):
-        color = REGION_COLORS[k % len(REGION_COLORS)]
+    for (name, _, _), (vin, vout) in zip(scene.regions, vals, strict=True):
+        color = scene.color(name)
         vin = vin.max(axis=hidden) if hidden else vin
         if dims[0] > dims[1]:
             vin = vin.T
@@ -363,8 +519,8 @@ def _panel_3d(ax, scene: _Scene) -> None:
     # mplot3d would re-order artists by depth, which can bury the few violating
     # trajectories under the green bundle: draw in the fixed layer order instead
     ax.computed_zorder = False
-    for k, (name, inside, _outside) in enumerate(scene.regions):
-        color = REGION_COLORS[k % len(REGION_COLORS)]
+    for name, inside, _outside in scene.regions:
+        color = scene.color(name)
         surf = _level_surface(scene, name, inside)
         if surf is not None:
             ax.plot_surface(surf[..., 0], surf[..., 1], surf[..., 2], color=color, alpha=0.25,
@@ -388,8 +544,8 @@ def _panel_1d(ax, scene: _Scene) -> None:
     """Position against step, regions as bands of the position axis."""
     steps = np.arange(scene.traj.shape[1])
     ys = np.linspace(scene.lo[0], scene.hi[0], 400)
-    for k, (name, inside, _) in enumerate(scene.regions):
-        color = REGION_COLORS[k % len(REGION_COLORS)]
+    for name, inside, _ in scene.regions:
+        color = scene.color(name)
         v = scene.eval(inside, ys[:, None])
         if (v >= 0).any():
             ax.contourf(steps[[0, -1]], ys, np.repeat(v[:, None], 2, 1), levels=[0, np.inf],
@@ -481,6 +637,6 @@ def trajectory_figure(result: SimulationResult, *, max_traj: int | None = 1000,
         ax = fig.add_subplot(1, 1, 1)
         _panel_1d(ax, scene)
         axes = [ax]
-    fig.suptitle(title)
+    fig.suptitle(f"{title}\n{scene.caption}" if scene.caption else title)
     _legend(fig, scene, axes)
     return fig

@@ -6,9 +6,15 @@ tensor ``[..., T+1, n]`` (same step ranges as the exact semantics) and evaluates
 * predicates: the same barrier / margin as the exact semantics;
 * ``&`` and ``G[a,b]``: ``softmin(v; eta) = -log(sum exp(-eta v)) / eta`` (eq. 3, by
   ``logsumexp``), ``eta = lam**2 + 1``;
-* ``|`` and ``F[a,b]``: the weighted average with a trainable beta vector, squared weights
-  ``beta_i^2 / sum beta^2`` (eq. 5; all-zero betas fall back to uniform weights) or softmax
-  weights (eq. 6);
+* ``|`` and ``F[a,b]``: a sound lower bound of ``max`` with a trainable beta vector (the
+  weight form, :data:`~stlsynth.spec.model.WEIGHT_FORMS`): the paper's weighted average with
+  squared weights ``beta_i^2 / sum beta^2`` (eq. 5; all-zero betas fall back to uniform
+  weights) or softmax weights (eq. 6), or a value-dependent form with a per-operator
+  sharpness ``k = softplus(kappa)``: ``boltzmann``, the average with weights
+  ``softmax(beta + k v)`` (still a convex combination, so <= max, but the weights follow the
+  values: the largest operand of each step and scenario gets the most weight), or ``lse``,
+  ``log(sum_i softmax(beta)_i exp(k v_i)) / k`` (<= max since the prior weights sum to 1;
+  ``LSE_k(v) - log(n)/k`` at equal betas; >= the softmax average, by Jensen);
 * ``l U[a,b] r``: ``wavg_{k=a..b} softmin(r(t+k), l(t), ..., l(t+k-1))``. Algorithm 1
   folds the candidates k = a..b one at a time into a running weighted average; a nest of
   two-way convex combinations is itself one convex combination over k, so we use a single
@@ -18,15 +24,20 @@ tensor ``[..., T+1, n]`` (same step ranges as the exact semantics) and evaluates
   eta compose exactly), computed for all k at once with ``logcumsumexp``;
 * release (``!(l U r)`` after negation is pushed inward) ``l R[a,b] r``, the sound dual:
   ``softmin_{k=a..b} wavg(r(t+k), l(t), ..., l(t+k-1))``, the average taken with the
-  prefix ``[beta_0, beta_1 .. beta_k]`` of one vector of ``b+1`` betas.
+  prefix ``[beta_0, beta_1 .. beta_k]`` of one vector of ``b+1`` betas (with a
+  value-dependent form, the same form over that prefix, masked).
 
-Since softmin <= min and min <= weighted average <= max, and both are monotone, the value
-is a lower bound of the exact robustness for every beta and every eta > 1 (Lemmas 1-2);
+Since softmin <= min and min <= every form <= max, and all are monotone, the value is a
+lower bound of the exact robustness for every beta, k > 0 and eta > 1 (Lemmas 1-2); a
 positive smooth value implies satisfaction.
+
+Every dispatch on a node type or a form name ends in a branch that raises, so a new operator
+or form fails loudly where it is not handled.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -38,11 +49,21 @@ from stlsynth.semantics import nnf
 from stlsynth.semantics.expr import Columns, Window, lower_columns
 from stlsynth.semantics.inputs import check_traj
 from stlsynth.semantics.layout import ParamSlot, param_layout
-from stlsynth.spec.model import Region, Spec
+from stlsynth.spec.model import (
+    DEFAULT_WEIGHTS,
+    WEIGHT_FORMS,
+    Region,
+    Spec,
+    weight_form_error,
+)
 
 # A lowered node: (columns of X[..., T+1, n], P) -> signal [..., L]; P: resolved parameters.
 SmoothFn = Callable[[Columns, dict[str, Any]], torch.Tensor]
-WEIGHT_FORMS = ("squared", "softmax")
+#: |k v| is clamped here before it enters softmax logits, so +-inf operands (``true``,
+#: ``false``) give weights 1 / 0 instead of NaN (fits float32).
+_LOGIT_CLAMP = 1e30
+#: Default initial sharpness k of the value-dependent forms (the issue's measured 5).
+DEFAULT_K_INIT = 5.0
 
 
 class SmoothCBF(nn.Module):
@@ -51,11 +72,14 @@ class SmoothCBF(nn.Module):
     Args:
         spec: a checked Spec, an AST formula (then ``states``, ``consts``, ``regions``) or a
             core :mod:`~stlsynth.semantics.nnf` node.
-        weights: ``"squared"`` (eq. 5) or ``"softmax"`` (eq. 6); default ``spec.weights``
-            (``"squared"`` for a bare formula).
+        weights: a name of :data:`~stlsynth.spec.model.WEIGHT_FORMS` (``"squared"``: eq. 5,
+            ``"softmax"``: eq. 6, ``"boltzmann"``, ``"lse"``); default ``spec.weights``
+            (:data:`~stlsynth.spec.model.DEFAULT_WEIGHTS` for a bare formula).
         lam_init: initial lambda (float); default a draw from U[-1, 1] with ``generator``
             (the paper; ``eta = lam**2 + 1``). With ``per_operator_lambda`` one draw each.
         beta_init: initial value of every beta (float), or a mapping name -> values.
+        k_init: initial sharpness ``k > 0`` of every value-dependent operator (``kappa`` is
+            set to ``softplus^-1(k_init)``); ignored by the paper's forms.
         generator: the seeded ``torch.Generator`` for the lambda draw (default: seed 0).
         per_operator_lambda: one lambda per conjunctive node instead of one for the formula.
 
@@ -67,37 +91,47 @@ class SmoothCBF(nn.Module):
     def __init__(self, spec: Spec | Any, *, states=None, consts: Mapping[str, float] | None = None,
                  regions: Mapping[str, Region] | None = None, weights: str | None = None,
                  lam_init: float | None = None, beta_init: float | Mapping[str, Any] = 1.0,
-                 generator: torch.Generator | None = None, per_operator_lambda: bool = False):
+                 generator: torch.Generator | None = None, per_operator_lambda: bool = False,
+                 k_init: float = DEFAULT_K_INIT):
         super().__init__()
         problem = nnf.resolve(spec, states, consts, regions)
         if weights is None:
-            weights = spec.weights if isinstance(spec, Spec) else "squared"
-        if weights not in WEIGHT_FORMS:
-            raise UsageError(f'Unknown weight form "{weights}"; use "squared" (the paper\'s '
-                             'eq. 5, beta^2 / sum beta^2) or "softmax" (eq. 6).')
+            weights = spec.weights if isinstance(spec, Spec) else DEFAULT_WEIGHTS
+        if (fault := weight_form_error(weights)) is not None:
+            raise UsageError(f"weights: {fault}")
+        if not (isinstance(k_init, int | float) and math.isfinite(k_init) and k_init > 0):
+            raise UsageError(f"k_init must be a finite number > 0 (the initial sharpness of "
+                             f"the value-dependent weight forms); got {k_init!r}.")
         self.weights = weights
+        self.k_init = float(k_init)
         self.node = problem.node
         self.states = problem.states
         self.horizon = nnf.horizon(problem.node)
         self.per_operator_lambda = per_operator_lambda
-        self.slots: tuple[ParamSlot, ...] = tuple(param_layout(problem.node, per_operator_lambda))
+        self.slots: tuple[ParamSlot, ...] = tuple(
+            param_layout(problem.node, per_operator_lambda, weights))
         if generator is None:
             generator = torch.Generator().manual_seed(0)
         for slot in self.slots:
-            value = self._initial(slot, lam_init, beta_init, generator)
+            value = self._initial(slot, lam_init, beta_init, generator, self.k_init)
             if not bool(torch.isfinite(value).all()):
-                what = "lam_init" if slot.kind == "lambda" else "beta_init"
+                what = {"lambda": "lam_init", "beta": "beta_init"}.get(slot.kind, "k_init")
                 raise UsageError(f"{what} for {slot.name} is not finite ({value.tolist()}); "
                                  "NaN or infinite CBF parameters make every value NaN.")
             self.register_parameter(slot.name, nn.Parameter(value))
         self._root = _Lowering(problem, self.slots, weights).run(problem.node, 0, 0, ())
 
     @staticmethod
-    def _initial(slot: ParamSlot, lam_init, beta_init, generator) -> torch.Tensor:
+    def _initial(slot: ParamSlot, lam_init, beta_init, generator, k_init: float
+                 ) -> torch.Tensor:
         if slot.kind == "lambda":
             if lam_init is not None:
                 return torch.tensor(float(lam_init))
             return torch.rand((), generator=generator) * 2 - 1
+        if slot.kind == "sharpness":
+            return torch.tensor(inverse_softplus(k_init))
+        if slot.kind != "beta":
+            raise TypeError(f"SmoothCBF has no initialisation for parameter kind {slot.kind!r}.")
         if isinstance(beta_init, Mapping):
             if slot.name not in beta_init:
                 return torch.ones(slot.shape)
@@ -144,8 +178,12 @@ class SmoothCBF(nn.Module):
                 eta = value * value + 1
                 resolved[slot.name] = ((eta[..., None, None], eta[..., None]) if batched
                                        else (eta, eta))
-            else:
+            elif slot.kind == "beta":
                 resolved[slot.name] = value.unsqueeze(-2) if batched else value
+            elif slot.kind == "sharpness":
+                resolved[slot.name] = torch.nn.functional.softplus(value)  # [] or [*batch]
+            else:
+                raise TypeError(f"SmoothCBF cannot resolve parameter kind {slot.kind!r}.")
         return resolved
 
     # ------------------------------------------------------------------ introspection
@@ -159,14 +197,25 @@ class SmoothCBF(nn.Module):
             return lams[0] ** 2 + 1
         return torch.stack(lams) ** 2 + 1 if lams else torch.ones(0)
 
+    @property
+    def sharpness(self) -> dict[str, float]:
+        """``k = softplus(kappa)`` of every value-dependent operator, by parameter name."""
+        return {s.name: float(torch.nn.functional.softplus(getattr(self, s.name).detach()))
+                for s in self.slots if s.kind == "sharpness"}
+
     def describe(self) -> list[dict[str, Any]]:
-        """Per parameter: name, kind, shape, sub-formula text, per-entry meaning, value."""
+        """Per parameter: name, kind, shape, sub-formula text, per-entry meaning, value (and
+        for a sharpness ``kappa`` also ``k``, the sharpness it means)."""
         out = []
+        sharp = self.sharpness
         for s in self.slots:
             value = getattr(self, s.name).detach()
-            out.append({"name": s.name, "kind": s.kind, "shape": list(s.shape),
-                        "formula": s.formula, "entries": list(s.entries),
-                        "value": value.tolist(), "description": s.description})
+            row = {"name": s.name, "kind": s.kind, "shape": list(s.shape),
+                   "formula": s.formula, "entries": list(s.entries),
+                   "value": value.tolist(), "description": s.description}
+            if s.name in sharp:
+                row["k"] = sharp[s.name]
+            out.append(row)
         return out
 
     def config(self) -> dict[str, Any]:
@@ -187,6 +236,11 @@ class SmoothCBF(nn.Module):
 # --------------------------------------------------------------------------- lowering
 
 
+def inverse_softplus(k: float) -> float:
+    """``kappa`` with ``softplus(kappa) = k`` (k > 0)."""
+    return k + math.log(-math.expm1(-k))
+
+
 def softmin(v: torch.Tensor, eta3: torch.Tensor, eta2: torch.Tensor) -> torch.Tensor:
     """``-log(sum_i exp(-eta v_i)) / eta`` over the last dim: ``[..., L, k] -> [..., L]``.
 
@@ -196,14 +250,17 @@ def softmin(v: torch.Tensor, eta3: torch.Tensor, eta2: torch.Tensor) -> torch.Te
 
 
 def weights_of(beta: torch.Tensor, form: str) -> torch.Tensor:
-    """Normalised weights over the last dim: eq. (5) ``beta^2 / sum beta^2`` (uniform when
-    every beta is zero, so the result stays a convex combination) or eq. (6) softmax."""
+    """The paper's normalised weights over the last dim: eq. (5) ``beta^2 / sum beta^2``
+    (uniform when every beta is zero, so the result stays a convex combination) or eq. (6)
+    softmax."""
     if form == "softmax":
         return torch.softmax(beta, -1)
-    w = beta * beta
-    total = w.sum(-1, keepdim=True)
-    ok = total > 0
-    return torch.where(ok, w / torch.where(ok, total, 1), 1.0 / beta.shape[-1])
+    if form == "squared":
+        w = beta * beta
+        total = w.sum(-1, keepdim=True)
+        ok = total > 0
+        return torch.where(ok, w / torch.where(ok, total, 1), 1.0 / beta.shape[-1])
+    raise ValueError(f"weights_of: {form!r} has no value-independent weights.")
 
 
 def wavg(v: torch.Tensor, beta: torch.Tensor, form: str) -> torch.Tensor:
@@ -215,6 +272,51 @@ def wavg(v: torch.Tensor, beta: torch.Tensor, form: str) -> torch.Tensor:
     return (v * w).sum(-1)
 
 
+def _lift(k: torch.Tensor, extra: int) -> torch.Tensor:
+    """A sharpness ``[]`` (shared) or ``[*batch]`` (per trajectory) with ``extra`` trailing
+    unit dims, so it broadcasts against ``[*batch, L, ...]``."""
+    return k if k.ndim == 0 else k.reshape(*k.shape, *(1,) * extra)
+
+
+def boltzmann(v: torch.Tensor, beta: torch.Tensor, k: torch.Tensor,
+              mask: torch.Tensor | None = None) -> torch.Tensor:
+    """``sum_i v_i softmax(beta + k v)_i`` over the last dim: ``[..., L, c] -> [..., L]``.
+
+    ``beta`` broadcasts against ``v`` (``[c]`` or ``[*batch, 1, c]``), ``k`` against the
+    result with one more trailing dim; ``mask`` (bool, broadcasting) drops operands. A
+    convex combination, so never above the maximum; +-inf operands weigh 1 / 0."""
+    logits = beta + (k * v).clamp(-_LOGIT_CLAMP, _LOGIT_CLAMP)
+    if mask is not None:
+        logits = logits.masked_fill(~mask, -math.inf)
+    p = torch.softmax(logits, -1)
+    used = p > 0 if mask is None else (p > 0) & mask
+    return (p * torch.where(used, v, 0)).sum(-1)
+
+
+def prior_lse(v: torch.Tensor, beta: torch.Tensor, k: torch.Tensor, k_out: torch.Tensor,
+              mask: torch.Tensor | None = None) -> torch.Tensor:
+    """``log(sum_i softmax(beta)_i exp(k v_i)) / k`` over the last dim (``k`` broadcasting
+    against ``v``, ``k_out`` the same values against the result): ``[..., L, c] -> [..., L]``.
+    The prior weights sum to one, so the value is at most ``max v``."""
+    if mask is not None:
+        beta = beta.masked_fill(~mask, -math.inf)
+    return torch.logsumexp(torch.log_softmax(beta, -1) + k * v, -1) / k_out
+
+
+def disjoin(v: torch.Tensor, beta: torch.Tensor, form: str, k: torch.Tensor | None
+            ) -> torch.Tensor:
+    """The form's sound lower bound of ``max`` over the last dim of ``v[..., L, c]``, with
+    ``beta[c]`` (or ``[*batch, 1, c]``) and the node's sharpness ``k`` (``[]`` or ``[*batch]``;
+    None for the paper's forms) -> ``[..., L]``."""
+    if form in ("squared", "softmax"):
+        return wavg(v, beta, form)
+    if form == "boltzmann":
+        return boltzmann(v, beta, _lift(k, 2))
+    if form == "lse":
+        return prior_lse(v, beta, _lift(k, 2), _lift(k, 1))
+    raise ValueError(f"The smooth semantics has no lowering for weight form {form!r}.")
+
+
 class _Lowering:
     """Node + step range -> closure ``(Columns(X), P) -> signal[..., hi-lo+1]``."""
 
@@ -222,6 +324,7 @@ class _Lowering:
         self.states, self.consts, self.form = problem.states, problem.consts, form
         self.lam_of = {s.path: s.name for s in slots if s.kind == "lambda" and s.path is not None}
         self.beta_of = {s.path: s.name for s in slots if s.kind == "beta"}
+        self.k_of = {s.path: s.name for s in slots if s.kind == "sharpness"}
 
     def run(self, node: nnf.Node, lo: int, hi: int, path: tuple[int, ...]) -> SmoothFn:
         kids = [self.run(c, *r, (*path, j)) for j, (c, r) in enumerate(
@@ -233,13 +336,17 @@ class _Lowering:
         if isinstance(node, nnf.Const):
             value = node.value
             return lambda C, P: Window(C, lo, hi).full(value)
-        lam, beta = self.lam_of.get(path, "lam"), self.beta_of.get(path)
+        lam, beta, kname = self.lam_of.get(path, "lam"), self.beta_of.get(path), self.k_of.get(path)
+
+        def disj(v, P):
+            return disjoin(v, P[beta], form, P[kname] if kname is not None else None)
+
         if isinstance(node, nnf.And | nnf.Or):
             def stacked(C, P):
                 return torch.stack([k(C, P) for k in kids], -1)      # [..., L, c]
             if isinstance(node, nnf.And):
                 return lambda C, P: softmin(stacked(C, P), *P[lam])
-            return lambda C, P: wavg(stacked(C, P), P[beta], form)
+            return lambda C, P: disj(stacked(C, P), P)
         if isinstance(node, nnf.Always | nnf.Eventually):
             (g,) = kids
             width = node.b - node.a + 1
@@ -249,14 +356,19 @@ class _Lowering:
                 if width == 1:
                     return g
                 return lambda C, P: softmin(windows(C, P), *P[lam])
-            return lambda C, P: wavg(windows(C, P), P[beta], form)
+            return lambda C, P: disj(windows(C, P), P)
         if isinstance(node, nnf.Until):
-            return _until(node.a, node.b, *kids, lam, beta, form)
-        return _release(node.a, node.b, *kids, lam, beta, form)
+            return _until(node.a, node.b, *kids, lam, disj)
+        if isinstance(node, nnf.Release):
+            if WEIGHT_FORMS[form].sharpness:
+                return _release_valued(node.a, node.b, *kids, lam, beta, kname, form)
+            return _release(node.a, node.b, *kids, lam, beta, form)
+        raise TypeError(f"The smooth semantics has no lowering for {type(node).__name__}; add "
+                        "it to stlsynth.semantics.smooth._Lowering.run.")
 
 
-def _until(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str, beta: str, form: str
-           ) -> SmoothFn:
+def _until(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str,
+           disj: Callable[[torch.Tensor, dict[str, Any]], torch.Tensor]) -> SmoothFn:
     def until(C, P):
         eta3, eta2 = P[lam]
         lw = left(C, P).unfold(-1, b, 1) * -eta3                 # [..., L, b]: j = 0..b-1
@@ -266,7 +378,7 @@ def _until(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str, beta: str,
             lse = torch.logaddexp(rw, prefix[..., a - 1:])
         else:
             lse = torch.cat([rw[..., :1], torch.logaddexp(rw[..., 1:], prefix)], -1)
-        return wavg(lse / -eta3, P[beta], form)
+        return disj(lse / -eta3, P)
 
     return until
 
@@ -277,7 +389,12 @@ def _release(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str, beta: st
 
     def release(C, P):
         raw = P[beta]                                            # [b+1] or [*batch, 1, b+1]
-        w = (torch.exp(raw - raw.amax(-1, keepdim=True)) if form == "softmax" else raw * raw)
+        if form == "softmax":
+            w = torch.exp(raw - raw.amax(-1, keepdim=True))
+        elif form == "squared":
+            w = raw * raw
+        else:
+            raise ValueError(f"_release: {form!r} is not a value-independent form.")
         w0, wl = w[..., :1], w[..., 1:]
         lw = left(C, P).unfold(-1, b, 1)                         # [..., L, b]: j = 0..b-1
         rw = right(C, P).unfold(-1, b - a + 1, 1)                # [..., L, K]: k = a..b
@@ -291,6 +408,34 @@ def _release(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str, beta: st
         uniform = (rw + upto_k(lw)) / (steps.to(rw) + 1)
         ok = den > 0
         value = torch.where(ok, num / torch.where(ok, den, 1), uniform)
+        return softmin(value, *P[lam])
+
+    return release
+
+
+def _release_valued(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str, beta: str,
+                    kname: str, form: str) -> SmoothFn:
+    """Release with a value-dependent form: for each candidate k = a..b the form over
+    ``[r(t+k), l(t), .., l(t+k-1)]`` (one ``[..., L, K, b+1]`` tensor, masked), then softmin."""
+    # mask[k - a, j]: entry j = 0 is r(t+k), entry 1 + i is l(t+i), used for i < k
+    mask = torch.ones(b - a + 1, b + 1, dtype=torch.bool)
+    for row, k in enumerate(range(a, b + 1)):
+        mask[row, k + 1:] = False
+
+    def release(C, P):
+        lw = left(C, P).unfold(-1, b, 1)                         # [..., L, b]
+        rw = right(C, P).unfold(-1, b - a + 1, 1)                # [..., L, K]
+        K = b - a + 1
+        v = torch.cat([rw.unsqueeze(-1), lw.unsqueeze(-2).expand(*lw.shape[:-1], K, b)], -1)
+        raw = P[beta]                                            # [b+1] or [*batch, 1, b+1]
+        raw = raw if raw.ndim == 1 else raw.unsqueeze(-2)        # -> [*batch, 1, 1, b+1]
+        k, m = P[kname], mask.to(v.device)
+        if form == "boltzmann":
+            value = boltzmann(v, raw, _lift(k, 3), m)
+        elif form == "lse":
+            value = prior_lse(v, raw, _lift(k, 3), _lift(k, 2), m)
+        else:
+            raise ValueError(f"_release_valued: {form!r} is not a value-dependent form.")
         return softmin(value, *P[lam])
 
     return release

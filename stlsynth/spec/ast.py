@@ -282,7 +282,8 @@ class RewardDecl:
 
 @dataclass(frozen=True, slots=True)
 class WeightsDecl:
-    """``weights squared|softmax``: the weighted-average form of the smooth CBF (eq. 5 / 6)."""
+    """``weights NAME``: the smooth semantics' weight form, a name of
+    :data:`stlsynth.spec.model.WEIGHT_FORMS` (checked by the checker, not the parser)."""
 
     form: str
     pos: SourcePos | None = field(**_POS)

@@ -18,12 +18,20 @@ from types import MappingProxyType
 
 from stlsynth.errors import Diagnostic, SourcePos, SpecError, UsageError, did_you_mean
 from stlsynth.spec import ast
-from stlsynth.spec.model import BallSet, BoxSet, ParamRange, Region, Reward, Spec
+from stlsynth.spec.model import (
+    DEFAULT_WEIGHTS,
+    BallSet,
+    BoxSet,
+    ParamRange,
+    Region,
+    Reward,
+    Spec,
+    weight_form_error,
+)
 from stlsynth.spec.parser import MAX_DEPTH, TOO_DEEP
 
 #: Words the formula syntax owns; a state, constant, region or formula may not take them.
 RESERVED = frozenset({"F", "G", "U", "in", "true", "false"})
-WEIGHT_FORMS = ("squared", "softmax")
 
 _MATH = {"exp": math.exp, "log": math.log, "sqrt": math.sqrt, "sin": math.sin,
          "cos": math.cos, "tan": math.tan, "tanh": math.tanh, "abs": abs,
@@ -396,7 +404,7 @@ class _Checker:
         fixed: dict[str, float] = {}
         param_seen: dict[str, SourcePos | None] = {}
         reward = None
-        weights = "squared"
+        weights = DEFAULT_WEIGHTS
         formula = None
         first_init_pos = None
         for d in decls:
@@ -424,10 +432,8 @@ class _Checker:
                 case ast.RewardDecl() if d is first.get(ast.RewardDecl):
                     reward = self._reward(d, horizon)
                 case ast.WeightsDecl() if d is first.get(ast.WeightsDecl):
-                    if d.form not in WEIGHT_FORMS:
-                        self.err(d.pos, f'Unknown weights form "{d.form}".'
-                                        f"{did_you_mean(d.form, WEIGHT_FORMS)} Use squared "
-                                        "(the paper's eq. 5, beta^2) or softmax (eq. 6).")
+                    if (fault := weight_form_error(d.form)) is not None:
+                        self.err(d.pos, fault)
                     else:
                         weights = d.form
                 case ast.FormulaDecl():
@@ -470,7 +476,7 @@ class _Checker:
             consts=MappingProxyType(dict(self.consts)),
             regions=MappingProxyType(dict(self.regions)), init=tuple(init),
             params=tuple(params), fixed_params=MappingProxyType(fixed), reward=reward,
-            weights=weights)
+            weights=weights, formulas=MappingProxyType(dict(self.formulas)))
 
     def _shallow(self, decl: ast.Decl, formula: ast.Formula | None) -> ast.Formula | None:
         """``formula`` (named formulas inlined) if it nests at most MAX_DEPTH levels, else

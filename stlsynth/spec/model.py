@@ -11,11 +11,51 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Literal
 
+from stlsynth.errors import did_you_mean
 from stlsynth.spec.ast import Expr, Formula
 
-WeightForm = Literal["squared", "softmax"]
+
+@dataclass(frozen=True)
+class WeightFormInfo:
+    """One form of the smooth semantics' sound lower bound of ``max`` (``|``, ``F``, the
+    until's candidate steps and the release's inner disjunction).
+
+    Attributes:
+        name: the word in a spec's ``weights`` line and the ``weights`` option.
+        formula: the form in one line, for ``check``, docs and errors.
+        sharpness: whether the form has a per-operator sharpness ``k`` (a trainable
+            parameter ``kappa<i>_<op>``, ``k = softplus(kappa)``).
+    """
+
+    name: str
+    formula: str
+    sharpness: bool = False
+
+
+#: The weight forms, by name: the one table every layer reads (spec check, parameter
+#: layout, smooth semantics, docs). Every form is a convex combination of the operands or a
+#: prior-weighted log-sum-exp, so it never exceeds their maximum (tests/test_semantics_smooth).
+WEIGHT_FORMS: dict[str, WeightFormInfo] = {f.name: f for f in (
+    WeightFormInfo("squared", "sum_i v_i beta_i^2 / sum beta^2 (the paper's eq. 5)"),
+    WeightFormInfo("softmax", "sum_i v_i softmax(beta)_i (the paper's eq. 6)"),
+    WeightFormInfo("boltzmann", "sum_i v_i softmax(beta + k v)_i (value-weighted average; "
+                                "k = softplus(kappa) per operator)", sharpness=True),
+    WeightFormInfo("lse", "log(sum_i softmax(beta)_i exp(k v_i)) / k (prior-weighted "
+                          "log-sum-exp, LSE_k(v) - log(n)/k at equal betas)", sharpness=True),
+)}
+#: A name of :data:`WEIGHT_FORMS`.
+WeightForm = str
+#: The form used when a spec has no ``weights`` line.
+DEFAULT_WEIGHTS: WeightForm = "squared"
+
+
+def weight_form_error(name: object) -> str | None:
+    """None if ``name`` is a weight form, else the sentence naming the fault and the choices."""
+    if isinstance(name, str) and name in WEIGHT_FORMS:
+        return None
+    return (f'Unknown weight form "{name}".{did_you_mean(str(name), list(WEIGHT_FORMS))} '
+            f"Use one of {', '.join(WEIGHT_FORMS)} (docs/semantics.md, \"Weight forms\").")
 
 
 @dataclass(frozen=True)
@@ -86,7 +126,9 @@ class Spec:
         fixed_params: plugin parameters fixed by ``param NAME = v``.
         reward: the performance reward, or None.
         formula: the spec formula, references inlined.
-        weights: weighted-average form for the smooth CBF.
+        weights: the smooth semantics' weight form, a name of :data:`WEIGHT_FORMS`.
+        formulas: the named formulas (``formula NAME = ...``), by name, references inlined
+            (``formula`` contains their bodies; plots use the names as labels).
     """
 
     source: str
@@ -102,7 +144,8 @@ class Spec:
     params: tuple[ParamRange, ...] = ()
     fixed_params: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
     reward: Reward | None = None
-    weights: WeightForm = "squared"
+    weights: WeightForm = DEFAULT_WEIGHTS
+    formulas: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
 
     @property
     def state_index(self) -> dict[str, int]:

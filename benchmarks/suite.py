@@ -1,0 +1,227 @@
+"""The problem suite (issue 10): train every problem with default options, score it on fresh
+scenarios, write ``docs/suite.md`` (a table), ``docs/suite.json`` and one picture per problem
+(``docs/figures/suite/<problem>.png``).
+
+    python benchmarks/suite.py [--problems a,b] [--seeds 0,1,2] [--iters N]
+        [--weights default,boltzmann] [--jobs 2] [--launcher /work/bin/heavy]
+        [--runs DIR] [--report-only]
+
+Every (problem, weight form, seed) is one run: a child process (``--launcher`` prefixes its
+command, e.g. a CPU-slot wrapper) that calls the public :func:`stlsynth.train.train` with
+the problem's requirement ``rho`` and no other option (plus ``iters`` / ``weights`` when
+given), then :func:`stlsynth.simulate.simulate` on ``--n-eval`` fresh scenarios (seed
+:data:`EVAL_SEED`, distinct from training and validation) for the scores, and writes
+``<runs>/<problem>__<form>__s<seed>.json`` (and the model). Finished runs are reused, so the
+report can be rebuilt (``--report-only``) and runs added later. ``--weights default`` is the
+spec's ``weights`` line, or the spec-level default when it has none.
+
+Scores per run: satisfied fraction (exact robustness >= 0), -VaR_0.99 of the robustness (its
+1% quantile: 99% of scenarios have at least this robustness), E[performance], wall time of
+the child (compile included), training iterations and the iteration kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SUITE = ROOT / "benchmarks" / "suite"
+#: Scenario seed of the scoring simulation (training uses seed, seed + 1, validation its own).
+EVAL_SEED = 777_000
+
+#: name -> (spec file, the requirement's margin rho, what it tests). rho is part of each
+#: problem's statement (robustness scales differ: the quadrotor works in centimetres).
+PROBLEMS: dict[str, tuple[Path, float, str]] = {
+    "di_reach_avoid": (SUITE / "di_reach_avoid.stl", 0.05, "box obstacle on the straight line"),
+    "di_dwell": (SUITE / "di_dwell.stl", 0.05, "dwell 6 steps in one of two boxes, goal"),
+    "di_two_goals": (SUITE / "di_two_goals.stl", 0.05, "two goals, four obstacles, H = 25"),
+    "door_puzzle": (SUITE / "door_puzzle.stl", 0.05, "stlpy DoorPuzzle, 2 keys, U"),
+    "stepping_stones": (SUITE / "stepping_stones.stl", 0.02, "stlpy SteppingStones, 15"),
+    "multitarget": (SUITE / "multitarget.stl", 0.05, "stlpy RandomMultitarget, seed 0"),
+    "nonlinear_reach_avoid": (SUITE / "nonlinear_reach_avoid.stl", 0.05,
+                              "stlpy NonlinearReachAvoid, unicycle"),
+    "pendulum_swingup": (SUITE / "pendulum_swingup.stl", 0.02, "swing up and stay, H = 60"),
+    "quadrotor_gate": (SUITE / "quadrotor_gate.stl", 0.002, "3-D quadrotor through a gate"),
+    "sequencing": (SUITE / "sequencing.stl", 0.05, "A then B, no C before A (U)"),
+    "patrol": (SUITE / "patrol.stl", 0.05, "G F patrol of two boxes, H = 100"),
+}
+#: The paper's problems, for comparing weight forms (not part of the default suite).
+PAPER_PROBLEMS: dict[str, tuple[Path, float, str]] = {
+    "unicycle": (ROOT / "specs" / "unicycle.stl", 0.3, "the paper's unicycle, rho 0.3"),
+    "quadrotor": (ROOT / "specs" / "quadrotor.stl", 0.1, "the paper's quadrotor, rho 0.1"),
+}
+ALL_PROBLEMS = {**PROBLEMS, **PAPER_PROBLEMS}
+COLUMNS = ("satisfied", "neg_var_0.99", "E_performance", "wall_s", "iterations")
+
+
+def run_name(problem: str, form: str, seed: int) -> str:
+    return f"{problem}__{form}__s{seed}"
+
+
+def run_one(problem: str, form: str, seed: int, iters: int | None, n_eval: int,
+            runs: Path) -> dict:
+    """Train and score one run in this process; write and return its record."""
+    from stlsynth.simulate import simulate
+    from stlsynth.spec import load_spec
+    from stlsynth.train import train
+
+    path, rho, _ = ALL_PROBLEMS[problem]
+    spec = load_spec(path)
+    options: dict = {"rho": rho, "seed": seed}
+    if iters is not None:
+        options["iters"] = iters
+    if form != "default":
+        options["weights"] = form
+    model = runs / f"{run_name(problem, form, seed)}.pt"
+    t0 = time.perf_counter()
+    result = train(spec, out=model, **options)
+    wall = time.perf_counter() - t0
+    sim = simulate(model, n=n_eval, seed=EVAL_SEED)
+    rob = sim.robustness.astype(np.float64)
+    record = {
+        "problem": problem, "form": form, "seed": seed, "rho": rho,
+        "weights_used": result.cbf.weights, "iters_option": iters, "n_eval": n_eval,
+        "satisfied": float(sim.satisfied.mean()),
+        "neg_var_0.99": float(np.quantile(rob, 0.01)),
+        "E_robustness": float(rob.mean()),
+        "E_performance": float(np.mean(sim.performance)),
+        "wall_s": wall, "train_runtime_s": result.runtime_s,
+        "iterations": result.iterations, "best_iteration": result.best_iteration,
+        "model": str(model),
+    }
+    (runs / f"{run_name(problem, form, seed)}.json").write_text(json.dumps(record, indent=1))
+    return record
+
+
+def _launch(args, problem: str, form: str, seed: int) -> str:
+    name = run_name(problem, form, seed)
+    if (args.runs / f"{name}.json").exists():
+        return f"{name}: reused"
+    cmd = [*args.launcher.split(), sys.executable, str(Path(__file__).resolve()), "--one",
+           problem, form, str(seed), "--runs", str(args.runs), "--n-eval", str(args.n_eval)]
+    if args.iters is not None:
+        cmd += ["--iters", str(args.iters)]
+    log = args.runs / f"{name}.log"
+    with open(log, "w") as fh:
+        rc = subprocess.call(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT)
+    return f"{name}: {'ok' if rc == 0 else f'FAILED (exit {rc}, see {log})'}"
+
+
+def load_runs(runs: Path, problems, forms, seeds) -> list[dict]:
+    out = []
+    for p in problems:
+        for f in forms:
+            for s in seeds:
+                file = runs / f"{run_name(p, f, s)}.json"
+                if file.exists():
+                    out.append(json.loads(file.read_text()))
+    return out
+
+
+def _fmt(values: list[float], col: str) -> str:
+    if not values:
+        return "-"
+    m = float(np.mean(values))
+    if col == "satisfied":
+        txt = f"{100 * m:.2f}%"
+        lo = 100 * min(values)
+        return txt if len(values) == 1 else f"{txt} (min {lo:.2f}%)"
+    if col in ("wall_s", "iterations"):
+        return f"{m:.0f}"
+    txt = f"{m:.3f}"
+    return txt if len(values) == 1 else f"{txt} (min {min(values):.3f})"
+
+
+def report(records: list[dict], md: Path, js: Path, figures: Path | None,
+           plot_form: str | None) -> None:
+    """The table (means over seeds, worst seed in brackets), the JSON, the pictures."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in records:
+        groups.setdefault((r["problem"], r["form"]), []).append(r)
+    lines = ["| problem | rho | form | seeds | satisfied | -VaR_0.99 | E[perf] | wall s | iters |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for (p, f), rs in groups.items():
+        rs.sort(key=lambda r: r["seed"])
+        cells = [_fmt([r[c] for r in rs], c) for c in COLUMNS]
+        form = f if f != "default" else f"default ({rs[0]['weights_used']})"
+        lines.append(f"| {p} | {rs[0]['rho']:g} | {form} | "
+                     f"{','.join(str(r['seed']) for r in rs)} | " + " | ".join(cells) + " |")
+    md.parent.mkdir(parents=True, exist_ok=True)
+    text = md.read_text() if md.exists() else "# The problem suite\n\n"
+    begin, end = "<!-- suite-table -->", "<!-- /suite-table -->"
+    table = begin + "\n" + "\n".join(lines) + "\n" + end
+    if begin in text and end in text:
+        text = text[:text.index(begin)] + table + text[text.index(end) + len(end):]
+    else:
+        text += "\n" + table + "\n"
+    md.write_text(text)
+    js.write_text(json.dumps(records, indent=1))
+    if figures is None:
+        return
+    from stlsynth.plots.trajectories import plot_trajectories
+    from stlsynth.simulate import simulate
+
+    figures.mkdir(parents=True, exist_ok=True)
+    for (p, f), rs in groups.items():
+        if plot_form is not None and f != plot_form:
+            continue
+        r = min(rs, key=lambda r: r["seed"])
+        sim = simulate(r["model"], n=500, seed=EVAL_SEED)
+        plot_trajectories(sim, figures / f"{p}.png", max_traj=300,
+                          title=f"{p} ({r['weights_used']}, seed {r['seed']}): "
+                                f"{100 * sim.satisfied.mean():.1f}% of 500 satisfy")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--problems", default=",".join(PROBLEMS),
+                    help=f"comma list of {', '.join(ALL_PROBLEMS)}")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--iters", type=int, default=None, help="training iterations (cap)")
+    ap.add_argument("--weights", default="default",
+                    help="comma list of weight forms to compare (default: the spec's)")
+    ap.add_argument("--jobs", type=int, default=1, help="runs at a time")
+    ap.add_argument("--launcher", default="", help="command prefix of each run")
+    ap.add_argument("--runs", type=Path, default=ROOT / "benchmarks" / "suite_runs")
+    ap.add_argument("--n-eval", type=int, default=10_000)
+    ap.add_argument("--md", type=Path, default=ROOT / "docs" / "suite.md")
+    ap.add_argument("--json", type=Path, default=ROOT / "docs" / "suite.json")
+    ap.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures" / "suite")
+    ap.add_argument("--plot-form", default="default", help="the form whose runs are drawn")
+    ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--one", nargs=3, metavar=("PROBLEM", "FORM", "SEED"), help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    a.runs.mkdir(parents=True, exist_ok=True)
+    if a.one:
+        run_one(a.one[0], a.one[1], int(a.one[2]), a.iters, a.n_eval, a.runs)
+        return 0
+    problems = [p for p in a.problems.split(",") if p]
+    bad = [p for p in problems if p not in ALL_PROBLEMS]
+    if bad:
+        print(f"Unknown problem {bad[0]!r}; choose from {', '.join(ALL_PROBLEMS)}.",
+              file=sys.stderr)
+        return 2
+    forms = [f for f in a.weights.split(",") if f]
+    seeds = [int(s) for s in a.seeds.split(",") if s]
+    if not a.report_only:
+        jobs = [(p, f, s) for s in seeds for p in problems for f in forms]
+        with ThreadPoolExecutor(max(1, a.jobs)) as pool:
+            for line in pool.map(lambda j: _launch(a, *j), jobs):
+                print(line, flush=True)
+    records = load_runs(a.runs, problems, forms, seeds)
+    report(records, a.md, a.json, None if a.no_figures else a.figures, a.plot_form)
+    print(f"{len(records)} runs -> {a.md}, {a.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,88 @@
+"""Pictures of any spec (issue 10 item 8): every state-only shape the plot can draw, coloured
+by its NNF polarity, labelled by name, other states at the initial set's centre."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stlsynth.simulate import simulate
+from stlsynth.spec import load_spec, spec_from_text
+
+ROOT = Path(__file__).resolve().parents[1]
+SUITE = ROOT / "benchmarks" / "suite"
+
+DI = """dynamics double_integrator
+horizon 8
+init x in [0, 0.2], y in [0, 0.2], vx = 0.1, vy in [-0.2, 0]
+param drag = 0
+formula goal = x >= 6 & x <= 8 & y >= 6 & y <= 8
+formula obstacle = x >= 2.5 & x <= 4.5 & y >= 2.5 & y <= 4.5
+formula fast = vx >= 3
+reward -0.01*(vx^2 + vy^2)
+spec F[1,8] goal & G[0,8] (!obstacle & !fast) & G[0,8] (x - 1)^2 + (y - 6)^2 >= 1
+"""
+
+
+def test_roles_follow_the_polarity_of_every_shape():
+    from stlsynth.plots.trajectories import shape_roles
+
+    spec = spec_from_text(DI)
+    roles = shape_roles(spec.formula, spec.formulas)
+    assert roles == {("formula", "goal"): "goal", ("formula", "obstacle"): "obstacle",
+                     ("formula", "fast"): "obstacle",
+                     ("predicate", "(x - 1)^2 + (y - 6)^2 >= 1"): "goal"}
+    # a named formula under an implication's left side, and used both ways
+    spec = spec_from_text("signals x, y\nhorizon 5\nformula A = x >= 1\n"
+                          "formula B = y <= 0 | y >= 5\n"
+                          "spec (A -> G[0,2] !B) & F[0,3] B & !(x > 1 & y > 2)\n")
+    assert shape_roles(spec.formula, spec.formulas) == {
+        ("formula", "A"): "obstacle", ("formula", "B"): "goal",
+        ("predicate", "x > 1 & y > 2"): "obstacle"}
+
+
+def test_formula_shapes_are_drawn_with_their_roles_and_the_caption(tmp_path):
+    from stlsynth.plots.trajectories import OBSTACLE, _Scene, trajectory_figure
+
+    path = tmp_path / "di.stl"
+    path.write_text(DI)
+    res = simulate(path, n=12)
+    scene = _Scene(res, None)
+    labels = [name for name, _, _ in scene.regions]
+    # the velocity-only "fast" says nothing on the x-y plane: not drawn
+    assert labels == ["goal", "obstacle", "(x - 1)^2 + (y - 6)^2 >= 1"]
+    assert scene.color("obstacle") == OBSTACLE and scene.color("goal") != OBSTACLE
+    assert scene.label("obstacle") == "obstacle (avoid)" and scene.label("goal") == "goal"
+    # other states at the initial set's centre (vx fixed 0.1, vy the middle of [-0.2, 0])
+    assert scene.ref.tolist() == pytest.approx([0.1, 0.1, 0.1, -0.1])
+    assert scene.caption == "other states at the initial set's centre: vx = 0.1, vy = -0.1"
+    # the obstacle box is found where it is, and inside it the drawn value is >= 0
+    box = scene.centres["obstacle"]
+    assert (2.5 <= box).all() and (box <= 4.5).all()
+    (_, inside, _), = [r for r in scene.regions if r[0] == "obstacle"]
+    assert scene.eval(inside, np.array([[3.0, 3.0], [5.0, 3.0]])).tolist() == \
+        pytest.approx([0.5, -0.5])
+    fig = trajectory_figure(res)
+    assert fig._suptitle.get_text().endswith(scene.caption)
+    texts = {t.get_text() for ax in fig.axes for t in ax.texts}
+    assert {"goal", "obstacle (avoid)", "(x - 1)^2 + (y - 6)^2 >= 1"} <= texts
+
+
+def test_every_suite_problem_draws_its_shapes():
+    """Each suite spec's picture has every shape it names over the drawn plane."""
+    from stlsynth.plots.trajectories import _Scene
+
+    want = {"door_puzzle": {"goal", "K1", "K2", "D1", "D2", "O1", "O5"},
+            "stepping_stones": {f"S{i}" for i in range(1, 16)},
+            "quadrotor_gate": {"wall", "opening", "goal"},
+            "pendulum_swingup": {"abs(theta) < 0.2"},
+            "nonlinear_reach_avoid": {"goal", "obstacle"}}
+    for name, labels in want.items():
+        spec = load_spec(SUITE / f"{name}.stl")
+        scene = _Scene(simulate(spec, n=4), None)
+        assert labels <= {n for n, _, _ in scene.regions}, name
+    spec = load_spec(SUITE / "door_puzzle.stl")
+    scene = _Scene(simulate(spec, n=4), None)
+    assert {"D1", "D2", "O1"} <= scene.avoid and not {"K1", "goal"} & scene.avoid
