@@ -85,6 +85,8 @@ class _Scene:
         self._colors = {name: (OBSTACLE if name in self.avoid else
                                REGION_COLORS[goals.index(name) % len(REGION_COLORS)])
                         for name, _, _ in self.regions}
+        # labels shrink as shapes crowd the panel (10 pt up to 6 shapes, 7 pt from 12)
+        self.fontsize = float(np.clip(10 - 0.5 * (len(self.regions) - 6), 7, 10))
         hidden = [n for n in spec.states if n not in self.pos_names]
         self.caption = ("other states at the initial set's centre: " + ", ".join(
             f"{n} = {self.ref[spec.state_index[n]]:.3g}" for n in hidden)) if hidden else ""
@@ -462,7 +464,7 @@ def _contours_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
                        zorder=Z_OUTLINE)  # above the green bundle: visible in a crowd
             j = np.unravel_index(np.argmax(vin), vin.shape)
             ax.text(a[j[0]], b[j[1]], scene.label(name), color=color, ha="center",
-                    va="center", fontsize=10, fontweight="bold", zorder=Z_LABEL,
+                    va="center", fontsize=scene.fontsize, fontweight="bold", zorder=Z_LABEL,
                     path_effects=_HALO)
         if vout is not None:
             vout = vout.min(axis=hidden) if hidden else vout
@@ -528,6 +530,7 @@ def _panel_3d(ax, scene: _Scene) -> None:
             top = np.nanargmax(surf[..., 2])
             p = surf.reshape(-1, 3)[top]
             ax.text(p[0], p[1], p[2], scene.label(name), color=color, fontweight="bold",
+                    fontsize=scene.fontsize,
                     zorder=Z_LABEL, path_effects=_HALO)
     _add_lines(ax, scene, list(scene.traj), three_d=True)
     ax.scatter(scene.x0[:, 0], scene.x0[:, 1], scene.x0[:, 2], s=scene.dot, color=INIT,
