@@ -42,6 +42,8 @@ from stlsynth.spec.model import BallSet, BoxSet
 
 #: Colour of obstacles (shapes that occur only under negation); goals cycle REGION_COLORS.
 OBSTACLE = "#4d4d4d"
+#: Colour of the dots marking the sampled steps of a trajectory.
+STEP_MARK = "#111111"
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -492,9 +494,18 @@ def _init_outline_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
                zorder=Z_INIT, linewidths=0)
 
 
+def _step_marks_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
+    """A small dark dot at every sampled step after the first: the spec is judged at the
+    steps only, so a segment may cross a region's corner that no step enters."""
+    pts = scene.traj[:, 1:][..., list(dims)].reshape(-1, 2)
+    ax.scatter(pts[:, 0], pts[:, 1], s=3, color=STEP_MARK, alpha=0.6, linewidths=0,
+               zorder=Z_OUTLINE, label="steps")
+
+
 def _panel_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
     _contours_2d(ax, scene, dims)
     _add_lines(ax, scene, list(scene.traj[..., list(dims)]))
+    _step_marks_2d(ax, scene, dims)
     _init_outline_2d(ax, scene, dims)
     ax.set_xlim(scene.lo[dims[0]], scene.hi[dims[0]])
     ax.set_ylim(scene.lo[dims[1]], scene.hi[dims[1]])
@@ -576,7 +587,10 @@ def _legend(fig, scene: _Scene, axes) -> None:
                       **_violated_style(scene, 1.5)),
                Line2D([], [], color=INIT, marker="o", linestyle="", markersize=3,
                       label="initial states")]
-    fig.legend(handles=handles, loc="outside lower center", ncols=3, frameon=False)
+    if len(scene.idx) >= 2:
+        handles.append(Line2D([], [], color=STEP_MARK, marker="o", linestyle="",
+                              markersize=1.5, alpha=0.6, label="state at each step"))
+    fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
     if scene.norm is not None:
         sm = matplotlib.cm.ScalarMappable(norm=scene.norm, cmap=scene.cmap)
         fig.colorbar(sm, ax=axes, shrink=0.6, label="performance (satisfying trajectories)")
