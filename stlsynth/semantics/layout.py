@@ -80,7 +80,8 @@ class ParamSlot:
             where = "every softmin" if self.path is None else "the softmin of"
             return f"eta = {self.name}^2 + 1 for {where} `{self.formula}`"
         if self.kind == "sharpness":
-            return f"k = softplus({self.name}), the sharpness of `{self.formula}`: {self.summary}"
+            return (f"k = softplus({self.name}), the sharpness of the {self.summary} form at "
+                    f"`{self.formula}`")
         return f"weights of `{self.formula}`: {self.summary}"
 
 
@@ -120,8 +121,7 @@ def param_layout(node: nnf.Node, per_operator_lambda: bool = False,
             if sharp:
                 slots.append(ParamSlot(
                     f"kappa{i}_{disj}", "sharpness", (), path, n.label,
-                    (f"k = softplus(kappa) for `{n.label}`",),
-                    f"{weights}: {WEIGHT_FORMS[weights].formula}"))
+                    (f"k = softplus(kappa) for `{n.label}`",), weights))
         inner = timed or isinstance(n, nnf.Always | nnf.Eventually | nnf.Until | nnf.Release)
         for j, c in enumerate(nnf.children(n)):
             walk(c, (*path, j), inner)
