@@ -104,17 +104,22 @@ def test_nnf_has_negation_only_in_predicates_and_no_inner_constants(f):
 def test_layout_counts_betas_per_disjunctive_node():
     node = norm(parse_formula(
         "(F[1, 10] in(A) | x >= 1 U[2, 4] in(B) | y < x) & !(x >= 1 U[0, 3] y < x)"))
-    slots = param_layout(node)
+    slots = param_layout(node, weights="squared")
     assert [(s.name, s.shape) for s in slots] == [
         ("lam", ()), ("beta0_or", (3,)), ("beta1_F", (10,)), ("beta2_U", (3,)),
         ("beta3_R", (4,))]
     assert slots[3].entries[0] == "x >= 1 U[2, 4] in(B): in(B) at step 2"
     assert slots[4].entries[1].endswith(": !x >= 1 at step 0")
-    per_op = [s.name for s in param_layout(node, per_operator_lambda=True)]
+    per_op = [s.name for s in param_layout(node, per_operator_lambda=True, weights="squared")]
     assert per_op == ["lam0_and", "beta0_or", "beta1_F", "lam1_U", "beta2_U", "lam2_R",
                       "beta3_R"]
-    rows = cbf_layout(parse_formula("F[1, 10] in(A)"), regions=STRATEGY_REGIONS)
+    rows = cbf_layout(parse_formula("F[1, 10] in(A)"), regions=STRATEGY_REGIONS,
+                      weights="squared")
     assert rows[1] == ("beta0_F", 10, "weights of `F[1, 10] in(A)`: one per step 1..10")
+    # a value-dependent form adds one sharpness after each beta
+    sharp = [s.name for s in param_layout(node, weights="lse")]
+    assert sharp == ["lam", "beta0_or", "kappa0_or", "beta1_F", "kappa1_F", "beta2_U",
+                     "kappa2_U", "beta3_R", "kappa3_R"]
 
 
 def test_nnf_and_layout_do_not_import_torch():

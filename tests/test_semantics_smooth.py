@@ -27,6 +27,8 @@ SETTINGS = settings(max_examples=150, deadline=None,
 
 
 def _cbf(f, **kw) -> SmoothCBF:
+    """The CBF of a bare formula in float64; the paper's eq. (5) unless ``weights`` says."""
+    kw.setdefault("weights", "squared")
     return SmoothCBF(f, states=STATES, regions=STRATEGY_REGIONS, **kw).double()
 
 

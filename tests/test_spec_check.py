@@ -21,7 +21,7 @@ from stlsynth.spec import (
     parse_formula,
     spec_from_text,
 )
-from stlsynth.spec.model import BallSet, BoxSet, ParamRange
+from stlsynth.spec.model import DEFAULT_WEIGHTS, BallSet, BoxSet, ParamRange
 from tests.strategies import SPEC_HEADER, formulas
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -93,7 +93,7 @@ def test_defaults_and_fixed_values(tmp_path):
     assert spec.init == (BoxSet(("p", "v"), (0.0, 6.0), (1.0, 6.0)),)
     assert dict(spec.fixed_params) == {"mass": 1.5} and spec.params == ()
     assert (spec.reward.discount, spec.reward.start, spec.reward.end) == (1.0, 0, 4)
-    assert spec.weights == "squared" and spec.consts["v0"] == 6.0
+    assert spec.weights == DEFAULT_WEIGHTS and spec.consts["v0"] == 6.0
 
 
 @pytest.mark.parametrize("text, need", [

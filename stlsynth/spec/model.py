@@ -47,7 +47,7 @@ WEIGHT_FORMS: dict[str, WeightFormInfo] = {f.name: f for f in (
 #: A name of :data:`WEIGHT_FORMS`.
 WeightForm = str
 #: The form used when a spec has no ``weights`` line.
-DEFAULT_WEIGHTS: WeightForm = "squared"
+DEFAULT_WEIGHTS: WeightForm = "boltzmann"
 
 
 def weight_form_error(name: object) -> str | None:
