@@ -95,7 +95,7 @@ def run_one(problem: str, form: str, seed: int, iters: int | None, n_eval: int,
         "E_performance": float(np.mean(sim.performance)),
         "wall_s": wall, "train_runtime_s": result.runtime_s,
         "iterations": result.iterations, "best_iteration": result.best_iteration,
-        "model": str(model),
+        "model": str(model.resolve()),
     }
     (runs / f"{run_name(problem, form, seed)}.json").write_text(json.dumps(record, indent=1))
     return record
@@ -141,8 +141,10 @@ def _fmt(values: list[float], col: str) -> str:
 
 
 def report(records: list[dict], md: Path, js: Path, figures: Path | None,
-           plot_form: str | None) -> None:
-    """The table (means over seeds, worst seed in brackets), the JSON, the pictures."""
+           plot_form: str | None, table: str = "suite-table") -> None:
+    """The table (means over seeds, worst seed in brackets) between the markers
+    ``<!-- table -->`` and ``<!-- /table -->`` of ``md`` (appended if absent), the JSON,
+    the pictures."""
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in records:
         groups.setdefault((r["problem"], r["form"]), []).append(r)
@@ -156,12 +158,12 @@ def report(records: list[dict], md: Path, js: Path, figures: Path | None,
                      f"{','.join(str(r['seed']) for r in rs)} | " + " | ".join(cells) + " |")
     md.parent.mkdir(parents=True, exist_ok=True)
     text = md.read_text() if md.exists() else "# The problem suite\n\n"
-    begin, end = "<!-- suite-table -->", "<!-- /suite-table -->"
-    table = begin + "\n" + "\n".join(lines) + "\n" + end
+    begin, end = f"<!-- {table} -->", f"<!-- /{table} -->"
+    block = begin + "\n" + "\n".join(lines) + "\n" + end
     if begin in text and end in text:
-        text = text[:text.index(begin)] + table + text[text.index(end) + len(end):]
+        text = text[:text.index(begin)] + block + text[text.index(end) + len(end):]
     else:
-        text += "\n" + table + "\n"
+        text += "\n" + block + "\n"
     md.write_text(text)
     js.write_text(json.dumps(records, indent=1))
     if figures is None:
@@ -196,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=ROOT / "docs" / "suite.json")
     ap.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures" / "suite")
     ap.add_argument("--plot-form", default="default", help="the form whose runs are drawn")
+    ap.add_argument("--table", default="suite-table", help="marker name of the table in --md")
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--one", nargs=3, metavar=("PROBLEM", "FORM", "SEED"), help=argparse.SUPPRESS)
@@ -218,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
             for line in pool.map(lambda j: _launch(a, *j), jobs):
                 print(line, flush=True)
     records = load_runs(a.runs, problems, forms, seeds)
-    report(records, a.md, a.json, None if a.no_figures else a.figures, a.plot_form)
+    report(records, a.md, a.json, None if a.no_figures else a.figures, a.plot_form, a.table)
     print(f"{len(records)} runs -> {a.md}, {a.json}")
     return 0
 
