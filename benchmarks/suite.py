@@ -6,8 +6,9 @@ scenarios, write ``docs/suite.md`` (a table), ``docs/suite.json`` and one pictur
         [--weights default,boltzmann] [--jobs 2] [--launcher /work/bin/heavy]
         [--runs DIR] [--report-only]
 
-Every (problem, weight form, seed) is one run: a child process (``--launcher`` prefixes its
-command, e.g. a CPU-slot wrapper) that calls the public :func:`stlsynth.train.train` with
+Every (problem, weight form, seed) is one run; ``--jobs`` child processes share the runs
+(``--launcher`` prefixes each child's command, e.g. a CPU-slot wrapper), and each run
+calls the public :func:`stlsynth.train.train` with
 the problem's requirement ``rho`` and no other option (plus ``iters`` / ``weights`` when
 given), then :func:`stlsynth.simulate.simulate` on ``--n-eval`` fresh scenarios (seed
 :data:`EVAL_SEED`, distinct from training and validation) for the scores, and writes
@@ -101,18 +102,21 @@ def run_one(problem: str, form: str, seed: int, iters: int | None, n_eval: int,
     return record
 
 
-def _launch(args, problem: str, form: str, seed: int) -> str:
-    name = run_name(problem, form, seed)
-    if (args.runs / f"{name}.json").exists():
-        return f"{name}: reused"
-    cmd = [*args.launcher.split(), sys.executable, str(Path(__file__).resolve()), "--one",
-           problem, form, str(seed), "--runs", str(args.runs), "--n-eval", str(args.n_eval)]
+def _launch(args, jobs: list[tuple[str, str, int]]) -> str:
+    """Run ``jobs`` one after another in one child process (one ``--launcher`` slot)."""
+    todo = [j for j in jobs if not (args.runs / f"{run_name(*j)}.json").exists()]
+    if not todo:
+        return f"{len(jobs)} runs reused"
+    cmd = [*args.launcher.split(), sys.executable, str(Path(__file__).resolve()), "--many",
+           ";".join(f"{p},{f},{s}" for p, f, s in todo), "--runs", str(args.runs),
+           "--n-eval", str(args.n_eval)]
     if args.iters is not None:
         cmd += ["--iters", str(args.iters)]
-    log = args.runs / f"{name}.log"
+    log = args.runs / f"{run_name(*todo[0])}.log"
     with open(log, "w") as fh:
         rc = subprocess.call(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT)
-    return f"{name}: {'ok' if rc == 0 else f'FAILED (exit {rc}, see {log})'}"
+    names = ", ".join(run_name(*j) for j in todo)
+    return f"{names}: {'ok' if rc == 0 else f'FAILED (exit {rc}, see {log})'}"
 
 
 def load_runs(runs: Path, problems, forms, seeds) -> list[dict]:
@@ -201,11 +205,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--table", default="suite-table", help="marker name of the table in --md")
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--report-only", action="store_true")
-    ap.add_argument("--one", nargs=3, metavar=("PROBLEM", "FORM", "SEED"), help=argparse.SUPPRESS)
+    ap.add_argument("--many", help=argparse.SUPPRESS)   # "problem,form,seed;..." in this process
     a = ap.parse_args(argv)
     a.runs.mkdir(parents=True, exist_ok=True)
-    if a.one:
-        run_one(a.one[0], a.one[1], int(a.one[2]), a.iters, a.n_eval, a.runs)
+    if a.many:
+        for item in a.many.split(";"):
+            p, f, s = item.split(",")
+            if not (a.runs / f"{run_name(p, f, int(s))}.json").exists():
+                run_one(p, f, int(s), a.iters, a.n_eval, a.runs)
+                print(f"{run_name(p, f, int(s))} done", flush=True)
         return 0
     problems = [p for p in a.problems.split(",") if p]
     bad = [p for p in problems if p not in ALL_PROBLEMS]
@@ -217,8 +225,10 @@ def main(argv: list[str] | None = None) -> int:
     seeds = [int(s) for s in a.seeds.split(",") if s]
     if not a.report_only:
         jobs = [(p, f, s) for s in seeds for p in problems for f in forms]
-        with ThreadPoolExecutor(max(1, a.jobs)) as pool:
-            for line in pool.map(lambda j: _launch(a, *j), jobs):
+        n = max(1, min(a.jobs, len(jobs)))
+        groups = [jobs[i::n] for i in range(n)]      # each group: one child, one slot
+        with ThreadPoolExecutor(n) as pool:
+            for line in pool.map(lambda g: _launch(a, g), groups):
                 print(line, flush=True)
     records = load_runs(a.runs, problems, forms, seeds)
     report(records, a.md, a.json, None if a.no_figures else a.figures, a.plot_form, a.table)
