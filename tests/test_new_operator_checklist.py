@@ -105,12 +105,8 @@ def _layout():
 
 LOWERINGS = {
     "exact robustness (semantics/exact.py)": _exact,
-    "smooth CBF (semantics/smooth.py)": pytest.param(_smooth, marks=pytest.mark.xfail(
-        strict=True, reason="smooth.py's dispatch ends in Release: its owner makes it "
-        "exhaustive (issue 12); remove this mark then")),
-    "CBF layout (semantics/layout.py)": pytest.param(_layout, marks=pytest.mark.xfail(
-        strict=True, reason="layout.py's dispatch is its owner's (issue 12); remove this "
-        "mark then")),
+    "smooth CBF (semantics/smooth.py)": _smooth,
+    "CBF layout (semantics/layout.py)": _layout,
 }
 
 
