@@ -84,7 +84,7 @@ def test_the_suite_has_the_problems_the_issue_asks_for():
     assert {"double_integrator", "pendulum", "quadrotor", "unicycle"} <= dyn
 
 
-SMOKE = dict(compile=False, batch=16, val_samples=64, validation_samples=256, val_every=20,
+SMOKE = dict(compile=False, batch=128, val_samples=64, validation_samples=256, val_every=20,
              restarts=1)
 
 
