@@ -500,7 +500,8 @@ def test_every_dispatch_is_exhaustive():
     orig = nnf.children
     try:
         nnf.children = lambda n: () if isinstance(n, Next) else orig(n)
-        with pytest.raises(TypeError, match="no lowering for Next|does not handle formula node Next"):
+        with pytest.raises(TypeError,
+                           match="no lowering for Next|does not handle formula node Next"):
             lowering.run(Next(nnf.TRUE), 0, 0, ())
     finally:
         nnf.children = orig
