@@ -4,6 +4,17 @@ plain numpy robustness of the formula and a ``numpy.sort`` of all N losses, in t
 
     python benchmarks/bench_risk.py [--n 1e6] [--big 1e7] [--workers 1] [--threads 1]
                                     [--model models/unicycle.pt] [--skip-big]
+    python benchmarks/bench_risk.py --ray-scaling [--ray-n 1e7]
+
+``--compiled`` times, in one process on one thread, today's path (sampling, eager rollout and
+exact robustness per chunk, as ``estimate_risk`` runs them) against the same per-chunk
+function under ``torch.compile`` (compile time reported separately), and checks how far the
+two robustness values differ.
+
+``--ray-scaling`` runs ``estimate_risk(..., ray="local")`` on a fresh local Ray instance with
+1 and then 2 CPUs (each in its own subprocess) for ``--ray-n`` scenarios and reports the
+speed-up, the Ray start-up (``ray.init``) and the first-task overhead (worker processes
+starting and importing torch), and checks that both give bitwise the same numbers.
 
 Each measurement runs in its own subprocess, so its peak RSS (``resource.getrusage``) is its
 own; timings exclude imports and a 1e4-scenario warm-up. Prints times, scenarios per second,
@@ -77,10 +88,10 @@ def child_stlsynth(model: str, n: int, workers: int, chunk: int) -> dict:
     from stlsynth.risk import estimate_risk
 
     estimate_risk(model, n=10_000, betas=(0.95,), chunk=chunk)  # warm-up
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     rep = estimate_risk(model, n=n, betas=BETAS, chunk=chunk, workers=workers)
     sec = time.perf_counter() - t
-    return {"seconds": sec, "rss_mb": _peak_rss_mb(),
+    return {"seconds": sec, "cpu_s": time.process_time() - c, "rss_mb": _peak_rss_mb(),
             "risk": {lv.beta: (lv.var, lv.cvar) for lv in rep.levels}}
 
 
@@ -132,6 +143,79 @@ def child_accumulator(n: int, chunk: int) -> dict:
             "risk": {lv.beta: (lv.var, lv.cvar) for lv in levels}}
 
 
+def child_ray(model: str, n: int, cpus: int, chunk: int) -> dict:
+    """Risk on a fresh local Ray instance with ``cpus`` CPUs: start-up, warm-up, run."""
+    from stlsynth.distributed import connect
+    from stlsynth.risk import estimate_risk
+
+    t = time.perf_counter()
+    cluster = connect("local", num_cpus=cpus)
+    t_init = time.perf_counter() - t
+    t = time.perf_counter()
+    estimate_risk(model, n=cpus * chunk, betas=(0.95,), chunk=chunk, workers=cpus,
+                  ray="auto")  # every worker process starts and imports torch
+    t_warm = time.perf_counter() - t
+    t = time.perf_counter()
+    rep = estimate_risk(model, n=n, betas=BETAS, chunk=chunk, workers=cpus, ray="auto")
+    sec = time.perf_counter() - t
+    d = rep.to_dict()
+    numbers = {k: v for k, v in d.items()
+               if k not in ("seconds", "scenarios_per_second", "workers", "backend")}
+    return {"seconds": sec, "init_s": t_init, "warm_s": t_warm, "cpus": cluster.cpus,
+            "digest": json.dumps(numbers, sort_keys=True), "rss_mb": _peak_rss_mb()}
+
+
+def compiled_vs_eager(model: str, n: int, chunk: int) -> None:
+    """Scenarios per second of the eager and the compiled rollout + robustness per chunk."""
+    import torch
+
+    from stlsynth.modelfile import load_model
+    from stlsynth.rollout import rollout
+    from stlsynth.sampling import sample_scenarios
+    from stlsynth.semantics.exact import exact_robustness
+
+    torch.set_num_threads(1)
+    m = load_model(model)
+    rob = exact_robustness(m.spec)
+
+    def per_chunk(x0, p):
+        return rob(rollout(m.dynamics, m.controller, x0, p, m.spec.horizon))
+
+    t = time.perf_counter()
+    compiled = torch.compile(per_chunk, dynamic=False)
+    with torch.no_grad():
+        x0, p = sample_scenarios(m.spec, m.dynamics, 0, chunk, seed=0)
+        first = compiled(x0, p)
+        compile_s = time.perf_counter() - t
+        diff = float((first - per_chunk(x0, p)).abs().max())
+        out, cpu = {}, {}
+        for name, fn in (("eager", per_chunk), ("compiled", compiled)):
+            t, c = time.perf_counter(), time.process_time()
+            for a in range(0, n - n % chunk, chunk):
+                x0, p = sample_scenarios(m.spec, m.dynamics, a, a + chunk, seed=0)
+                fn(x0, p)
+            out[name] = (n - n % chunk) / (time.perf_counter() - t)
+            cpu[name] = (n - n % chunk) / (time.process_time() - c)
+    print(f"model: {model}; one thread; N={n:.0e} in chunks of {chunk}")
+    print(f"eager (today's path): {out['eager']:,.0f} scenarios/s wall, "
+          f"{cpu['eager']:,.0f} per CPU-second")
+    print(f"torch.compile:        {out['compiled']:,.0f} scenarios/s wall, "
+          f"{cpu['compiled']:,.0f} per CPU-second (compile {compile_s:.1f} s); ratio "
+          f"{cpu['compiled'] / cpu['eager']:.2f}x; largest robustness difference {diff:.1e}")
+
+
+def ray_scaling(model: str, n: int, chunk: int) -> None:
+    runs = {k: _spawn(["--child", "ray", "--model", model, "--n", str(n), "--ray-cpus",
+                       str(k), "--chunk", str(chunk)], 1) for k in (1, 2)}
+    print(f"model: {model}; risk --ray on a local Ray instance, N={n:.0e}, chunk {chunk}")
+    print(f"{'CPUs':>5s}{'ray.init s':>12s}{'first task s':>14s}{'run s':>9s}{'scen/s':>12s}")
+    for k, r in runs.items():
+        print(f"{k:5d}{r['init_s']:12.2f}{r['warm_s']:14.2f}{r['seconds']:9.2f}"
+              f"{n / r['seconds']:12,.0f}")
+    print(f"speed-up 2 vs 1 CPU: {runs[1]['seconds'] / runs[2]['seconds']:.2f}x "
+          f"(goal >= 1.7x); same numbers: {runs[1]['digest'] == runs[2]['digest']}")
+
+
 def _spawn(args: list[str], threads: int) -> dict:
     cmd = [sys.executable, __file__, "--threads", str(threads), *args]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True)
@@ -148,7 +232,12 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=65536)
     ap.add_argument("--model", default=None)
     ap.add_argument("--acc-n", default="1e8", help="N for the accumulator-only run")
-    ap.add_argument("--child", choices=["stlsynth", "baseline", "accumulator"], default=None)
+    ap.add_argument("--child", choices=["stlsynth", "baseline", "accumulator", "ray"],
+                    default=None)
+    ap.add_argument("--ray-scaling", action="store_true", help="1 vs 2 Ray CPUs only")
+    ap.add_argument("--compiled", action="store_true", help="eager vs torch.compile only")
+    ap.add_argument("--ray-n", default="1e7")
+    ap.add_argument("--ray-cpus", type=int, default=1)
     a = ap.parse_args()
     import torch
 
@@ -162,6 +251,17 @@ def main() -> None:
         return
     if a.child == "accumulator":
         print(json.dumps(child_accumulator(n, a.chunk)))
+        return
+    if a.child == "ray":
+        print(json.dumps(child_ray(a.model, n, a.ray_cpus, a.chunk)))
+        return
+    if a.compiled:
+        with tempfile.TemporaryDirectory() as tmp:
+            compiled_vs_eager(str(_model_path(a.model, Path(tmp))), n, a.chunk)
+        return
+    if a.ray_scaling:
+        with tempfile.TemporaryDirectory() as tmp:
+            ray_scaling(str(_model_path(a.model, Path(tmp))), int(float(a.ray_n)), a.chunk)
         return
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -178,6 +278,8 @@ def main() -> None:
                                                "--chunk", str(a.chunk)], a.threads)
     print(f"model: {model}; torch threads per process: {a.threads}; workers: {a.workers}")
     print(f"{'':28s}{'seconds':>10s}{'scen/s':>12s}{'peak RSS MB':>14s}")
+    print(f"stlsynth risk, N={n:.0e}: {n / ours['cpu_s']:,.0f} scenarios per CPU-second "
+          "(the per-core rate, insensitive to other jobs on the machine)")
     rows = [(f"stlsynth risk, N={n:.0e}", ours, n), (f"rollout+numpy+sort, N={n:.0e}", base, n)]
     if big is not None:
         rows.append((f"stlsynth risk, N={big_n:.0e}", big, big_n))

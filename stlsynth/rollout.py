@@ -1,13 +1,16 @@
 """Batched closed-loop rollout: ``x_{k+1} = f(x_k, bound(pi_theta(x_k, k)), params)``.
 
-:func:`rollout` is differentiable end to end (training); :func:`simulate_chunks` samples
-and simulates many scenarios without gradients, a chunk at a time, in bounded memory (risk).
+:func:`rollout` is differentiable end to end (training). :class:`ChunkRunner` is the one
+place that samples and simulates many scenarios without gradients, a chunk at a time, in
+bounded memory: ``simulate`` (through :func:`simulate_chunks`) and ``risk`` both use it, so
+they give bitwise the same trajectories and robustness for the same seed and scenario index.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+import copy
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -15,11 +18,16 @@ from torch import Tensor
 from stlsynth.controller import Controller
 from stlsynth.dynamics.base import Dynamics
 from stlsynth.errors import StlsynthError, UsageError, arg
-from stlsynth.sampling import sample_scenarios
+from stlsynth.sampling import BLOCK, sample_scenarios
 from stlsynth.spec.model import Spec
 
-#: Default scenarios per chunk in :func:`simulate_chunks` (one sampling block).
-CHUNK = 2**16
+#: Default scenarios per chunk (one sampling block), for ``simulate`` and ``risk`` alike.
+CHUNK = BLOCK
+#: Every simulated batch is padded to a multiple of this many rows, so each scenario runs
+#: through the same vectorised kernels whatever the chunk size (a batch whose length is not
+#: a multiple of the SIMD width finishes in a scalar loop whose ``exp``/``tanh`` may differ
+#: from the vector path in the last bit).
+ALIGN = 1024
 
 
 def resolve_device(device: torch.device | str | None) -> torch.device:
@@ -116,36 +124,97 @@ def check_dynamics(spec: Spec, dynamics: Dynamics, controller: Controller,
 @dataclass(frozen=True)
 class Chunk:
     """Scenarios ``start .. stop-1``: ``x0 [M, n]``, ``params {name: [M]}``,
-    trajectories ``traj [M, H+1, n]``."""
+    trajectories ``traj [M, H+1, n]`` and the runner's ``scores {name: [M]}``."""
 
     start: int
     stop: int
     x0: Tensor
     params: dict[str, Tensor]
     traj: Tensor
+    scores: dict[str, Tensor] = field(default_factory=dict)
+
+
+class ChunkRunner:
+    """Samples and simulates scenario ranges of one closed loop, without gradients.
+
+    Scenario ``i`` depends only on ``(seed, i)``. Every batch is padded to a multiple of
+    :data:`ALIGN` rows (copies of its first scenario) and, on the CPU, run on one torch
+    thread (restored afterwards): with several, torch splits a batch at sizes that depend on
+    its length, and a split that is not a multiple of the SIMD width puts some scenarios
+    through a scalar loop whose ``exp``/``tanh`` can differ in the last bit. So trajectories
+    and ``scores`` (functions ``traj [B, H+1, n] -> [B]``, evaluated on the padded batch) are
+    bitwise the same for any chunk size, range split or process. The plugin is checked once
+    (:func:`check_dynamics`) on construction.
+
+    Args:
+        spec, dynamics, controller: the closed loop; the controller is copied when it must
+            move to ``device``/``dtype`` (default: its own), never changed.
+        seed: scenario seed.
+        chunk_size: scenarios per batch in :meth:`chunks`.
+        scores: named per-trajectory functions, e.g. ``{"robustness": exact_robustness(spec)}``.
+    """
+
+    def __init__(self, spec: Spec, dynamics: Dynamics, controller: Controller, *, seed: int = 0,
+                 chunk_size: int = CHUNK, device: torch.device | str | None = None,
+                 dtype: torch.dtype | None = None,
+                 scores: Mapping[str, Callable[[Tensor], Tensor]] | None = None):
+        if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+            raise UsageError(f"chunk_size must be a whole number >= 1; got {chunk_size!r}.")
+        ref = next(controller.parameters())
+        self.device = ref.device if device is None else torch.device(device)
+        self.dtype = ref.dtype if dtype is None else dtype
+        if ref.device != self.device or ref.dtype != self.dtype:
+            controller = copy.deepcopy(controller).to(device=self.device, dtype=self.dtype)
+        self.spec, self.dynamics, self.controller = spec, dynamics, controller
+        self.seed, self.chunk_size = seed, chunk_size
+        self.scores = dict(scores or {})
+        check_dynamics(spec, dynamics, controller, self.device, self.dtype)
+
+    def chunk(self, start: int, stop: int) -> Chunk:
+        """Scenarios ``start .. stop-1`` (one batch, padded to :data:`ALIGN`)."""
+        x0, params = sample_scenarios(self.spec, self.dynamics, start, stop, seed=self.seed,
+                                      dtype=self.dtype, device=self.device)
+        m = stop - start
+        pad = -m % ALIGN
+        xp, pp = x0, params
+        if pad:
+            xp = torch.cat((x0, x0[:1].expand(pad, -1)))
+            pp = {k: torch.cat((v, v[:1].expand(pad))) for k, v in params.items()}
+        threads = torch.get_num_threads()
+        one = self.device.type == "cpu" and threads != 1
+        if one:
+            torch.set_num_threads(1)
+        try:
+            with torch.no_grad():
+                traj = _plugin_call(self.dynamics, "a rollout", rollout, self.dynamics,
+                                    self.controller, xp, pp, self.spec.horizon)
+                scores = {k: f(traj)[:m] for k, f in self.scores.items()}
+        finally:
+            if one:
+                torch.set_num_threads(threads)
+        return Chunk(start, stop, x0, params, traj[:m], scores)
+
+    def chunks(self, start: int, stop: int) -> Iterator[Chunk]:
+        """Scenarios ``start .. stop-1``, ``chunk_size`` at a time."""
+        for a in range(start, stop, self.chunk_size):
+            yield self.chunk(a, min(a + self.chunk_size, stop))
 
 
 def simulate_chunks(spec: Spec, dynamics: Dynamics, controller: Controller, n: int,
                     seed: int = 0, chunk_size: int = CHUNK,
                     device: torch.device | str | None = None, dtype: torch.dtype | None = None,
-                    start: int = 0) -> Iterator[Chunk]:
-    """Sample and simulate scenarios ``start .. start+n-1`` (seeded, chunk-size independent),
-    yielding one :class:`Chunk` at a time, without gradients.
+                    start: int = 0,
+                    scores: Mapping[str, Callable[[Tensor], Tensor]] | None = None
+                    ) -> Iterator[Chunk]:
+    """Sample and simulate scenarios ``start .. start+n-1`` with a :class:`ChunkRunner`
+    (seeded, chunk-size independent), yielding one :class:`Chunk` at a time.
 
     ``device``/``dtype`` default to the controller's; the controller is not moved.
     """
     if n < 0 or chunk_size < 1:
         raise UsageError(f"Need n >= 0 and chunk_size >= 1, got n={n}, chunk_size={chunk_size}.")
-    ref = next(controller.parameters())
-    device = ref.device if device is None else torch.device(device)
-    dtype = ref.dtype if dtype is None else dtype
-    if n > 0:
-        check_dynamics(spec, dynamics, controller, device, dtype)
-    with torch.no_grad():
-        for a in range(start, start + n, chunk_size):
-            b = min(a + chunk_size, start + n)
-            x0, params = sample_scenarios(spec, dynamics, a, b, seed=seed, dtype=dtype,
-                                          device=device)
-            traj = _plugin_call(dynamics, "a rollout", rollout, dynamics, controller, x0, params,
-                                spec.horizon)
-            yield Chunk(a, b, x0, params, traj)
+    if n == 0:
+        return
+    runner = ChunkRunner(spec, dynamics, controller, seed=seed, chunk_size=chunk_size,
+                         device=device, dtype=dtype, scores=scores)
+    yield from runner.chunks(start, start + n)

@@ -126,11 +126,14 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
     rob_fn = exact_robustness(spec)
     perf_fn = performance(spec) if spec.reward is not None else None
     trajs, robs, perfs, x0s, pars = [], [], [], [], []
-    for ch in simulate_chunks(spec, plugin, controller, n, seed=seed, chunk_size=chunk_size):
+    scores = {"robustness": rob_fn} if perf_fn is None else {"robustness": rob_fn,
+                                                              "performance": perf_fn}
+    for ch in simulate_chunks(spec, plugin, controller, n, seed=seed, chunk_size=chunk_size,
+                              scores=scores):  # the runner risk uses: the same robustness
         trajs.append(ch.traj.cpu())
-        robs.append(rob_fn(ch.traj).cpu())
+        robs.append(ch.scores["robustness"].cpu())
         if perf_fn is not None:
-            perfs.append(perf_fn(ch.traj).cpu())
+            perfs.append(ch.scores["performance"].cpu())
         x0s.append(ch.x0.cpu())
         pars.append({k: v.cpu() for k, v in ch.params.items()})
     rob = torch.cat(robs).double().numpy()

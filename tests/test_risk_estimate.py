@@ -135,13 +135,16 @@ def test_missing_and_foreign_model_files(tmp_path):
     ({"betas": (0.9999,)}, "needs at least 10000 scenarios"),
     ({"betas": ()}, "at least one beta"),
     ({"confidence": 1.5}, "confidence"),
-    ({"workers": 0}, "--workers"),
-    ({"chunk": 0}, "--chunk"),
+    ({"workers": 0}, "^workers must be"),
+    ({"chunk": 0}, "^chunk must be at least 1"),
+    ({"n": "1e19"}, r"^n must be at most 2\*\*53"),
+    ({"n": "1e20"}, r"^n must be at most 2\*\*53"),
+    ({"n": 2**53 + 1}, r"^n must be at most 2\*\*53"),
     ({"n": "1.5"}, "whole number"),
     ({"n": -10}, "at least 1"),
     ({"device": "tpu"}, "Unknown device"),
     ({"dtype": "float16"}, "float32 or float64"),
-    ({"seed": -1}, "--seed"),
+    ({"seed": -1}, "^The seed must be"),
 ])
 def test_bad_options(model_path, kwargs, match):
     args = {"n": 1_000, "betas": (0.9,)} | kwargs
@@ -158,11 +161,11 @@ def test_cuda_unavailable(model_path):
 def test_chunk_too_large_for_memory_names_one_that_fits(model_path, monkeypatch):
     import stlsynth.risk as risk
 
-    monkeypatch.setattr(risk, "memory_available", lambda device="cpu": 200 * 2**20)
-    with pytest.raises(UsageError, match=r"--chunk 10000000 .* Use --chunk (\d+) or smaller") \
+    monkeypatch.setattr(risk.memory, "memory_available", lambda device="cpu": 200 * 2**20)
+    with pytest.raises(UsageError, match=r"chunk=10000000 .* Use chunk=(\d+) or smaller") \
             as info:
         estimate_risk(model_path, n=10_000_000, betas=(0.9,), chunk=10_000_000)
-    fit = int(re.search(r"Use --chunk (\d+)", str(info.value)).group(1))
+    fit = int(re.search(r"Use chunk=(\d+)", str(info.value)).group(1))
     spec = load_model(model_path).spec
     assert 0 < fit * bytes_per_scenario(spec, 4) < 200 * 2**20
 

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from typer.core import TyperCommand
 
 from stlsynth.cli.app import app
 from stlsynth.cli.common import (
@@ -18,7 +19,20 @@ from stlsynth.cli.common import (
 )
 
 
-@app.command()
+class RayFlagCommand(TyperCommand):
+    """A command whose ``--ray`` may come without a value, meaning ``--ray auto``."""
+
+    def parse_args(self, ctx, args: list[str]) -> list[str]:
+        args = list(args)
+        for i, arg in enumerate(args):
+            if arg == "--":
+                break
+            if arg == "--ray" and (i + 1 == len(args) or args[i + 1].startswith("-")):
+                args.insert(i + 1, "auto")
+        return super().parse_args(ctx, args)
+
+
+@app.command(cls=RayFlagCommand)
 def risk(
     model: Annotated[Path, typer.Argument(help="A model file written by stlsynth train.")],
     n: Annotated[str, typer.Option("--n", help="Scenarios to simulate, e.g. 1e6.")] = "1e6",
@@ -31,8 +45,14 @@ def risk(
                                            "(seed, i)).")] = 0,
     chunk: Annotated[str, typer.Option(help="Scenarios simulated at once (per worker).")]
     = "65536",
-    workers: Annotated[int, typer.Option(help="Local processes; same result for any "
-                                              "count.")] = 1,
+    workers: Annotated[int | None, typer.Option(
+        help="Processes (default 1; with --ray, the cluster's CPUs); the same result for any "
+        "count.")] = None,
+    ray: Annotated[str | None, typer.Option(
+        "--ray", metavar="[ADDRESS]", help="Run the scenario ranges as Ray tasks: auto (the "
+        "default: a running cluster, else a local instance), an address (host:port or "
+        "ray://host:10001), or local (a new local instance). Needs the ray extra. Same "
+        "result as without.")] = None,
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
     dtype: Annotated[str, typer.Option(help="float32 or float64 simulation.")] = "float32",
     json_out: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
@@ -56,7 +76,7 @@ def risk(
             report = estimate_risk(model, n=n, betas=tuple(beta) if beta else DEFAULT_BETAS,
                                    seed=seed, confidence=confidence, chunk=chunk,
                                    workers=workers, device=device, dtype=dtype,
-                                   progress=progress)
+                                   progress=progress, ray=ray)
         out = report.to_dict()
         if plot is not None:
             from stlsynth.plots.risk import plot_risk
@@ -69,12 +89,18 @@ def risk(
 
 
 class _ProgressBar:
-    """A rich progress bar on stderr (only on a terminal) fed by ``progress(done, total)``."""
+    """A rich progress bar on stderr (only on a terminal) fed by ``progress(done, total)``:
+    scenarios done, scenarios per second and, for parallel runs (``set_tasks``), tasks."""
 
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
+    def __init__(self, enabled: bool, label: str = "simulating", unit: str = "scenarios"):
+        self.enabled, self.label, self.unit = enabled, label, unit
         self.bar = None
         self.task = None
+        self.tasks: int | None = None
+        self.tasks_done = 0
+
+    def set_tasks(self, count: int) -> None:
+        self.tasks = count
 
     def __enter__(self):
         if not self.enabled:
@@ -87,15 +113,22 @@ class _ProgressBar:
             TimeRemainingColumn,
         )
 
-        self.bar = Progress(TextColumn("simulating"), BarColumn(), MofNCompleteColumn(),
+        self.bar = Progress(TextColumn(self.label), BarColumn(), MofNCompleteColumn(),
+                            TextColumn("{task.fields[rate]}"), TextColumn("{task.fields[tasks]}"),
                             TimeRemainingColumn(), console=err_console, transient=True)
         self.bar.start()
         return self
 
     def __call__(self, done: int, total: int) -> None:
         if self.task is None:
-            self.task = self.bar.add_task("risk", total=total)
-        self.bar.update(self.task, completed=done)
+            self.task = self.bar.add_task("risk", total=total, rate="", tasks="")
+        tasks = ""
+        if self.tasks is not None:
+            self.tasks_done += 1
+            tasks = f"tasks {self.tasks_done}/{self.tasks}"
+        speed = self.bar.tasks[0].speed
+        self.bar.update(self.task, completed=done, tasks=tasks,
+                        rate=f"{speed:,.0f} {self.unit}/s" if speed else "")
 
     def __exit__(self, *exc) -> None:
         if self.bar is not None:
