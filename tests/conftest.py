@@ -24,9 +24,14 @@ def unicycle_model(path: Path, seed: int) -> Path:
 @pytest.fixture(scope="session")
 def ray_local():
     """One local Ray instance (2 CPUs) for the whole test session; skipped without ray."""
+    import signal
+
     ray = pytest.importorskip("ray")
     from stlsynth.distributed import connect
 
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     cluster = connect("local", num_cpus=2)
+    for sig, handler in handlers.items():  # ray.init installs its own; other tests check them
+        signal.signal(sig, handler)
     yield cluster
     ray.shutdown()
