@@ -1,8 +1,8 @@
 """Fuzz the CLI with hostile inputs for a bounded time (issue 11).
 
 Mutates spec texts, trace files, model files and options at random (seeded), runs each case
-through the real CLI (in this process, ``typer.testing.CliRunner``, with an alarm bounding
-each case) and checks the promises of docs/security.md:
+through the real CLI (``typer.testing.CliRunner`` in a child forked from this process, killed
+after ``--case-timeout`` seconds) and checks the promises of docs/security.md:
 
 * no traceback, no "internal error" (exit status 1), no exception escaping the CLI;
 * exit status 0, 2 (bad input) or 130 (interrupt) only;
@@ -91,10 +91,6 @@ class Outcome:
     args: list[str] = field(default_factory=list)
 
 
-class CaseTimeout(Exception):
-    pass
-
-
 def _digest(path: Path) -> str | None:
     try:
         return hashlib.sha256(path.read_bytes()).hexdigest()
@@ -112,6 +108,24 @@ class Fuzzer:
         (self.base / "fuzz_evil_mod.py").write_text(EVIL_PLUGIN)
         sys.path.insert(0, str(self.base))  # so `dynamics fuzz_evil_mod:Evil` is importable
         self.models = self._base_models()
+        import torch
+        import typer.testing  # noqa: F401 - imported once here, inherited by every fork
+
+        import stlsynth.cli  # noqa: F401
+
+        torch.set_num_threads(1)  # a forked child must not wait on the parent's thread pool
+        # import and warm up every command here once, so each forked case starts warm
+        from typer.testing import CliRunner
+
+        from stlsynth.cli import app
+
+        specs = ROOT / "specs"
+        for warm in (["check", str(specs / "unicycle.stl")],
+                     ["eval", str(specs / "monitor_example.stl"),
+                      str(specs / "monitor_example.csv"), "--smooth"],
+                     ["simulate", str(self.base / "unicycle.pt"), "--n", "3"],
+                     ["risk", str(self.base / "unicycle.pt"), "--n", "2000", "--beta", "0.9"]):
+            CliRunner().invoke(app, warm)
 
     # ---------------------------------------------------------------- building inputs
     def _base_models(self) -> list[dict]:
@@ -301,44 +315,44 @@ class Fuzzer:
         return command, args, inputs
 
     def run_case(self, index: int) -> Outcome:
-        from typer.testing import CliRunner
-
-        from stlsynth.cli import app
-        from stlsynth.dynamics import registry
-
+        """Make case ``index`` and run it in a forked child (a hang inside C code, which no
+        Python signal interrupts, is killed after ``case_timeout``); then check the inputs
+        and the markers here."""
         command, args, inputs = self.make_case(index)
         case = self.work / f"case{index:05d}"
         before = {p: _digest(p) for p in inputs}
-        for m in [m for m in sys.modules if m == "fuzz_evil_mod" or m == "this"
-                  or m.startswith("stlsynth_user_dynamics_")]:
-            del sys.modules[m]  # so an import would run the module again
-        registry.lookup.cache_clear()
         t0 = time.perf_counter()
-        problem, code = None, None
-        old = signal.signal(signal.SIGALRM, _alarm)
-        signal.setitimer(signal.ITIMER_REAL, self.case_timeout)
-        cwd = os.getcwd()
-        try:
-            os.chdir(case)
-            res = CliRunner().invoke(app, args, catch_exceptions=True)
-            code = res.exit_code
-            out = res.output
-            if res.exception is not None and not isinstance(res.exception, SystemExit):
-                if isinstance(res.exception, CaseTimeout):
-                    problem = f"ran past {self.case_timeout:g} s"
-                else:
-                    problem = ("exception escaped: " + "".join(traceback.format_exception(
-                        res.exception))[-1500:])
-            elif "Traceback" in out or "internal error" in out:
-                problem = "traceback / internal error: " + out[-1500:]
-            elif code not in (0, 2, 130):
-                problem = f"exit status {code}: {out[-800:]}"
-        except CaseTimeout:
-            problem = f"ran past {self.case_timeout:g} s"
-        finally:
-            signal.setitimer(signal.ITIMER_REAL, 0)
-            signal.signal(signal.SIGALRM, old)
-            os.chdir(cwd)
+        read_end, write_end = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child: run the command, report (exit code, problem), leave
+            os.close(read_end)
+            try:
+                result = self._invoke(args, case)
+            except BaseException as exc:  # noqa: BLE001 - reported, never raised
+                result = (None, f"fuzzer child failed: {exc!r}")
+            with os.fdopen(write_end, "w") as fh:
+                json.dump(result, fh)
+            os._exit(0)
+        os.close(write_end)
+        code, problem = None, f"ran past {self.case_timeout:g} s (killed)"
+        deadline = t0 + self.case_timeout
+        while True:
+            done, _status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                break
+            if time.perf_counter() > deadline:
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+                break
+            time.sleep(0.01)
+        with os.fdopen(read_end) as fh:
+            text = fh.read()
+        if text:
+            code, problem = json.loads(text)
+        elif not done:
+            pass  # killed: the timeout problem stands
+        else:
+            problem = "the case process died without a result (killed for memory?)"
         for p, digest in before.items():
             if digest is not None and _digest(p) != digest:
                 problem = (problem or "") + f" input changed: {p.name}"
@@ -349,13 +363,27 @@ class Fuzzer:
             named = named or "dynamics" in inputs[0].read_text(errors="replace")
         if markers and not named:  # code the user named (a spec, --dynamics) may run
             problem = (problem or "") + " code from a model file ran"
-            for p in markers:
-                p.unlink()
+        for p in markers:
+            p.unlink()
         return Outcome(command, code, problem, time.perf_counter() - t0, args)
 
+    def _invoke(self, args: list[str], case: Path) -> tuple[int | None, str | None]:
+        """In the child: the CLI on ``args`` from folder ``case``; (exit code, problem)."""
+        from typer.testing import CliRunner
 
-def _alarm(signum, frame):
-    raise CaseTimeout()
+        from stlsynth.cli import app
+
+        os.chdir(case)
+        res = CliRunner().invoke(app, args, catch_exceptions=True)
+        out = res.output
+        if res.exception is not None and not isinstance(res.exception, SystemExit):
+            return res.exit_code, ("exception escaped: " + "".join(
+                traceback.format_exception(res.exception))[-1500:])
+        if "Traceback" in out or "internal error" in out:
+            return res.exit_code, "traceback / internal error: " + out[-1500:]
+        if res.exit_code not in (0, 2, 130):
+            return res.exit_code, f"exit status {res.exit_code}: {out[-800:]}"
+        return res.exit_code, None
 
 
 def _replace_number(line: str, rng: random.Random) -> str:
