@@ -299,7 +299,7 @@ class Fuzzer:
         if command == "simulate" and not any(a.startswith("--n=") for a in args):
             args += ["--n", "20"]
         if command == "train":
-            args += ["--iters", "2", "--batch", "8", "--val-samples", "16", "--no-compile",
+            args += ["--iters", "2", "--batch", "128", "--val-samples", "16", "--no-compile",
                      "--validation-samples", "16", "--out", str(case / "out.pt")]
         if command == "eval" and self.rng.random() < 0.2:
             args += ["--model", str(self.model_file(case))]
