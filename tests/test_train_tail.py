@@ -44,13 +44,14 @@ def test_tail_mean_is_the_mean_of_the_worst_k():
     assert tail_mean(J, 2).item() == pytest.approx((-1.0 - 0.3) / 2)
 
 
-@pytest.mark.parametrize("rho, w0", [(5.0, 0.5), (-100.0, 0.5), (-100.0, 0.0)])
-def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0):
+@pytest.mark.parametrize("rho, w0, kappa", [(5.0, 0.5, 0.0), (-100.0, 0.5, 0.0),
+                                            (-100.0, 0.0, 0.0), (5.0, 0.5, 0.7)])
+def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0, kappa):
     """One sample at a time: its own gradients of perf and J; the k worst J by sorting;
     the ascent direction mean(G_perf) / s_perf + w' * mean over the k worst of G_J / s_J,
     w' = clamp(w + dual_lr (rho - tail) / s_J, 0, cap); then the Adam step."""
     o = make_options(spec, **FAST, rho=rho, multiplier=w0, dual_lr=0.7, dtype="float64",
-                     seed=4)
+                     seed=4, robustness_weight=kappa)
     prob = Problem(spec, o)
     tr = _Trainer(prob, None)
     x0, p = prob.draw(o.batch)
@@ -73,7 +74,8 @@ def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0):
     tail = sum(Js[i] for i in worst) / k
     s_perf, s_J = prob.scales()
     w = min(max(w0 + o.dual_lr * (rho - tail) / s_J, 0.0), o.multiplier_max)
-    d = torch.stack(gperf).mean(0) / s_perf + w * torch.stack([gJ[i] for i in worst]).mean(0) / s_J
+    d = (torch.stack(gperf).mean(0) / s_perf + w * torch.stack([gJ[i] for i in worst]).mean(0)
+         / s_J + kappa * torch.stack(gJ).mean(0) / s_J)
     m = (1 - o.betas[0]) * d
     v = (1 - o.betas[1]) * d * d
     st = (m / (1 - o.betas[0])) / torch.sqrt(v / (1 - o.betas[1]) + o.eps)

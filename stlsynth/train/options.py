@@ -64,6 +64,9 @@ class TrainOptions:
             problem.Problem.controller_views`; default on for ``tail``).
         robustness_first: ``tail``: the performance term is off until the batch first meets
             the tail constraint (again for each multi-start candidate).
+        robustness_weight: ``tail``: kappa, the weight of the mean smooth robustness in the
+            objective (normalised like the performance); 0: margin beyond the requirement
+            earns nothing.
         lr_schedule, lr_final: ``tail``: the step size after the multi-start, ``constant``
             or ``cosine`` from ``lr`` down to ``lr_final * lr`` at the last iteration.
         hidden, activation, init_scale, time_scale: the controller (hidden None: the
@@ -119,6 +122,7 @@ class TrainOptions:
     val_samples: int = 2000
     normalize: bool = True
     robustness_first: bool = True
+    robustness_weight: float = 0.0
     lr_schedule: str = "cosine"
     lr_final: float = 0.1
     hidden: tuple[int, ...] | None = None
@@ -231,6 +235,8 @@ def check_options(o: TrainOptions) -> None:
     need(isinstance(o.threads, int) and not isinstance(o.threads, bool) and 0 <= o.threads
          <= 1024, f"--threads must be a whole number from 0 (torch's default) to 1024, got "
          f"{o.threads!r}.")
+    need(math.isfinite(o.robustness_weight) and o.robustness_weight >= 0,
+         f"--robustness-weight must be a non-negative number, got {o.robustness_weight}.")
     need(math.isfinite(o.lr_final) and 0 < o.lr_final <= 1,
          f"--lr-final must be in (0, 1] (a fraction of --lr), got {o.lr_final}.")
     need(math.isfinite(o.rho), f"--rho must be a finite number, got {o.rho}.")
@@ -338,6 +344,8 @@ OPTION_HELP: dict[str, str] = {
                  "in rollouts of the initial controller (folded into the first layer).",
     "robustness_first": "tail: ignore the performance until the batch meets the tail "
                         "constraint (per multi-start candidate).",
+    "robustness_weight": "tail: weight of mean(J) in the objective, in the performance's "
+                         "normalised units (0: only the requirement counts).",
     "lr_schedule": "Step-size schedule after the multi-start: constant | cosine (tail).",
     "lr_final": "cosine: the final step size as a fraction of --lr.",
     "hidden": "Hidden sizes, e.g. 5 or 16,16 (default: the plugin's).",

@@ -12,7 +12,10 @@ multiplier ``w`` as training state:
 
     c      = (rho - T_beta(J)) / s_J                     (the normalised violation)
     w'     = clamp(w + dual_lr * c, 0, multiplier_max)   (dual ascent)
-    ascent = grad( mean(perf) / s_perf + w' * T_beta(J) / s_J )
+    ascent = grad( mean(perf) / s_perf + w' * T_beta(J) / s_J + kappa * mean(J) / s_J )
+
+(``kappa`` = ``robustness_weight``, default 0: an optional secondary reward for margin
+beyond the requirement, in the same normalised units as the performance.)
 
 During the robustness-first phase (``perf_weight`` 0, see :mod:`~stlsynth.train.loop`) the
 ascent direction is ``grad(T_beta(J))`` and the multiplier is held, so it does not grow
@@ -67,7 +70,8 @@ def build(prob: Problem) -> Callable[..., StepOut]:
             c = (rho - tail.detach()) / s_J
             if perf_weight:  # dual ascent; held during the robustness-first phase
                 w = (w + o.dual_lr * c).clamp(0.0, o.multiplier_max)
-                objective = perf_weight * perf.mean() / s_perf + w * tail / s_J
+                objective = (perf_weight * perf.mean() / s_perf + w * tail / s_J
+                             + o.robustness_weight * J.mean() / s_J)
             else:
                 objective = tail / s_J
             gt, gp = torch.autograd.grad(objective, (th, ph), allow_unused=True,
