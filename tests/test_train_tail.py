@@ -287,7 +287,7 @@ def test_a_spec_the_controller_cannot_influence_is_refused(spec, formula):
 
 @pytest.mark.parametrize("args, match", [
     (["--seed", str(2**70)], "--seed must be a whole number from 0 to"),
-    (["--validation-samples", "0"], "--validation-samples must be a whole number >= 1"),
+    (["--validation-samples", "0"], "--validation-samples must be at least 1"),
     (["--hidden", "30000,30000", "--batch", "1000"], "needs about"),
     (["--batch", "50", "--beta", "0.99"], "--batch 50 is too small for --beta 0.99"),
     (["--certify-seed", "0"], "--certify-seed 0 must differ"),

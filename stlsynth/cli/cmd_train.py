@@ -94,6 +94,10 @@ def _train(
                 value = parse_hidden(value)
             opts[name] = value
         spec = load_spec(spec_path)
+        if resume is None:  # bad options are refused before the progress bar appears
+            from stlsynth.train import make_options
+
+            make_options(spec, preset, **opts)
         if out is None:
             tag = f"_rho{opts.get('rho', TrainOptions.rho):g}" if resume is None else "_resumed"
             out = Path(f"{spec_path.stem}{tag}.pt")

@@ -222,6 +222,8 @@ def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
 
 def check_options(o: TrainOptions) -> None:
     """:class:`UsageError` naming the first bad option value."""
+    from stlsynth.checks import check_count, check_seed
+
     def need(ok: bool, msg: str) -> None:
         if not ok:
             raise UsageError(msg)
@@ -268,17 +270,15 @@ def check_options(o: TrainOptions) -> None:
     need(o.restarts >= 1 and o.restart_iters >= 1, "--restarts and --restart-iters must be "
          ">= 1 (--restarts 1: a single start).")
     need(o.val_every >= 1 and o.val_samples >= 1, "--val-every and --val-samples must be >= 1.")
-    need(isinstance(o.validation_samples, int) and o.validation_samples >= 1,
-         f"--validation-samples must be a whole number >= 1 (the final validation reports the "
-         f"Table I columns on them), got {o.validation_samples!r}.")
+    check_count(o.validation_samples, "--validation-samples")  # >= 1: Table I's columns
     need(o.init_scale > 0, f"--init-scale must be positive, got {o.init_scale}.")
     need(o.time_scale is None or (math.isfinite(o.time_scale) and o.time_scale > 0),
          f"--time-scale must be positive, got {o.time_scale}.")
     for name in ("seed", "validation_seed", "certify_seed"):
-        v = getattr(o, name)
-        need(isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= MAX_TRAIN_SEED,
-             f"--{name.replace('_', '-')} must be a whole number from 0 to {MAX_TRAIN_SEED} "
-             f"(2^63 - 1 - 2^40), got {v!r}.")
+        v = check_seed(getattr(o, name), f"--{name.replace('_', '-')}")
+        need(v <= MAX_TRAIN_SEED, f"--{name.replace('_', '-')} must be a whole number from 0 "
+             f"to {MAX_TRAIN_SEED} (2^63 - 1 - 2^40: the trainer derives its other seeds by "
+             f"adding offsets below 2^40), got {v}.")
     need(o.certify_seed not in (o.seed, o.seed + 1, o.validation_seed),
          f"--certify-seed {o.certify_seed} must differ from the training seed, its draw seed "
          "and --validation-seed, so the certification runs on fresh scenarios.")

@@ -279,26 +279,19 @@ def certified_bound(rob: Tensor, beta: float, confidence: float) -> tuple[float,
 def check_training_memory(n_states: int, n_controls: int, hidden, horizon: int,
                           o: TrainOptions, device, item_bytes: int) -> None:
     """:class:`UsageError` before anything is allocated when training would need more
-    memory than ``device`` has available: the parameters with their Adam moments and
-    candidates, per-sample parameter copies for ``method="paper"`` (``[2N, P]``), and the
-    rollout's saved activations (``[batch, horizon, width]``)."""
-    from stlsynth.risk import memory_available
+    memory than ``device`` has available (the shared :func:`stlsynth.checks.check_memory`):
+    the controller with gradients and Adam's moments applied to the larger of the batch and
+    the validation set over every step of the rollout, and the per-sample parameter copies
+    ``[2N, P]`` of ``method="paper"``."""
+    from stlsynth.checks import check_memory, controller_bytes
 
-    shapes = Controller.param_shapes({"n_states": n_states, "n_controls": n_controls,
-                                      "hidden": list(hidden)})
-    P = sum(math.prod(v) for v in shapes.values())
-    width = n_states + 1 + sum(int(h) for h in hidden) + n_controls
-    rows = max(o.batch, o.val_samples)
-    need = item_bytes * (16 * P + 8 * rows * (horizon + 1) * width)
+    rows = max(o.batch, o.val_samples) * (horizon + 1)
+    need = controller_bytes(n_states, n_controls, hidden, rows, item_bytes, grad=True)
     if o.method == "paper":
-        need += item_bytes * 8 * o.batch * P
-    avail = memory_available(device)
-    if avail is not None and need > 0.8 * avail:
-        gib = 2.0**30
-        raise UsageError(f"Training a controller with hidden sizes {list(hidden)} ({P:,} "
-                         f"weights) on batches of {o.batch} needs about {need / gib:.1f} GiB "
-                         f"but only {avail / gib:.1f} GiB are available. Choose smaller "
-                         "--hidden sizes (e.g. 16,16) or a smaller --batch.")
+        need += 8 * o.batch * controller_bytes(n_states, n_controls, hidden, 0, item_bytes)
+    check_memory(need, f"Training a controller with hidden sizes {list(hidden)} on batches "
+                 f"of {o.batch}", "Choose smaller --hidden sizes (e.g. 16,16) or a smaller "
+                 "--batch.", device)
 
 
 def certification_samples(o: TrainOptions) -> int:
