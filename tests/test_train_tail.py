@@ -219,10 +219,11 @@ def test_sigterm_is_handled_like_ctrl_c_and_writes_the_model(spec, tmp_path):
         if d["iteration"] == 6:
             os.kill(os.getpid(), signal.SIGTERM)
 
+    before = signal.getsignal(signal.SIGTERM)
     r = train(spec, iters=200, out=out, progress=progress, progress_every=2, **FAST)
     assert r.interrupted and r.iterations in (6, 7)
     assert load_model(out).metrics["interrupted"] is True
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # restored
+    assert signal.getsignal(signal.SIGTERM) is before  # restored
 
 
 def test_a_signal_during_the_first_step_stops_cleanly_after_it(spec, tmp_path, monkeypatch):
