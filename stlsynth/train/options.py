@@ -64,6 +64,9 @@ class TrainOptions:
             problem.Problem.controller_views`; default on for ``tail``).
         robustness_first: ``tail``: the performance term is off until the batch first meets
             the tail constraint (again for each multi-start candidate).
+        robustness_weight: ``tail``: kappa, the weight of the mean smooth robustness in the
+            objective (normalised like the performance); 0: margin beyond the requirement
+            earns nothing.
         lr_schedule, lr_final: ``tail``: the step size after the multi-start, ``constant``
             or ``cosine`` from ``lr`` down to ``lr_final * lr`` at the last iteration.
         hidden, activation, init_scale, time_scale: the controller (hidden None: the
@@ -119,6 +122,7 @@ class TrainOptions:
     val_samples: int = 2000
     normalize: bool = True
     robustness_first: bool = True
+    robustness_weight: float = 0.0
     lr_schedule: str = "cosine"
     lr_final: float = 0.1
     hidden: tuple[int, ...] | None = None
@@ -218,6 +222,8 @@ def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
 
 def check_options(o: TrainOptions) -> None:
     """:class:`UsageError` naming the first bad option value."""
+    from stlsynth.checks import check_count, check_seed
+
     def need(ok: bool, msg: str) -> None:
         if not ok:
             raise UsageError(msg)
@@ -231,6 +237,8 @@ def check_options(o: TrainOptions) -> None:
     need(isinstance(o.threads, int) and not isinstance(o.threads, bool) and 0 <= o.threads
          <= 1024, f"--threads must be a whole number from 0 (torch's default) to 1024, got "
          f"{o.threads!r}.")
+    need(math.isfinite(o.robustness_weight) and o.robustness_weight >= 0,
+         f"--robustness-weight must be a non-negative number, got {o.robustness_weight}.")
     need(math.isfinite(o.lr_final) and 0 < o.lr_final <= 1,
          f"--lr-final must be in (0, 1] (a fraction of --lr), got {o.lr_final}.")
     need(math.isfinite(o.rho), f"--rho must be a finite number, got {o.rho}.")
@@ -262,17 +270,15 @@ def check_options(o: TrainOptions) -> None:
     need(o.restarts >= 1 and o.restart_iters >= 1, "--restarts and --restart-iters must be "
          ">= 1 (--restarts 1: a single start).")
     need(o.val_every >= 1 and o.val_samples >= 1, "--val-every and --val-samples must be >= 1.")
-    need(isinstance(o.validation_samples, int) and o.validation_samples >= 1,
-         f"--validation-samples must be a whole number >= 1 (the final validation reports the "
-         f"Table I columns on them), got {o.validation_samples!r}.")
+    check_count(o.validation_samples, "--validation-samples")  # >= 1: Table I's columns
     need(o.init_scale > 0, f"--init-scale must be positive, got {o.init_scale}.")
     need(o.time_scale is None or (math.isfinite(o.time_scale) and o.time_scale > 0),
          f"--time-scale must be positive, got {o.time_scale}.")
     for name in ("seed", "validation_seed", "certify_seed"):
-        v = getattr(o, name)
-        need(isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= MAX_TRAIN_SEED,
-             f"--{name.replace('_', '-')} must be a whole number from 0 to {MAX_TRAIN_SEED} "
-             f"(2^63 - 1 - 2^40), got {v!r}.")
+        v = check_seed(getattr(o, name), f"--{name.replace('_', '-')}")
+        need(v <= MAX_TRAIN_SEED, f"--{name.replace('_', '-')} must be a whole number from 0 "
+             f"to {MAX_TRAIN_SEED} (2^63 - 1 - 2^40: the trainer derives its other seeds by "
+             f"adding offsets below 2^40), got {v}.")
     need(o.certify_seed not in (o.seed, o.seed + 1, o.validation_seed),
          f"--certify-seed {o.certify_seed} must differ from the training seed, its draw seed "
          "and --validation-seed, so the certification runs on fresh scenarios.")
@@ -338,6 +344,8 @@ OPTION_HELP: dict[str, str] = {
                  "in rollouts of the initial controller (folded into the first layer).",
     "robustness_first": "tail: ignore the performance until the batch meets the tail "
                         "constraint (per multi-start candidate).",
+    "robustness_weight": "tail: weight of mean(J) in the objective, in the performance's "
+                         "normalised units (0: only the requirement counts).",
     "lr_schedule": "Step-size schedule after the multi-start: constant | cosine (tail).",
     "lr_final": "cosine: the final step size as a fraction of --lr.",
     "hidden": "Hidden sizes, e.g. 5 or 16,16 (default: the plugin's).",
