@@ -197,7 +197,7 @@ def write_markdown(s: Settings, mach: dict, entries: list[dict], started: str,
           f"{s.n_risk:,} scenarios, seed {s.risk_seed}; figures: {s.n_traj} trajectories, "
           f"seed {s.traj_seed}",
           "- E[perf] is the discounted reward over steps 1..20 (the spec's `over [1, 20]`, as "
-          "in the authors' code; the paper's eq. (2) says 0..H). Satisfied: robustness > 0.",
+          "in the authors' code; the paper's eq. (2) says 0..H). Satisfied: robustness >= 0.",
           ""]
     L += ["Each row on its own, with the CLI:", "", "```"]
     for e in entries:

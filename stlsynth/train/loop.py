@@ -19,6 +19,7 @@ from stlsynth.controller import Controller
 from stlsynth.errors import TrainingError, UsageError
 from stlsynth.outputs import check_output_path
 from stlsynth.sampling import sample_scenarios
+from stlsynth.semantics import satisfied
 from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.spec.model import Spec
 from stlsynth.train.log import TrainLog
@@ -115,7 +116,7 @@ def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = Non
                               (checkpoint, None, "a checkpoint"),
                               (log, (".jsonl", ".csv"), "a training log")):
         if p is not None:
-            check_output_path(p, suffixes, what)
+            check_output_path(p, suffixes, what, inputs=(spec.filename, resume))
     threads = torch.get_num_threads()
     if opts.threads:
         torch.set_num_threads(opts.threads)
@@ -270,7 +271,7 @@ class _Trainer:
         return {"val_performance": perf.double().mean().item(),
                 "val_J": J.double().mean().item(), "val_stat": feasible_stat(prob, J, rob),
                 "val_robustness": rob.double().mean().item(),
-                "val_satisfied": (rob > 0).double().mean().item()}
+                "val_satisfied": satisfied(rob).double().mean().item()}
 
     def _params_record(self) -> dict:
         views = self.prob.phi_layout.views(self.phi)

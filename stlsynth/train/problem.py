@@ -16,6 +16,7 @@ from stlsynth.dynamics.registry import make as make_dynamics
 from stlsynth.errors import UsageError
 from stlsynth.rollout import resolve_device, rollout
 from stlsynth.sampling import sample_batch, sample_scenarios
+from stlsynth.semantics import satisfied
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.semantics.reward import performance
 from stlsynth.semantics.smooth import SmoothCBF
@@ -240,7 +241,7 @@ def validate(prob: Problem, theta: Tensor, phi: Tensor, n: int, seed: int,
     q = prob.opts.quantile
     return {"samples": n, "seed": seed, "E_performance": perf.mean().item(),
             "E_J": J.mean().item(), "E_robustness": rob.mean().item(),
-            "satisfied": (rob > 0).double().mean().item(),
+            "satisfied": satisfied(rob).double().mean().item(),
             f"J_q{q:g}": torch.quantile(J, q).item(),
             "robustness_q0.05": torch.quantile(rob, 0.05).item(),
             "robustness_min": rob.min().item()}
