@@ -72,6 +72,17 @@ def test_model_file_never_replaces_its_spec(tmp_path):
     assert spec_path.read_text() == UNI.read_text()
 
 
+@pytest.mark.parametrize("flag", ["--out", "--checkpoint", "--log"])
+def test_train_refuses_its_spec_as_an_output_before_any_work(tmp_path, flag):
+    spec_path = tmp_path / ("u.jsonl" if flag == "--log" else "u.stl")
+    spec_path.write_text(UNI.read_text())
+    before = spec_path.read_bytes()
+    res = run("train", spec_path, "--iters", 1, "--no-compile", flag, spec_path)
+    assert res.exit_code == 2, res.output
+    assert "input of this command" in res.output
+    assert spec_path.read_bytes() == before
+
+
 def test_failed_trajectory_and_plot_writes_keep_the_old_file(tmp_path, monkeypatch):
     save, plot = tmp_path / "t.npy", tmp_path / "t.png"
     assert run("simulate", UNI, "--n", 4, "--save", save, "--plot", plot).exit_code == 0
