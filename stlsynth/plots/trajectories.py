@@ -159,7 +159,11 @@ class _Scene:
             self.centres[name] = c
             edge = _ray_boundary(self, inside, c, dirs * (8 * span))
             edge = edge[np.isfinite(edge).all(1)]
-            box = np.concatenate((edge, c[None]))
+            # an unbounded shape (a band, a half-plane) would stretch the box without end:
+            # keep what lies within twice the larger of the trajectories' span and the
+            # shape's distance from them, around the shape's deepest point
+            reach = 2 * max(float(span.max()), float(np.abs(c - mid).max()))
+            box = np.clip(np.concatenate((edge, c[None])), c - reach, c + reach)
             lo, hi = np.minimum(lo, box.min(0)), np.maximum(hi, box.max(0))
         pad = 0.08 * np.maximum(hi - lo, 1e-9)
         return lo - pad, hi + pad
@@ -174,7 +178,9 @@ class _Scene:
         axes = [np.linspace(m - 4 * s, m + 4 * s, g) for m, s in zip(mid, span, strict=True)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d)
         vals = self.eval(fn, grid)
-        start = grid[np.argsort(np.nan_to_num(vals, nan=-np.inf))[-8:]]
+        # the 8 best grid points; among equal values (a band, a half-plane) the nearest
+        dist = np.abs((grid - mid) / span).max(1)
+        start = grid[np.lexsort((-dist, np.nan_to_num(vals, nan=-np.inf)))[-8:]]
         sc, m0 = torch.from_numpy(span), torch.from_numpy(mid)
         u = ((torch.from_numpy(start) - m0) / sc).requires_grad_()
         ref = torch.from_numpy(self.ref)
