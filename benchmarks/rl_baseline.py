@@ -41,7 +41,8 @@ EVAL_SEED = 20261215
 #: Wall clock [s] of a default ``stlsynth train`` (primal-dual, one thread, this 2-core
 #: machine): the mean over seeds 0-2 in docs/training.md (128/125/125 s unicycle rho 0.3,
 #: 71/70/68 s quadrotor rho 0.1 with --iters 10000). A default-method model trained into
-#: docs/rl_baseline_runs/<problem>_default_seed0.pt takes precedence (its runtime_s).
+#: docs/rl_baseline_runs/<problem>_default_seed0.pt is evaluated beside the shipped one; its
+#: runtime_s (measured under whatever load the machine had then) is reported, not used as 1x.
 DEFAULT_TRAIN_S = {"unicycle": 126.0, "quadrotor": 70.0}
 PROBLEMS = {  # spec, the shipped stlsynth model it is compared with, raw-action bound
     "unicycle": ("specs/unicycle.stl", "models/unicycle_rho0.3.pt", 10.0),
@@ -233,6 +234,7 @@ def report(args) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     torch.set_num_threads(1)
     runs = [json.loads(p.read_text()) for p in sorted(RUNS.glob("*.json"))
@@ -243,10 +245,9 @@ def report(args) -> None:
         mine = [r for r in runs if r["problem"] == problem]
         weight = mine[0]["robustness_weight"] if mine else args.robustness_weight
         ref = _stlsynth_rows(problem, spec, model_path, bound, weight, args.eval_n)
-        base = next((r["runtime_s"] for r in ref if r["label"] == "default"),
-                    DEFAULT_TRAIN_S[problem])
+        base = DEFAULT_TRAIN_S[problem]
         print(f"\n### {problem} (1x = {base:.0f} s, the wall clock of the default "
-              "stlsynth train)\n")
+              "stlsynth train in docs/training.md)\n")
         print("| method | seed | wall s | x default train | iterations / env steps | "
               "satisfied | E[perf] | E[rob] | -VaR_0.99 |\n|---|---|---|---|---|---|---|---|---|")
         for r in ref:
@@ -273,6 +274,8 @@ def report(args) -> None:
             ax.axvline(base, color="k", lw=0.6, ls=":")
             ax.axvline(10 * base, color="k", lw=0.6, ls=":")
             ax.set_xscale("log")
+            ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             ax.grid(alpha=0.3, which="both")
             ax.set_ylabel((f"satisfied fraction ({args.eval_n:,} scenarios)",
                            "E[perf] (reward over steps 1..20)",
@@ -280,7 +283,7 @@ def report(args) -> None:
             if row == 0:
                 rho = ref[0]["rho"] if ref else ""
                 ax.set_title(f"{problem} (stlsynth rho {rho}); dotted: 1x and 10x budget")
-                ax.legend(fontsize=7, loc="lower right")
+                ax.legend(fontsize=7, loc="best")
             if row == 2:
                 ax.set_xlabel("training wall time [s] (1 CPU thread, shared machine)")
     fig.tight_layout()
