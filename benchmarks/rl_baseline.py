@@ -38,15 +38,16 @@ ROOT = Path(__file__).resolve().parent.parent
 RUNS = ROOT / "docs" / "rl_baseline_runs"
 FIGURE = ROOT / "docs" / "figures" / "rl_baseline.png"
 EVAL_SEED = 20261215
-#: Wall clock [s] of a default ``stlsynth train`` (primal-dual, one thread, this 2-core
-#: machine): the mean over seeds 0-2 in docs/training.md (128/125/125 s unicycle rho 0.3,
-#: 71/70/68 s quadrotor rho 0.1 with --iters 10000). A default-method model trained into
-#: docs/rl_baseline_runs/<problem>_default_seed0.pt is evaluated beside the shipped one; its
-#: runtime_s (measured under whatever load the machine had then) is reported, not used as 1x.
+#: Wall clock [s] of a default ``stlsynth train`` when these runs were made (stlsynth at
+#: commit 6cc61b5: primal-dual, one thread, this 2-core machine): the mean over seeds 0-2 in
+#: docs/training.md of then (128/125/125 s unicycle rho 0.3, 71/70/68 s quadrotor rho 0.1
+#: with --iters 10000). A primal-dual model trained into
+#: docs/rl_baseline_runs/<problem>_primal-dual_seed0.pt is evaluated beside the shipped one;
+#: its runtime_s (measured under whatever load the machine had then) is reported, not 1x.
 DEFAULT_TRAIN_S = {"unicycle": 126.0, "quadrotor": 70.0}
 PROBLEMS = {  # spec, the shipped stlsynth model it is compared with, raw-action bound
-    "unicycle": ("specs/unicycle.stl", "models/unicycle_rho0.3.pt", 10.0),
-    "quadrotor": ("specs/quadrotor.stl", "models/quadrotor_rho0.1.pt", 30.0),
+    "unicycle": ("specs/unicycle.stl", "models/unicycle_rho0.3_paper.pt", 10.0),
+    "quadrotor": ("specs/quadrotor.stl", "models/quadrotor_rho0.1_paper.pt", 30.0),
 }
 
 
@@ -208,13 +209,14 @@ def run(args) -> None:
 
 def _stlsynth_rows(problem: str, spec: str, model_path: str, bound: float, weight: float,
                    eval_n: int) -> list[dict]:
-    """The shipped model and (if trained) the default-method model of ``problem``, each
+    """The shipped model and (if trained) the primal-dual model of ``problem``, each
     evaluated on the PPO evaluation scenarios."""
     from stlsynth.modelfile import load_model
 
     rows = []
     for label, path in (("shipped", ROOT / model_path),
-                        ("default", RUNS / f"{problem}_default_seed0.pt")):
+                        ("retrained", RUNS / f"{problem}_primal-dual_seed0.pt"),
+                        ("retrained", RUNS / f"{problem}_tail_seed0.pt")):
         if not path.exists():
             continue
         trained = load_model(path)
@@ -240,7 +242,7 @@ def report(args) -> None:
     runs = [json.loads(p.read_text()) for p in sorted(RUNS.glob("*.json"))
             if re.fullmatch(r"[a-z]+_seed\d+\.json", p.name)]
     fig, axes = plt.subplots(3, 2, figsize=(11, 10), sharex="col")
-    markers = {"shipped": ("D", "tab:gray"), "default": ("*", "k")}
+    markers = {"paper": ("D", "tab:gray"), "primal-dual": ("*", "k"), "tail": ("P", "tab:red")}
     for col, (problem, (spec, model_path, bound)) in enumerate(PROBLEMS.items()):
         mine = [r for r in runs if r["problem"] == problem]
         weight = mine[0]["robustness_weight"] if mine else args.robustness_weight
@@ -268,7 +270,7 @@ def report(args) -> None:
                 ax.plot([p["train_s"] for p in r["points"]], [p[key] for p in r["points"]],
                         "o-", alpha=0.8, label=f"PPO seed {r['seed']}")
             for r in ref:
-                m, c = markers[r["label"]]
+                m, c = markers.get(r["method"], ("s", "tab:brown"))
                 ax.plot([r["runtime_s"]], [r[key]], m, color=c, ms=12 if m == "*" else 8,
                         label=f"stlsynth train --method {r['method']}")
             ax.axvline(base, color="k", lw=0.6, ls=":")

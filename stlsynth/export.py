@@ -24,19 +24,15 @@ Files are written atomically (a temporary file beside the target, renamed over i
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import importlib.util
 import io
 import json
-import os
-import tempfile
 import time
 import warnings
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -44,7 +40,7 @@ from torch import Tensor, nn
 from stlsynth import __version__
 from stlsynth.errors import UsageError
 from stlsynth.modelfile import TrainedModel, load_model
-from stlsynth.outputs import check_output_path, write_error
+from stlsynth.outputs import atomic_write, check_output_path
 
 #: Differences above this (float32 graphs) make an export fail instead of being written.
 TOLERANCE = 1e-5
@@ -144,36 +140,7 @@ def _load(model: TrainedModel | str | Path) -> TrainedModel:
 
 def _check_target(path: str | Path, suffixes: tuple[str, ...], what: str,
                   model: TrainedModel) -> Path:
-    out = check_output_path(path, suffixes, what)
-    src = model.path
-    if src is not None and (os.path.realpath(out) == os.path.realpath(src)
-                            or out.exists() and os.path.samefile(out, src)):
-        raise UsageError(f'Cannot write {what} to "{out}": that is the model file being '
-                         "exported, which would be destroyed. Choose another file name.")
-    return out
-
-
-@contextlib.contextmanager
-def _atomic_write(path: Path, what: str) -> Iterator[BinaryIO]:
-    """A binary file beside ``path``, renamed over it when the block ends without error
-    (removed otherwise; an ``OSError`` becomes a :class:`UsageError`)."""
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as exc:
-        raise write_error(path, what, exc) from None
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            yield fh
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)  # mkstemp makes 0600
-        os.replace(tmp, path)
-    except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
-        raise write_error(path, what, exc) from None
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    return check_output_path(path, suffixes, what, inputs=[model.path])
 
 
 def check_inputs(net: DeployedController, model: TrainedModel, n: int = 256, seed: int = 0
@@ -265,7 +232,7 @@ def export_onnx(model: TrainedModel | str | Path, path: str | Path, *,
     got = torch.from_numpy(session.run(["u"], {"x": x.numpy(), "k": k.numpy()})[0])
     diff = float((got - _reference(net, x, k)).abs().max())
     _verify(diff, "ONNX", model.path or out)
-    with _atomic_write(out, "an ONNX controller") as fh:
+    with atomic_write(out, "an ONNX controller") as fh:
         fh.write(data)
     return ExportResult(out, "onnx", time.perf_counter() - t0, diff, int(x.shape[0]),
                         out.stat().st_size, meta)
@@ -305,7 +272,7 @@ def export_torchscript(model: TrainedModel | str | Path, path: str | Path) -> Ex
     with torch.no_grad():
         diff = float((loaded(x, k) - _reference(net, x, k)).abs().max())
     _verify(diff, "TorchScript", model.path or out)
-    with _atomic_write(out, "a TorchScript controller") as fh:
+    with atomic_write(out, "a TorchScript controller") as fh:
         fh.write(data)
     return ExportResult(out, "torchscript", time.perf_counter() - t0, diff, int(x.shape[0]),
                         out.stat().st_size, meta)

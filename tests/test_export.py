@@ -26,8 +26,8 @@ from stlsynth.sampling import sample_scenarios
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = sorted((ROOT / "models").glob("*.pt"))
-UNI = ROOT / "models" / "unicycle_rho0.3.pt"
-QUAD = ROOT / "models" / "quadrotor_rho0.1.pt"
+UNI = ROOT / "models" / "unicycle_rho0.3_paper.pt"
+QUAD = ROOT / "models" / "quadrotor_rho0.1_paper.pt"
 runner = CliRunner()
 pytestmark = pytest.mark.filterwarnings("ignore:.*torch.jit.*:DeprecationWarning")
 ort = pytest.importorskip("onnxruntime")
@@ -168,7 +168,7 @@ def _fails(args) -> str:
 
 def test_bad_inputs_exit_2_with_a_clear_message(tmp_path):
     assert "Nothing to export" in _fails([UNI])
-    assert "model file being exported" in _fails([UNI, "--torchscript", UNI])
+    assert "input of this command" in _fails([UNI, "--torchscript", UNI])
     corrupt = tmp_path / "bad.pt"
     corrupt.write_bytes(b"PK\x03\x04garbage")
     assert "corrupt" in _fails([corrupt, "--onnx", tmp_path / "c.onnx"])

@@ -97,7 +97,7 @@ def test_reset_is_seeded_and_draws_from_the_spec_sets():
 
 
 def test_vector_env_reproduces_the_library_rollout_of_a_trained_controller():
-    model = load_model(ROOT / "models" / "unicycle_rho0.3.pt")
+    model = load_model(ROOT / "models" / "unicycle_rho0.3_paper.pt")
     vec = sg.SpecVectorEnv(UNI, 257)
     obs, _ = vec.reset(seed=5)
     x0 = vec.episodes.x.clone()
