@@ -239,8 +239,12 @@ def report(args) -> None:
     import matplotlib.ticker
 
     torch.set_num_threads(1)
-    runs = [json.loads(p.read_text()) for p in sorted(RUNS.glob("*.json"))
-            if re.fullmatch(r"[a-z]+_seed\d+\.json", p.name)]
+    runs = []
+    for p in sorted(RUNS.glob("*.json")):  # <problem>_seed<S>[_<tag>].json
+        m = re.fullmatch(r"[a-z]+_seed(\d+)(?:_(\w+))?\.json", p.name)
+        if m:
+            runs.append(json.loads(p.read_text()))
+            runs[-1]["label"] = f"seed {m[1]}" + (f" ({m[2]})" if m[2] else "")
     fig, axes = plt.subplots(3, 2, figsize=(11, 10), sharex="col")
     markers = {"paper": ("D", "tab:gray"), "primal-dual": ("*", "k"), "tail": ("P", "tab:red")}
     for col, (problem, (spec, model_path, bound)) in enumerate(PROBLEMS.items()):
@@ -249,7 +253,7 @@ def report(args) -> None:
         ref = _stlsynth_rows(problem, spec, model_path, bound, weight, args.eval_n)
         base = DEFAULT_TRAIN_S[problem]
         print(f"\n### {problem} (1x = {base:.0f} s, the wall clock of the default "
-              "stlsynth train in docs/training.md)\n")
+              "stlsynth train at 6cc61b5, primal-dual)\n")
         print("| method | seed | wall s | x default train | iterations / env steps | "
               "satisfied | E[perf] | E[rob] | -VaR_0.99 |\n|---|---|---|---|---|---|---|---|---|")
         for r in ref:
@@ -260,7 +264,7 @@ def report(args) -> None:
                   f"{r['E_robustness']:.3f} | {r['rob_var_0.99']:.3f} |")
         for r in mine:
             for p in r["points"]:
-                print(f"| PPO | {r['seed']} | {p['train_s']:.0f} | {p['train_s'] / base:.2f} | "
+                print(f"| PPO | {r['label']} | {p['train_s']:.0f} | {p['train_s'] / base:.2f} | "
                       f"{p['env_steps']:,} steps | {p['satisfied']:.3%} | "
                       f"{p['E_performance']:.2f} | {p['E_robustness']:.3f} | "
                       f"{p['rob_var_0.99']:.3f} |")
@@ -268,7 +272,7 @@ def report(args) -> None:
             ax = axes[row, col]
             for r in mine:
                 ax.plot([p["train_s"] for p in r["points"]], [p[key] for p in r["points"]],
-                        "o-", alpha=0.8, label=f"PPO seed {r['seed']}")
+                        "o-", alpha=0.8, label=f"PPO {r['label']}")
             for r in ref:
                 m, c = markers.get(r["method"], ("s", "tab:brown"))
                 ax.plot([r["runtime_s"]], [r[key]], m, color=c, ms=12 if m == "*" else 8,
