@@ -400,6 +400,9 @@ def _replace_number(line: str, rng: random.Random) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=180.0, help="total fuzzing time")
+    ap.add_argument("--cases", type=int, default=None,
+                    help="run exactly this many cases instead (a reproducible run, whatever "
+                         "the load)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--case-timeout", type=float, default=60.0,
                     help="seconds one case may take (a hang past it is a failure)")
@@ -422,7 +425,7 @@ def main(argv: list[str] | None = None) -> int:
     outcomes: list[Outcome] = []
     t_end = time.perf_counter() + a.seconds
     i = 0
-    while time.perf_counter() < t_end:
+    while (i < a.cases) if a.cases is not None else (time.perf_counter() < t_end):
         o = fuzzer.run_case(i)
         outcomes.append(o)
         if o.problem is None and not a.keep:
@@ -432,7 +435,9 @@ def main(argv: list[str] | None = None) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"fuzz_cli: {len(outcomes)} cases in {a.seconds:g} s (seed {a.seed})")
+    budget = (f"{a.cases} cases" if a.cases is not None
+              else f"{len(outcomes)} cases in {a.seconds:g} s")
+    table = Table(title=f"fuzz_cli: {budget} (seed {a.seed})")
     for col in ("command", "cases", "exit 0", "exit 2", "failed", "slowest s"):
         table.add_column(col, justify="right")
     for cmd in sorted({o.command for o in outcomes}):
