@@ -5,7 +5,7 @@ The flow, one public function per step::
     spec = load_spec("specs/unicycle.stl")                 # parse + check (no torch)
     rob = exact_robustness(spec)(traj)                      # [N, T+1, n] -> [N]
     cbf = SmoothCBF(spec)                                   # the paper's Algorithm 1
-    result = train_controller(spec, rho=0.3, out="m.pt")    # the paper's Algorithm 2
+    result = train_controller(spec, rho=0.3, out="m.pt")    # P(rob >= rho) >= beta
     sim = simulate_controller("m.pt", n=500)                # closed-loop trajectories
     ev = evaluate_robustness(spec, traces)                  # robustness of recorded traces
     report = estimate_risk("m.pt", n=1_000_000)             # VaR / CVaR (Table III)
