@@ -220,6 +220,8 @@ def test_nan_stops_and_keeps_the_last_good_model(spec, tmp_path, monkeypatch):
     with pytest.raises(TrainingError, match="NaN or infinite") as info:
         train(spec, iters=50, out=out, keep_best=False, **{**FAST, "val_every": 1000})
     assert "last good model" in info.value.message
+    assert "Lower lr / lr_stl, use dtype=float64" in info.value.message
+    assert "Lower --lr / --lr-stl, use --dtype float64" in info.value.render_cli()
     model = load_model(out)
     for p in model.controller.parameters():
         assert torch.isfinite(p).all()
@@ -335,18 +337,19 @@ def test_logs_jsonl_and_csv(spec, tmp_path):
 @pytest.mark.parametrize("kw, match", [
     (dict(method="newton"), 'Invalid method "newton"'),
     (dict(decide="median"), "Must be one of"),
-    (dict(rho=float("nan")), "--rho"),
-    (dict(tau=0.5), "--tau"),
-    (dict(lr=-1.0), "--lr"),
-    (dict(betas=(0.9, 1.0)), "--betas"),
-    (dict(quantile=1.5), "--quantile"),
-    (dict(method="primal-dual", dual_lr=-1.0), "--dual-lr"),
-    (dict(method="primal-dual", multiplier=20.0, multiplier_max=5.0), "--multiplier-max"),
+    (dict(rho=float("nan")), "^rho must"),
+    (dict(tau=0.5), "^tau must"),
+    (dict(lr=-1.0), "^lr must"),
+    (dict(betas=(0.9, 1.0)), "^betas must"),
+    (dict(quantile=1.5), "^quantile must"),
+    (dict(method="primal-dual", dual_lr=-1.0), "^dual_lr must"),
+    (dict(method="primal-dual", multiplier=20.0, multiplier_max=5.0), "^multiplier_max must"),
     (dict(learning_rate=0.1), 'Did you mean "lr_stl"|Unknown training option'),
 ])
 def test_bad_options_raise_usage_errors(spec, kw, match):
-    with pytest.raises(UsageError, match=match):
+    with pytest.raises(UsageError, match=match) as info:
         make_options(spec, **kw)
+    assert "--" not in info.value.message  # the library names keywords, not CLI flags
 
 
 def test_unknown_preset(spec):
@@ -361,10 +364,10 @@ runner = CliRunner()
 
 @pytest.mark.parametrize("args, match", [
     (["--rho", "nan"], "--rho"),
-    (["--method", "sgd"], "Invalid method"),
+    (["--method", "sgd"], 'Invalid --method "sgd"'),
     (["--betas", "0.9"], "two decay rates"),
     (["--preset", "fast"], "Unknown preset"),
-    (["--grad-perf", "median"], "Invalid grad_perf"),
+    (["--grad-perf", "median"], 'Invalid --grad-perf "median"'),
     (["--log", "x.txt"], ".jsonl or .csv"),
 ])
 def test_cli_errors_exit_2(args, match, tmp_path):

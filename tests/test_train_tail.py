@@ -347,5 +347,5 @@ def test_training_runs_on_one_thread_and_restores_the_count(spec, monkeypatch):
     before = torch.get_num_threads()
     train(spec, iters=2, **FAST)
     assert seen == [1] and torch.get_num_threads() == before
-    with pytest.raises(UsageError, match="--threads"):
+    with pytest.raises(UsageError, match="^threads must"):
         make_options(spec, threads=-1)

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from stlsynth.controller import Controller
-from stlsynth.errors import TrainingError, UsageError
+from stlsynth.errors import TrainingError, UsageError, arg
 from stlsynth.outputs import check_output_path
 from stlsynth.sampling import sample_scenarios
 from stlsynth.semantics import satisfied
@@ -98,11 +98,13 @@ def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = Non
     """
     for name, v in (("log_every", log_every), ("progress_every", progress_every)):
         if not isinstance(v, int) or v < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be a positive integer, got {v!r}.")
+            raise UsageError(f"{arg(name)} must be a positive integer, got {v!r}.")
     if not isinstance(checkpoint_every, int) or checkpoint_every < 0:
-        raise UsageError(f"--checkpoint-every must be >= 0 (0: never), got {checkpoint_every!r}.")
+        raise UsageError(f"{arg('checkpoint_every')} must be >= 0 (0: never), got "
+                         f"{checkpoint_every!r}.")
     if checkpoint_every and checkpoint is None:
-        raise UsageError("--checkpoint-every needs a checkpoint path (checkpoint=...).")
+        raise UsageError(f"{arg('checkpoint_every')} needs a {arg('checkpoint')} path to write "
+                         "the checkpoints to.")
     state = None
     if resume is not None:
         state, saved = _load_checkpoint(resume, spec)
@@ -366,9 +368,9 @@ class _Trainer:
                         f'to "{out}".'
             raise TrainingError(
                 f"Training stopped at iteration {exc.iteration + 1}: a gradient, loss or "
-                f"parameter became NaN or infinite.{where} Lower --lr / --lr-stl, use "
-                "--dtype float64, or check the spec's barriers and reward for overflow "
-                "(e.g. exp of a large number).") from None
+                f"parameter became NaN or infinite.{where} Lower {arg('lr')} / "
+                f"{arg('lr_stl')}, use {arg('dtype', 'float64')}, or check the spec's barriers "
+                "and reward for overflow (e.g. exp of a large number).") from None
         finally:
             stop.restore()
             logger.close()
@@ -437,8 +439,8 @@ def _load_checkpoint(path: str | Path, spec: Spec) -> tuple[dict, dict]:
     state = (model.extra or {}).get("train_state")
     if state is None:
         raise ModelFileError(f'"{path}" is a model file without training state, so it cannot '
-                             "be resumed. Give a checkpoint written with --checkpoint-every "
-                             "(or one written on Ctrl-C).")
+                             "be resumed. Give a checkpoint written with "
+                             f"{arg('checkpoint_every')} (or one written on Ctrl-C).")
     if model.spec.source != spec.source:
         raise UsageError(f'Checkpoint "{path}" was trained on a different spec. Resume with '
                          "the same spec file, or start a new run.")

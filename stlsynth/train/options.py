@@ -7,7 +7,7 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-from stlsynth.errors import UsageError, did_you_mean
+from stlsynth.errors import UsageError, arg, did_you_mean
 from stlsynth.spec.model import Spec
 
 METHODS = ("tail", "paper", "lagrangian", "primal-dual")
@@ -216,7 +216,7 @@ def make_options(spec: Spec | None = None, preset: str | None = None, **override
 
 def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
     if value not in allowed:
-        raise UsageError(f'Invalid {name} "{value}".{did_you_mean(str(value), allowed)} '
+        raise UsageError(f'Invalid {arg(name)} "{value}".{did_you_mean(str(value), allowed)} '
                          f"Must be one of: {', '.join(allowed)}.")
 
 
@@ -235,67 +235,69 @@ def check_options(o: TrainOptions) -> None:
     _choice("dtype", o.dtype, ("float32", "float64"))
     _choice("lr_schedule", o.lr_schedule, SCHEDULES)
     need(isinstance(o.threads, int) and not isinstance(o.threads, bool) and 0 <= o.threads
-         <= 1024, f"--threads must be a whole number from 0 (torch's default) to 1024, got "
+         <= 1024, f"{arg('threads')} must be a whole number from 0 (torch's default) to 1024, got "
          f"{o.threads!r}.")
     need(math.isfinite(o.robustness_weight) and o.robustness_weight >= 0,
-         f"--robustness-weight must be a non-negative number, got {o.robustness_weight}.")
+         f"{arg('robustness_weight')} must be a non-negative number, got {o.robustness_weight}.")
     need(math.isfinite(o.lr_final) and 0 < o.lr_final <= 1,
-         f"--lr-final must be in (0, 1] (a fraction of --lr), got {o.lr_final}.")
-    need(math.isfinite(o.rho), f"--rho must be a finite number, got {o.rho}.")
+         f"{arg('lr_final')} must be in (0, 1] (a fraction of {arg('lr')}), got {o.lr_final}.")
+    need(math.isfinite(o.rho), f"{arg('rho')} must be a finite number, got {o.rho}.")
     from stlsynth.risk import check_beta, check_confidence
 
     check_beta(o.beta)
     check_confidence(o.confidence)
     need(o.method != "tail" or o.batch * (1 - o.beta) >= 1,
-         f"--batch {o.batch} is too small for --beta {o.beta}: the tail of the batch that the "
-         f"constraint averages needs at least one sample, batch * (1 - beta) >= 1. Use "
-         f"--batch {math.ceil(1 / (1 - o.beta))} or more.")
-    need(math.isfinite(o.tau) and o.tau >= 1, f"--tau must be >= 1 (the slow step is the "
+         f"{arg('batch', o.batch)} is too small for {arg('beta', o.beta)}: the tail of the "
+         "batch that the constraint averages needs at least one sample, batch * (1 - beta) "
+         f">= 1. Use {arg('batch', math.ceil(1 / (1 - o.beta)))} or more.")
+    need(math.isfinite(o.tau) and o.tau >= 1, f"{arg('tau')} must be >= 1 (the slow step is the "
          f"performance step divided by tau), got {o.tau}.")
-    need(o.iters >= 0, f"--iters must be >= 0, got {o.iters}.")
-    need(isinstance(o.batch, int) and o.batch >= 1, f"--batch must be a whole number >= 1, "
+    need(o.iters >= 0, f"{arg('iters')} must be >= 0, got {o.iters}.")
+    need(isinstance(o.batch, int) and o.batch >= 1, f"{arg('batch')} must be a whole number >= 1, "
          f"got {o.batch!r}.")
     for name in ("lr", "lr_stl"):
         v = getattr(o, name)
-        need(v is None or (math.isfinite(v) and v > 0), f"--{name.replace('_', '-')} must be a "
+        need(v is None or (math.isfinite(v) and v > 0), f"{arg(name)} must be a "
              f"positive number, got {v}.")
     for name in ("betas", "betas_stl"):
         v = getattr(o, name)
         need(v is None or (len(v) == 2 and all(0 <= b < 1 for b in v)),
-             f"--{name.replace('_', '-')} must be two decay rates in [0, 1), got {v}.")
-    need(o.eps > 0, f"--eps must be positive, got {o.eps}.")
-    need(o.reset_every >= 0, f"--reset-every must be >= 0 (0: never), got {o.reset_every}.")
-    need(0 < o.quantile < 1, f"--quantile must be in (0, 1), got {o.quantile}.")
-    need(o.decide_samples >= 1, f"--decide-samples must be >= 1, got {o.decide_samples}.")
-    need(o.restarts >= 1 and o.restart_iters >= 1, "--restarts and --restart-iters must be "
-         ">= 1 (--restarts 1: a single start).")
-    need(o.val_every >= 1 and o.val_samples >= 1, "--val-every and --val-samples must be >= 1.")
-    check_count(o.validation_samples, "--validation-samples")  # >= 1: Table I's columns
-    need(o.init_scale > 0, f"--init-scale must be positive, got {o.init_scale}.")
+             f"{arg(name)} must be two decay rates in [0, 1), got {v}.")
+    need(o.eps > 0, f"{arg('eps')} must be positive, got {o.eps}.")
+    need(o.reset_every >= 0, f"{arg('reset_every')} must be >= 0 (0: never), got {o.reset_every}.")
+    need(0 < o.quantile < 1, f"{arg('quantile')} must be in (0, 1), got {o.quantile}.")
+    need(o.decide_samples >= 1, f"{arg('decide_samples')} must be >= 1, got {o.decide_samples}.")
+    need(o.restarts >= 1 and o.restart_iters >= 1, f"{arg('restarts')} and {arg('restart_iters')} "
+         f"must be >= 1 ({arg('restarts', 1)}: a single start).")
+    need(o.val_every >= 1 and o.val_samples >= 1, f"{arg('val_every')} and {arg('val_samples')} "
+         "must be >= 1.")
+    check_count(o.validation_samples, arg("validation_samples"))  # >= 1: Table I's columns
+    need(o.init_scale > 0, f"{arg('init_scale')} must be positive, got {o.init_scale}.")
     need(o.time_scale is None or (math.isfinite(o.time_scale) and o.time_scale > 0),
-         f"--time-scale must be positive, got {o.time_scale}.")
+         f"{arg('time_scale')} must be positive, got {o.time_scale}.")
     for name in ("seed", "validation_seed", "certify_seed"):
-        v = check_seed(getattr(o, name), f"--{name.replace('_', '-')}")
-        need(v <= MAX_TRAIN_SEED, f"--{name.replace('_', '-')} must be a whole number from 0 "
+        v = check_seed(getattr(o, name), arg(name))
+        need(v <= MAX_TRAIN_SEED, f"{arg(name)} must be a whole number from 0 "
              f"to {MAX_TRAIN_SEED} (2^63 - 1 - 2^40: the trainer derives its other seeds by "
              f"adding offsets below 2^40), got {v}.")
     need(o.certify_seed not in (o.seed, o.seed + 1, o.validation_seed),
-         f"--certify-seed {o.certify_seed} must differ from the training seed, its draw seed "
-         "and --validation-seed, so the certification runs on fresh scenarios.")
+         f"{arg('certify_seed', o.certify_seed)} must differ from the training seed, its draw seed "
+         f"and {arg('validation_seed')}, so the certification runs on fresh scenarios.")
     need(o.certify_samples is None or (isinstance(o.certify_samples, int)
                                        and o.certify_samples >= 0),
-         f"--certify-samples must be a whole number >= 0 (0: no certification), got "
+         f"{arg('certify_samples')} must be a whole number >= 0 (0: no certification), got "
          f"{o.certify_samples!r}.")
     need(o.multiplier is None or (math.isfinite(o.multiplier) and o.multiplier >= 0),
-         f"--multiplier must be a non-negative number, got {o.multiplier}.")
+         f"{arg('multiplier')} must be a non-negative number, got {o.multiplier}.")
     need(math.isfinite(o.dual_lr) and o.dual_lr >= 0,
-         f"--dual-lr must be a non-negative number, got {o.dual_lr}.")
+         f"{arg('dual_lr')} must be a non-negative number, got {o.dual_lr}.")
     need(math.isfinite(o.multiplier_max) and o.multiplier_max >= initial_multiplier(o),
-         f"--multiplier-max must be a number >= the initial multiplier "
+         f"{arg('multiplier_max')} must be a number >= the initial multiplier "
          f"{initial_multiplier(o)}, got {o.multiplier_max}.")
     if o.hidden is not None:
         need(len(o.hidden) >= 1 and all(int(h) == h and h >= 1 for h in o.hidden),
-             f"--hidden must be positive layer sizes such as 5 or 16,16, got {o.hidden}.")
+             f"{arg('hidden')} must be one or more positive whole layer sizes (e.g. two "
+             f"layers of 16), got {o.hidden}.")
 
 
 

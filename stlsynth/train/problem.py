@@ -13,7 +13,7 @@ from torch import Tensor
 
 from stlsynth.controller import Controller
 from stlsynth.dynamics.registry import make as make_dynamics
-from stlsynth.errors import UsageError
+from stlsynth.errors import UsageError, arg
 from stlsynth.rollout import resolve_device, rollout
 from stlsynth.sampling import sample_batch, sample_scenarios
 from stlsynth.semantics import satisfied
@@ -291,8 +291,8 @@ def check_training_memory(n_states: int, n_controls: int, hidden, horizon: int,
     if o.method == "paper":
         need += 8 * o.batch * controller_bytes(n_states, n_controls, hidden, 0, item_bytes)
     check_memory(need, f"Training a controller with hidden sizes {list(hidden)} on batches "
-                 f"of {o.batch}", "Choose smaller --hidden sizes (e.g. 16,16) or a smaller "
-                 "--batch.", device)
+                 f"of {o.batch}", f"Choose smaller {arg('hidden')} layer sizes (e.g. two layers "
+                 f"of 16) or a smaller {arg('batch')}.", device)
 
 
 def certification_samples(o: TrainOptions) -> int:
@@ -347,8 +347,8 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
                 f"of all but {max(m - 1, 0)} of {n} fresh scenarios (seed {o.certify_seed}) to "
                 f"be >= {o.rho:g}; the smallest such value is {r:.4f} ({below} of {n} below "
                 f"{o.rho:g}).{found} Tried: "
-                f"{tried}. A smaller --rho or --beta, more --iters, a larger --batch or "
-                "--hidden may reach it.")
+                f"{tried}. A smaller rho or beta, more iterations, a larger batch or larger "
+                "hidden layers may reach it.")
     return {"holds": holds, "bound": r, "rank": m, "samples": n, "seed": o.certify_seed,
             "rho": o.rho, "beta": o.beta, "confidence": o.confidence, "below_rho": below,
             "feasible_found": feasible_found, "statement": text}
