@@ -27,12 +27,12 @@ def _open_unit(value: float, what: str, example: str) -> float:
 
 def check_beta(beta: float) -> float:
     """``beta`` as a float in (0, 1), else :class:`UsageError`."""
-    return _open_unit(beta, "beta", "0.99")
+    return _open_unit(beta, arg("beta"), "0.99")
 
 
 def check_confidence(confidence: float) -> float:
     """``confidence`` as a float in (0, 1), else :class:`UsageError`."""
-    return _open_unit(confidence, "confidence", "0.95")
+    return _open_unit(confidence, arg("confidence"), "0.95")
 
 
 def tail_size(n: int, beta: float) -> int:
