@@ -56,6 +56,13 @@ def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapp
 
     ``controller_params`` is passed to the controller's functional form (unbatched or
     batched per sample), so gradients flow to it; otherwise to the module's parameters.
+
+    Layout: states are kept state-major (:func:`~stlsynth.dynamics.base.columns`): the
+    controller and the plugin get ``x [N, n]`` whose columns are contiguous, and the result
+    is a ``[N, H+1, n]`` view of a ``[H+1, n, N]`` buffer, so every per-state or per-step
+    slice is contiguous and the elementwise kernels vectorise. Without gradients the steps
+    are written in place into that buffer; with gradients they are stacked into it at the
+    end (the same values either way).
     """
     if x0.dim() != 2 or x0.shape[1] != dynamics.n_states:
         raise UsageError(f"Initial states must be [N, {dynamics.n_states}] for dynamics "
@@ -65,13 +72,20 @@ def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapp
                          f"{controller.n_controls} controls but dynamics \"{dynamics.name}\" has "
                          f"{dynamics.n_states} states and {dynamics.n_controls} controls. "
                          "Use a controller built for this dynamics.")
-    xs = [x0]
-    x = x0
+    if not torch.is_grad_enabled():
+        buf = x0.new_empty((horizon + 1, x0.shape[1], x0.shape[0]))  # [H+1, n, N]
+        buf[0].copy_(x0.t())
+        for k in range(horizon):
+            x = buf[k].t()
+            raw = controller(x, k, controller_params)
+            buf[k + 1].copy_(dynamics.step(x, dynamics.bound(raw), params, k).t())
+        return buf.permute(2, 0, 1)
+    xs = [x0.t().contiguous()]  # [n, N] each
     for k in range(horizon):
+        x = xs[-1].t()
         raw = controller(x, k, controller_params)
-        x = dynamics.step(x, dynamics.bound(raw), params, k)
-        xs.append(x)
-    return torch.stack(xs, dim=1)
+        xs.append(dynamics.step(x, dynamics.bound(raw), params, k).t().contiguous())
+    return torch.stack(xs).permute(2, 0, 1)
 
 
 def _plugin_call(dynamics: Dynamics, what: str, fn, *args):

@@ -18,6 +18,11 @@ Example (a double integrator)::
 
         def step(self, x, u, p, k):      # x [N, 2], u [N, 1] bounded, p {"drag": [N]}
             ...
+
+Layout: the rollout keeps states state-major, so ``x`` (and the controller's raw actions)
+arrive as ``[N, n]`` views whose columns ``x[:, i]`` are contiguous. A plugin that builds its
+result with :func:`columns` (instead of ``torch.stack(..., dim=1)``) keeps that layout, so
+the rollout stores it without a transposing copy; any ``[N, n]`` tensor is accepted.
 """
 
 from __future__ import annotations
@@ -28,6 +33,14 @@ from typing import TYPE_CHECKING, ClassVar
 
 if TYPE_CHECKING:
     from torch import Tensor
+
+
+def columns(*cols: Tensor) -> Tensor:
+    """Columns ``[N]`` each -> ``[N, len(cols)]``, stored state-major (each column
+    contiguous, the rollout's layout): ``torch.stack(cols).t()``."""
+    import torch
+
+    return torch.stack(cols).t()
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from stlsynth.dynamics.base import Dynamics, ParamInfo
+from stlsynth.dynamics.base import Dynamics, ParamInfo, columns
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -55,8 +55,7 @@ class Unicycle(Dynamics):
         """Raw ``[N, 2]`` -> ``[N, 2]`` = ``(sigmoid(0.5 a1), 0.5 tanh(0.5 a2))``."""
         import torch
 
-        return torch.stack((torch.sigmoid(0.5 * raw[:, 0]), 0.5 * torch.tanh(0.5 * raw[:, 1])),
-                           dim=1)
+        return columns(torch.sigmoid(0.5 * raw[:, 0]), 0.5 * torch.tanh(0.5 * raw[:, 1]))
 
     def step(self, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int) -> Tensor:
         """State ``[N, 3]``, bounded ``(v, w)`` ``[N, 2]``, ``{"delta": [N]}`` -> ``[N, 3]``."""
@@ -68,5 +67,4 @@ class Unicycle(Dynamics):
         mid = theta + half
         arc = v * stable_sinc(half)
         scale = (1.0 + p["delta"]).unsqueeze(1)
-        return torch.addcmul(torch.stack((arc * torch.cos(mid), arc * torch.sin(mid), w), dim=1),
-                             scale, x)
+        return torch.addcmul(columns(arc * torch.cos(mid), arc * torch.sin(mid), w), scale, x)
