@@ -5,6 +5,14 @@ plain numpy robustness of the formula and a ``numpy.sort`` of all N losses, in t
     python benchmarks/bench_risk.py [--n 1e6] [--big 1e7] [--workers 1] [--threads 1]
                                     [--model models/unicycle.pt] [--skip-big]
     python benchmarks/bench_risk.py --ray-scaling [--ray-n 1e7]
+    python benchmarks/bench_risk.py --base REF [--n 1e6] [--rounds 3]
+
+``--base REF`` (a git commit, branch or tag of this repository) times, in the same run and
+one process per measurement, ``estimate_risk`` from REF's ``stlsynth`` (``git archive``
+into a temporary folder, imported through ``PYTHONPATH``) against this tree's, alternating
+the two ``--rounds`` times and keeping each one's best scenarios per CPU-second; prints the
+ratio and whether the two risk reports hold bitwise the same numbers (everything but the
+timings).
 
 ``--compiled`` times, in one process on one thread, today's path (sampling, eager rollout and
 exact robustness per chunk, as ``estimate_risk`` runs them) against the same per-chunk
@@ -92,7 +100,15 @@ def child_stlsynth(model: str, n: int, workers: int, chunk: int) -> dict:
     rep = estimate_risk(model, n=n, betas=BETAS, chunk=chunk, workers=workers)
     sec = time.perf_counter() - t
     return {"seconds": sec, "cpu_s": time.process_time() - c, "rss_mb": _peak_rss_mb(),
-            "risk": {lv.beta: (lv.var, lv.cvar) for lv in rep.levels}}
+            "risk": {lv.beta: (lv.var, lv.cvar) for lv in rep.levels},
+            "digest": _digest(rep)}
+
+
+def _digest(rep) -> str:
+    """The numbers of a risk report (JSON), without its timings and where it ran."""
+    numbers = {k: v for k, v in rep.to_dict().items()
+               if k not in ("seconds", "scenarios_per_second", "workers", "backend")}
+    return json.dumps(numbers, sort_keys=True)
 
 
 def child_baseline(model: str, n: int, chunk: int) -> dict:
@@ -158,11 +174,8 @@ def child_ray(model: str, n: int, cpus: int, chunk: int) -> dict:
     t = time.perf_counter()
     rep = estimate_risk(model, n=n, betas=BETAS, chunk=chunk, workers=cpus, ray="auto")
     sec = time.perf_counter() - t
-    d = rep.to_dict()
-    numbers = {k: v for k, v in d.items()
-               if k not in ("seconds", "scenarios_per_second", "workers", "backend")}
     return {"seconds": sec, "init_s": t_init, "warm_s": t_warm, "cpus": cluster.cpus,
-            "digest": json.dumps(numbers, sort_keys=True), "rss_mb": _peak_rss_mb()}
+            "digest": _digest(rep), "rss_mb": _peak_rss_mb()}
 
 
 def compiled_vs_eager(model: str, n: int, chunk: int) -> None:
@@ -216,9 +229,40 @@ def ray_scaling(model: str, n: int, chunk: int) -> None:
           f"(goal >= 1.7x); same numbers: {runs[1]['digest'] == runs[2]['digest']}")
 
 
-def _spawn(args: list[str], threads: int) -> dict:
+def vs_base(ref: str, model: str, n: int, chunk: int, rounds: int, tmp: Path) -> None:
+    """This tree's ``estimate_risk`` against REF's, alternating, in one run."""
+    import os
+
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", ref], check=True,
+                            capture_output=True, text=True).stdout.strip()
+    base = tmp / "base"
+    base.mkdir()
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", commit, "stlsynth"],
+                             check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(base)], input=archive, check=True)
+    trees = {f"{ref} ({commit})": str(base), "this tree": str(ROOT)}
+    args = ["--child", "stlsynth", "--model", model, "--n", str(n), "--chunk", str(chunk)]
+    runs: dict[str, list[dict]] = {k: [] for k in trees}
+    for _ in range(rounds):
+        for name, path in trees.items():
+            env = {**os.environ, "PYTHONPATH": path}
+            runs[name].append(_spawn(args, 1, env))
+    print(f"model: {model}; one process, one torch thread; N={n:.0e}, chunk {chunk}; "
+          f"best of {rounds} alternating rounds")
+    rate = {}
+    for name, rs in runs.items():
+        rate[name] = max(n / r["cpu_s"] for r in rs)
+        print(f"{name:28s}{rate[name]:12,.0f} scenarios per CPU-second (rounds: "
+              + ", ".join(f"{n / r['cpu_s']:,.0f}" for r in rs) + ")")
+    old, new = rate.values()
+    digests = {r["digest"] for rs in runs.values() for r in rs}
+    print(f"ratio this tree / {ref}: {new / old:.2f}x; bitwise the same risk numbers: "
+          f"{len(digests) == 1}")
+
+
+def _spawn(args: list[str], threads: int, env: dict | None = None) -> dict:
     cmd = [sys.executable, __file__, "--threads", str(threads), *args]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -237,6 +281,8 @@ def main() -> None:
     ap.add_argument("--ray-scaling", action="store_true", help="1 vs 2 Ray CPUs only")
     ap.add_argument("--compiled", action="store_true", help="eager vs torch.compile only")
     ap.add_argument("--ray-n", default="1e7")
+    ap.add_argument("--base", default=None, help="a git ref: its estimate_risk vs this tree's")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds for --base")
     ap.add_argument("--ray-cpus", type=int, default=1)
     a = ap.parse_args()
     import torch
@@ -258,6 +304,11 @@ def main() -> None:
     if a.compiled:
         with tempfile.TemporaryDirectory() as tmp:
             compiled_vs_eager(str(_model_path(a.model, Path(tmp))), n, a.chunk)
+        return
+    if a.base:
+        with tempfile.TemporaryDirectory() as tmp:
+            vs_base(a.base, str(_model_path(a.model, Path(tmp))), n, a.chunk, a.rounds,
+                    Path(tmp))
         return
     if a.ray_scaling:
         with tempfile.TemporaryDirectory() as tmp:

@@ -28,6 +28,10 @@ CHUNK = BLOCK
 #: a multiple of the SIMD width finishes in a scalar loop whose ``exp``/``tanh`` may differ
 #: from the vector path in the last bit).
 ALIGN = 1024
+#: On the CPU, ``scores`` run on row slices of about this many trajectory steps (a multiple
+#: of :data:`ALIGN` rows), so every intermediate signal of the formula stays in the cache;
+#: the rows are independent, so the values do not change.
+SCORE_STEPS = 2**17
 
 
 def resolve_device(device: torch.device | str | None) -> torch.device:
@@ -202,11 +206,19 @@ class ChunkRunner:
             with torch.no_grad():
                 traj = _plugin_call(self.dynamics, "a rollout", rollout, self.dynamics,
                                     self.controller, xp, pp, self.spec.horizon)
-                scores = {k: f(traj)[:m] for k, f in self.scores.items()}
+                scores = {k: self._score(f, traj)[:m] for k, f in self.scores.items()}
         finally:
             if one:
                 torch.set_num_threads(threads)
         return Chunk(start, stop, x0, params, traj[:m], scores)
+
+    def _score(self, f: Callable[[Tensor], Tensor], traj: Tensor) -> Tensor:
+        """``f(traj) [B]``; on the CPU from row slices of ``traj [B, H+1, n]`` (each a
+        multiple of :data:`ALIGN` rows, as ``B`` is)."""
+        rows = max(ALIGN, SCORE_STEPS // traj.shape[1] // ALIGN * ALIGN)
+        if self.device.type != "cpu" or traj.shape[0] <= rows:
+            return f(traj)
+        return torch.cat([f(traj[a:a + rows]) for a in range(0, traj.shape[0], rows)])
 
     def chunks(self, start: int, stop: int) -> Iterator[Chunk]:
         """Scenarios ``start .. stop-1``, ``chunk_size`` at a time."""

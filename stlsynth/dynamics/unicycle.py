@@ -34,7 +34,7 @@ def stable_sinc(h: Tensor) -> Tensor:
 
     h2 = h * h
     small = h2 < _SINC_TAYLOR_BELOW**2
-    safe = torch.where(small, 1.0, h)
+    safe = h + small  # h itself wherever the quotient is kept, never 0 (cheaper than where)
     taylor = 1.0 + h2 * (h2 * (1.0 / 120.0 - h2 * (1.0 / 5040.0)) - 1.0 / 6.0)
     return torch.where(small, taylor, torch.sin(safe) / safe)
 
