@@ -14,7 +14,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from stlsynth.dynamics.base import Dynamics, ParamInfo
+from stlsynth.dynamics.base import Dynamics, ParamInfo, columns
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -47,4 +47,4 @@ class DoubleIntegrator(Dynamics):
 
         pos, vel = x[:, :2], x[:, 2:]
         keep = (1.0 - p["drag"]).unsqueeze(1)
-        return torch.cat((pos + vel, torch.addcmul(u, keep, vel)), dim=1)
+        return columns(*(pos + vel).unbind(1), *torch.addcmul(u, keep, vel).unbind(1))

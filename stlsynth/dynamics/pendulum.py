@@ -14,7 +14,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from stlsynth.dynamics.base import Dynamics, ParamInfo
+from stlsynth.dynamics.base import Dynamics, ParamInfo, columns
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -50,4 +50,4 @@ class Pendulum(Dynamics):
         theta, omega = x[:, 0], x[:, 1]
         acc = G * torch.sin(theta) - B * omega + u[:, 0] / p["mass"]
         omega = omega + DT * acc
-        return torch.stack((theta + DT * omega, omega), dim=1)
+        return columns(theta + DT * omega, omega)

@@ -17,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from stlsynth.dynamics.base import Dynamics, ParamInfo
+from stlsynth.dynamics.base import Dynamics, ParamInfo, columns
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -43,13 +43,13 @@ class Quadrotor(Dynamics):
         import torch
 
         t = torch.tanh(0.1 * raw)
-        return torch.stack((0.1 * t[:, 0], 0.1 * t[:, 1], G - 2.0 * t[:, 2]), dim=1)
+        return columns(0.1 * t[:, 0], 0.1 * t[:, 1], G - 2.0 * t[:, 2])
 
     def step(self, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int) -> Tensor:
         """State ``[N, 6]``, controls ``[N, 3]``, ``{"delta": [N]}`` -> next state ``[N, 6]``."""
         import torch
 
-        acc = torch.stack((G * torch.tan(u[:, 0]), -G * torch.tan(u[:, 1]), G - u[:, 2]), dim=1)
+        acc = columns(G * torch.tan(u[:, 0]), -G * torch.tan(u[:, 1]), G - u[:, 2])
         vel = x[:, 3:6]
-        drift = torch.cat((T * vel + (0.5 * T * T) * acc, T * acc), dim=1)
+        drift = columns(*(T * vel + (0.5 * T * T) * acc).unbind(1), *(T * acc).unbind(1))
         return torch.addcmul(drift, (1.0 + p["delta"]).unsqueeze(1), x)
