@@ -154,7 +154,10 @@ def test_merge_of_parts_equals_one_pass(seed, cuts, chunk):
     right = parts[-1]
     for p in reversed(parts[:-1]):
         right = p.merge(right)
-    assert left == one and right == one
+    # workers and Ray merge in the order the ranges finish: any order gives the same state
+    order = np.random.default_rng(seed).permutation(len(parts))
+    finished = RiskAccumulator.merge_all([parts[i] for i in order])
+    assert left == one and right == one and finished == one
     assert var_cvar(left, (0.9, 0.99), 0.9) == var_cvar(one, (0.9, 0.99), 0.9)
     assert left.mean() == one.mean() == float(sum(Fraction(v) for v in rob) / 4000)
 

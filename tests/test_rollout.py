@@ -12,8 +12,9 @@ from stlsynth.controller import Controller
 from stlsynth.dynamics.quadrotor import Quadrotor
 from stlsynth.dynamics.unicycle import Unicycle
 from stlsynth.errors import UsageError
-from stlsynth.rollout import rollout, simulate_chunks
+from stlsynth.rollout import ALIGN, SCORE_STEPS, ChunkRunner, rollout, simulate_chunks
 from stlsynth.sampling import sample_scenarios
+from stlsynth.semantics.exact import exact_robustness
 
 D64 = torch.float64
 
@@ -86,6 +87,29 @@ def test_simulate_chunks_independent_of_chunk_size():
     assert torch.allclose(rollout(dyn, c, x0, p, 20).detach(), whole[0], atol=1e-6)
     tail = list(simulate_chunks(spec, dyn, c, 100, seed=5, start=2900))
     assert torch.allclose(tail[0].traj, whole[0][2900:], atol=1e-6)
+
+
+@pytest.mark.parametrize("dyn_spec", [(Unicycle, unicycle_spec), (Quadrotor, quadrotor_spec)])
+def test_rollout_with_and_without_gradients_is_bitwise_the_same(dyn_spec):
+    dyn, spec = dyn_spec[0](), dyn_spec[1]()
+    c = _ctrl(dyn, scale=1.0)
+    x0, p = sample_scenarios(spec, dyn, 0, 2048, seed=4)
+    grad = rollout(dyn, c, x0, p, 20)
+    assert grad.requires_grad
+    with torch.no_grad():
+        plain = rollout(dyn, c, x0, p, 20)
+    assert torch.equal(grad.detach(), plain)
+    for traj in (grad, plain):  # state-major: each state's [N, H+1] slice is column-contiguous
+        assert traj.shape == (2048, 21, dyn.n_states) and traj[:, :, 1].stride(0) == 1
+
+
+def test_scores_on_row_slices_equal_scores_of_the_whole_batch():
+    dyn, spec = Unicycle(), unicycle_spec()
+    rob = exact_robustness(spec)
+    rows = SCORE_STEPS // (spec.horizon + 1) // ALIGN * ALIGN
+    n = 2 * rows + 2 * ALIGN  # three slices, the last one shorter
+    ch = ChunkRunner(spec, dyn, _ctrl(dyn), seed=1, scores={"rob": rob}).chunk(0, n)
+    assert torch.equal(ch.scores["rob"], rob(ch.traj))
 
 
 def test_mismatched_controller_or_states():
