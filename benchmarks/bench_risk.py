@@ -249,15 +249,18 @@ def vs_base(ref: str, model: str, n: int, chunk: int, rounds: int, tmp: Path) ->
             runs[name].append(_spawn(args, 1, env))
     print(f"model: {model}; one process, one torch thread; N={n:.0e}, chunk {chunk}; "
           f"best of {rounds} alternating rounds")
-    rate = {}
+    rate, median = {}, {}
     for name, rs in runs.items():
-        rate[name] = max(n / r["cpu_s"] for r in rs)
-        print(f"{name:28s}{rate[name]:12,.0f} scenarios per CPU-second (rounds: "
-              + ", ".join(f"{n / r['cpu_s']:,.0f}" for r in rs) + ")")
+        rates = sorted(n / r["cpu_s"] for r in rs)
+        rate[name], median[name] = rates[-1], rates[len(rates) // 2]
+        print(f"{name:28s}{rate[name]:12,.0f} scenarios per CPU-second, best (median "
+              f"{median[name]:,.0f}; rounds: " + ", ".join(f"{n / r['cpu_s']:,.0f}" for r in rs)
+              + ")")
     old, new = rate.values()
+    m_old, m_new = median.values()
     digests = {r["digest"] for rs in runs.values() for r in rs}
-    print(f"ratio this tree / {ref}: {new / old:.2f}x; bitwise the same risk numbers: "
-          f"{len(digests) == 1}")
+    print(f"ratio this tree / {ref}: {new / old:.2f}x best, {m_new / m_old:.2f}x median; "
+          f"bitwise the same risk numbers: {len(digests) == 1}")
 
 
 def _spawn(args: list[str], threads: int, env: dict | None = None) -> dict:
