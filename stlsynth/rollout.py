@@ -28,6 +28,10 @@ CHUNK = BLOCK
 #: a multiple of the SIMD width finishes in a scalar loop whose ``exp``/``tanh`` may differ
 #: from the vector path in the last bit).
 ALIGN = 1024
+#: On the CPU, ``scores`` run on row slices of about this many trajectory steps (a multiple
+#: of :data:`ALIGN` rows), so every intermediate signal of the formula stays in the cache;
+#: the rows are independent, so the values do not change.
+SCORE_STEPS = 2**17
 
 
 def resolve_device(device: torch.device | str | None) -> torch.device:
@@ -56,6 +60,13 @@ def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapp
 
     ``controller_params`` is passed to the controller's functional form (unbatched or
     batched per sample), so gradients flow to it; otherwise to the module's parameters.
+
+    Layout: states are kept state-major (:func:`~stlsynth.dynamics.base.columns`): the
+    controller and the plugin get ``x [N, n]`` whose columns are contiguous, and the result
+    is a ``[N, H+1, n]`` view of a ``[H+1, n, N]`` buffer, so every per-state or per-step
+    slice is contiguous and the elementwise kernels vectorise. Without gradients the steps
+    are written in place into that buffer; with gradients they are stacked into it at the
+    end (the same values either way).
     """
     if x0.dim() != 2 or x0.shape[1] != dynamics.n_states:
         raise UsageError(f"Initial states must be [N, {dynamics.n_states}] for dynamics "
@@ -65,13 +76,20 @@ def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapp
                          f"{controller.n_controls} controls but dynamics \"{dynamics.name}\" has "
                          f"{dynamics.n_states} states and {dynamics.n_controls} controls. "
                          "Use a controller built for this dynamics.")
-    xs = [x0]
-    x = x0
+    if not torch.is_grad_enabled():
+        buf = x0.new_empty((horizon + 1, x0.shape[1], x0.shape[0]))  # [H+1, n, N]
+        buf[0].copy_(x0.t())
+        for k in range(horizon):
+            x = buf[k].t()
+            raw = controller(x, k, controller_params)
+            buf[k + 1].copy_(dynamics.step(x, dynamics.bound(raw), params, k).t())
+        return buf.permute(2, 0, 1)
+    xs = [x0.t().contiguous()]  # [n, N] each
     for k in range(horizon):
+        x = xs[-1].t()
         raw = controller(x, k, controller_params)
-        x = dynamics.step(x, dynamics.bound(raw), params, k)
-        xs.append(x)
-    return torch.stack(xs, dim=1)
+        xs.append(dynamics.step(x, dynamics.bound(raw), params, k).t().contiguous())
+    return torch.stack(xs).permute(2, 0, 1)
 
 
 def _plugin_call(dynamics: Dynamics, what: str, fn, *args):
@@ -188,11 +206,19 @@ class ChunkRunner:
             with torch.no_grad():
                 traj = _plugin_call(self.dynamics, "a rollout", rollout, self.dynamics,
                                     self.controller, xp, pp, self.spec.horizon)
-                scores = {k: f(traj)[:m] for k, f in self.scores.items()}
+                scores = {k: self._score(f, traj)[:m] for k, f in self.scores.items()}
         finally:
             if one:
                 torch.set_num_threads(threads)
         return Chunk(start, stop, x0, params, traj[:m], scores)
+
+    def _score(self, f: Callable[[Tensor], Tensor], traj: Tensor) -> Tensor:
+        """``f(traj) [B]``; on the CPU from row slices of ``traj [B, H+1, n]`` (each a
+        multiple of :data:`ALIGN` rows, as ``B`` is)."""
+        rows = max(ALIGN, SCORE_STEPS // traj.shape[1] // ALIGN * ALIGN)
+        if self.device.type != "cpu" or traj.shape[0] <= rows:
+            return f(traj)
+        return torch.cat([f(traj[a:a + rows]) for a in range(0, traj.shape[0], rows)])
 
     def chunks(self, start: int, stop: int) -> Iterator[Chunk]:
         """Scenarios ``start .. stop-1``, ``chunk_size`` at a time."""
