@@ -4,7 +4,7 @@ scenarios, write ``docs/suite.md`` (a table), ``docs/suite.json`` and one pictur
 
     python benchmarks/suite.py [--problems a,b] [--seeds 0,1,2] [--iters N]
         [--weights default,boltzmann] [--jobs 2] [--launcher /work/bin/heavy]
-        [--runs DIR] [--report-only]
+        [--runs DIR] [--option KEY=VALUE ...] [--report-only]
 
 Every (problem, weight form, seed) is one run; ``--jobs`` child processes share the runs
 (``--launcher`` prefixes each child's command, e.g. a CPU-slot wrapper), and each run
@@ -67,9 +67,25 @@ def run_name(problem: str, form: str, seed: int) -> str:
     return f"{problem}__{form}__s{seed}"
 
 
+def parse_options(items: list[str]) -> dict:
+    """``["key=value", ...]`` -> training options (values read as JSON when they parse:
+    numbers, true/false; else strings)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--option wants KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
 def run_one(problem: str, form: str, seed: int, iters: int | None, n_eval: int,
-            runs: Path) -> dict:
-    """Train and score one run in this process; write and return its record."""
+            runs: Path, extra: dict | None = None) -> dict:
+    """Train and score one run in this process (``extra``: more training options, the same
+    for every run of a ``--runs`` directory); write and return its record."""
     from stlsynth.simulate import simulate
     from stlsynth.spec import load_spec
     from stlsynth.train import train
@@ -81,6 +97,7 @@ def run_one(problem: str, form: str, seed: int, iters: int | None, n_eval: int,
         options["iters"] = iters
     if form != "default":
         options["weights"] = form
+    options.update(extra or {})
     model = runs / f"{run_name(problem, form, seed)}.pt"
     t0 = time.perf_counter()
     result = train(spec, out=model, **options)
@@ -96,7 +113,7 @@ def run_one(problem: str, form: str, seed: int, iters: int | None, n_eval: int,
         "E_performance": float(np.mean(sim.performance)),
         "wall_s": wall, "train_runtime_s": result.runtime_s,
         "iterations": result.iterations, "best_iteration": result.best_iteration,
-        "model": str(model.resolve()),
+        "model": str(model.resolve()), "options": extra or {},
     }
     (runs / f"{run_name(problem, form, seed)}.json").write_text(json.dumps(record, indent=1))
     return record
@@ -112,6 +129,8 @@ def _launch(args, jobs: list[tuple[str, str, int]]) -> str:
            "--n-eval", str(args.n_eval)]
     if args.iters is not None:
         cmd += ["--iters", str(args.iters)]
+    for item in args.option:
+        cmd += ["--option", item]
     log = args.runs / f"{run_name(*todo[0])}.log"
     with open(log, "w") as fh:
         rc = subprocess.call(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT)
@@ -205,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--table", default="suite-table", help="marker name of the table in --md")
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                    help="a training option for every run (repeatable; use its own --runs)")
     ap.add_argument("--many", help=argparse.SUPPRESS)   # "problem,form,seed;..." in this process
     a = ap.parse_args(argv)
     a.runs.mkdir(parents=True, exist_ok=True)
@@ -212,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         for item in a.many.split(";"):
             p, f, s = item.split(",")
             if not (a.runs / f"{run_name(p, f, int(s))}.json").exists():
-                run_one(p, f, int(s), a.iters, a.n_eval, a.runs)
+                run_one(p, f, int(s), a.iters, a.n_eval, a.runs, parse_options(a.option))
                 print(f"{run_name(p, f, int(s))} done", flush=True)
         return 0
     problems = [p for p in a.problems.split(",") if p]

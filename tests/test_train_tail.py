@@ -44,14 +44,17 @@ def test_tail_mean_is_the_mean_of_the_worst_k():
     assert tail_mean(J, 2).item() == pytest.approx((-1.0 - 0.3) / 2)
 
 
+@pytest.mark.parametrize("tail_set", ["hinge", "cvar"])
 @pytest.mark.parametrize("rho, w0, kappa", [(5.0, 0.5, 0.0), (-100.0, 0.5, 0.0),
-                                            (-100.0, 0.0, 0.0), (5.0, 0.5, 0.7)])
-def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0, kappa):
+                                            (-100.0, 0.0, 0.0), (5.0, 0.5, 0.7),
+                                            (-30.0, 0.5, 0.0)])
+def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0, kappa, tail_set):
     """One sample at a time: its own gradients of perf and J; the k worst J by sorting;
-    the ascent direction mean(G_perf) / s_perf + w' * mean over the k worst of G_J / s_J,
+    the ascent direction mean(G_perf) / s_perf + w' * mean over the pushed samples of
+    G_J / s_J (``cvar``: the k worst; ``hinge``: those and every J below rho),
     w' = clamp(w + dual_lr (rho - tail) / s_J, 0, cap); then the Adam step."""
     o = make_options(spec, **FAST, rho=rho, multiplier=w0, dual_lr=0.7, dtype="float64",
-                     seed=4, robustness_weight=kappa)
+                     seed=4, robustness_weight=kappa, tail_set=tail_set)
     prob = Problem(spec, o)
     tr = _Trainer(prob, None)
     x0, p = prob.draw(o.batch)
@@ -72,9 +75,13 @@ def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0, kappa):
     k = tail_count(o.batch, o.beta)
     worst = sorted(range(o.batch), key=lambda i: Js[i])[:k]
     tail = sum(Js[i] for i in worst) / k
+    pushed = (worst if tail_set == "cvar"
+              else sorted(set(worst) | {i for i in range(o.batch) if Js[i] < rho}))
+    if rho == -30.0:  # the case where hinge pushes more than the k worst, not all
+        assert k < len([i for i in range(o.batch) if Js[i] < rho]) < o.batch
     s_perf, s_J = prob.scales()
     w = min(max(w0 + o.dual_lr * (rho - tail) / s_J, 0.0), o.multiplier_max)
-    d = (torch.stack(gperf).mean(0) / s_perf + w * torch.stack([gJ[i] for i in worst]).mean(0)
+    d = (torch.stack(gperf).mean(0) / s_perf + w * torch.stack([gJ[i] for i in pushed]).mean(0)
          / s_J + kappa * torch.stack(gJ).mean(0) / s_J)
     m = (1 - o.betas[0]) * d
     v = (1 - o.betas[1]) * d * d
@@ -85,7 +92,7 @@ def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0, kappa):
     assert out.stat.item() == pytest.approx(tail, rel=1e-9)
     torch.testing.assert_close(out.theta, tr.theta + o.lr * st[:P], rtol=1e-7, atol=1e-9)
     torch.testing.assert_close(out.phi, tr.phi + o.lr * st[P:], rtol=1e-7, atol=1e-9)
-    if rho > 0:
+    if rho > tail:
         assert w > w0  # below the margin: the multiplier rises
     else:
         assert w < w0 or w == 0.0

@@ -14,6 +14,7 @@ METHODS = ("tail", "paper", "lagrangian", "primal-dual")
 GRADS = ("max", "mean", "violators")
 DECIDE = ("sample", "quantile", "mean")
 SCHEDULES = ("constant", "cosine")
+TAIL_SETS = ("hinge", "cvar")
 BRANCHES = ("perf", "stl", "slow")  # the paper's lines 12 (both improved), 14 (STL), 16 (slow)
 
 #: Seed offset of the fixed validation set used during training (keep-best, progress).
@@ -64,6 +65,11 @@ class TrainOptions:
             problem.Problem.controller_views`; default on for ``tail``).
         robustness_first: ``tail``: the performance term is off until the batch first meets
             the tail constraint (again for each multi-start candidate).
+        tail_set: ``tail``: the samples whose J the constraint term pushes up: ``hinge``
+            (the ``k`` worst of the batch and every sample below ``rho``, so a batch far
+            from the requirement moves all its violators, not only its worst few) or
+            ``cvar`` (exactly the ``k`` worst). The constraint and the multiplier use the
+            tail mean of the ``k`` worst either way.
         robustness_weight: ``tail``: kappa, the weight of the mean smooth robustness in the
             objective (normalised like the performance); 0: margin beyond the requirement
             earns nothing.
@@ -122,6 +128,7 @@ class TrainOptions:
     val_samples: int = 2000
     normalize: bool = True
     robustness_first: bool = True
+    tail_set: str = "hinge"
     robustness_weight: float = 0.0
     lr_schedule: str = "cosine"
     lr_final: float = 0.1
@@ -234,6 +241,7 @@ def check_options(o: TrainOptions) -> None:
     _choice("decide", o.decide, DECIDE)
     _choice("dtype", o.dtype, ("float32", "float64"))
     _choice("lr_schedule", o.lr_schedule, SCHEDULES)
+    _choice("tail_set", o.tail_set, TAIL_SETS)
     need(isinstance(o.threads, int) and not isinstance(o.threads, bool) and 0 <= o.threads
          <= 1024, f"{arg('threads')} must be a whole number from 0 (torch's default) to 1024, got "
          f"{o.threads!r}.")
@@ -348,6 +356,8 @@ OPTION_HELP: dict[str, str] = {
                         "constraint (per multi-start candidate).",
     "robustness_weight": "tail: weight of mean(J) in the objective, in the performance's "
                          "normalised units (0: only the requirement counts).",
+    "tail_set": "tail: the samples the constraint pushes: hinge (the k worst and every one "
+                "below rho) | cvar (the k worst).",
     "lr_schedule": "Step-size schedule after the multi-start: constant | cosine (tail).",
     "lr_final": "cosine: the final step size as a fraction of --lr.",
     "hidden": "Hidden sizes, e.g. 5 or 16,16 (default: the plugin's).",

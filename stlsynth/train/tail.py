@@ -12,13 +12,21 @@ multiplier ``w`` as training state:
 
     c      = (rho - T_beta(J)) / s_J                     (the normalised violation)
     w'     = clamp(w + dual_lr * c, 0, multiplier_max)   (dual ascent)
-    ascent = grad( mean(perf) / s_perf + w' * T_beta(J) / s_J + kappa * mean(J) / s_J )
+    ascent = grad( mean(perf) / s_perf + w' * A(J) / s_J + kappa * mean(J) / s_J )
+
+``A(J)`` is the mean J of the samples the constraint pushes (``tail_set``): with ``hinge``
+(the default) the k worst and every sample below rho, so while much of the batch violates
+the requirement all of its violators move (the direction of the hinge penalty
+``mean(max(rho - J, 0))``), and once at most k do, exactly the CVaR tail ``T_beta(J)``;
+``cvar``: always the k worst. A gradient from only the k worst of a batch that is far from
+the requirement is a minimax step on a handful of scenarios, which wanders (on several
+suite problems it drove every trajectory out of the workspace).
 
 (``kappa`` = ``robustness_weight``, default 0: an optional secondary reward for margin
 beyond the requirement, in the same normalised units as the performance.)
 
 During the robustness-first phase (``perf_weight`` 0, see :mod:`~stlsynth.train.loop`) the
-ascent direction is ``grad(T_beta(J))`` and the multiplier is held, so it does not grow
+ascent direction is ``grad(A(J))`` and the multiplier is held, so it does not grow
 while the performance plays no part and the balance starts from ``multiplier`` when the
 phase ends. One scalar, one plain backward pass over the whole batch (no per-sample
 gradients), then one Adam step on ``(theta, phi)``. ``s_perf`` and ``s_J`` are the spreads
@@ -52,6 +60,14 @@ def tail_mean(J: Tensor, k: int) -> Tensor:
     return -torch.topk(-J, k, sorted=False).values.mean()
 
 
+def active_mean(J: Tensor, k: int, rho: float) -> Tensor:
+    """Mean of the entries of ``J [N]`` that are among its ``k`` smallest or below ``rho``
+    (0-dim; differentiable; ties with the k-th smallest count in)."""
+    kth = torch.kthvalue(J.detach(), k).values
+    mask = ((J.detach() <= kth) | (J.detach() < rho)).to(J.dtype)
+    return (J * mask).sum() / mask.sum()
+
+
 def build(prob: Problem) -> Callable[..., StepOut]:
     """The tail-constrained step (see :mod:`stlsynth.train.step` for the signature)."""
     o = prob.opts
@@ -67,13 +83,14 @@ def build(prob: Problem) -> Callable[..., StepOut]:
             ph = phi.detach().requires_grad_(True)
             perf, J, _ = prob.evaluate(prob.plain(th), ph, x0, p)
             tail = tail_mean(J, k)
+            push = active_mean(J, k, rho) if o.tail_set == "hinge" else tail
             c = (rho - tail.detach()) / s_J
             if perf_weight:  # dual ascent; held during the robustness-first phase
                 w = (w + o.dual_lr * c).clamp(0.0, o.multiplier_max)
-                objective = (perf_weight * perf.mean() / s_perf + w * tail / s_J
+                objective = (perf_weight * perf.mean() / s_perf + w * push / s_J
                              + o.robustness_weight * J.mean() / s_J)
             else:
-                objective = tail / s_J
+                objective = push / s_J
             gt, gp = torch.autograd.grad(objective, (th, ph), allow_unused=True,
                                          materialize_grads=True)
         d = torch.cat([gt, gp])
