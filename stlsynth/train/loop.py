@@ -254,7 +254,7 @@ class _Trainer:
 
     # ----------------------------------------------------------------- loop
     def _tail_controls(self) -> dict:
-        """The tail step's ``perf_weight`` (0 during the robustness-first phase) and
+        """The tail step's ``first`` (the robustness-first phase) and
         ``lr_scale`` (the schedule after the multi-start)."""
         o = self.prob.opts
         scale = 1.0
@@ -262,7 +262,7 @@ class _Trainer:
         if o.lr_schedule == "cosine" and self.it >= start and o.iters > start:
             frac = (self.it - start) / (o.iters - start)
             scale = o.lr_final + (1 - o.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
-        return {"perf_weight": 1.0 if self.perf_on else 0.0, "lr_scale": scale}
+        return {"first": not self.perf_on, "lr_scale": scale}
 
     def _validate_small(self) -> dict:
         prob = self.prob

@@ -63,8 +63,11 @@ class TrainOptions:
         val_every, val_samples: validation period (iterations) and size during training.
         normalize: train the controller on normalised states (:meth:`~stlsynth.train.
             problem.Problem.controller_views`; default on for ``tail``).
-        robustness_first: ``tail``: the performance term is off until the batch first meets
-            the tail constraint (again for each multi-start candidate).
+        robustness_first: ``tail``: the performance term weighs only ``first_perf_weight``
+            and the multiplier is held until the batch first meets the tail constraint
+            (again for each multi-start candidate).
+        first_perf_weight: ``tail``: the performance's weight in that phase, relative to
+            the constraint term (normalised units; 0: J alone).
         tail_set: ``tail``: the samples whose J the constraint term pushes up: ``hinge``
             (the ``k`` worst of the batch and every sample below ``rho``, so a batch far
             from the requirement moves all its violators, not only its worst few) or
@@ -128,6 +131,7 @@ class TrainOptions:
     val_samples: int = 2000
     normalize: bool = True
     robustness_first: bool = True
+    first_perf_weight: float = 0.1
     tail_set: str = "hinge"
     robustness_weight: float = 0.0
     lr_schedule: str = "cosine"
@@ -245,6 +249,9 @@ def check_options(o: TrainOptions) -> None:
     need(isinstance(o.threads, int) and not isinstance(o.threads, bool) and 0 <= o.threads
          <= 1024, f"{arg('threads')} must be a whole number from 0 (torch's default) to 1024, got "
          f"{o.threads!r}.")
+    need(math.isfinite(o.first_perf_weight) and o.first_perf_weight >= 0,
+         f"{arg('first_perf_weight')} must be a non-negative number, got "
+         f"{o.first_perf_weight}.")
     need(math.isfinite(o.robustness_weight) and o.robustness_weight >= 0,
          f"{arg('robustness_weight')} must be a non-negative number, got {o.robustness_weight}.")
     need(math.isfinite(o.lr_final) and 0 < o.lr_final <= 1,
@@ -356,6 +363,8 @@ OPTION_HELP: dict[str, str] = {
                         "constraint (per multi-start candidate).",
     "robustness_weight": "tail: weight of mean(J) in the objective, in the performance's "
                          "normalised units (0: only the requirement counts).",
+    "first_perf_weight": "tail: the performance's weight (relative to the constraint) during "
+                         "the robustness-first phase; 0: J alone.",
     "tail_set": "tail: the samples the constraint pushes: hinge (the k worst and every one "
                 "below rho) | cvar (the k worst).",
     "lr_schedule": "Step-size schedule after the multi-start: constant | cosine (tail).",

@@ -25,10 +25,14 @@ suite problems it drove every trajectory out of the workspace).
 (``kappa`` = ``robustness_weight``, default 0: an optional secondary reward for margin
 beyond the requirement, in the same normalised units as the performance.)
 
-During the robustness-first phase (``perf_weight`` 0, see :mod:`~stlsynth.train.loop`) the
-ascent direction is ``grad(A(J))`` and the multiplier is held, so it does not grow
-while the performance plays no part and the balance starts from ``multiplier`` when the
-phase ends. One scalar, one plain backward pass over the whole batch (no per-sample
+During the robustness-first phase (``first`` true, see :mod:`~stlsynth.train.loop`) the
+ascent direction is ``grad(A(J) / s_J + eps * mean(perf) / s_perf)`` with
+``eps = first_perf_weight`` (default 0.1) and the multiplier is held, so it does not grow
+while the performance plays a minor part and the balance starts from ``multiplier`` when
+the phase ends. The small performance term keeps the controller where its bounded outputs
+still respond: with J alone (``eps = 0``) the ascent on several suite problems drove the
+outputs into saturation at the first iterations (every trajectory leaving the workspace
+at full acceleration), where the bound's gradient vanishes and training stalls. One scalar, one plain backward pass over the whole batch (no per-sample
 gradients), then one Adam step on ``(theta, phi)``. ``s_perf`` and ``s_J`` are the spreads
 (standard deviations) of the performance and J over a seeded batch at the initial parameters
 (:meth:`~stlsynth.train.problem.Problem.scales`), so the reward and J enter on comparable
@@ -76,7 +80,7 @@ def build(prob: Problem) -> Callable[..., StepOut]:
     s_perf, s_J = prob.scales()
     rho, b1, b2 = o.rho, o.betas[0], o.betas[1]
 
-    def step(theta, phi, m1, v1, m2, v2, w, t, x0, p, xd, pd, perf_weight=1.0, lr_scale=1.0
+    def step(theta, phi, m1, v1, m2, v2, w, t, x0, p, xd, pd, first=False, lr_scale=1.0
              ) -> StepOut:
         with torch.enable_grad():
             th = theta.detach().requires_grad_(True)
@@ -85,12 +89,12 @@ def build(prob: Problem) -> Callable[..., StepOut]:
             tail = tail_mean(J, k)
             push = active_mean(J, k, rho) if o.tail_set == "hinge" else tail
             c = (rho - tail.detach()) / s_J
-            if perf_weight:  # dual ascent; held during the robustness-first phase
+            if not first:  # dual ascent; held during the robustness-first phase
                 w = (w + o.dual_lr * c).clamp(0.0, o.multiplier_max)
-                objective = (perf_weight * perf.mean() / s_perf + w * push / s_J
+                objective = (perf.mean() / s_perf + w * push / s_J
                              + o.robustness_weight * J.mean() / s_J)
             else:
-                objective = push / s_J
+                objective = push / s_J + o.first_perf_weight * perf.mean() / s_perf
             gt, gp = torch.autograd.grad(objective, (th, ph), allow_unused=True,
                                          materialize_grads=True)
         d = torch.cat([gt, gp])
