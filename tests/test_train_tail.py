@@ -79,8 +79,8 @@ def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0, kappa, tail_set):
               else sorted(set(worst) | {i for i in range(o.batch) if Js[i] < rho}))
     if rho == -30.0:  # the case where hinge pushes more than the k worst, not all
         assert k < len([i for i in range(o.batch) if Js[i] < rho]) < o.batch
-    s_perf, s_J = prob.scales()
-    w = min(max(w0 + o.dual_lr * (rho - tail) / s_J, 0.0), o.multiplier_max)
+    s_perf, s_J, v_J = prob.scales()
+    w = min(max(w0 + o.dual_lr * (rho - tail) / v_J, 0.0), o.multiplier_max)
     d = (torch.stack(gperf).mean(0) / s_perf + w * torch.stack([gJ[i] for i in pushed]).mean(0)
          / s_J + kappa * torch.stack(gJ).mean(0) / s_J)
     m = (1 - o.betas[0]) * d

@@ -79,11 +79,16 @@ class TrainOptions:
         lr_schedule, lr_final: ``tail``: the step size after the multi-start, ``constant``
             or ``cosine`` from ``lr`` down to ``lr_final * lr`` at the last iteration.
         hidden, activation, init_scale, time_scale: the controller (hidden None: the
-            plugin's ``default_hidden``; init U[-init_scale, init_scale]; time input
+            plugin's ``default_hidden``; init U[-init_scale, init_scale], the output layer
+            then multiplied by ``init_out_scale``, so raw outputs start near 0; time input
             ``k * time_scale``, None: ``1 / horizon`` so it stays in [0, 1), the authors
             feed the raw step index, ``time_scale=1``).
         weights: weighted-average form (None: the spec's), per_operator_lambda.
         beta_init, lam_init: initial CBF parameters (lam_init None: U[-1, 1]).
+        k_init: initial sharpness of the value-dependent weight forms (``boltzmann``,
+            ``lse``; trained from there): small k averages over the steps of ``F`` and the
+            operands of ``|``, large k approaches their max (None: the semantics'
+            :data:`~stlsynth.semantics.smooth.DEFAULT_K_INIT`).
         method: ``tail`` (the default: the beta-tail constraint, :mod:`stlsynth.train.tail`),
             ``paper`` (Algorithm 2), ``lagrangian`` (eq. 9, fixed multiplier) or
             ``primal-dual`` (eq. 9 with the multiplier adapted by dual ascent on the margin).
@@ -139,10 +144,12 @@ class TrainOptions:
     hidden: tuple[int, ...] | None = None
     activation: str = "tanh"
     init_scale: float = 1.0
+    init_out_scale: float = 0.1
     time_scale: float | None = None
     weights: str | None = None
     per_operator_lambda: bool = False
     beta_init: float = 1.0
+    k_init: float | None = None
     lam_init: float | None = None
     method: str = "tail"
     multiplier: float | None = None
@@ -190,7 +197,7 @@ DEFAULT_MULTIPLIER = {"tail": 1.0, "paper": 0.0, "lagrangian": 1.0, "primal-dual
 #: per-sample methods keep the budget they were tuned on (docs/training.md).
 METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
     m: dict(iters=40000, batch=60, restart_iters=2500, val_samples=1000, compile=True,
-         normalize=False)
+         normalize=False, init_out_scale=1.0)
     for m in ("paper", "lagrangian", "primal-dual")}
 
 
@@ -249,6 +256,12 @@ def check_options(o: TrainOptions) -> None:
     need(isinstance(o.threads, int) and not isinstance(o.threads, bool) and 0 <= o.threads
          <= 1024, f"{arg('threads')} must be a whole number from 0 (torch's default) to 1024, got "
          f"{o.threads!r}.")
+    need(o.k_init is None or (isinstance(o.k_init, int | float) and math.isfinite(o.k_init)
+                              and o.k_init > 0),
+         f"{arg('k_init')} must be a finite number > 0, got {o.k_init!r}.")
+    need(isinstance(o.init_out_scale, int | float) and math.isfinite(o.init_out_scale)
+         and o.init_out_scale > 0, f"{arg('init_out_scale')} must be a finite number > 0, got "
+         f"{o.init_out_scale!r}.")
     need(math.isfinite(o.first_perf_weight) and o.first_perf_weight >= 0,
          f"{arg('first_perf_weight')} must be a non-negative number, got "
          f"{o.first_perf_weight}.")
@@ -377,6 +390,8 @@ OPTION_HELP: dict[str, str] = {
     "weights": "Weighted-average form of the smooth semantics (default: the spec's).",
     "per_operator_lambda": "One smoothing lambda per conjunctive operator.",
     "beta_init": "Initial value of every beta of the smooth semantics.",
+    "init_out_scale": "Factor on the initial output layer (small: raw outputs start near 0).",
+    "k_init": "Initial sharpness k of the boltzmann / lse weight forms (trained from there).",
     "lam_init": "Initial lambda (default: U[-1, 1]).",
     "method": "tail (P(robustness >= rho) >= beta via the batch's tail, the default) | paper "
               "(Algorithm 2) | lagrangian (eq. 9, fixed multiplier) | primal-dual.",

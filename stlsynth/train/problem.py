@@ -7,6 +7,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -60,6 +61,30 @@ class FlatLayout:
 # --------------------------------------------------------------------------- the problem
 
 
+class Scales(NamedTuple):
+    """:meth:`Problem.scales`: ``perf`` and ``J`` are the norms of the gradients of mean
+    performance and mean J at the initial parameters; ``J_value`` the spread of J."""
+
+    perf: float
+    J: float
+    J_value: float
+
+
+def _scale_output(ctrl: Controller, factor: float) -> None:
+    """Multiply the controller's output layer (weights and bias) by ``factor`` in place, so
+    a fresh controller starts with raw outputs near 0, where every bound responds."""
+    if factor != 1.0:
+        with torch.no_grad():
+            last = ctrl.layers[-1]
+            last.weight.mul_(factor)
+            last.bias.mul_(factor)
+
+
+def _k_init(o: TrainOptions) -> dict:
+    """``{"k_init": ...}`` when the options set it (else the semantics' default applies)."""
+    return {} if o.k_init is None else {"k_init": float(o.k_init)}
+
+
 class Problem:
     """Everything an iteration needs, built once: dynamics, controller, CBF, objectives."""
 
@@ -87,9 +112,11 @@ class Problem:
                                          else 1.0 / max(spec.horizon, 1)),
                                      generator=gen, init_scale=opts.init_scale,
                                      dtype=self.dtype).to(self.device)
+        _scale_output(self.controller, opts.init_out_scale)
         self.cbf_config = {"weights": opts.weights or spec.weights,
                            "per_operator_lambda": opts.per_operator_lambda}
         self.cbf = SmoothCBF(spec, lam_init=opts.lam_init, beta_init=opts.beta_init,
+                             **_k_init(opts),
                              generator=gen, **self.cbf_config).to(self.device, self.dtype)
         self.perf_fn = performance(spec)
         self.rob_fn = exact_robustness(spec)
@@ -98,7 +125,7 @@ class Problem:
         self.gen = torch.Generator().manual_seed(opts.seed + 1)
         self._init_ctrl = {k: v.detach().clone() for k, v in self.controller.named_parameters()}
         self._init_cbf = {k: v.detach().clone() for k, v in self.cbf.named_parameters()}
-        self._scales: tuple[float, float] | None = None
+        self._scales: Scales | None = None
         self.in_shift: Tensor | None = None
         self.in_scale: Tensor | None = None
         if opts.normalize:
@@ -136,7 +163,9 @@ class Problem:
         gen = torch.Generator().manual_seed(o.seed + 1_000_003 * start)
         ctrl = Controller.from_config(self.controller.config(), dtype=self.dtype)
         ctrl.reset_parameters(gen, o.init_scale)
-        cbf = SmoothCBF(self.spec, lam_init=o.lam_init, beta_init=o.beta_init, generator=gen,
+        _scale_output(ctrl, o.init_out_scale)
+        cbf = SmoothCBF(self.spec, lam_init=o.lam_init, beta_init=o.beta_init,
+                        **_k_init(o), generator=gen,
                         **self.cbf_config)
         return (self.theta_layout.flatten(dict(ctrl.named_parameters())).to(self.device),
                 self.phi_layout.flatten(dict(cbf.named_parameters())).to(self.device,
@@ -174,37 +203,55 @@ class Problem:
 
     def _input_normalisation(self) -> tuple[Tensor, Tensor]:
         """``(shift, scale)`` per state: the mean and standard deviation of the states over
-        every step of seeded rollouts of the initial controller (the initial set and the
-        ranges the closed loop visits); a state that does not vary keeps scale 1."""
+        every step of seeded exploratory rollouts (the initial set, then raw controls drawn
+        uniformly from [-2, 2] at every step through the dynamics' own bound), so the
+        scale reflects the states the closed loop can reach, not the initial controller's
+        (which may barely move, or saturate); a state that does not vary keeps scale 1."""
         n = max(self.opts.batch, 256)
-        x0, p = sample_scenarios(self.spec, self.dynamics, 0, n,
-                                 seed=self.opts.seed + _SCALE_SEED_OFFSET, dtype=self.dtype,
+        seed = self.opts.seed + _SCALE_SEED_OFFSET
+        x0, p = sample_scenarios(self.spec, self.dynamics, 0, n, seed=seed, dtype=self.dtype,
                                  device=self.device)
+        gen = torch.Generator().manual_seed(seed)
+        xs, x = [x0], x0
         with torch.no_grad():
-            traj = rollout(self.dynamics, self.controller, x0, p, self.spec.horizon)
-        flat = traj.double().reshape(-1, traj.shape[-1])
+            for k in range(self.spec.horizon):
+                raw = 4.0 * torch.rand((n, self.dynamics.n_controls), generator=gen,
+                                       dtype=torch.float64) - 2.0
+                x = self.dynamics.step(x, self.dynamics.bound(raw.to(x0)), p, k)
+                xs.append(x)
+        flat = torch.stack(xs, 1).double().reshape(-1, x0.shape[-1])
         shift, sd = flat.mean(0), flat.std(0)
         ok = torch.isfinite(sd) & (sd > 1e-9 * (shift.abs() + 1))
         scale = torch.where(ok, sd, torch.ones_like(sd))
         shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
         return shift.to(self.dtype), scale.to(self.dtype)
 
-    def scales(self) -> tuple[float, float]:
-        """``(s_perf, s_J)``: the standard deviations of the performance and of J over
-        ``batch`` seeded scenarios at the initial parameters (floored so neither is 0), the
-        units in which the ``tail`` method weighs reward against the constraint."""
+    def scales(self) -> Scales:
+        """The units in which the ``tail`` method weighs reward against the constraint, from
+        ``batch`` seeded scenarios at the initial parameters (:class:`Scales`): the gradient
+        norms of mean performance and mean J with respect to the parameters (so that at
+        weight 1 each pulls the parameters equally hard, whatever the problem's units and
+        however small its initial set), and the spread of J (the unit of the constraint's
+        violation in the dual step). Each is floored so none is 0."""
         if self._scales is None:
             n = max(self.opts.batch, 100)
             x0, p = sample_scenarios(self.spec, self.dynamics, 0, n,
                                      seed=self.opts.seed + _SCALE_SEED_OFFSET,
                                      dtype=self.dtype, device=self.device)
             theta, phi = self.initial_flat(0)
-            with torch.no_grad():
-                perf, J, _ = self.evaluate(self.plain(theta), phi, x0, p)
-            sd = [float(v.double().std()) for v in (perf, J)]
-            mags = [float(v.double().abs().mean()) for v in (perf, J)]
-            self._scales = tuple(s if s > 1e-3 * (m + 1e-12) and s > 1e-12 else max(m, 1.0)
-                                 for s, m in zip(sd, mags, strict=True))
+            with torch.enable_grad():
+                th = theta.clone().requires_grad_(True)
+                ph = phi.clone().requires_grad_(True)
+                perf, J, _ = self.evaluate(self.plain(th), ph, x0, p)
+                norms = []
+                for v in (perf, J):
+                    g = torch.autograd.grad(v.mean(), (th, ph), allow_unused=True,
+                                            retain_graph=True, materialize_grads=True)
+                    norms.append(float(torch.cat(g).double().norm()))
+            sd, mag = float(J.detach().double().std()), float(J.detach().double().abs().mean())
+            spread = sd if sd > 1e-3 * (mag + 1e-12) and sd > 1e-12 else max(mag, 1.0)
+            fin = [g if math.isfinite(g) and g > 1e-12 else 1.0 for g in norms]
+            self._scales = Scales(fin[0], fin[1], spread)
         return self._scales
 
     def draw(self, n: int) -> tuple[Tensor, dict[str, Tensor]]:

@@ -10,7 +10,7 @@ bound of the exact robustness, and ``-CVaR_beta`` a lower bound of ``-VaR_beta``
 constraint is handled by a primal-dual (augmented-Lagrangian style) scheme with the
 multiplier ``w`` as training state:
 
-    c      = (rho - T_beta(J)) / s_J                     (the normalised violation)
+    c      = (rho - T_beta(J)) / v_J                     (the normalised violation)
     w'     = clamp(w + dual_lr * c, 0, multiplier_max)   (dual ascent)
     ascent = grad( mean(perf) / s_perf + w' * A(J) / s_J + kappa * mean(J) / s_J )
 
@@ -33,10 +33,13 @@ the phase ends. The small performance term keeps the controller where its bounde
 still respond: with J alone (``eps = 0``) the ascent on several suite problems drove the
 outputs into saturation at the first iterations (every trajectory leaving the workspace
 at full acceleration), where the bound's gradient vanishes and training stalls. One scalar, one plain backward pass over the whole batch (no per-sample
-gradients), then one Adam step on ``(theta, phi)``. ``s_perf`` and ``s_J`` are the spreads
-(standard deviations) of the performance and J over a seeded batch at the initial parameters
-(:meth:`~stlsynth.train.problem.Problem.scales`), so the reward and J enter on comparable
-scales whatever the problem's units.
+gradients), then one Adam step on ``(theta, phi)``. ``s_perf`` and ``s_J`` are the norms of
+the gradients of mean performance and mean J at the initial parameters, ``v_J`` the spread
+(standard deviation) of J over the same seeded batch
+(:meth:`~stlsynth.train.problem.Problem.scales`), so the reward and J pull on comparable
+scales whatever the problem's units. (Spreads as weights, the earlier choice, made J
+dominate thousands-fold on problems with a small initial set, where J barely varies
+across scenarios.)
 """
 
 from __future__ import annotations
@@ -77,7 +80,7 @@ def build(prob: Problem) -> Callable[..., StepOut]:
     o = prob.opts
     P = prob.theta_layout.size
     k = tail_count(o.batch, o.beta)
-    s_perf, s_J = prob.scales()
+    s_perf, s_J, v_J = prob.scales()
     rho, b1, b2 = o.rho, o.betas[0], o.betas[1]
 
     def step(theta, phi, m1, v1, m2, v2, w, t, x0, p, xd, pd, first=False, lr_scale=1.0
@@ -88,7 +91,7 @@ def build(prob: Problem) -> Callable[..., StepOut]:
             perf, J, _ = prob.evaluate(prob.plain(th), ph, x0, p)
             tail = tail_mean(J, k)
             push = active_mean(J, k, rho) if o.tail_set == "hinge" else tail
-            c = (rho - tail.detach()) / s_J
+            c = (rho - tail.detach()) / v_J
             if not first:  # dual ascent; held during the robustness-first phase
                 w = (w + o.dual_lr * c).clamp(0.0, o.multiplier_max)
                 objective = (perf.mean() / s_perf + w * push / s_J
