@@ -47,12 +47,21 @@ def test_tail_mean_is_the_mean_of_the_worst_k():
 @pytest.mark.parametrize("tail_set", ["hinge", "cvar"])
 @pytest.mark.parametrize("rho, w0, kappa", [(5.0, 0.5, 0.0), (-100.0, 0.5, 0.0),
                                             (-100.0, 0.0, 0.0), (5.0, 0.5, 0.7),
-                                            (-30.0, 0.5, 0.0)])
+                                            ("mid", 0.5, 0.0)])
 def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0, kappa, tail_set):
     """One sample at a time: its own gradients of perf and J; the k worst J by sorting;
     the ascent direction mean(G_perf) / s_perf + w' * mean over the pushed samples of
     G_J / s_J (``cvar``: the k worst; ``hinge``: those and every J below rho),
-    w' = clamp(w + dual_lr (rho - tail) / s_J, 0, cap); then the Adam step."""
+    w' = clamp(w + dual_lr (rho - tail) / v_J, 0, cap); then the Adam step. ``rho="mid"``:
+    between the batch's k-th and last-but-one J, so hinge pushes more than k, not all."""
+    mid = rho == "mid"
+    if mid:  # the same batch (same seeds) through a first problem, to place rho
+        first = Problem(spec, make_options(spec, **FAST, rho=0.0, seed=4, dtype="float64"))
+        x0, p = first.draw(first.opts.batch)
+        th, ph = first.initial_flat(0)
+        Js = sorted(first.evaluate(first.plain(th), ph, x0, p)[1].tolist())
+        k = tail_count(first.opts.batch, first.opts.beta)
+        rho = (Js[k] + Js[-2]) / 2
     o = make_options(spec, **FAST, rho=rho, multiplier=w0, dual_lr=0.7, dtype="float64",
                      seed=4, robustness_weight=kappa, tail_set=tail_set)
     prob = Problem(spec, o)
@@ -77,7 +86,7 @@ def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0, kappa, tail_set):
     tail = sum(Js[i] for i in worst) / k
     pushed = (worst if tail_set == "cvar"
               else sorted(set(worst) | {i for i in range(o.batch) if Js[i] < rho}))
-    if rho == -30.0:  # the case where hinge pushes more than the k worst, not all
+    if mid:  # the case where hinge pushes more than the k worst, not all
         assert k < len([i for i in range(o.batch) if Js[i] < rho]) < o.batch
     s_perf, s_J, v_J = prob.scales()
     w = min(max(w0 + o.dual_lr * (rho - tail) / v_J, 0.0), o.multiplier_max)
