@@ -58,6 +58,7 @@ PROBLEMS: dict[str, tuple[Path, float, str]] = {
 PAPER_PROBLEMS: dict[str, tuple[Path, float, str]] = {
     "unicycle": (ROOT / "specs" / "unicycle.stl", 0.3, "the paper's unicycle, rho 0.3"),
     "quadrotor": (ROOT / "specs" / "quadrotor.stl", 0.1, "the paper's quadrotor, rho 0.1"),
+    "unicycle_rho0.5": (ROOT / "specs" / "unicycle.stl", 0.5, "the paper's unicycle, rho 0.5"),
 }
 ALL_PROBLEMS = {**PROBLEMS, **PAPER_PROBLEMS}
 COLUMNS = ("satisfied", "neg_var_0.99", "E_performance", "wall_s", "iterations")
