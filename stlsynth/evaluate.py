@@ -22,7 +22,6 @@ from stlsynth.spec import format_formula, load_spec
 from stlsynth.spec.model import Spec
 from stlsynth.traces import read_traces
 
-CHUNK = 1 << 16  # trajectories per evaluation chunk (bounds peak memory)
 
 
 @dataclass(frozen=True)
@@ -51,7 +50,11 @@ class EvalResult:
 
 
 def _chunked(fn, data: np.ndarray) -> np.ndarray:
+    """``fn`` over ``data [N, ...]`` in chunks of :data:`stlsynth.rollout.CHUNK` rows (the
+    one chunk size that bounds peak memory everywhere)."""
     import torch
+
+    from stlsynth.rollout import CHUNK
 
     out = []
     with torch.no_grad():

@@ -15,7 +15,7 @@ from torch import Tensor
 from stlsynth.controller import Controller
 from stlsynth.dynamics.registry import make as make_dynamics
 from stlsynth.errors import UsageError, arg
-from stlsynth.rollout import resolve_device, rollout
+from stlsynth.rollout import CHUNK, resolve_device, rollout
 from stlsynth.sampling import sample_batch, sample_scenarios
 from stlsynth.semantics import satisfied
 from stlsynth.semantics.exact import exact_robustness
@@ -269,7 +269,7 @@ class Problem:
 
 
 def validate(prob: Problem, theta: Tensor, phi: Tensor, n: int, seed: int,
-             chunk: int = 2**15) -> dict[str, float]:
+             chunk: int = CHUNK) -> dict[str, float]:
     """The columns of the paper's Table I on ``n`` seeded scenarios: E[performance]
     (the spec's reward window), E[J], E[robustness], satisfied fraction, plus low quantiles."""
     perfs, js, robs = [], [], []
@@ -354,7 +354,7 @@ def certification_samples(o: TrainOptions) -> int:
 
 
 def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = True,
-            chunk: int = 2**15) -> dict:
+            chunk: int = CHUNK) -> dict:
     """Whether ``P(robustness >= rho) >= beta`` holds, at ``confidence``, on fresh scenarios
     (seed ``certify_seed``, distinct from training and validation).
 
