@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import difflib
 import unicodedata
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable
 from dataclasses import dataclass
 
 #: How far a tab in a quoted source line advances (the caret below it is aligned to this).
@@ -78,11 +78,16 @@ def _as_library(raw: str) -> str:
     return raw.replace(_ARG, "")
 
 
-def _as_cli(raw: str) -> str:
+def _as_cli(raw: str, own: Collection[str] | None = None) -> str:
+    """The message with each :func:`arg` as a flag; with ``own`` (the command's own option
+    names), any other name is spelled as the generic ``--option name=value``."""
     parts = raw.split(_ARG)
     for i in range(1, len(parts), 2):  # the bracketed ones
         name, eq, value = parts[i].partition("=")
-        parts[i] = "--" + name.replace("_", "-") + (f" {value}" if eq else "")
+        if own is not None and name not in own:
+            parts[i] = f"--option {name}=" + (value if eq else "...")
+        else:
+            parts[i] = "--" + name.replace("_", "-") + (f" {value}" if eq else "")
     return "".join(parts)
 
 
@@ -101,11 +106,12 @@ class StlsynthError(Exception):
         """The error as text for a person (no traceback); arguments as keywords."""
         return self.message
 
-    def render_cli(self) -> str:
+    def render_cli(self, own: Collection[str] | None = None) -> str:
         """The error as the CLI prints it: :meth:`render` with the keyword arguments named by
-        :func:`arg` spelled as the CLI's ``--flags``."""
+        :func:`arg` spelled as the CLI's ``--flags`` (``own``: the command's own options;
+        others as ``--option name=value``, for commands that pass options through)."""
         raw = getattr(self, "_raw", self.message)
-        return _as_cli(raw) if _ARG in raw else self.render()
+        return _as_cli(raw, own) if _ARG in raw else self.render()
 
 
 @dataclass(frozen=True, slots=True)
@@ -174,7 +180,7 @@ class UntrustedCodeError(ModelFileError):
                 "no such code unless you ask for it, so nothing was imported. If you trust "
                 f"that code, {name_it} or {trust_it}.")
 
-    def render_cli(self) -> str:
+    def render_cli(self, own: Collection[str] | None = None) -> str:
         return self._text(f"name the plugin (--dynamics {self.name})",
                           "allow the model's own (--trust-plugins)")
 

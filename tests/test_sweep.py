@@ -132,6 +132,11 @@ def test_cli_errors_name_flags(tmp_path):
     res = runner.invoke(app, ["sweep", str(SPEC), "--out", str(tmp_path / "g"), "--risk-n",
                               "10"])
     assert res.exit_code == 2 and "--risk-n 10 is too few" in res.stderr
+    # a training option the sweep passes through is named the way the user gave it
+    res = runner.invoke(app, ["sweep", str(SPEC), "--out", str(tmp_path / "h"), "--option",
+                              "batch=16"])
+    assert res.exit_code == 2 and "--option batch=16 is too small for --beta" in res.stderr
+    assert "--batch" not in res.stderr and "--option batch=100 or more" in res.stderr
 
 
 def test_sweep_on_ray_same_rows(tmp_path, ray_local):

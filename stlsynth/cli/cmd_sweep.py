@@ -43,7 +43,7 @@ def sweep(
     = False,
 ) -> None:
     """Train every (rho, seed[, beta]), run risk on each model, and draw the trade-off."""
-    with handle_errors():
+    with handle_errors(own=_OWN):
         from stlsynth.sweep import check_train_options, run_sweep
 
         opts = check_train_options(option or [])
@@ -61,6 +61,11 @@ def sweep(
             emit_json(json.loads(Path(result.files["json"]).read_text()))
             return
         _print(result)
+
+
+#: The sweep's own option names; any other training option is passed as --option NAME=VALUE.
+_OWN = frozenset({"out", "rho", "seed", "beta", "iters", "preset", "jobs", "ray", "risk_n",
+                  "var_beta", "risk_seed"})
 
 
 def _print(result) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Annotated, Any
@@ -34,8 +34,9 @@ STATE = _State()
 
 
 @contextmanager
-def handle_errors() -> Iterator[None]:
-    """Turn user-facing errors into a message on stderr and exit status 2.
+def handle_errors(own: Collection[str] | None = None) -> Iterator[None]:
+    """Turn user-facing errors into a message on stderr and exit status 2 (``own``: the
+    command's option names, for a command whose other options go through ``--option``).
 
     Unexpected exceptions become a one-line internal-error message with exit status 1
     (``--debug`` shows the traceback); Ctrl-C exits with 130.
@@ -47,7 +48,7 @@ def handle_errors() -> Iterator[None]:
     except StlsynthError as exc:
         if STATE.debug:
             raise
-        err_console.print(f"[bold red]error:[/] {escape(printable(exc.render_cli()))}",
+        err_console.print(f"[bold red]error:[/] {escape(printable(exc.render_cli(own)))}",
                           highlight=False, markup=True, soft_wrap=True)
         raise typer.Exit(exc.exit_code) from None
     except KeyboardInterrupt:
