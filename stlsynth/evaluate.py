@@ -23,7 +23,6 @@ from stlsynth.spec.model import Spec
 from stlsynth.traces import read_traces
 
 
-
 @dataclass(frozen=True)
 class EvalResult:
     """Per-trace values (float64 ``[N]``), trace labels and the satisfied count."""
