@@ -35,8 +35,9 @@ outputs into saturation at the first iterations (every trajectory leaving the wo
 at full acceleration), where the bound's gradient vanishes and training stalls.
 
 One scalar, one plain backward pass over the whole batch (no per-sample gradients), then
-one Adam step on ``(theta, phi)``. ``s_perf`` and ``s_J`` are the norms of of mean performance and mean J at the initial parameters, ``v_J`` the spread
-(standard deviation) of J over the same seeded batch
+one Adam step on ``(theta, phi)``. ``s_perf`` and ``s_J`` are the norms of the gradients of
+mean performance and mean J at the initial parameters, ``v_J`` the spread (standard
+deviation) of J over the same seeded batch
 (:meth:`~stlsynth.train.problem.Problem.scales`), so the reward and J pull on comparable
 scales whatever the problem's units. (Spreads as weights, the earlier choice, made J
 dominate thousands-fold on problems with a small initial set, where J barely varies
