@@ -103,6 +103,8 @@ def run_one(problem: str, form: str, seed: int, iters: int | None, n_eval: int,
     t0 = time.perf_counter()
     result = train(spec, out=model, **options)
     wall = time.perf_counter() - t0
+    if result.interrupted:  # Ctrl-C / SIGTERM: no record, so a rerun redoes the run
+        raise SystemExit(f"{run_name(problem, form, seed)} interrupted; not recorded")
     sim = simulate(model, n=n_eval, seed=EVAL_SEED)
     rob = sim.robustness.astype(np.float64)
     record = {
