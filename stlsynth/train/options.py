@@ -14,6 +14,7 @@ METHODS = ("tail", "paper", "lagrangian", "primal-dual")
 GRADS = ("max", "mean", "violators")
 DECIDE = ("sample", "quantile", "mean")
 SCHEDULES = ("constant", "cosine")
+TAIL_SETS = ("hinge", "cvar")
 BRANCHES = ("perf", "stl", "slow")  # the paper's lines 12 (both improved), 14 (STL), 16 (slow)
 
 #: Seed offset of the fixed validation set used during training (keep-best, progress).
@@ -62,19 +63,32 @@ class TrainOptions:
         val_every, val_samples: validation period (iterations) and size during training.
         normalize: train the controller on normalised states (:meth:`~stlsynth.train.
             problem.Problem.controller_views`; default on for ``tail``).
-        robustness_first: ``tail``: the performance term is off until the batch first meets
-            the tail constraint (again for each multi-start candidate).
+        robustness_first: ``tail``: the performance term weighs only ``first_perf_weight``
+            and the multiplier is held until the batch first meets the tail constraint
+            (again for each multi-start candidate).
+        first_perf_weight: ``tail``: the performance's weight in that phase, relative to
+            the constraint term (normalised units; 0: J alone).
+        tail_set: ``tail``: the samples whose J the constraint term pushes up: ``hinge``
+            (the ``k`` worst of the batch and every sample below ``rho``, so a batch far
+            from the requirement moves all its violators, not only its worst few) or
+            ``cvar`` (exactly the ``k`` worst). The constraint and the multiplier use the
+            tail mean of the ``k`` worst either way.
         robustness_weight: ``tail``: kappa, the weight of the mean smooth robustness in the
             objective (normalised like the performance); 0: margin beyond the requirement
             earns nothing.
         lr_schedule, lr_final: ``tail``: the step size after the multi-start, ``constant``
             or ``cosine`` from ``lr`` down to ``lr_final * lr`` at the last iteration.
         hidden, activation, init_scale, time_scale: the controller (hidden None: the
-            plugin's ``default_hidden``; init U[-init_scale, init_scale]; time input
+            plugin's ``default_hidden``; init U[-init_scale, init_scale], the output layer
+            then multiplied by ``init_out_scale``, so raw outputs start near 0; time input
             ``k * time_scale``, None: ``1 / horizon`` so it stays in [0, 1), the authors
             feed the raw step index, ``time_scale=1``).
         weights: weighted-average form (None: the spec's), per_operator_lambda.
         beta_init, lam_init: initial CBF parameters (lam_init None: U[-1, 1]).
+        k_init: initial sharpness of the value-dependent weight forms (``boltzmann``,
+            ``lse``; trained from there): small k averages over the steps of ``F`` and the
+            operands of ``|``, large k approaches their max (None: the semantics'
+            :data:`~stlsynth.semantics.smooth.DEFAULT_K_INIT`).
         method: ``tail`` (the default: the beta-tail constraint, :mod:`stlsynth.train.tail`),
             ``paper`` (Algorithm 2), ``lagrangian`` (eq. 9, fixed multiplier) or
             ``primal-dual`` (eq. 9 with the multiplier adapted by dual ascent on the margin).
@@ -122,16 +136,20 @@ class TrainOptions:
     val_samples: int = 2000
     normalize: bool = True
     robustness_first: bool = True
+    first_perf_weight: float = 0.1
+    tail_set: str = "hinge"
     robustness_weight: float = 0.0
     lr_schedule: str = "cosine"
     lr_final: float = 0.1
     hidden: tuple[int, ...] | None = None
     activation: str = "tanh"
     init_scale: float = 1.0
+    init_out_scale: float = 0.1
     time_scale: float | None = None
     weights: str | None = None
     per_operator_lambda: bool = False
     beta_init: float = 1.0
+    k_init: float | None = None
     lam_init: float | None = None
     method: str = "tail"
     multiplier: float | None = None
@@ -179,7 +197,7 @@ DEFAULT_MULTIPLIER = {"tail": 1.0, "paper": 0.0, "lagrangian": 1.0, "primal-dual
 #: per-sample methods keep the budget they were tuned on (docs/training.md).
 METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
     m: dict(iters=40000, batch=60, restart_iters=2500, val_samples=1000, compile=True,
-         normalize=False)
+         normalize=False, init_out_scale=1.0)
     for m in ("paper", "lagrangian", "primal-dual")}
 
 
@@ -234,9 +252,19 @@ def check_options(o: TrainOptions) -> None:
     _choice("decide", o.decide, DECIDE)
     _choice("dtype", o.dtype, ("float32", "float64"))
     _choice("lr_schedule", o.lr_schedule, SCHEDULES)
+    _choice("tail_set", o.tail_set, TAIL_SETS)
     need(isinstance(o.threads, int) and not isinstance(o.threads, bool) and 0 <= o.threads
          <= 1024, f"{arg('threads')} must be a whole number from 0 (torch's default) to 1024, got "
          f"{o.threads!r}.")
+    need(o.k_init is None or (isinstance(o.k_init, int | float) and math.isfinite(o.k_init)
+                              and o.k_init > 0),
+         f"{arg('k_init')} must be a finite number > 0, got {o.k_init!r}.")
+    need(isinstance(o.init_out_scale, int | float) and math.isfinite(o.init_out_scale)
+         and o.init_out_scale > 0, f"{arg('init_out_scale')} must be a finite number > 0, got "
+         f"{o.init_out_scale!r}.")
+    need(math.isfinite(o.first_perf_weight) and o.first_perf_weight >= 0,
+         f"{arg('first_perf_weight')} must be a non-negative number, got "
+         f"{o.first_perf_weight}.")
     need(math.isfinite(o.robustness_weight) and o.robustness_weight >= 0,
          f"{arg('robustness_weight')} must be a non-negative number, got {o.robustness_weight}.")
     need(math.isfinite(o.lr_final) and 0 < o.lr_final <= 1,
@@ -348,6 +376,10 @@ OPTION_HELP: dict[str, str] = {
                         "constraint (per multi-start candidate).",
     "robustness_weight": "tail: weight of mean(J) in the objective, in the performance's "
                          "normalised units (0: only the requirement counts).",
+    "first_perf_weight": "tail: the performance's weight (relative to the constraint) during "
+                         "the robustness-first phase; 0: J alone.",
+    "tail_set": "tail: the samples the constraint pushes: hinge (the k worst and every one "
+                "below rho) | cvar (the k worst).",
     "lr_schedule": "Step-size schedule after the multi-start: constant | cosine (tail).",
     "lr_final": "cosine: the final step size as a fraction of --lr.",
     "hidden": "Hidden sizes, e.g. 5 or 16,16 (default: the plugin's).",
@@ -358,6 +390,8 @@ OPTION_HELP: dict[str, str] = {
     "weights": "Weighted-average form of the smooth semantics (default: the spec's).",
     "per_operator_lambda": "One smoothing lambda per conjunctive operator.",
     "beta_init": "Initial value of every beta of the smooth semantics.",
+    "init_out_scale": "Factor on the initial output layer (small: raw outputs start near 0).",
+    "k_init": "Initial sharpness k of the boltzmann / lse weight forms (trained from there).",
     "lam_init": "Initial lambda (default: U[-1, 1]).",
     "method": "tail (P(robustness >= rho) >= beta via the batch's tail, the default) | paper "
               "(Algorithm 2) | lagrangian (eq. 9, fixed multiplier) | primal-dual.",
