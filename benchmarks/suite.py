@@ -61,7 +61,8 @@ PAPER_PROBLEMS: dict[str, tuple[Path, float, str]] = {
     "unicycle_rho0.5": (ROOT / "specs" / "unicycle.stl", 0.5, "the paper's unicycle, rho 0.5"),
 }
 ALL_PROBLEMS = {**PROBLEMS, **PAPER_PROBLEMS}
-COLUMNS = ("satisfied", "neg_var_0.99", "E_performance", "wall_s", "iterations")
+COLUMNS = ("satisfied", "neg_var_0.99", "E_performance", "wall_s", "ms_per_iteration",
+           "iterations", "best_iteration")
 
 
 def run_name(problem: str, form: str, seed: int) -> str:
@@ -152,6 +153,13 @@ def load_runs(runs: Path, problems, forms, seeds) -> list[dict]:
     return out
 
 
+def _value(r: dict, col: str) -> float:
+    """A record's column; ``ms_per_iteration`` from its training time and iterations."""
+    if col == "ms_per_iteration":
+        return 1000.0 * r["train_runtime_s"] / max(r["iterations"], 1)
+    return r[col]
+
+
 def _fmt(values: list[float], col: str) -> str:
     if not values:
         return "-"
@@ -160,7 +168,7 @@ def _fmt(values: list[float], col: str) -> str:
         txt = f"{100 * m:.2f}%"
         lo = 100 * min(values)
         return txt if len(values) == 1 else f"{txt} (min {lo:.2f}%)"
-    if col in ("wall_s", "iterations"):
+    if col in ("wall_s", "iterations", "best_iteration", "ms_per_iteration"):
         return f"{m:.0f}"
     txt = f"{m:.3f}"
     return txt if len(values) == 1 else f"{txt} (min {min(values):.3f})"
@@ -174,11 +182,11 @@ def report(records: list[dict], md: Path, js: Path, figures: Path | None,
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in records:
         groups.setdefault((r["problem"], r["form"]), []).append(r)
-    lines = ["| problem | rho | form | seeds | satisfied | -VaR_0.99 | E[perf] | wall s | iters |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| problem | rho | form | seeds | satisfied | -VaR_0.99 | E[perf] | wall s | "
+             "ms / iter | iters | kept iter |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for (p, f), rs in groups.items():
         rs.sort(key=lambda r: r["seed"])
-        cells = [_fmt([r[c] for r in rs], c) for c in COLUMNS]
+        cells = [_fmt([_value(r, c) for r in rs], c) for c in COLUMNS]
         form = f if f != "default" else f"default ({rs[0]['weights_used']})"
         lines.append(f"| {p} | {rs[0]['rho']:g} | {form} | "
                      f"{','.join(str(r['seed']) for r in rs)} | " + " | ".join(cells) + " |")
