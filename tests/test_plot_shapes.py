@@ -86,3 +86,18 @@ def test_every_suite_problem_draws_its_shapes():
     spec = load_spec(SUITE / "door_puzzle.stl")
     scene = _Scene(simulate(spec, n=4), None)
     assert {"D1", "D2", "O1"} <= scene.avoid and not {"K1", "goal"} & scene.avoid
+
+
+def test_labels_of_adjacent_shapes_do_not_overlap():
+    """door_puzzle's two doors are 1.2 wide side by side: their names are moved apart."""
+    from stlsynth.plots.trajectories import Z_LABEL, trajectory_figure
+
+    fig = trajectory_figure(simulate(load_spec(SUITE / "door_puzzle.stl"), n=4))
+    renderer = fig.canvas.get_renderer()
+    (ax,) = fig.axes
+    texts = [t for t in ax.texts if t.get_zorder() == Z_LABEL]
+    assert {"D1 (avoid)", "D2 (avoid)"} <= {t.get_text() for t in texts}
+    boxes = [t.get_window_extent(renderer) for t in texts]
+    overlapping = [(texts[i].get_text(), texts[j].get_text()) for i in range(len(boxes))
+                   for j in range(i) if boxes[i].overlaps(boxes[j])]
+    assert overlapping == []

@@ -662,4 +662,41 @@ def trajectory_figure(result: SimulationResult, *, max_traj: int | None = 1000,
         axes = [ax]
     fig.suptitle(f"{title}\n{scene.caption}" if scene.caption else title)
     _legend(fig, scene, axes)
+    separate_labels(fig)
     return fig
+
+
+def separate_labels(fig: Figure) -> None:
+    """Move each shape label of a 2-D panel that overlaps an earlier one up or down by
+    steps of its own height (nearest free place inside the panel first, at most four steps
+    each way; else it stays), so the names of adjacent narrow shapes (door_puzzle's two
+    doors) stay readable. Lays the figure out first; a no-op where the canvas cannot
+    measure text."""
+    try:
+        fig.draw_without_rendering()
+        renderer = fig.canvas.get_renderer()
+    except (AttributeError, RuntimeError, ValueError):
+        return
+    for ax in fig.axes:
+        if ax.name == "3d":
+            continue
+        placed = []
+        for t in ax.texts:
+            if t.get_zorder() != Z_LABEL:
+                continue
+            start = t.get_position()
+            box = t.get_window_extent(renderer)
+            if any(box.overlaps(p) for p in placed):
+                X, Y = ax.transData.transform(start)
+                frame = ax.get_window_extent(renderer)
+                for k in (1, -1, 2, -2, 3, -3, 4, -4):
+                    t.set_position(ax.transData.inverted().transform(
+                        (X, Y + k * 1.15 * box.height)))
+                    moved = t.get_window_extent(renderer)
+                    if (frame.y0 <= moved.y0 and moved.y1 <= frame.y1
+                            and not any(moved.overlaps(p) for p in placed)):
+                        box = moved
+                        break
+                else:  # nowhere free inside the panel: the shape's own place
+                    t.set_position(start)
+            placed.append(box)
