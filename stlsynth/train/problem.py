@@ -80,6 +80,18 @@ def _scale_output(ctrl: Controller, factor: float) -> None:
             last.bias.mul_(factor)
 
 
+class _Explorer:
+    """The stand-in controller of the exploratory rollouts: raw controls ``[N, m]`` drawn
+    uniformly from [-2, 2] at every step from ``gen`` (whatever the state)."""
+
+    def __init__(self, n_states: int, n_controls: int, n: int, gen: torch.Generator):
+        self.n_states, self.n_controls, self.n, self.gen = n_states, n_controls, n, gen
+
+    def __call__(self, x: Tensor, k: int, params=None) -> Tensor:
+        raw = torch.rand((self.n, self.n_controls), generator=self.gen, dtype=torch.float64)
+        return (4.0 * raw - 2.0).to(x)
+
+
 def _k_init(o: TrainOptions) -> dict:
     """``{"k_init": ...}`` when the options set it (else the semantics' default applies)."""
     return {} if o.k_init is None else {"k_init": float(o.k_init)}
@@ -211,15 +223,11 @@ class Problem:
         seed = self.opts.seed + _SCALE_SEED_OFFSET
         x0, p = sample_scenarios(self.spec, self.dynamics, 0, n, seed=seed, dtype=self.dtype,
                                  device=self.device)
-        gen = torch.Generator().manual_seed(seed)
-        xs, x = [x0], x0
+        explorer = _Explorer(self.dynamics.n_states, self.dynamics.n_controls, n,
+                             torch.Generator().manual_seed(seed))
         with torch.no_grad():
-            for k in range(self.spec.horizon):
-                raw = 4.0 * torch.rand((n, self.dynamics.n_controls), generator=gen,
-                                       dtype=torch.float64) - 2.0
-                x = self.dynamics.step(x, self.dynamics.bound(raw.to(x0)), p, k)
-                xs.append(x)
-        flat = torch.stack(xs, 1).double().reshape(-1, x0.shape[-1])
+            traj = rollout(self.dynamics, explorer, x0, p, self.spec.horizon)
+        flat = traj.double().reshape(-1, traj.shape[-1])
         shift, sd = flat.mean(0), flat.std(0)
         ok = torch.isfinite(sd) & (sd > 1e-9 * (shift.abs() + 1))
         scale = torch.where(ok, sd, torch.ones_like(sd))
