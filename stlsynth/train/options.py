@@ -15,6 +15,7 @@ GRADS = ("max", "mean", "violators")
 DECIDE = ("sample", "quantile", "mean")
 SCHEDULES = ("constant", "cosine")
 TAIL_SETS = ("hinge", "cvar")
+WARM_STARTS = ("plan", "random")
 BRANCHES = ("perf", "stl", "slow")  # the paper's lines 12 (both improved), 14 (STL), 16 (slow)
 
 #: Seed offset of the fixed validation set used during training (keep-best, progress).
@@ -55,6 +56,12 @@ class TrainOptions:
             iterations train ``restarts`` differently seeded initialisations for
             ``restart_iters`` each; the rest continues the best of them (feasible on the
             validation set, then highest performance). ``restarts=1``: a single start.
+        warm_start: how multi-start candidates after the first begin: ``plan`` (each from
+            a controller fitted to one of the best distinct open-loop plans that a
+            population search finds, :mod:`stlsynth.train.plan`; random where it finds
+            fewer) or ``random`` (differently seeded initialisations).
+        plan_population, plan_iters: the plan search: open-loop sequences optimised at
+            once, and their gradient steps.
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
             every iteration, whatever the branch (they only tighten the lower bound J of the
             robustness; the paper updates them in the STL branch only).
@@ -131,6 +138,9 @@ class TrainOptions:
     keep_best: bool = True
     restarts: int = 4
     restart_iters: int = 200
+    warm_start: str = "plan"
+    plan_population: int = 512
+    plan_iters: int = 400
     cbf_every_step: bool = True
     val_every: int = 100
     val_samples: int = 2000
@@ -197,7 +207,7 @@ DEFAULT_MULTIPLIER = {"tail": 1.0, "paper": 0.0, "lagrangian": 1.0, "primal-dual
 #: per-sample methods keep the budget they were tuned on (docs/training.md).
 METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
     m: dict(iters=40000, batch=60, restart_iters=2500, val_samples=1000, compile=True,
-         normalize=False, init_out_scale=1.0)
+         normalize=False, init_out_scale=1.0, warm_start="random")
     for m in ("paper", "lagrangian", "primal-dual")}
 
 
@@ -253,6 +263,11 @@ def check_options(o: TrainOptions) -> None:
     _choice("dtype", o.dtype, ("float32", "float64"))
     _choice("lr_schedule", o.lr_schedule, SCHEDULES)
     _choice("tail_set", o.tail_set, TAIL_SETS)
+    _choice("warm_start", o.warm_start, WARM_STARTS)
+    for name in ("plan_population", "plan_iters"):
+        v = getattr(o, name)
+        need(isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+             f"{arg(name)} must be a whole number >= 1, got {v!r}.")
     need(isinstance(o.threads, int) and not isinstance(o.threads, bool) and 0 <= o.threads
          <= 1024, f"{arg('threads')} must be a whole number from 0 (torch's default) to 1024, got "
          f"{o.threads!r}.")
@@ -366,6 +381,10 @@ OPTION_HELP: dict[str, str] = {
     "restarts": "Multi-start: initialisations tried, the best on validation continues "
                 "(1: a single start).",
     "restart_iters": "Iterations per multi-start candidate.",
+    "warm_start": "Multi-start candidates after the first: plan (fitted to the best distinct "
+                  "open-loop plans of a population search) | random.",
+    "plan_population": "warm-start plan: open-loop sequences searched at once.",
+    "plan_iters": "warm-start plan: gradient steps of the plan search.",
     "cbf_every_step": "paper: update lambda and the betas in every iteration, or only in "
                       "the STL branch (the paper).",
     "val_every": "Validate (keep-best) every N iterations.",

@@ -138,6 +138,7 @@ class Problem:
         self._init_ctrl = {k: v.detach().clone() for k, v in self.controller.named_parameters()}
         self._init_cbf = {k: v.detach().clone() for k, v in self.cbf.named_parameters()}
         self._scales: Scales | None = None
+        self._plans: list | None = None
         self.in_shift: Tensor | None = None
         self.in_scale: Tensor | None = None
         if opts.normalize:
@@ -171,6 +172,29 @@ class Problem:
         if start == 0:
             return (self.theta_layout.flatten(dict(self._init_ctrl)),
                     self.phi_layout.flatten(dict(self._init_cbf)))
+        o = self.opts
+        theta, phi = self._random_flat(start)
+        if o.warm_start == "plan":
+            plans = self.plans()
+            if start - 1 < len(plans):
+                from stlsynth.train.plan import imitate
+
+                theta = imitate(self, theta, plans[start - 1])
+        return theta, phi
+
+    def plans(self) -> list:
+        """The open-loop plans of the ``plan`` warm start, one per multi-start candidate
+        after the first (found once, :func:`~stlsynth.train.plan.find_plans`)."""
+        if self._plans is None:
+            from stlsynth.train.plan import find_plans
+
+            o = self.opts
+            self._plans = find_plans(self, o.restarts - 1, population=o.plan_population,
+                                     iters=o.plan_iters) if o.restarts > 1 else []
+        return self._plans
+
+    def _random_flat(self, start: int) -> tuple[Tensor, Tensor]:
+        """Flat ``(theta, phi)`` of a fresh initialisation seeded by ``seed`` and ``start``."""
         o = self.opts
         gen = torch.Generator().manual_seed(o.seed + 1_000_003 * start)
         ctrl = Controller.from_config(self.controller.config(), dtype=self.dtype)

@@ -1,0 +1,101 @@
+"""The ``plan`` warm start (:mod:`stlsynth.train.plan`): plans are what they claim (their
+robustness recomputed independently), distinct, seeded; a fitted controller reproduces its
+plan; the multi-start uses them; the options are checked."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from stlsynth.errors import UsageError
+from stlsynth.rollout import rollout
+from stlsynth.semantics.exact import exact_robustness
+from stlsynth.spec import spec_from_text
+from stlsynth.train import Problem, make_options
+from stlsynth.train.plan import _centre, _OpenLoop, find_plans, imitate
+
+# Two goal boxes to the left and right of the start: either one satisfies, straight up
+# satisfies neither (a controller that averages the two pulls fails).
+TWO_WAYS = """
+dynamics double_integrator
+horizon 10
+init x in [-0.1, 0.1], y in [-0.1, 0.1], vx = 0, vy = 0
+param drag = 0
+formula left = x >= -5 & x <= -3 & y >= -1 & y <= 1
+formula right = x >= 3 & x <= 5 & y >= -1 & y <= 1
+reward -0.01*(vx^2 + vy^2) over [0, 10]
+spec F[1,10] (left | right)
+"""
+FAST = dict(compile=False, batch=100, beta=0.9, val_samples=64, validation_samples=200,
+            certify_samples=0, restarts=3, plan_population=32, plan_iters=40)
+
+
+@pytest.fixture(scope="module")
+def prob():
+    spec = spec_from_text(TWO_WAYS, filename="two_ways.stl")
+    return Problem(spec, make_options(spec, None, rho=0.05, seed=3, **FAST))
+
+
+def test_plans_are_sorted_distinct_and_their_robustness_is_recomputed(prob):
+    plans = prob.plans()
+    assert 1 <= len(plans) <= 2  # restarts - 1 candidates
+    robs = [pl.rob for pl in plans]
+    assert robs == sorted(robs, reverse=True)
+    assert robs[0] > 0  # an easy problem: the search finds a satisfying plan
+    # The stated robustness is the exact robustness of the plan's rollout from the centre,
+    # recomputed here with a fresh monitor.
+    x0, p = _centre(prob, 1, prob.opts.seed + 4_513)
+    rob_fn = exact_robustness(prob.spec)
+    for pl in plans:
+        with torch.no_grad():
+            traj = rollout(prob.dynamics, _OpenLoop(4, pl.raw.unsqueeze(0)), x0, p, 10)
+        assert float(rob_fn(traj)) == pytest.approx(pl.rob, abs=1e-5)
+    if len(plans) == 2:
+        assert not torch.equal(plans[0].raw, plans[1].raw)
+
+
+def test_plans_are_seeded(prob):
+    again = Problem(prob.spec, prob.opts).plans()
+    assert [pl.rob for pl in again] == [pl.rob for pl in prob.plans()]
+    assert all(torch.equal(a.raw, b.raw) for a, b in zip(again, prob.plans(), strict=True))
+
+
+def test_a_fitted_controller_follows_its_plan(prob):
+    plan = prob.plans()[0]
+    theta0 = prob._random_flat(1)[0]
+    theta = imitate(prob, theta0, plan, steps=400)
+    x0, p = _centre(prob, 1, 0)
+    ctrl_views = prob.theta_layout.views(prob.plain(theta))
+    with torch.no_grad():
+        traj = rollout(prob.dynamics, prob.controller, x0, p, 10, controller_params=ctrl_views)
+        ref = rollout(prob.dynamics, _OpenLoop(4, plan.raw.unsqueeze(0)), x0, p, 10)
+        before = rollout(prob.dynamics, prob.controller, x0, p, 10,
+                         controller_params=prob.theta_layout.views(prob.plain(theta0)))
+    err = (traj - ref).abs().max().item()
+    assert err < 0.25 * (before - ref).abs().max().item()
+    assert float(prob.rob_fn(traj)) > 0  # the closed loop satisfies, as the plan does
+
+
+def test_the_multi_start_candidates_begin_at_the_plans(prob):
+    theta1, _ = prob.initial_flat(1)
+    assert not torch.equal(theta1, prob._random_flat(1)[0])  # fitted, not the random draw
+    rnd = Problem(prob.spec, make_options(prob.spec, None, rho=0.05, seed=3, **{
+        **FAST, "warm_start": "random"}))
+    assert torch.equal(rnd.initial_flat(1)[0], rnd._random_flat(1)[0])
+    assert rnd._plans is None  # no search without the plan warm start
+
+
+def test_per_sample_methods_start_at_random():
+    spec = spec_from_text(TWO_WAYS)
+    assert make_options(spec, None, method="paper").warm_start == "random"
+    assert make_options(spec, None).warm_start == "plan"
+
+
+@pytest.mark.parametrize("bad, text", [
+    (dict(warm_start="plans"), 'Did you mean "plan"'),
+    (dict(plan_population=0), "plan.population"),
+    (dict(plan_iters=1.5), "plan.iters"),
+])
+def test_bad_plan_options_are_named(bad, text):
+    with pytest.raises(UsageError, match=text):
+        make_options(spec_from_text(TWO_WAYS), None, **bad)
