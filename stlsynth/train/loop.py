@@ -149,6 +149,7 @@ class _Trainer:
         self.w = torch.tensor(initial_multiplier(o), **zeros)  # the multiplier (0-dim)
         self.t, self.it = 0, 0
         self.perf_on = not o.robustness_first
+        self.lr_base = 1.0  # the candidate's step-size factor (plan_lr_scale when planned)
         self.branches = dict.fromkeys(BRANCHES, 0)
         self.best: tuple | None = None  # (perf, iteration, theta, phi)
         self.cand: dict | None = None  # best multi-start candidate so far (score + state)
@@ -166,7 +167,7 @@ class _Trainer:
     def snapshot(self) -> dict:
         s = {"theta": self.theta.cpu(), "phi": self.phi.cpu(), "m1": self.m1.cpu(),
              "v1": self.v1.cpu(), "m2": self.m2.cpu(), "v2": self.v2.cpu(), "w": self.w.cpu(),
-             "t": self.t, "perf_on": self.perf_on,
+             "t": self.t, "perf_on": self.perf_on, "lr_base": self.lr_base,
              "iteration": self.it, "branches": dict(self.branches),
              "rng": self.prob.gen.get_state(), "runtime_s": self.runtime_before,
              "best": None}
@@ -187,6 +188,7 @@ class _Trainer:
             setattr(self, k, s[k].to(dev))
         self.t, self.it = int(s["t"]), int(s["iteration"])
         self.perf_on = bool(s["perf_on"])
+        self.lr_base = float(s.get("lr_base", 1.0))
         self.branches = {k: int(v) for k, v in s["branches"].items()}
         self.prob.gen.set_state(s["rng"])
         self.runtime_before = float(s["runtime_s"])
@@ -236,9 +238,10 @@ class _Trainer:
             self.cand = {"score": score, "start": self.it // R - 1, "theta": self.theta.clone(),
                          "phi": self.phi.clone(), "m1": self.m1.clone(), "v1": self.v1.clone(),
                          "m2": self.m2.clone(), "v2": self.v2.clone(), "w": self.w.clone(),
-                         "t": self.t, "perf_on": self.perf_on}
+                         "t": self.t, "perf_on": self.perf_on, "lr_base": self.lr_base}
         if self.it < K * R:
             self.theta, self.phi = self.prob.initial_flat(self.it // R)
+            self.lr_base = o.plan_lr_scale if self.prob.planned(self.it // R) else 1.0
             for buf in (self.m1, self.v1, self.m2, self.v2):
                 buf.zero_()
             self.w.fill_(initial_multiplier(self.prob.opts))
@@ -251,17 +254,18 @@ class _Trainer:
                 "m1", "v1", "m2", "v2", "w"))
             self.t = int(c["t"])
             self.perf_on = bool(c["perf_on"])
+            self.lr_base = float(c["lr_base"])
 
     # ----------------------------------------------------------------- loop
     def _tail_controls(self) -> dict:
         """The tail step's ``first`` (the robustness-first phase) and
-        ``lr_scale`` (the schedule after the multi-start)."""
+        ``lr_scale`` (the candidate's factor times the schedule after the multi-start)."""
         o = self.prob.opts
-        scale = 1.0
+        scale = self.lr_base
         start = o.restarts * o.restart_iters if o.restarts > 1 else 0
         if o.lr_schedule == "cosine" and self.it >= start and o.iters > start:
             frac = (self.it - start) / (o.iters - start)
-            scale = o.lr_final + (1 - o.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
+            scale *= o.lr_final + (1 - o.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
         return {"first": not self.perf_on, "lr_scale": scale}
 
     def _validate_small(self) -> dict:

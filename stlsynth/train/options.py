@@ -61,7 +61,9 @@ class TrainOptions:
             population search finds, :mod:`stlsynth.train.plan`; random where it finds
             fewer) or ``random`` (differently seeded initialisations).
         plan_population, plan_iters: the plan search: open-loop sequences optimised at
-            once, and their gradient steps.
+            once (None: 12800 / horizon, clipped to [64, 512]), and their gradient steps.
+        plan_lr_scale: a candidate that begins from a plan trains at this times the step
+            size (and keeps it, times the schedule, if it continues).
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
             every iteration, whatever the branch (they only tighten the lower bound J of the
             robustness; the paper updates them in the STL branch only).
@@ -139,8 +141,9 @@ class TrainOptions:
     restarts: int = 4
     restart_iters: int = 200
     warm_start: str = "plan"
-    plan_population: int = 512
+    plan_population: int | None = None
     plan_iters: int = 400
+    plan_lr_scale: float = 0.2
     cbf_every_step: bool = True
     val_every: int = 100
     val_samples: int = 2000
@@ -266,8 +269,15 @@ def check_options(o: TrainOptions) -> None:
     _choice("warm_start", o.warm_start, WARM_STARTS)
     for name in ("plan_population", "plan_iters"):
         v = getattr(o, name)
-        need(isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+        need((v is None and name == "plan_population")
+             or (isinstance(v, int) and not isinstance(v, bool) and v >= 1),
              f"{arg(name)} must be a whole number >= 1, got {v!r}.")
+    need(isinstance(o.plan_lr_scale, int | float) and math.isfinite(o.plan_lr_scale)
+         and 0 < o.plan_lr_scale <= 1, f"{arg('plan_lr_scale')} must be in (0, 1] (a "
+         f"fraction of {arg('lr')}), got {o.plan_lr_scale!r}.")
+    need(o.warm_start == "random" or o.method == "tail",
+         f"{arg('warm_start', o.warm_start)} is available with {arg('method', 'tail')} only; "
+         f"use {arg('warm_start', 'random')} with {arg('method', o.method)}.")
     need(isinstance(o.threads, int) and not isinstance(o.threads, bool) and 0 <= o.threads
          <= 1024, f"{arg('threads')} must be a whole number from 0 (torch's default) to 1024, got "
          f"{o.threads!r}.")
@@ -383,7 +393,10 @@ OPTION_HELP: dict[str, str] = {
     "restart_iters": "Iterations per multi-start candidate.",
     "warm_start": "Multi-start candidates after the first: plan (fitted to the best distinct "
                   "open-loop plans of a population search) | random.",
-    "plan_population": "warm-start plan: open-loop sequences searched at once.",
+    "plan_population": "warm-start plan: open-loop sequences searched at once (default: "
+                       "12800 / horizon, in [64, 512]).",
+    "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
+                     "--lr.",
     "plan_iters": "warm-start plan: gradient steps of the plan search.",
     "cbf_every_step": "paper: update lambda and the betas in every iteration, or only in "
                       "the STL branch (the paper).",

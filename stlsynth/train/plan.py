@@ -8,8 +8,14 @@ is independent, so hundreds are optimised at once from diverse starts (uniform n
 piecewise-constant "bang" sequences), and the best few distinct ones, judged by the exact
 robustness, become multi-start candidates: a fresh controller is fitted to each plan's
 controls along its own rollouts from the initial set (behaviour cloning), then trained as
-usual. The multi-start's validation decides which candidate continues, so a plan that does
-not help costs only its candidate's iterations.
+usual. Two things make that training keep what the plan found (both measured on the
+suite, docs/training.md): the CBF parameters are first fitted to the fitted controller's
+trajectories (:func:`tighten`: the smooth J of a controller the plan made nearly
+satisfying can sit far below its exact robustness, and ascending that loose bound leads
+away from it), and the candidate trains at a fifth of the step size (``plan_lr_scale``),
+since full-size Adam steps throw a delicate fitted controller off its plan within a few
+iterations. The multi-start's validation decides which candidate continues, so a plan
+that does not help costs only its candidate's iterations.
 """
 
 from __future__ import annotations
@@ -28,6 +34,16 @@ _PLAN_SEED_OFFSET = 4_513
 _CLONE_ROLLOUTS = 64
 #: Scenarios whose mean is the initial set's centre.
 _CENTRE_SAMPLES = 256
+#: The plan search's budget in simulated steps per iteration (population times horizon)
+#: when ``plan_population`` is None.
+_PLAN_STEPS = 12_800
+
+
+def population_size(o, horizon: int) -> int:
+    """``plan_population``, or (None) ``_PLAN_STEPS / horizon`` clipped to [64, 512]."""
+    if o.plan_population is not None:
+        return int(o.plan_population)
+    return max(64, min(512, _PLAN_STEPS // max(horizon, 1)))
 
 
 @dataclass(frozen=True)
@@ -72,11 +88,12 @@ def _initial_population(n: int, H: int, m: int, gen: torch.Generator, dtype, dev
     return U.to(dtype=dtype, device=device)
 
 
-def find_plans(prob, count: int, *, population: int, iters: int, lr: float = 0.05
+def find_plans(prob, count: int, *, population: int | None, iters: int, lr: float = 0.05
                ) -> list[Plan]:
     """Up to ``count`` distinct open-loop plans, best exact robustness first.
 
-    ``population`` raw sequences from :func:`_initial_population` each ascend the smooth J
+    ``population`` (None: :func:`population_size`) raw sequences from
+    :func:`_initial_population` each ascend the smooth J
     (the CBF at its initial parameters) of their rollout from the initial set's centre with
     Adam for ``iters`` steps; each member keeps its best iterate by exact robustness. Plans
     are taken best first, skipping one whose trajectory lies within 5% of the state scale
@@ -84,6 +101,7 @@ def find_plans(prob, count: int, *, population: int, iters: int, lr: float = 0.0
     """
     o, H, dyn = prob.opts, prob.spec.horizon, prob.dynamics
     seed = o.seed + _PLAN_SEED_OFFSET
+    population = population_size(o, H) if population is None else population
     gen = torch.Generator().manual_seed(seed)
     x0, p = _centre(prob, population, seed)
     U = _initial_population(population, H, dyn.n_controls, gen, prob.dtype, prob.device)
@@ -189,3 +207,29 @@ def imitate(prob, theta: Tensor, plan: Plan, *, steps: int = 300, track_steps: i
                 opt.step()
     fits.append((closed_loop_rob(th), th.detach().clone()))
     return max(fits, key=lambda f: f[0])[1]
+
+
+def tighten(prob, theta: Tensor, phi: Tensor, *, steps: int = 300, lr: float = 0.1
+            ) -> Tensor:
+    """CBF parameters ``[Q]``, from ``phi [Q]``, that maximise the mean smooth J of the
+    closed-loop trajectories of flat trainer parameters ``theta [P]`` (``batch`` seeded
+    scenarios, simulated once) by Adam for ``steps`` steps. J stays a lower bound of the
+    exact robustness for every value of the CBF parameters, so this only tightens it."""
+    x0, p = sample_scenarios(prob.spec, prob.dynamics, 0, prob.opts.batch,
+                             seed=prob.opts.seed + _PLAN_SEED_OFFSET + 2, dtype=prob.dtype,
+                             device=prob.device)
+    with torch.no_grad():
+        traj = rollout(prob.dynamics, prob.controller, x0, p, prob.spec.horizon,
+                       controller_params=prob.theta_layout.views(prob.plain(theta)))
+    ph = phi.detach().clone().requires_grad_(True)
+    opt = torch.optim.Adam([ph], lr=lr)
+    with torch.enable_grad():
+        for _ in range(steps):
+            J = prob.cbf(traj, params=prob.phi_layout.views(ph))
+            opt.zero_grad(set_to_none=True)
+            (-J.mean()).backward()
+            if not torch.isfinite(ph.grad).all():
+                break
+            opt.step()
+    out = ph.detach()
+    return out if torch.isfinite(out).all() else phi

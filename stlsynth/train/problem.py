@@ -174,13 +174,18 @@ class Problem:
                     self.phi_layout.flatten(dict(self._init_cbf)))
         o = self.opts
         theta, phi = self._random_flat(start)
-        if o.warm_start == "plan":
-            plans = self.plans()
-            if start - 1 < len(plans):
-                from stlsynth.train.plan import imitate
+        if self.planned(start):
+            from stlsynth.train.plan import imitate, tighten
 
-                theta = imitate(self, theta, plans[start - 1])
+            theta = imitate(self, theta, self.plans()[start - 1])
+            phi = tighten(self, theta, phi)
         return theta, phi
+
+    def planned(self, start: int) -> bool:
+        """Whether multi-start candidate ``start`` begins from a plan (``warm_start="plan"``
+        and the search found one for it); it then trains at ``plan_lr_scale`` times the
+        step size."""
+        return self.opts.warm_start == "plan" and 1 <= start <= len(self.plans())
 
     def plans(self) -> list:
         """The open-loop plans of the ``plan`` warm start, one per multi-start candidate
