@@ -99,3 +99,31 @@ def test_per_sample_methods_start_at_random():
 def test_bad_plan_options_are_named(bad, text):
     with pytest.raises(UsageError, match=text):
         make_options(spec_from_text(TWO_WAYS), None, **bad)
+
+
+def test_tighten_raises_the_bound_and_keeps_it_below_the_robustness(prob):
+    from stlsynth.train.plan import tighten
+
+    theta, phi = prob._random_flat(1)
+    theta = imitate(prob, theta, prob.plans()[0], steps=100, track_steps=0)
+    x0, p = prob.draw(200)
+    with torch.no_grad():
+        before = prob.evaluate(prob.plain(theta), phi, x0, p)
+        after = prob.evaluate(prob.plain(theta), tighten(prob, theta, phi, steps=100), x0, p)
+    assert after[1].mean() > before[1].mean() + 0.05
+    assert (after[1] <= prob.rob_fn(after[2]) + 1e-5).all()  # still a lower bound
+
+
+@pytest.mark.parametrize("warm, factor", [("plan", 0.2), ("random", 1.0)])
+def test_a_planned_candidate_trains_at_the_smaller_step(warm, factor):
+    from stlsynth.train.loop import _Trainer
+
+    spec = spec_from_text(TWO_WAYS)
+    o = make_options(spec, None, rho=0.05, seed=3, **{**FAST, "restarts": 2,
+                                                      "restart_iters": 5, "warm_start": warm})
+    tr = _Trainer(Problem(spec, o), None)
+    assert tr._tail_controls()["lr_scale"] == 1.0  # candidate 0: a random start
+    tr.it = 5
+    tr._multistart()  # candidate 1 begins
+    assert tr.lr_base == factor and tr._tail_controls()["lr_scale"] == factor
+    assert tr.snapshot()["lr_base"] == factor  # checkpointed with the rest of the state

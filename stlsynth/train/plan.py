@@ -32,6 +32,8 @@ from stlsynth.sampling import sample_scenarios
 _PLAN_SEED_OFFSET = 4_513
 #: Rollouts of each plan from the initial set that the controller is fitted on.
 _CLONE_ROLLOUTS = 64
+#: Scenarios whose trajectories :func:`tighten` fits the CBF parameters to.
+_TIGHTEN_SAMPLES = 256
 #: Scenarios whose mean is the initial set's centre.
 _CENTRE_SAMPLES = 256
 #: The plan search's budget in simulated steps per iteration (population times horizon)
@@ -209,13 +211,13 @@ def imitate(prob, theta: Tensor, plan: Plan, *, steps: int = 300, track_steps: i
     return max(fits, key=lambda f: f[0])[1]
 
 
-def tighten(prob, theta: Tensor, phi: Tensor, *, steps: int = 300, lr: float = 0.1
+def tighten(prob, theta: Tensor, phi: Tensor, *, steps: int = 100, lr: float = 0.1
             ) -> Tensor:
     """CBF parameters ``[Q]``, from ``phi [Q]``, that maximise the mean smooth J of the
-    closed-loop trajectories of flat trainer parameters ``theta [P]`` (``batch`` seeded
-    scenarios, simulated once) by Adam for ``steps`` steps. J stays a lower bound of the
+    closed-loop trajectories of flat trainer parameters ``theta [P]`` (``_TIGHTEN_SAMPLES``
+    seeded scenarios, simulated once) by Adam for ``steps`` steps. J stays a lower bound of the
     exact robustness for every value of the CBF parameters, so this only tightens it."""
-    x0, p = sample_scenarios(prob.spec, prob.dynamics, 0, prob.opts.batch,
+    x0, p = sample_scenarios(prob.spec, prob.dynamics, 0, _TIGHTEN_SAMPLES,
                              seed=prob.opts.seed + _PLAN_SEED_OFFSET + 2, dtype=prob.dtype,
                              device=prob.device)
     with torch.no_grad():
