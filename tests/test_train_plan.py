@@ -77,8 +77,9 @@ def test_a_fitted_controller_follows_its_plan(prob):
 
 
 def test_the_multi_start_candidates_begin_at_the_plans(prob):
-    theta1, _ = prob.initial_flat(1)
+    theta1, _ = prob.initial_flat(1, plan=True)
     assert not torch.equal(theta1, prob._random_flat(1)[0])  # fitted, not the random draw
+    assert torch.equal(prob.initial_flat(1)[0], prob._random_flat(1)[0])
     rnd = Problem(prob.spec, make_options(prob.spec, None, rho=0.05, seed=3, **{
         **FAST, "warm_start": "random"}))
     assert torch.equal(rnd.initial_flat(1)[0], rnd._random_flat(1)[0])
@@ -114,16 +115,24 @@ def test_tighten_raises_the_bound_and_keeps_it_below_the_robustness(prob):
     assert (after[1] <= prob.rob_fn(after[2]) + 1e-5).all()  # still a lower bound
 
 
-@pytest.mark.parametrize("warm, factor", [("plan", 0.2), ("random", 1.0)])
-def test_a_planned_candidate_trains_at_the_smaller_step(warm, factor):
+@pytest.mark.parametrize("warm, rho, factor", [
+    ("plan", 0.05, 0.2),     # the first candidate fails the requirement: explore
+    ("plan", -50.0, 1.0),    # it meets it: random starts, no search
+    ("random", 0.05, 1.0),
+])
+def test_a_planned_candidate_trains_at_the_smaller_step(warm, rho, factor):
     from stlsynth.train.loop import _Trainer
 
     spec = spec_from_text(TWO_WAYS)
-    o = make_options(spec, None, rho=0.05, seed=3, **{**FAST, "restarts": 2,
-                                                      "restart_iters": 5, "warm_start": warm})
+    o = make_options(spec, None, rho=rho, seed=3, **{**FAST, "restarts": 2,
+                                                     "restart_iters": 5, "warm_start": warm})
     tr = _Trainer(Problem(spec, o), None)
     assert tr._tail_controls()["lr_scale"] == 1.0  # candidate 0: a random start
     tr.it = 5
     tr._multistart()  # candidate 1 begins
     assert tr.lr_base == factor and tr._tail_controls()["lr_scale"] == factor
+    assert tr.use_plans is (factor != 1.0)
+    assert (tr.prob._plans is None) is (factor == 1.0)  # searched only when used
     assert tr.snapshot()["lr_base"] == factor  # checkpointed with the rest of the state
+    planned = torch.equal(tr.theta, tr.prob._random_flat(1)[0])
+    assert planned is (factor == 1.0)

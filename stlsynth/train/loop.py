@@ -150,6 +150,7 @@ class _Trainer:
         self.t, self.it = 0, 0
         self.perf_on = not o.robustness_first
         self.lr_base = 1.0  # the candidate's step-size factor (plan_lr_scale when planned)
+        self.use_plans: bool | None = None  # decided when the first candidate ends
         self.branches = dict.fromkeys(BRANCHES, 0)
         self.best: tuple | None = None  # (perf, iteration, theta, phi)
         self.cand: dict | None = None  # best multi-start candidate so far (score + state)
@@ -168,7 +169,7 @@ class _Trainer:
         s = {"theta": self.theta.cpu(), "phi": self.phi.cpu(), "m1": self.m1.cpu(),
              "v1": self.v1.cpu(), "m2": self.m2.cpu(), "v2": self.v2.cpu(), "w": self.w.cpu(),
              "t": self.t, "perf_on": self.perf_on, "lr_base": self.lr_base,
-             "iteration": self.it, "branches": dict(self.branches),
+             "use_plans": self.use_plans, "iteration": self.it, "branches": dict(self.branches),
              "rng": self.prob.gen.get_state(), "runtime_s": self.runtime_before,
              "best": None}
         if self.best is not None:
@@ -189,6 +190,7 @@ class _Trainer:
         self.t, self.it = int(s["t"]), int(s["iteration"])
         self.perf_on = bool(s["perf_on"])
         self.lr_base = float(s.get("lr_base", 1.0))
+        self.use_plans = s.get("use_plans")
         self.branches = {k: int(v) for k, v in s["branches"].items()}
         self.prob.gen.set_state(s["rng"])
         self.runtime_before = float(s["runtime_s"])
@@ -225,7 +227,10 @@ class _Trainer:
 
     def _multistart(self) -> None:
         """At a candidate boundary: score the candidate that ends, start the next one, or
-        (after the last) continue from the best."""
+        (after the last) continue from the best. With ``warm_start="plan"`` the candidates
+        after the first begin from open-loop plans when the first one does not meet the
+        requirement on the validation set (the local search failed, so explore); when it
+        does, from random initialisations as with ``random``."""
         o = self.prob.opts
         R, K = o.restart_iters, o.restarts
         if K <= 1 or self.it == 0 or self.it % R or self.it > K * R:
@@ -239,9 +244,13 @@ class _Trainer:
                          "phi": self.phi.clone(), "m1": self.m1.clone(), "v1": self.v1.clone(),
                          "m2": self.m2.clone(), "v2": self.v2.clone(), "w": self.w.clone(),
                          "t": self.t, "perf_on": self.perf_on, "lr_base": self.lr_base}
+        if self.use_plans is None:
+            self.use_plans = o.warm_start == "plan" and not feasible
         if self.it < K * R:
-            self.theta, self.phi = self.prob.initial_flat(self.it // R)
-            self.lr_base = o.plan_lr_scale if self.prob.planned(self.it // R) else 1.0
+            start = self.it // R
+            self.theta, self.phi = self.prob.initial_flat(start, plan=self.use_plans)
+            planned = self.use_plans and self.prob.has_plan(start)
+            self.lr_base = o.plan_lr_scale if planned else 1.0
             for buf in (self.m1, self.v1, self.m2, self.v2):
                 buf.zero_()
             self.w.fill_(initial_multiplier(self.prob.opts))

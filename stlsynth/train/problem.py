@@ -166,26 +166,25 @@ class Problem:
                              "alone decides), so there is nothing to train. Constrain states "
                              "at steps >= 1, e.g. `F[1,10] in(Goal)`.")
 
-    def initial_flat(self, start: int) -> tuple[Tensor, Tensor]:
+    def initial_flat(self, start: int, plan: bool = False) -> tuple[Tensor, Tensor]:
         """Flat initial ``(theta, phi)`` of multi-start candidate ``start`` (0: the modules'
-        own initialisation from ``seed``)."""
+        own initialisation from ``seed``); with ``plan``, candidate ``start >= 1`` begins
+        from plan ``start - 1`` where the search found one (:meth:`has_plan`): a controller
+        fitted to it, and CBF parameters fitted to that controller."""
         if start == 0:
             return (self.theta_layout.flatten(dict(self._init_ctrl)),
                     self.phi_layout.flatten(dict(self._init_cbf)))
-        o = self.opts
         theta, phi = self._random_flat(start)
-        if self.planned(start):
+        if plan and self.has_plan(start):
             from stlsynth.train.plan import imitate, tighten
 
             theta = imitate(self, theta, self.plans()[start - 1])
             phi = tighten(self, theta, phi)
         return theta, phi
 
-    def planned(self, start: int) -> bool:
-        """Whether multi-start candidate ``start`` begins from a plan (``warm_start="plan"``
-        and the search found one for it); it then trains at ``plan_lr_scale`` times the
-        step size."""
-        return self.opts.warm_start == "plan" and 1 <= start <= len(self.plans())
+    def has_plan(self, start: int) -> bool:
+        """Whether the plan search found a plan for multi-start candidate ``start``."""
+        return 1 <= start <= len(self.plans())
 
     def plans(self) -> list:
         """The open-loop plans of the ``plan`` warm start, one per multi-start candidate
