@@ -12,7 +12,7 @@ from stlsynth.rollout import rollout
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.spec import spec_from_text
 from stlsynth.train import Problem, make_options
-from stlsynth.train.plan import _centre, _OpenLoop, find_plans, imitate
+from stlsynth.train.plan import _centre, _OpenLoop, imitate
 
 # Two goal boxes to the left and right of the start: either one satisfies, straight up
 # satisfies neither (a controller that averages the two pulls fails).

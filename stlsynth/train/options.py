@@ -56,10 +56,11 @@ class TrainOptions:
             iterations train ``restarts`` differently seeded initialisations for
             ``restart_iters`` each; the rest continues the best of them (feasible on the
             validation set, then highest performance). ``restarts=1``: a single start.
-        warm_start: how multi-start candidates after the first begin: ``plan`` (each from
-            a controller fitted to one of the best distinct open-loop plans that a
-            population search finds, :mod:`stlsynth.train.plan`; random where it finds
-            fewer) or ``random`` (differently seeded initialisations).
+        warm_start: how multi-start candidates after the first begin: ``plan`` (when the
+            first candidate misses the requirement on the validation set, each from a
+            controller fitted to one of the best distinct open-loop plans that a population
+            search finds, :mod:`stlsynth.train.plan`, random where it finds fewer; when it
+            meets it, as ``random``) or ``random`` (differently seeded initialisations).
         plan_population, plan_iters: the plan search: open-loop sequences optimised at
             once (None: 12800 / horizon, clipped to [64, 512]), and their gradient steps.
         plan_lr_scale: a candidate that begins from a plan trains at this times the step
@@ -391,8 +392,9 @@ OPTION_HELP: dict[str, str] = {
     "restarts": "Multi-start: initialisations tried, the best on validation continues "
                 "(1: a single start).",
     "restart_iters": "Iterations per multi-start candidate.",
-    "warm_start": "Multi-start candidates after the first: plan (fitted to the best distinct "
-                  "open-loop plans of a population search) | random.",
+    "warm_start": "Multi-start candidates after the first: plan (when the first misses the "
+                  "requirement, fitted to the best open-loop plans of a population search) | "
+                  "random.",
     "plan_population": "warm-start plan: open-loop sequences searched at once (default: "
                        "12800 / horizon, in [64, 512]).",
     "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
