@@ -124,17 +124,26 @@ def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = No
     return EvalResult(spec, labels, rob, smooth_values, int(satisfied(rob).sum()), source)
 
 
+#: Options added after model files were first written, with the value that reproduces
+#: what a file recorded before the option existed was trained with.
+LEGACY_OPTIONS = {"warm_start": "random"}
+
+
 def training_options(options: dict) -> dict:
     """Training options as recorded in a model file (``TrainedModel.options``) as
     :class:`stlsynth.train.TrainOptions` keywords (lists back to tuples; keys this
-    stlsynth does not know are dropped)."""
+    stlsynth does not know are dropped; a recorded set without an option of
+    :data:`LEGACY_OPTIONS` gets the value that reproduces its run)."""
     from dataclasses import fields
 
     from stlsynth.train import TrainOptions
 
     names = {f.name for f in fields(TrainOptions)}
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()
-            if k in names}
+    out = {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()
+           if k in names}
+    if out:
+        out = {**{k: v for k, v in LEGACY_OPTIONS.items() if k not in out}, **out}
+    return out
 
 
 def validate_model(model, n: int = 10_000, seed: int = 2_147_483_647, *,

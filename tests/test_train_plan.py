@@ -136,3 +136,12 @@ def test_a_planned_candidate_trains_at_the_smaller_step(warm, rho, factor):
     assert tr.snapshot()["lr_base"] == factor  # checkpointed with the rest of the state
     planned = torch.equal(tr.theta, tr.prob._random_flat(1)[0])
     assert planned is (factor == 1.0)
+
+
+def test_options_recorded_before_the_warm_start_reproduce_their_run():
+    from stlsynth.evaluate import training_options
+
+    old = {"rho": 0.3, "restarts": 4, "betas": [0.95, 0.95]}  # a file from before the option
+    assert training_options(old) == {"rho": 0.3, "restarts": 4, "betas": (0.95, 0.95),
+                                     "warm_start": "random"}
+    assert training_options({**old, "warm_start": "plan"})["warm_start"] == "plan"

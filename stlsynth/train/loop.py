@@ -457,5 +457,6 @@ def _load_checkpoint(path: str | Path, spec: Spec) -> tuple[dict, dict]:
     if model.spec.source != spec.source:
         raise UsageError(f'Checkpoint "{path}" was trained on a different spec. Resume with '
                          "the same spec file, or start a new run.")
-    saved = {k: (tuple(v) if isinstance(v, list) else v) for k, v in model.options.items()}
-    return state, saved
+    from stlsynth.evaluate import training_options
+
+    return state, training_options(model.options)
