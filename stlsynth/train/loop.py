@@ -228,9 +228,11 @@ class _Trainer:
     def _multistart(self) -> None:
         """At a candidate boundary: score the candidate that ends, start the next one, or
         (after the last) continue from the best. With ``warm_start="plan"`` the candidates
-        after the first begin from open-loop plans when the first one does not meet the
-        requirement on the validation set (the local search failed, so explore); when it
-        does, from random initialisations as with ``random``."""
+        after the first begin from open-loop plans when the first one neither meets the
+        requirement on the validation set nor satisfies the spec (robustness >= 0) on a
+        ``beta`` fraction of it: gradient ascent has not found the satisfying behaviour,
+        so explore. Otherwise (it satisfies and lacks only margin, which more gradient
+        steps give) they start from random initialisations, as with ``random``."""
         o = self.prob.opts
         R, K = o.restart_iters, o.restarts
         if K <= 1 or self.it == 0 or self.it % R or self.it > K * R:
@@ -245,7 +247,8 @@ class _Trainer:
                          "m2": self.m2.clone(), "v2": self.v2.clone(), "w": self.w.clone(),
                          "t": self.t, "perf_on": self.perf_on, "lr_base": self.lr_base}
         if self.use_plans is None:
-            self.use_plans = o.warm_start == "plan" and not feasible
+            self.use_plans = (o.warm_start == "plan" and not feasible
+                              and v["val_satisfied"] < o.beta)
         if self.it < K * R:
             start = self.it // R
             self.theta, self.phi = self.prob.initial_flat(start, plan=self.use_plans)
