@@ -86,8 +86,9 @@ def test_matches_plain_sort_of_direct_simulation(model_path):
         var = loss[j - 1]
         tail = loss[loss >= var]
         assert level.var == var and level.tail_count == tail.size
-        # summation order (threads, chunking) moves the mean in its last digits only
-        assert level.cvar == pytest.approx(tail.mean(), rel=1e-9)
+        # the tail mean of float32 robustness values: summation order moves it at float32's
+        # precision (seen: 7e-9 relative on this machine, also on the landed commit 1201409)
+        assert level.cvar == pytest.approx(tail.mean(), rel=1e-6)
         assert level.rob_var == -var
     assert report.violation.count == int((rob < 0).sum())
     assert report.min_robustness == rob.min() and report.max_robustness == rob.max()
