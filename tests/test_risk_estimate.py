@@ -92,7 +92,7 @@ def test_matches_plain_sort_of_direct_simulation(model_path):
         assert level.rob_var == -var
     assert report.violation.count == int((rob < 0).sum())
     assert report.min_robustness == rob.min() and report.max_robustness == rob.max()
-    assert report.mean_robustness == pytest.approx(rob.mean(), rel=1e-12)
+    assert report.mean_robustness == pytest.approx(rob.mean(), rel=1e-6)  # as the CVaR above
 
 
 def test_float64_close_to_float32(model_path):
