@@ -62,7 +62,9 @@ class TrainOptions:
             search finds, :mod:`stlsynth.train.plan`, random where it finds fewer; when it
             meets it, as ``random``) or ``random`` (differently seeded initialisations).
         plan_population, plan_iters: the plan search: open-loop sequences optimised at
-            once (None: 12800 / horizon, clipped to [64, 512]), and their gradient steps.
+            once (None: 12800 / horizon, clipped to [64, 512]), and their gradient steps at
+            most (the worse half resampled near the best every 50; an early stop once
+            enough plans reach rho and the best stops rising).
         plan_lr_scale: a candidate that begins from a plan trains at this times the step
             size (and keeps it, times the schedule, if it continues).
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
@@ -143,7 +145,7 @@ class TrainOptions:
     restart_iters: int = 200
     warm_start: str = "plan"
     plan_population: int | None = None
-    plan_iters: int = 400
+    plan_iters: int = 800
     plan_lr_scale: float = 0.2
     cbf_every_step: bool = True
     val_every: int = 100
@@ -399,7 +401,8 @@ OPTION_HELP: dict[str, str] = {
                        "12800 / horizon, in [64, 512]).",
     "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
                      "--lr.",
-    "plan_iters": "warm-start plan: gradient steps of the plan search.",
+    "plan_iters": "warm-start plan: gradient steps of the plan search, at most (it stops "
+                  "early once enough plans reach --rho).",
     "cbf_every_step": "paper: update lambda and the betas in every iteration, or only in "
                       "the STL branch (the paper).",
     "val_every": "Validate (keep-best) every N iterations.",

@@ -32,6 +32,10 @@ from stlsynth.sampling import sample_scenarios
 _PLAN_SEED_OFFSET = 4_513
 #: Rollouts of each plan from the initial set that the controller is fitted on.
 _CLONE_ROLLOUTS = 64
+#: Rounds of DAgger in :func:`imitate`'s behaviour cloning.
+_DAGGER_ROUNDS = 4
+#: DAgger labels the fit's states within this distance (state-scale units) of the plan's.
+_DAGGER_RADIUS = 1.0
 #: Scenarios whose trajectories :func:`tighten` fits the CBF parameters to.
 _TIGHTEN_SAMPLES = 256
 #: Scenarios whose mean is the initial set's centre.
@@ -39,6 +43,10 @@ _CENTRE_SAMPLES = 256
 #: The plan search's budget in simulated steps per iteration (population times horizon)
 #: when ``plan_population`` is None.
 _PLAN_STEPS = 12_800
+#: Steps of the plan search between two resamplings of its worse half.
+_RESAMPLE_EVERY = 50
+#: The Gaussian noise (raw control units) added to a resampled member's parent.
+_RESAMPLE_NOISE = 0.5
 
 
 def population_size(o, horizon: int) -> int:
@@ -94,25 +102,33 @@ def find_plans(prob, count: int, *, population: int | None, iters: int, lr: floa
                ) -> list[Plan]:
     """Up to ``count`` distinct open-loop plans, best exact robustness first.
 
-    ``population`` (None: :func:`population_size`) raw sequences from
-    :func:`_initial_population` each ascend the smooth J
-    (the CBF at its initial parameters) of their rollout from the initial set's centre with
-    Adam for ``iters`` steps; each member keeps its best iterate by exact robustness. Plans
-    are taken best first, skipping one whose trajectory lies within 5% of the state scale
-    (root mean square over steps) of a plan already taken. Seeded by ``seed``.
+    ``population`` (None: :func:`population_size`) raw sequences ``[population, H, m]``
+    from :func:`_initial_population` each ascend the smooth J (the CBF at its initial
+    parameters) of their rollout from the initial set's centre with Adam, for at most
+    ``iters`` steps; each member keeps its best iterate by exact robustness. Every
+    ``_RESAMPLE_EVERY`` steps the worse half of the population is replaced by the best
+    iterates of the best eighth plus Gaussian noise (``_RESAMPLE_NOISE`` in raw units) and
+    Adam restarts: gradient ascent alone settles where a pendulum swings but never comes
+    up, or a path grazes the stones, and the ascent from near the best iterates finds what
+    it missed. The search stops early at such a boundary once ``count`` members reach the
+    margin ``rho`` and the best robustness has stopped rising. Plans are taken best first,
+    skipping one whose trajectory lies within 5% of the state scale (root mean square over
+    steps) of a plan already taken. Seeded by ``seed``.
     """
     o, H, dyn = prob.opts, prob.spec.horizon, prob.dynamics
     seed = o.seed + _PLAN_SEED_OFFSET
     population = population_size(o, H) if population is None else population
+    m = dyn.n_controls
     gen = torch.Generator().manual_seed(seed)
     x0, p = _centre(prob, population, seed)
-    U = _initial_population(population, H, dyn.n_controls, gen, prob.dtype, prob.device)
+    U = _initial_population(population, H, m, gen, prob.dtype, prob.device)
     U.requires_grad_(True)
     phi = prob.phi_layout.views(prob.initial_flat(0)[1])
     opt = torch.optim.Adam([U], lr=lr)
     best_rob = torch.full((population,), -torch.inf, dtype=torch.float64, device=prob.device)
     best_U = U.detach().clone()
-    best_traj = None
+    best_traj: Tensor | None = None
+    last_top = -torch.inf
     with torch.enable_grad():
         for i in range(iters + 1):
             traj = rollout(dyn, _OpenLoop(dyn.n_states, U), x0, p, H)
@@ -121,10 +137,26 @@ def find_plans(prob, count: int, *, population: int | None, iters: int, lr: floa
                 better = rob > best_rob
                 best_rob = torch.where(better, rob, best_rob)
                 best_U[better] = U.detach()[better]
-                best_traj = traj.detach().clone() if best_traj is None else best_traj
-                best_traj[better] = traj.detach()[better]
+                if best_traj is None:
+                    best_traj = traj.detach().clone()
+                else:
+                    best_traj[better] = traj.detach()[better]
             if i == iters:
                 break
+            if i and i % _RESAMPLE_EVERY == 0 and population > 1:
+                top = float(best_rob.max())
+                if (int((best_rob >= o.rho).sum()) >= count
+                        and top - last_top <= 0.01 * abs(top)):
+                    break
+                last_top = top
+                with torch.no_grad():
+                    order = torch.argsort(best_rob, descending=True)
+                    elite = order[: max(1, population // 8)]
+                    worse = order[population - population // 2:]
+                    pick = elite[torch.randint(len(elite), (len(worse),), generator=gen)]
+                    noise = torch.randn((len(worse), H, m), generator=gen, dtype=torch.float64)
+                    U[worse] = best_U[pick] + _RESAMPLE_NOISE * noise.to(U)
+                opt = torch.optim.Adam([U], lr=lr)
             J = prob.cbf(traj, params=phi)
             opt.zero_grad(set_to_none=True)
             (-J.sum()).backward()
@@ -146,22 +178,81 @@ def find_plans(prob, count: int, *, population: int | None, iters: int, lr: floa
     return [Plan(best_U[j].detach(), float(best_rob[j])) for j in chosen]
 
 
-def imitate(prob, theta: Tensor, plan: Plan, *, steps: int = 300, track_steps: int = 100,
-            lr: float = 0.02) -> Tensor:
+class _Tracking:
+    """The plan with time-varying linear feedback, in the bounded controls:
+    ``u[k] + K[k] (x - ref[k])`` for ``x [N, n]``, clipped to the box ``[lo, hi]`` that the
+    dynamics' bound reaches coordinatewise (``u [H, m]``, ``ref [H+1, n]``, gains
+    ``K [H, m, n]``). Gains in the raw controls would vanish wherever the plan saturates."""
+
+    def __init__(self, dyn, raw: Tensor, ref: Tensor, K: Tensor):
+        self.u, self.ref, self.K = dyn.bound(raw), ref, K
+        ends = dyn.bound(torch.stack([raw[0] * 0 - 30.0, raw[0] * 0 + 30.0]))  # [2, m]
+        self.lo, self.hi = ends.amin(0), ends.amax(0)
+
+    def __call__(self, x: Tensor, k: int) -> Tensor:
+        """Bounded controls ``[N, m]`` at states ``x [N, n]``, step ``k``."""
+        u = self.u[k] + (x - self.ref[k]) @ self.K[k].T
+        return torch.maximum(torch.minimum(u, self.hi), self.lo)
+
+    def rollout(self, dyn, x0: Tensor, p: dict[str, Tensor], H: int) -> Tensor:
+        """Trajectories ``[N, H+1, n]`` of the tracking controller from ``x0 [N, n]``."""
+        xs = [x0]
+        for k in range(H):
+            xs.append(dyn.step(xs[-1], self(xs[-1], k), p, k))
+        return torch.stack(xs, 1)
+
+
+def _lqr_gains(dyn, raw: Tensor, ref: Tensor, p: dict[str, Tensor], scale: Tensor
+               ) -> Tensor:
+    """Time-varying LQR gains ``K [H, m, n]`` along the plan ``raw [H, m]`` with its
+    rollout ``ref [H+1, n]`` (parameters ``p {name: [1]}``): the dynamics linearised in the
+    state and the bounded control, state cost ``diag(1 / scale^2)``, control cost the
+    inverse squared spread of the plan's controls. A plan replayed open loop drifts off on
+    an unstable system (a pendulum held up); its tracking controller does not, so its
+    rollouts are data that a feedback controller can be fitted to."""
+    H, n = raw.shape[0], ref.shape[-1]
+    dt = torch.float64
+    u = dyn.bound(raw).detach()
+    A, B = [], []
+    for k in range(H):
+        def f(x, v, k=k):
+            return dyn.step(x.unsqueeze(0), v.unsqueeze(0), p, k)[0]
+        Ak, Bk = torch.autograd.functional.jacobian(f, (ref[k].detach(), u[k]))
+        A.append(Ak.to(dt))
+        B.append(Bk.to(dt))
+    Q = torch.diag(1.0 / scale.to(dt) ** 2)
+    spread = u.to(dt).std(0) if H > 1 else u.to(dt).abs().amax(0)
+    R = torch.diag(1.0 / spread.clamp_min(1e-3 * (u.abs().amax(0).to(dt) + 1e-6)) ** 2)
+    P = Q.clone()
+    K = torch.zeros((H, raw.shape[-1], n), dtype=dt, device=raw.device)
+    for k in reversed(range(H)):
+        BtP = B[k].T @ P
+        K[k] = -torch.linalg.solve(R + BtP @ B[k], BtP @ A[k])
+        P = Q + A[k].T @ P @ (A[k] + B[k] @ K[k])
+        P = 0.5 * (P + P.T)
+    ok = torch.isfinite(K).all()
+    return (K if ok else torch.zeros_like(K)).to(raw.dtype)
+
+
+def imitate(prob, theta: Tensor, plan: Plan, *, steps: int = 1000, track_steps: int = 100,
+            lr: float = 0.05) -> Tensor:
     """Flat trainer parameters ``[P]``, from ``theta [P]``, fitted to ``plan`` in two
     phases, each by Adam:
 
-    1. ``steps`` steps of behaviour cloning: the controller's bounded controls match the
-       plan's along the plan's open-loop rollouts from ``_CLONE_ROLLOUTS`` seeded initial
-       states (mean squared error, in units of the plan's control spread);
+    1. ``steps`` steps of behaviour cloning of the plan's tracking controller
+       (:class:`_Tracking`, LQR gains from :func:`_lqr_gains`) in ``_DAGGER_ROUNDS``
+       rounds (DAgger): the controller's bounded controls match the expert's at the states
+       of the expert's own rollouts from ``_CLONE_ROLLOUTS`` seeded initial states, and
+       after each round also at the states the fitted controller itself visits (mean
+       squared error, in units of the plan's control spread). Replayed open loop, a plan
+       drifts off on an unstable system, and a fit to data from one distribution drifts off
+       it in closed loop; the expert labels whatever states the fit reaches;
     2. ``track_steps`` steps of tracking: the controller's own closed-loop rollouts from
        those initial states follow the plan's rollout from the centre (mean squared state
-       error over the steps, in units of the state scale), which teaches the feedback that
-       open-loop data cannot (an unstable system drifts off a replayed plan).
+       error over the steps, in units of the state scale).
 
-    Returns the fit after phase 1 or after phase 2, whichever has the higher mean exact
-    robustness over its closed-loop rollouts from those initial states (tracking a plan
-    through a long rollout can also settle in a poor local optimum).
+    Returns the fit, after a round of phase 1 or after phase 2, with the highest mean exact
+    robustness over its closed-loop rollouts from those initial states.
     """
     dyn, H = prob.dynamics, prob.spec.horizon
     n = _CLONE_ROLLOUTS
@@ -170,44 +261,62 @@ def imitate(prob, theta: Tensor, plan: Plan, *, steps: int = 300, track_steps: i
                              device=prob.device)
     raw = plan.raw.to(prob.dtype)
     with torch.no_grad():
-        traj = rollout(dyn, _OpenLoop(dyn.n_states, raw.unsqueeze(0).expand(n, -1, -1)),
-                       x0, p, H)
         xc, pc = _centre(prob, 1, seed)
         ref = rollout(dyn, _OpenLoop(dyn.n_states, raw.unsqueeze(0)), xc, pc, H)  # [1, H+1, n]
         target = dyn.bound(raw)  # [H, m]
     scale = prob.in_scale if prob.in_scale is not None else ref[0].std(0)
     scale = torch.where(scale > 0, scale, torch.ones_like(scale))
-    xs = traj[:, :H].reshape(n * H, -1)
-    ks = torch.arange(H, device=prob.device).repeat(n)
-    tgt = target.repeat(n, 1)
+    expert = _Tracking(dyn, raw, ref[0], _lqr_gains(dyn, raw, ref[0], pc, scale))
     unit = target.std(0).clamp_min(1e-3 * (target.abs().amax(0) + 1e-6))
-    th = theta.detach().clone().requires_grad_(True)
-    opt = torch.optim.Adam([th], lr=lr)
+    ks = torch.arange(H, device=prob.device).repeat(n)
 
-    def closed_loop_rob(flat: Tensor) -> float:
+    def labelled(traj: Tensor) -> tuple[Tensor, Tensor]:
+        """States ``[n H, s]`` of rollouts ``traj [n, H+1, s]`` and the expert's bounded
+        controls there ``[n H, m]`` (rollout-major)."""
+        with torch.no_grad():
+            u = torch.stack([expert(traj[:, k], k) for k in range(H)], 1)  # [n, H, m]
+            return traj[:, :H].reshape(n * H, -1), u.reshape(n * H, -1)
+
+    def closed_loop(flat: Tensor) -> tuple[float, Tensor]:
+        """Mean exact robustness of ``flat``'s rollouts from ``x0``, and the rollouts."""
         with torch.no_grad():
             own = rollout(dyn, prob.controller, x0, p, H,
                           controller_params=prob.theta_layout.views(prob.plain(flat)))
             r = prob.rob_fn(own).double().mean()
-        return float(r) if torch.isfinite(r) else -float("inf")
+        return (float(r) if torch.isfinite(r) else -float("inf")), own
 
+    with torch.no_grad():
+        data = [(*labelled(expert.rollout(dyn, x0, p, H)), ks)]
+    th = theta.detach().clone().requires_grad_(True)
+    opt = torch.optim.Adam([th], lr=lr)
     fits = []
+
+    def descend(loss: Tensor) -> None:
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if torch.isfinite(th.grad).all():
+            opt.step()
+
     with torch.enable_grad():
-        for i in range(steps + track_steps):
-            if i == steps:
-                fits.append((closed_loop_rob(th), th.detach().clone()))
-            views = prob.theta_layout.views(prob.plain(th))
-            if i < steps:
-                out = dyn.bound(prob.controller(xs, ks, views))
-                loss = (((out - tgt) / unit) ** 2).mean()
-            else:
-                own = rollout(dyn, prob.controller, x0, p, H, controller_params=views)
-                loss = (((own - ref) / scale) ** 2).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if torch.isfinite(th.grad).all():
-                opt.step()
-    fits.append((closed_loop_rob(th), th.detach().clone()))
+        for r in range(_DAGGER_ROUNDS):
+            xs = torch.cat([d[0] for d in data])
+            tgt = torch.cat([d[1] for d in data])
+            kk = torch.cat([d[2] for d in data])
+            for _ in range(steps // _DAGGER_ROUNDS):
+                out = dyn.bound(prob.controller(xs, kk, prob.theta_layout.views(prob.plain(th))))
+                descend((((out - tgt) / unit) ** 2).mean())
+            score, own = closed_loop(th)
+            fits.append((score, th.detach().clone()))
+            # Only states near the plan: far from it the linearised expert is no expert.
+            near = (((own - ref) / scale) ** 2).sum(-1)[:, :H].reshape(-1) <= _DAGGER_RADIUS ** 2
+            xs_new, tgt_new = labelled(own)
+            data.append((xs_new[near], tgt_new[near], ks.repeat(1)[near]))
+        for _ in range(track_steps):
+            own = rollout(dyn, prob.controller, x0, p, H,
+                          controller_params=prob.theta_layout.views(prob.plain(th)))
+            descend((((own - ref) / scale) ** 2).mean())
+    if track_steps:
+        fits.append((closed_loop(th)[0], th.detach().clone()))
     return max(fits, key=lambda f: f[0])[1]
 
 
