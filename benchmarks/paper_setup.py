@@ -250,8 +250,10 @@ def log_candidates(row: Row, s: Settings) -> list[Path]:
 
 
 def row_options(row: Row, s: Settings) -> tuple[dict, str]:
-    """Training options of a row and where they came from (the recorded model file, or the
-    library defaults with the row's rho), with this run's overrides applied."""
+    """Training options of a row and where they came from, with this run's overrides
+    applied: a ``--method paper`` or baseline row keeps the options recorded in its model
+    file; a default-command row takes today's library defaults with the row's rho and the
+    recorded seed and iterations (so it is what ``stlsynth train SPEC --rho R`` makes now)."""
     from stlsynth.modelfile import load_model
     from stlsynth.spec import load_spec
     from stlsynth.train import make_options
@@ -261,9 +263,16 @@ def row_options(row: Row, s: Settings) -> tuple[dict, str]:
     # of the shipped models and reduce only the budget)
     recorded = next((p for p in (model_path(src_row, s), ROOT / "models" / f"{src_row.name}.pt")
                      if p.is_file()), model_path(src_row, s))
-    if recorded.is_file():
+    default_row = row.base is None and row.method != "paper"
+    if recorded.is_file() and not default_row:
         opts = training_options(load_model(recorded).options)
         source = f"recorded in {rel(recorded)}"
+    elif recorded.is_file():
+        # a default-command row: today's library defaults, the recorded seed and budget
+        old = training_options(load_model(recorded).options)
+        opts = asdict(make_options(load_spec(ROOT / row.spec), rho=src_row.rho))
+        opts.update(seed=old["seed"], iters=old["iters"])
+        source = f"library defaults (seed and iterations recorded in {rel(recorded)})"
     else:
         opts = asdict(make_options(load_spec(ROOT / row.spec), rho=src_row.rho))
         source = "library defaults"
