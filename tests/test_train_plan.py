@@ -12,7 +12,7 @@ from stlsynth.rollout import rollout
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.spec import spec_from_text
 from stlsynth.train import Problem, make_options
-from stlsynth.train.plan import _centre, _OpenLoop, imitate
+from stlsynth.train.plan import _centre, _OpenLoop, find_plans, imitate
 
 # Two goal boxes to the left and right of the start: either one satisfies, straight up
 # satisfies neither (a controller that averages the two pulls fails).
@@ -145,3 +145,48 @@ def test_options_recorded_before_the_warm_start_reproduce_their_run():
     assert training_options(old) == {"rho": 0.3, "restarts": 4, "betas": (0.95, 0.95),
                                      "warm_start": "random"}
     assert training_options({**old, "warm_start": "plan"})["warm_start"] == "plan"
+
+
+# Balance an inverted pendulum: the plan "no torque" holds it exactly upright, but replayed
+# open loop from any other initial state it falls; only feedback holds it up.
+UPRIGHT = """
+dynamics pendulum
+horizon 30
+init theta in [-0.1, 0.1], omega in [-0.1, 0.1]
+param mass in [0.95, 1.05]
+reward -0.001*omega^2 over [0, 30]
+spec G[0,30] abs(theta) < 0.3
+"""
+
+
+def test_the_tracking_expert_holds_an_unstable_plan_and_the_fit_learns_its_feedback():
+    from stlsynth.sampling import sample_scenarios
+    from stlsynth.train.plan import _lqr_gains, _Tracking
+
+    spec = spec_from_text(UPRIGHT, filename="upright.stl")
+    prob = Problem(spec, make_options(spec, None, rho=0.02, seed=1, **FAST))
+    H, dyn = spec.horizon, prob.dynamics
+    raw = torch.zeros((H, 1), dtype=prob.dtype)
+    xc, pc = torch.zeros((1, 2), dtype=prob.dtype), {"mass": torch.ones(1, dtype=prob.dtype)}
+    with torch.no_grad():
+        ref = rollout(dyn, _OpenLoop(2, raw.unsqueeze(0)), xc, pc, H)[0]  # [H+1, 2]
+        x0, p = sample_scenarios(spec, dyn, 0, 256, seed=5, dtype=prob.dtype)
+        replay = rollout(dyn, _OpenLoop(2, raw.unsqueeze(0).expand(256, -1, -1)), x0, p, H)
+        scale = torch.tensor([0.1, 0.1], dtype=prob.dtype)
+        K = _lqr_gains(dyn, raw, ref, pc, scale)
+        tracked = _Tracking(dyn, raw, ref, K).rollout(dyn, x0, p, H)
+    assert float((prob.rob_fn(replay) >= 0).float().mean()) < 0.5
+    assert float((prob.rob_fn(tracked) >= 0).float().mean()) == 1.0
+    assert float(tracked[..., 0].abs().amax()) < 0.15  # held near the plan (upright)
+    # The tracking controller's torques stay inside the bound: |u| <= 4.
+    u = torch.stack([_Tracking(dyn, raw, ref, K)(tracked[:, k], k) for k in range(H)])
+    assert float(u.abs().max()) <= 4.0
+    # A plan from the initial set's centre, fitted (DAgger on its tracking controller).
+    plan = find_plans(prob, 1, population=64, iters=100)[0]
+    assert plan.rob > 0
+    theta0, _ = prob.initial_flat(1)
+    fit = imitate(prob, theta0, plan)
+    with torch.no_grad():
+        own = rollout(dyn, prob.controller, x0, p, H,
+                      controller_params=prob.theta_layout.views(prob.plain(fit)))
+    assert float((prob.rob_fn(own) >= 0).float().mean()) >= 0.95

@@ -186,8 +186,7 @@ class _Tracking:
 
     def __init__(self, dyn, raw: Tensor, ref: Tensor, K: Tensor):
         self.u, self.ref, self.K = dyn.bound(raw), ref, K
-        ends = dyn.bound(torch.stack([raw[0] * 0 - 30.0, raw[0] * 0 + 30.0]))  # [2, m]
-        self.lo, self.hi = ends.amin(0), ends.amax(0)
+        self.lo, self.hi = _control_box(dyn, raw)
 
     def __call__(self, x: Tensor, k: int) -> Tensor:
         """Bounded controls ``[N, m]`` at states ``x [N, n]``, step ``k``."""
@@ -202,12 +201,20 @@ class _Tracking:
         return torch.stack(xs, 1)
 
 
+def _control_box(dyn, raw: Tensor) -> tuple[Tensor, Tensor]:
+    """The coordinatewise range ``lo, hi [m]`` of the dynamics' bounded controls (the bound
+    at raw controls of -30 and 30, like ``raw [H, m]``)."""
+    ends = dyn.bound(torch.stack([torch.full_like(raw[0], -30.0),
+                                  torch.full_like(raw[0], 30.0)]))  # [2, m]
+    return ends.amin(0), ends.amax(0)
+
+
 def _lqr_gains(dyn, raw: Tensor, ref: Tensor, p: dict[str, Tensor], scale: Tensor
                ) -> Tensor:
     """Time-varying LQR gains ``K [H, m, n]`` along the plan ``raw [H, m]`` with its
     rollout ``ref [H+1, n]`` (parameters ``p {name: [1]}``): the dynamics linearised in the
-    state and the bounded control, state cost ``diag(1 / scale^2)``, control cost the
-    inverse squared spread of the plan's controls. A plan replayed open loop drifts off on
+    state and the bounded control, state cost ``diag(1 / scale^2)``, control cost
+    ``diag(1 / half-range^2)`` of the bound's box. A plan replayed open loop drifts off on
     an unstable system (a pendulum held up); its tracking controller does not, so its
     rollouts are data that a feedback controller can be fitted to."""
     H, n = raw.shape[0], ref.shape[-1]
@@ -221,8 +228,9 @@ def _lqr_gains(dyn, raw: Tensor, ref: Tensor, p: dict[str, Tensor], scale: Tenso
         A.append(Ak.to(dt))
         B.append(Bk.to(dt))
     Q = torch.diag(1.0 / scale.to(dt) ** 2)
-    spread = u.to(dt).std(0) if H > 1 else u.to(dt).abs().amax(0)
-    R = torch.diag(1.0 / spread.clamp_min(1e-3 * (u.abs().amax(0).to(dt) + 1e-6)) ** 2)
+    lo, hi = _control_box(dyn, raw)
+    half = (0.5 * (hi - lo)).to(dt)
+    R = torch.diag(1.0 / torch.where(half > 0, half, torch.ones_like(half)) ** 2)
     P = Q.clone()
     K = torch.zeros((H, raw.shape[-1], n), dtype=dt, device=raw.device)
     for k in reversed(range(H)):
