@@ -315,10 +315,12 @@ def imitate(prob, theta: Tensor, plan: Plan, *, steps: int = 1000, track_steps: 
                 descend((((out - tgt) / unit) ** 2).mean())
             score, own = closed_loop(th)
             fits.append((score, th.detach().clone()))
+            if r == _DAGGER_ROUNDS - 1:
+                break
             # Only states near the plan: far from it the linearised expert is no expert.
             near = (((own - ref) / scale) ** 2).sum(-1)[:, :H].reshape(-1) <= _DAGGER_RADIUS ** 2
             xs_new, tgt_new = labelled(own)
-            data.append((xs_new[near], tgt_new[near], ks.repeat(1)[near]))
+            data.append((xs_new[near], tgt_new[near], ks[near]))
         for _ in range(track_steps):
             own = rollout(dyn, prob.controller, x0, p, H,
                           controller_params=prob.theta_layout.views(prob.plain(th)))
