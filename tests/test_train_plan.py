@@ -136,6 +136,16 @@ def test_a_planned_candidate_trains_at_the_smaller_step(warm, rho, factor):
     assert tr.snapshot()["lr_base"] == factor  # checkpointed with the rest of the state
     planned = torch.equal(tr.theta, tr.prob._random_flat(1)[0])
     assert planned is (factor == 1.0)
+    tr.it = 10
+    tr._multistart()  # candidate 1 ends; the better of the two continues
+    rec = tr._multistart_record()  # what the model file and JSON say of it
+    assert rec["warm_start"] == warm and rec["plans_used"] is (factor != 1.0)
+    assert (rec["plan_robustness"] is None) is (factor == 1.0)
+    if rec["plan_robustness"]:
+        assert rec["plan_robustness"] == [pl.rob for pl in tr.prob.plans()]
+    assert rec["continued"] in (0, 1)
+    assert rec["continued_from_plan"] is (factor != 1.0 and rec["continued"] == 1)
+    assert tr.lr_base == (factor if rec["continued"] == 1 else 1.0)
 
 
 def test_options_recorded_before_the_warm_start_reproduce_their_run():
@@ -190,3 +200,16 @@ def test_the_tracking_expert_holds_an_unstable_plan_and_the_fit_learns_its_feedb
         own = rollout(dyn, prob.controller, x0, p, H,
                       controller_params=prob.theta_layout.views(prob.plain(fit)))
     assert float((prob.rob_fn(own) >= 0).float().mean()) >= 0.95
+
+
+def test_an_unmet_requirement_says_that_plans_were_tried(prob):
+    from stlsynth.train.problem import certify
+
+    p = Problem(prob.spec, make_options(prob.spec, None, **{**FAST, "certify_samples": 300},
+                                        rho=50.0, seed=3))
+    theta, phi = p.initial_flat(0)
+    assert "open-loop plans" not in certify(p, p.plain(theta), phi)["statement"]
+    plans = p.plans()
+    text = certify(p, p.plain(theta), phi)["statement"]
+    assert text.startswith("NOT certified")
+    assert f"{len(plans)} from open-loop plans, the best with robustness {plans[0].rob:.4f}" in text

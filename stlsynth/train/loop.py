@@ -268,6 +268,19 @@ class _Trainer:
             self.perf_on = bool(c["perf_on"])
             self.lr_base = float(c["lr_base"])
 
+    def _multistart_record(self) -> dict:
+        """Plain data on the multi-start: the warm start asked for, whether candidates 1..
+        began from open-loop plans (and the plans' exact robustness from the initial set's
+        centre), and the candidate that continued (0 is the first, random one)."""
+        o, plans = self.prob.opts, self.prob._plans
+        start = None if self.cand is None else int(self.cand["start"])
+        return {"warm_start": o.warm_start, "starts": o.restarts,
+                "plans_used": bool(self.use_plans),
+                "plan_robustness": None if plans is None else [p.rob for p in plans],
+                "continued": start,
+                "continued_from_plan": bool(self.use_plans and start
+                                            and self.prob.has_plan(start))}
+
     # ----------------------------------------------------------------- loop
     def _tail_controls(self) -> dict:
         """The tail step's ``first`` (the robustness-first phase) and
@@ -399,6 +412,7 @@ class _Trainer:
         if o.certify_samples != 0:
             metrics["certificate"] = certify(prob, theta, phi, feasible_found=(
                 self.best is not None or not o.keep_best))
+        metrics["multistart"] = self._multistart_record()
         metrics.update({"multiplier": self.w.item(), "runtime_s": runtime,
                         "iterations": self.it, "best_iteration": best_it,
                         "interrupted": interrupted,

@@ -422,8 +422,11 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
                 f"scenarios, seed {o.certify_seed}: the smallest robustness but {m - 1} is "
                 f"{r:.4f} >= {o.rho:g}).")
     else:
-        tried = (f"{o.restarts} start(s), {o.iters} iterations, method {o.method}, batch "
-                 f"{o.batch}")
+        plans = prob._plans
+        planned = ("" if not plans else f" ({len(plans)} from open-loop plans, the best with "
+                   f"robustness {plans[0].rob:.4f} from the initial set's centre)")
+        tried = (f"{o.restarts} start(s){planned}, {o.iters} iterations, method {o.method}, "
+                 f"batch {o.batch}")
         found = ("" if feasible_found else " No iterate met it on the validation set "
                  "during training either.")
         text = (f"NOT certified: {req} at confidence {o.confidence:g} needs the robustness "
