@@ -305,6 +305,22 @@ def test_primal_dual_runs_logs_the_multiplier_and_keeps_best(spec, tmp_path):
     assert r.options["multiplier"] is None and r.options["dual_lr"] == 2.0
 
 
+def test_no_feasible_iterate_returns_the_best_effort(spec, tmp_path):
+    # rho = 50 is out of reach: keep-best returns the iterate whose validated statistic
+    # (the certified bound on the validation set) is highest, not the last one, and the
+    # unmet statement names it.
+    jl = tmp_path / "log.jsonl"
+    r = train(spec, iters=60, rho=50.0, restarts=1, lr=0.3, log=jl, log_every=10, **FAST)
+    recs = [json.loads(x) for x in jl.read_text().splitlines()[1:]]
+    stats = {x["iteration"]: x["val_stat"] for x in recs}
+    assert r.best_iteration == max(stats, key=stats.get)
+    cert = r.metrics["certificate"]
+    assert not cert["holds"] and not cert["feasible_found"]
+    assert f"closest to it there (iteration {r.best_iteration})" in cert["statement"]
+    last = train(spec, iters=60, rho=50.0, restarts=1, lr=0.3, keep_best=False, **FAST)
+    assert last.best_iteration == 60
+
+
 def test_paper_preset_sets_the_authors_settings(spec):
     o = make_options(spec, "paper")
     assert (o.method, o.lr, o.tau, o.batch, o.grad_perf, o.decide, o.bias_correction) == \

@@ -107,9 +107,10 @@ def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0, kappa, tail_set):
         assert w < w0 or w == 0.0
 
 
-def test_tail_multiplier_through_resume_bit_for_bit(spec, tmp_path):
+@pytest.mark.parametrize("rho", [0.6, 50.0])  # 50: none feasible, the best effort is kept
+def test_tail_multiplier_through_resume_bit_for_bit(spec, tmp_path, rho):
     kw = dict(FAST, seed=2, restarts=2, restart_iters=6, reset_every=5, dual_lr=2.0,
-              rho=0.6, robustness_first=False)
+              rho=rho, robustness_first=False)
     full_log, part_log = tmp_path / "full.jsonl", tmp_path / "part.jsonl"
     full = train(spec, iters=24, log=full_log, log_every=2, **kw)
     ck = tmp_path / "ck.pt"
@@ -125,6 +126,7 @@ def test_tail_multiplier_through_resume_bit_for_bit(spec, tmp_path):
     assert state["w"].dtype == torch.float32 and state["w"].dim() == 0
     resumed = train(spec, iters=24, resume=ck, log=part_log, log_every=2)
     assert resumed.metrics["multiplier"] == full.metrics["multiplier"]
+    assert resumed.best_iteration == full.best_iteration
     for a, b in zip(full.controller.parameters(), resumed.controller.parameters(), strict=True):
         assert torch.equal(a, b)
 
@@ -132,7 +134,13 @@ def test_tail_multiplier_through_resume_bit_for_bit(spec, tmp_path):
         return [json.loads(x)["multiplier"] for x in path.read_text().splitlines()[1:]]
 
     assert multipliers(full_log) == multipliers(part_log)
-    assert len(set(multipliers(full_log))) > 3  # it moved
+    if rho < 1:
+        assert len(set(multipliers(full_log))) > 3  # it moved
+    else:
+        stats = {json.loads(x)["iteration"]: json.loads(x)["val_stat"]
+                 for x in full_log.read_text().splitlines()[1:]}
+        assert full.best_iteration == max(stats, key=stats.get)
+        assert not full.metrics["certificate"]["feasible_found"]
 
 
 # --------------------------------------------------------------------------- certification

@@ -45,7 +45,9 @@ class TrainResult:
             iterations.
         options: the options used (plain data).
         iterations: iterations run in total (resumed runs included).
-        best_iteration: the iterate returned (the last one unless ``keep_best``).
+        best_iteration: the iterate returned (the last one unless ``keep_best``: the best
+            feasible one, or with none feasible the one with the highest validated
+            statistic).
         branches: how often each branch was taken (perf / stl / slow for ``paper``; the
             method's name for the others).
         runtime_s: wall time of the training loop (this process).
@@ -153,6 +155,7 @@ class _Trainer:
         self.use_plans: bool | None = None  # decided when the first candidate ends
         self.branches = dict.fromkeys(BRANCHES, 0)
         self.best: tuple | None = None  # (perf, iteration, theta, phi)
+        self.effort: tuple | None = None  # (val_stat, iteration, theta, phi): the best effort
         self.cand: dict | None = None  # best multi-start candidate so far (score + state)
         self.runtime_before = 0.0
         self.history: list[dict] = []
@@ -171,10 +174,11 @@ class _Trainer:
              "t": self.t, "perf_on": self.perf_on, "lr_base": self.lr_base,
              "use_plans": self.use_plans, "iteration": self.it, "branches": dict(self.branches),
              "rng": self.prob.gen.get_state(), "runtime_s": self.runtime_before,
-             "best": None}
-        if self.best is not None:
-            s["best"] = {"perf": self.best[0], "iteration": self.best[1],
-                         "theta": self.best[2].cpu(), "phi": self.best[3].cpu()}
+             "best": None, "effort": None}
+        for key, kept in (("best", self.best), ("effort", self.effort)):
+            if kept is not None:
+                s[key] = {"perf": kept[0], "iteration": kept[1], "theta": kept[2].cpu(),
+                          "phi": kept[3].cpu()}
         if self.cand is not None:
             s["cand"] = {k: (v.cpu() if isinstance(v, Tensor) else v)
                          for k, v in self.cand.items()}
@@ -194,10 +198,11 @@ class _Trainer:
         self.branches = {k: int(v) for k, v in s["branches"].items()}
         self.prob.gen.set_state(s["rng"])
         self.runtime_before = float(s["runtime_s"])
-        b = s.get("best")
-        if b is not None:
-            self.best = (float(b["perf"]), int(b["iteration"]), b["theta"].to(dev),
-                         b["phi"].to(dev))
+        for key in ("best", "effort"):
+            b = s.get(key)
+            if b is not None:
+                setattr(self, key, (float(b["perf"]), int(b["iteration"]), b["theta"].to(dev),
+                                    b["phi"].to(dev)))
         if s.get("cand") is not None:
             self.cand = {k: (v.to(dev) if isinstance(v, Tensor) else v)
                          for k, v in s["cand"].items()}
@@ -206,8 +211,12 @@ class _Trainer:
                                                   for k, v in s["fixed_params"].items()})
 
     def returned(self) -> tuple[Tensor, Tensor, int]:
-        if self.prob.opts.keep_best and self.best is not None:
-            return self.best[2], self.best[3], self.best[1]
+        """``(theta, phi, iteration)`` of the iterate to return: with ``keep_best`` the
+        best feasible one, else (none feasible) the best effort, the highest validated
+        statistic; without it, or before any validation, the current one."""
+        kept = self.best if self.best is not None else self.effort
+        if self.prob.opts.keep_best and kept is not None:
+            return kept[2], kept[3], kept[1]
         return self.theta, self.phi, self.it
 
     def save(self, path: Path, metrics: dict, with_state: bool) -> None:
@@ -360,6 +369,10 @@ class _Trainer:
                             and (self.best is None or last_val["val_performance"] > self.best[0])):
                         self.best = (last_val["val_performance"], self.it, self.theta.clone(),
                                      self.phi.clone())
+                    if (o.keep_best and self.best is None and math.isfinite(last_val["val_stat"])
+                            and (self.effort is None or last_val["val_stat"] > self.effort[0])):
+                        self.effort = (last_val["val_stat"], self.it, self.theta.clone(),
+                                       self.phi.clone())
                 if due_log or due_prog:
                     eta = prob.phi_layout.views(self.phi)
                     lam = [v for k, v in eta.items() if k.startswith("lam")]
@@ -411,7 +424,7 @@ class _Trainer:
         metrics = validate(prob, theta, phi, o.validation_samples, o.validation_seed)
         if o.certify_samples != 0:
             metrics["certificate"] = certify(prob, theta, phi, feasible_found=(
-                self.best is not None or not o.keep_best))
+                self.best is not None or not o.keep_best), returned=best_it)
         metrics["multistart"] = self._multistart_record()
         metrics.update({"multiplier": self.w.item(), "runtime_s": runtime,
                         "iterations": self.it, "best_iteration": best_it,

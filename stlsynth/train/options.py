@@ -71,7 +71,9 @@ class TrainOptions:
             every iteration, whatever the branch (they only tighten the lower bound J of the
             robustness; the paper updates them in the STL branch only).
         keep_best: return the best validated feasible iterate (the decision statistic on the
-            validation set >= rho, highest mean performance); False: the last iterate.
+            validation set >= rho, highest mean performance), or, when no iterate is
+            feasible, the one with the highest validated statistic (the best effort);
+            False: the last iterate.
         val_every, val_samples: validation period (iterations) and size during training.
         normalize: train the controller on normalised states (:meth:`~stlsynth.train.
             problem.Problem.controller_views`; default on for ``tail``).
@@ -390,7 +392,8 @@ OPTION_HELP: dict[str, str] = {
     "decide": "paper, primal-dual: what the margin is judged on: sample | quantile | mean.",
     "decide_samples": "Fresh initial states judged by --decide sample (worst of them).",
     "quantile": "Quantile of J for --decide quantile.",
-    "keep_best": "Return the best validated feasible iterate, or the last one.",
+    "keep_best": "Return the best validated feasible iterate (none feasible: the one "
+                 "closest to the requirement), or the last one.",
     "restarts": "Multi-start: initialisations tried, the best on validation continues "
                 "(1: a single start).",
     "restart_iters": "Iterations per multi-start candidate.",

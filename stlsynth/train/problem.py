@@ -390,14 +390,15 @@ def certification_samples(o: TrainOptions) -> int:
 
 
 def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = True,
-            chunk: int = CHUNK) -> dict:
+            chunk: int = CHUNK, returned: int | None = None) -> dict:
     """Whether ``P(robustness >= rho) >= beta`` holds, at ``confidence``, on fresh scenarios
     (seed ``certify_seed``, distinct from training and validation).
 
     The statement is distribution-free: with n samples and m the risk module's rank
     (:func:`~stlsynth.risk.var_upper_rank`), the m-th smallest exact robustness ``r`` is,
     with probability >= confidence, a value that robustness reaches with probability >= beta;
-    the requirement is certified when ``r >= rho``.
+    the requirement is certified when ``r >= rho``. ``returned``: the iteration of the
+    iterate being certified, named in the statement when none was feasible.
 
     Returns plain data: ``holds`` (bool), ``bound`` (r), ``rank`` (m), ``samples``, ``seed``,
     ``rho``, ``beta``, ``confidence``, ``below_rho`` (how many of the n samples have
@@ -428,7 +429,9 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
         tried = (f"{o.restarts} start(s){planned}, {o.iters} iterations, method {o.method}, "
                  f"batch {o.batch}")
         found = ("" if feasible_found else " No iterate met it on the validation set "
-                 "during training either.")
+                 "during training either" + ("." if returned is None else
+                 f"; the controller returned is the one closest to it there (iteration "
+                 f"{returned})."))
         text = (f"NOT certified: {req} at confidence {o.confidence:g} needs the robustness "
                 f"of all but {max(m - 1, 0)} of {n} fresh scenarios (seed {o.certify_seed}) to "
                 f"be >= {o.rho:g}; the smallest such value is {r:.4f} ({below} of {n} below "
