@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 import sys
 import time
@@ -62,7 +63,7 @@ PAPER_PROBLEMS: dict[str, tuple[Path, float, str]] = {
 }
 ALL_PROBLEMS = {**PROBLEMS, **PAPER_PROBLEMS}
 COLUMNS = ("satisfied", "neg_var_0.99", "E_performance", "wall_s", "ms_per_iteration",
-           "iterations", "best_iteration")
+           "iterations", "first_feasible_iteration", "best_iteration")
 
 
 def run_name(problem: str, form: str, seed: int) -> str:
@@ -117,6 +118,7 @@ def run_one(problem: str, form: str, seed: int, iters: int | None, n_eval: int,
         "E_performance": float(np.mean(sim.performance)),
         "wall_s": wall, "train_runtime_s": result.runtime_s,
         "iterations": result.iterations, "best_iteration": result.best_iteration,
+        "first_feasible_iteration": result.metrics.get("first_feasible_iteration"),
         "model": str(model.resolve()), "options": extra or {},
     }
     (runs / f"{run_name(problem, form, seed)}.json").write_text(json.dumps(record, indent=1))
@@ -157,10 +159,16 @@ def _value(r: dict, col: str) -> float:
     """A record's column; ``ms_per_iteration`` from its training time and iterations."""
     if col == "ms_per_iteration":
         return 1000.0 * r["train_runtime_s"] / max(r["iterations"], 1)
-    return r[col]
+    return r.get(col, float("nan"))  # first_feasible_iteration: absent before it was recorded
 
 
-def _fmt(values: list[float], col: str) -> str:
+def _fmt(values: list, col: str) -> str:
+    if col == "first_feasible_iteration":  # None: no validated iterate met the requirement
+        met = [v for v in values if v is not None and not math.isnan(v)]
+        never = sum(v is None for v in values)
+        if not met:
+            return "never" if never else "-"
+        return f"{np.mean(met):.0f}" + (f" (never: {never})" if never else "")
     if not values:
         return "-"
     m = float(np.mean(values))
@@ -183,7 +191,8 @@ def report(records: list[dict], md: Path, js: Path, figures: Path | None,
     for r in records:
         groups.setdefault((r["problem"], r["form"]), []).append(r)
     lines = ["| problem | rho | form | seeds | satisfied | -VaR_0.99 | E[perf] | wall s | "
-             "ms / iter | iters | kept iter |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "ms / iter | iters | feasible at | kept iter |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (p, f), rs in groups.items():
         rs.sort(key=lambda r: r["seed"])
         cells = [_fmt([_value(r, c) for r in rs], c) for c in COLUMNS]

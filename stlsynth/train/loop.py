@@ -41,8 +41,9 @@ class TrainResult:
     Attributes:
         controller, cbf: the trained modules (the returned iterate).
         metrics: the final validation (Table I columns), the ``certificate``
-            (:func:`~stlsynth.train.problem.certify`), the final ``multiplier``, runtime and
-            iterations.
+            (:func:`~stlsynth.train.problem.certify`), the final ``multiplier``, runtime,
+            iterations and ``first_feasible_iteration`` (the first validated iteration
+            meeting the requirement on the validation set, None if none did).
         options: the options used (plain data).
         iterations: iterations run in total (resumed runs included).
         best_iteration: the iterate returned (the last one unless ``keep_best``: the best
@@ -156,6 +157,7 @@ class _Trainer:
         self.branches = dict.fromkeys(BRANCHES, 0)
         self.best: tuple | None = None  # (perf, iteration, theta, phi)
         self.effort: tuple | None = None  # (val_stat, iteration, theta, phi): the best effort
+        self.first_feasible: int | None = None  # the first validated iteration meeting rho
         self.cand: dict | None = None  # best multi-start candidate so far (score + state)
         self.runtime_before = 0.0
         self.history: list[dict] = []
@@ -174,7 +176,7 @@ class _Trainer:
              "t": self.t, "perf_on": self.perf_on, "lr_base": self.lr_base,
              "use_plans": self.use_plans, "iteration": self.it, "branches": dict(self.branches),
              "rng": self.prob.gen.get_state(), "runtime_s": self.runtime_before,
-             "best": None, "effort": None}
+             "best": None, "effort": None, "first_feasible": self.first_feasible}
         for key, kept in (("best", self.best), ("effort", self.effort)):
             if kept is not None:
                 s[key] = {"perf": kept[0], "iteration": kept[1], "theta": kept[2].cpu(),
@@ -198,6 +200,7 @@ class _Trainer:
         self.branches = {k: int(v) for k, v in s["branches"].items()}
         self.prob.gen.set_state(s["rng"])
         self.runtime_before = float(s["runtime_s"])
+        self.first_feasible = s.get("first_feasible")
         for key in ("best", "effort"):
             b = s.get(key)
             if b is not None:
@@ -365,6 +368,8 @@ class _Trainer:
                     last_val = self._validate_small()
                     if not math.isfinite(last_val["val_J"]):
                         raise _NonFinite(self.it)
+                    if self.first_feasible is None and last_val["val_stat"] >= o.rho:
+                        self.first_feasible = self.it
                     if (o.keep_best and last_val["val_stat"] >= o.rho
                             and (self.best is None or last_val["val_performance"] > self.best[0])):
                         self.best = (last_val["val_performance"], self.it, self.theta.clone(),
@@ -428,6 +433,7 @@ class _Trainer:
         metrics["multistart"] = self._multistart_record()
         metrics.update({"multiplier": self.w.item(), "runtime_s": runtime,
                         "iterations": self.it, "best_iteration": best_it,
+                        "first_feasible_iteration": self.first_feasible,
                         "interrupted": interrupted,
                         "compile": step.status() if hasattr(step, "status") else "eager"})
         if out is not None:
