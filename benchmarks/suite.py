@@ -103,7 +103,8 @@ def run_one(problem: str, form: str, seed: int, iters: int | None, n_eval: int,
     options.update(extra or {})
     model = runs / f"{run_name(problem, form, seed)}.pt"
     t0 = time.perf_counter()
-    result = train(spec, out=model, **options)
+    result = train(spec, out=model, log=runs / f"{run_name(problem, form, seed)}.jsonl",
+                   **options)
     wall = time.perf_counter() - t0
     if result.interrupted:  # Ctrl-C / SIGTERM: no record, so a rerun redoes the run
         raise SystemExit(f"{run_name(problem, form, seed)} interrupted; not recorded")
