@@ -134,8 +134,13 @@ def test_a_planned_candidate_trains_at_the_smaller_step(warm, rho, factor):
     assert tr.use_plans is (factor != 1.0)
     assert (tr.prob._plans is None) is (factor == 1.0)  # searched only when used
     assert tr.snapshot()["lr_base"] == factor  # checkpointed with the rest of the state
-    planned = torch.equal(tr.theta, tr.prob._random_flat(1)[0])
-    assert planned is (factor == 1.0)
+    random = torch.equal(tr.theta, tr.prob._random_flat(1)[0])
+    assert random is (factor == 1.0)
+    kept = tr.best if tr.best is not None else tr.effort  # a fit is validated at its start
+    if factor != 1.0:
+        assert kept[1] == 5 and torch.equal(kept[2], tr.theta)
+    else:
+        assert kept is None
     tr.it = 10
     tr._multistart()  # candidate 1 ends; the better of the two continues
     rec = tr._multistart_record()  # what the model file and JSON say of it

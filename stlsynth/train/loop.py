@@ -271,6 +271,8 @@ class _Trainer:
             self.w.fill_(initial_multiplier(self.prob.opts))
             self.t = 0
             self.perf_on = not o.robustness_first
+            if planned:  # the fit itself may beat what its training makes of it
+                self._track(self._validate_small())
         else:
             c = self.cand
             self.theta, self.phi = c["theta"].clone(), c["phi"].clone()
@@ -315,6 +317,21 @@ class _Trainer:
                 "val_J": J.double().mean().item(), "val_stat": feasible_stat(prob, J, rob),
                 "val_robustness": rob.double().mean().item(),
                 "val_satisfied": satisfied(rob).double().mean().item()}
+
+    def _track(self, v: dict) -> None:
+        """Keep-best's bookkeeping after a validation ``v`` of the current iterate: the
+        first feasible iteration, the best feasible iterate (highest performance), and
+        while there is none the best effort (highest validated statistic)."""
+        o = self.prob.opts
+        feasible = v["val_stat"] >= o.rho
+        if self.first_feasible is None and feasible:
+            self.first_feasible = self.it
+        if (o.keep_best and feasible
+                and (self.best is None or v["val_performance"] > self.best[0])):
+            self.best = (v["val_performance"], self.it, self.theta.clone(), self.phi.clone())
+        if (o.keep_best and self.best is None and math.isfinite(v["val_stat"])
+                and (self.effort is None or v["val_stat"] > self.effort[0])):
+            self.effort = (v["val_stat"], self.it, self.theta.clone(), self.phi.clone())
 
     def _params_record(self) -> dict:
         views = self.prob.phi_layout.views(self.phi)
@@ -368,16 +385,7 @@ class _Trainer:
                     last_val = self._validate_small()
                     if not math.isfinite(last_val["val_J"]):
                         raise _NonFinite(self.it)
-                    if self.first_feasible is None and last_val["val_stat"] >= o.rho:
-                        self.first_feasible = self.it
-                    if (o.keep_best and last_val["val_stat"] >= o.rho
-                            and (self.best is None or last_val["val_performance"] > self.best[0])):
-                        self.best = (last_val["val_performance"], self.it, self.theta.clone(),
-                                     self.phi.clone())
-                    if (o.keep_best and self.best is None and math.isfinite(last_val["val_stat"])
-                            and (self.effort is None or last_val["val_stat"] > self.effort[0])):
-                        self.effort = (last_val["val_stat"], self.it, self.theta.clone(),
-                                       self.phi.clone())
+                    self._track(last_val)
                 if due_log or due_prog:
                     eta = prob.phi_layout.views(self.phi)
                     lam = [v for k, v in eta.items() if k.startswith("lam")]
