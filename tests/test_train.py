@@ -306,17 +306,20 @@ def test_primal_dual_runs_logs_the_multiplier_and_keeps_best(spec, tmp_path):
 
 
 def test_no_feasible_iterate_returns_the_best_effort(spec, tmp_path):
-    # rho = 50 is out of reach: keep-best returns the iterate whose validated statistic
-    # (the certified bound on the validation set) is highest, not the last one, and the
+    # rho = 50 is out of reach: keep-best returns the best effort, not the last iterate:
+    # the best validation performance among the iterates whose validated statistic (the
+    # certified bound on the validation set) is >= 0, else the highest statistic. The
     # unmet statement names it.
     jl = tmp_path / "log.jsonl"
     r = train(spec, iters=60, rho=50.0, restarts=1, lr=0.3, log=jl, log_every=10, **FAST)
     recs = [json.loads(x) for x in jl.read_text().splitlines()[1:]]
-    stats = {x["iteration"]: x["val_stat"] for x in recs}
-    assert r.best_iteration == max(stats, key=stats.get)
+    ok = [x for x in recs if x["val_stat"] >= 0]
+    want = (max(ok, key=lambda x: x["val_performance"]) if ok
+            else max(recs, key=lambda x: x["val_stat"]))
+    assert r.best_iteration == want["iteration"]
     cert = r.metrics["certificate"]
     assert not cert["holds"] and not cert["feasible_found"]
-    assert f"closest to it there (iteration {r.best_iteration})" in cert["statement"]
+    assert f"best effort there (iteration {r.best_iteration}:" in cert["statement"]
     last = train(spec, iters=60, rho=50.0, restarts=1, lr=0.3, keep_best=False, **FAST)
     assert last.best_iteration == 60
 

@@ -137,9 +137,11 @@ def test_tail_multiplier_through_resume_bit_for_bit(spec, tmp_path, rho):
     if rho < 1:
         assert len(set(multipliers(full_log))) > 3  # it moved
     else:
-        stats = {json.loads(x)["iteration"]: json.loads(x)["val_stat"]
-                 for x in full_log.read_text().splitlines()[1:]}
-        assert full.best_iteration == max(stats, key=stats.get)
+        recs = [json.loads(x) for x in full_log.read_text().splitlines()[1:]]
+        ok = [x for x in recs if x["val_stat"] >= 0]  # the best effort's order
+        want = (max(ok, key=lambda x: x["val_performance"]) if ok
+                else max(recs, key=lambda x: x["val_stat"]))
+        assert full.best_iteration == want["iteration"]
         assert not full.metrics["certificate"]["feasible_found"]
 
 

@@ -47,8 +47,7 @@ class TrainResult:
         options: the options used (plain data).
         iterations: iterations run in total (resumed runs included).
         best_iteration: the iterate returned (the last one unless ``keep_best``: the best
-            feasible one, or with none feasible the one with the highest validated
-            statistic).
+            feasible one, or with none feasible the best effort).
         branches: how often each branch was taken (perf / stl / slow for ``paper``; the
             method's name for the others).
         runtime_s: wall time of the training loop (this process).
@@ -156,7 +155,7 @@ class _Trainer:
         self.use_plans: bool | None = None  # decided when the first candidate ends
         self.branches = dict.fromkeys(BRANCHES, 0)
         self.best: tuple | None = None  # (perf, iteration, theta, phi)
-        self.effort: tuple | None = None  # (val_stat, iteration, theta, phi): the best effort
+        self.effort: tuple | None = None  # (score, iteration, theta, phi): the best effort
         self.first_feasible: int | None = None  # the first validated iteration meeting rho
         self.cand: dict | None = None  # best multi-start candidate so far (score + state)
         self.runtime_before = 0.0
@@ -180,7 +179,7 @@ class _Trainer:
         for key, kept in (("best", self.best), ("effort", self.effort)):
             if kept is not None:
                 s[key] = {"perf": kept[0], "iteration": kept[1], "theta": kept[2].cpu(),
-                          "phi": kept[3].cpu()}
+                          "phi": kept[3].cpu()}  # "perf": the score (a pair for effort)
         if self.cand is not None:
             s["cand"] = {k: (v.cpu() if isinstance(v, Tensor) else v)
                          for k, v in self.cand.items()}
@@ -204,7 +203,9 @@ class _Trainer:
         for key in ("best", "effort"):
             b = s.get(key)
             if b is not None:
-                setattr(self, key, (float(b["perf"]), int(b["iteration"]), b["theta"].to(dev),
+                score = (float(b["perf"]) if key == "best"
+                         else tuple(float(x) for x in b["perf"]))
+                setattr(self, key, (score, int(b["iteration"]), b["theta"].to(dev),
                                     b["phi"].to(dev)))
         if s.get("cand") is not None:
             self.cand = {k: (v.to(dev) if isinstance(v, Tensor) else v)
@@ -215,8 +216,8 @@ class _Trainer:
 
     def returned(self) -> tuple[Tensor, Tensor, int]:
         """``(theta, phi, iteration)`` of the iterate to return: with ``keep_best`` the
-        best feasible one, else (none feasible) the best effort, the highest validated
-        statistic; without it, or before any validation, the current one."""
+        best feasible one, else (none feasible) the best effort (:meth:`_track`);
+        without it, or before any validation, the current one."""
         kept = self.best if self.best is not None else self.effort
         if self.prob.opts.keep_best and kept is not None:
             return kept[2], kept[3], kept[1]
@@ -321,7 +322,9 @@ class _Trainer:
     def _track(self, v: dict) -> None:
         """Keep-best's bookkeeping after a validation ``v`` of the current iterate: the
         first feasible iteration, the best feasible iterate (highest performance), and
-        while there is none the best effort (highest validated statistic)."""
+        while there is none the best effort: among the iterates whose validated statistic
+        is >= 0 (the spec itself holds at ``beta``, short of the margin) the one with the
+        highest performance, else the highest statistic."""
         o = self.prob.opts
         feasible = v["val_stat"] >= o.rho
         if self.first_feasible is None and feasible:
@@ -330,8 +333,17 @@ class _Trainer:
                 and (self.best is None or v["val_performance"] > self.best[0])):
             self.best = (v["val_performance"], self.it, self.theta.clone(), self.phi.clone())
         if (o.keep_best and self.best is None and math.isfinite(v["val_stat"])
-                and (self.effort is None or v["val_stat"] > self.effort[0])):
-            self.effort = (v["val_stat"], self.it, self.theta.clone(), self.phi.clone())
+                and (self.effort is None or self._effort_score(v) > self.effort[0])):
+            self.effort = (self._effort_score(v), self.it, self.theta.clone(),
+                           self.phi.clone())
+
+    @staticmethod
+    def _effort_score(v: dict) -> tuple[float, float]:
+        """The best effort's order: satisfying at ``beta`` first, then performance there,
+        else the validated statistic (``v`` from :meth:`_validate_small`)."""
+        if v["val_stat"] >= 0:
+            return (1.0, v["val_performance"])
+        return (0.0, v["val_stat"])
 
     def _params_record(self) -> dict:
         views = self.prob.phi_layout.views(self.phi)

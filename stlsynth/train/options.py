@@ -72,8 +72,9 @@ class TrainOptions:
             robustness; the paper updates them in the STL branch only).
         keep_best: return the best validated feasible iterate (the decision statistic on the
             validation set >= rho, highest mean performance), or, when no iterate is
-            feasible, the one with the highest validated statistic (the best effort);
-            False: the last iterate.
+            feasible, the best effort: the best-performing iterate that satisfies the
+            spec at ``beta`` without the margin (validated statistic >= 0), else the
+            one with the highest statistic; False: the last iterate.
         val_every, val_samples: validation period (iterations) and size during training.
         normalize: train the controller on normalised states (:meth:`~stlsynth.train.
             problem.Problem.controller_views`; default on for ``tail``).

@@ -430,8 +430,9 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
                  f"batch {o.batch}")
         found = ("" if feasible_found else " No iterate met it on the validation set "
                  "during training either" + ("." if returned is None else
-                 f"; the controller returned is the one closest to it there (iteration "
-                 f"{returned})."))
+                 f"; the controller returned is the best effort there (iteration "
+                 f"{returned}: the best performance among the iterates satisfying the spec "
+                 f"at {o.beta:g} without the margin, else the one closest to it)."))
         text = (f"NOT certified: {req} at confidence {o.confidence:g} needs the robustness "
                 f"of all but {max(m - 1, 0)} of {n} fresh scenarios (seed {o.certify_seed}) to "
                 f"be >= {o.rho:g}; the smallest such value is {r:.4f} ({below} of {n} below "
