@@ -301,7 +301,9 @@ def test_primal_dual_runs_logs_the_multiplier_and_keeps_best(spec, tmp_path):
     assert r.branches == {"perf": 0, "stl": 0, "slow": 0, "primal-dual": 30}
     w = [x["multiplier"] for x in map(json.loads, jl.read_text().splitlines()[1:])]
     assert len(w) == 6 and all(x >= 0 for x in w) and w[0] > 10.0  # starts below the margin
-    assert r.best_iteration % 10 == 0 and r.best_iteration > 0  # keep-best applies
+    # keep-best (or, with no feasible iterate, its best effort) returns a validated iterate:
+    # every val_every = 10 and every log record (5) validates
+    assert r.best_iteration % 5 == 0 and r.best_iteration > 0
     assert r.options["multiplier"] is None and r.options["dual_lr"] == 2.0
 
 
