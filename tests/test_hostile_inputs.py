@@ -249,7 +249,9 @@ def test_power_tower_overflow_is_named(tmp_path):
     spec.write_text("signals x\nhorizon 5\nconst c = 2^2^2^2^2^2\nspec G[0,5] x > c\n")
     res = run("check", spec)
     assert res.exit_code == 2 and "This constant expression overflows" in res.stderr
-    assert "34" not in res.stderr and "Numerical result" not in res.stderr
+    # Python's raw OverflowError reads "(34, 'Numerical result out of range')"; a bare "34"
+    # would also match pytest's numbered temporary directory in the file name
+    assert "(34," not in res.stderr and "Numerical result" not in res.stderr
 
 
 def test_caret_is_aligned_under_tabs(tmp_path):
