@@ -332,10 +332,10 @@ class _Trainer:
         if (o.keep_best and feasible
                 and (self.best is None or v["val_performance"] > self.best[0])):
             self.best = (v["val_performance"], self.it, self.theta.clone(), self.phi.clone())
+        score = self._effort_score(v)
         if (o.keep_best and self.best is None and math.isfinite(v["val_stat"])
-                and (self.effort is None or self._effort_score(v) > self.effort[0])):
-            self.effort = (self._effort_score(v), self.it, self.theta.clone(),
-                           self.phi.clone())
+                and (self.effort is None or score > self.effort[0])):
+            self.effort = (score, self.it, self.theta.clone(), self.phi.clone())
 
     @staticmethod
     def _effort_score(v: dict) -> tuple[float, float]:
