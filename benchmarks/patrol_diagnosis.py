@@ -1,0 +1,127 @@
+"""Why the suite's H = 100 patrol fails: its plans, and what a good plan's fit needs.
+
+    python benchmarks/patrol_diagnosis.py [--seed 0] [--search-steps 800]
+
+Two measurements on ``benchmarks/suite/patrol.stl`` (no training), one torch thread:
+
+1. **A good plan's fit against the input scale.** A hand-made plan (acceleration
+   ``0.3 cos(2 pi (k + 1/2) / 16)`` in x, none in y: a 16-step oscillation between A and
+   B from rest) is cloned by :func:`~stlsynth.train.plan.imitate`, as a planned candidate
+   would be, with the controller's input scale of the positions set to the default (the
+   spread of the 100-step exploration), to smaller values, and with no normalisation.
+   Each fit's closed loop is rolled out from 256 seeded scenarios.
+2. **The search's plans.** :func:`~stlsynth.train.plan.find_plans` at the default options
+   (``--search-steps``): each plan's exact robustness, and how rough its controls are
+   (mean absolute change between steps of the bounded control, in units of its half
+   range: 0 for a constant control, 2 for one that jumps between its bounds every step),
+   against the hand-made plan's, then each plan's fit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+import torch
+from rich.console import Console
+from rich.table import Table
+
+from stlsynth.rollout import rollout
+from stlsynth.sampling import sample_scenarios
+from stlsynth.spec import load_spec
+from stlsynth.train import Problem, make_options
+from stlsynth.train import plan as P
+
+SPEC = Path(__file__).parent / "suite" / "patrol.stl"
+
+
+def problem(seed: int, normalize: bool = True) -> Problem:
+    """The patrol training problem at the suite's defaults (rho 0.05)."""
+    spec = load_spec(SPEC)
+    return Problem(spec, make_options(spec, None, rho=0.05, seed=seed, certify_samples=0,
+                                      validation_samples=2000, normalize=normalize))
+
+
+def sine_plan(prob: Problem) -> P.Plan:
+    """The hand-made oscillation, raw controls ``[H, 2]``, with its exact robustness from
+    the initial set's centre."""
+    H = prob.spec.horizon
+    k = torch.arange(H, dtype=prob.dtype)
+    acc = torch.stack([0.3 * torch.cos(2 * math.pi * (k + 0.5) / 16), torch.zeros(H)], 1)
+    raw = torch.atanh(acc / 0.5)  # the double integrator's bound is 0.5 tanh(raw)
+    return P.Plan(raw, float(centre_robustness(prob, raw)))
+
+
+def centre_robustness(prob: Problem, raw: torch.Tensor) -> float:
+    """Exact robustness of the open-loop rollout of ``raw [H, m]`` from the centre."""
+    xc, pc = P._centre(prob, 1, prob.opts.seed + P._PLAN_SEED_OFFSET)
+    traj = rollout(prob.dynamics, P._OpenLoop(prob.dynamics.n_states, raw.unsqueeze(0)),
+                   xc, pc, prob.spec.horizon)
+    return float(prob.rob_fn(traj))
+
+
+def roughness(prob: Problem, raw: torch.Tensor) -> float:
+    """Mean ``|u[k+1] - u[k]|`` of the bounded controls of ``raw [H, m]``, in half ranges."""
+    lo, hi = P._control_box(prob.dynamics, raw)
+    u = prob.dynamics.bound(raw) / (0.5 * (hi - lo))
+    return float((u[1:] - u[:-1]).abs().mean())
+
+
+def fit(prob: Problem, plan: P.Plan) -> tuple[float, float]:
+    """Satisfied fraction and mean exact robustness of ``plan``'s fit in closed loop."""
+    theta, _ = prob.initial_flat(1)
+    flat = P.imitate(prob, theta, plan)
+    x0, p = sample_scenarios(prob.spec, prob.dynamics, 0, 256, seed=3, dtype=prob.dtype,
+                             device=prob.device)
+    with torch.no_grad():
+        traj = rollout(prob.dynamics, prob.controller, x0, p, prob.spec.horizon,
+                       controller_params=prob.theta_layout.views(prob.plain(flat)))
+        r = prob.rob_fn(traj).double()
+    return float((r >= 0).double().mean()), float(r.mean())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--search-steps", type=int, default=800)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    console = Console()
+
+    table = Table(title="1. the hand-made plan's fit against the input scale of x, y")
+    for col in ("input scale of x, y", "satisfied", "mean robustness", "s"):
+        table.add_column(col, justify="right")
+    base = problem(args.seed)
+    plan = sine_plan(base)
+    default_scale = base.in_scale.clone()
+    for label, scale in (("default", None), ("12", 12.0), ("2", 2.0), ("no normalisation", 0)):
+        prob = problem(args.seed, normalize=scale != 0)
+        if scale:
+            prob.in_scale = torch.cat([torch.full((2,), scale), default_scale[2:]])
+        t = time.perf_counter()
+        sat, mean = fit(prob, plan)
+        shown = f"default ({default_scale[0]:.1f}, {default_scale[1]:.1f})" if scale is None \
+            else label
+        table.add_row(shown, f"{100 * sat:.1f}%", f"{mean:.3f}", f"{time.perf_counter() - t:.0f}")
+    console.print(f"hand-made plan: robustness {plan.rob:.3f} from the centre, roughness "
+                  f"{roughness(base, plan.raw):.3f}")
+    console.print(table)
+
+    t = time.perf_counter()
+    plans = P.find_plans(base, base.opts.restarts - 1, population=None,
+                         iters=args.search_steps)
+    table = Table(title=f"2. the search's plans ({args.search_steps} steps, "
+                        f"{time.perf_counter() - t:.0f} s)")
+    for col in ("plan", "robustness", "roughness", "fit satisfied", "fit mean robustness"):
+        table.add_column(col, justify="right")
+    for i, pl in enumerate(plans):
+        sat, mean = fit(base, pl)
+        table.add_row(str(i), f"{pl.rob:.3f}", f"{roughness(base, pl.raw):.3f}",
+                      f"{100 * sat:.1f}%", f"{mean:.3f}")
+    console.print(table)
+
+
+if __name__ == "__main__":
+    main()
