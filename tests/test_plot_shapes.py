@@ -101,3 +101,52 @@ def test_labels_of_adjacent_shapes_do_not_overlap():
     overlapping = [(texts[i].get_text(), texts[j].get_text()) for i in range(len(boxes))
                    for j in range(i) if boxes[i].overlaps(boxes[j])]
     assert overlapping == []
+
+
+def test_label_sits_inside_both_its_shape_and_the_panel():
+    """A shape reaching beyond the panel (a wall, a corridor) is labelled inside the panel,
+    not at the corner its own deepest point is nearest; a box inside it at its centre."""
+    from stlsynth.plots.trajectories import _label_point
+
+    a, b = np.linspace(0, 10, 101), np.linspace(0, 5, 51)
+    A, B = np.meshgrid(a, b, indexing="ij")
+    cases = {"box": (np.minimum.reduce([A - 2, 4 - A, B - 1, 2 - B]), (3.0, 1.5)),
+             "half-plane x >= 8": (A - 8, (9.0, 2.5)),
+             "corridor 0.5 <= y <= 1": (np.minimum(B - 0.5, 1 - B), (5.0, 0.75)),
+             "everywhere, thin": (np.full_like(A, 0.03), (5.0, 2.5))}
+    for name, (v, want) in cases.items():
+        i, j = _label_point(a, b, v)
+        assert (a[i], b[j]) == pytest.approx(want, abs=0.051), name
+        assert v[i, j] >= 0, name
+    # a disc centred beyond the corner (12, 7): its deepest point in the panel is the
+    # corner (10, 5); the label goes inward, where shape and panel are equally deep
+    v = 4.0 - np.hypot(A - 12, B - 7)
+    i, j = _label_point(a, b, v)
+    depth = min(v[i, j], a[i], 10 - a[i], b[j], 5 - b[j])
+    assert depth == pytest.approx(np.minimum(v, np.minimum.outer(
+        np.minimum(a, 10 - a), np.minimum(b, 5 - b))).max()) and depth > 0.4
+
+
+def test_suite_labels_lie_inside_their_panels():
+    """quadrotor_gate's wall fills the y-z panel and its opening runs past the x-y one: each
+    label's centre lies inside its panel, away from the frame."""
+    from stlsynth.plots.trajectories import Z_LABEL, trajectory_figure
+
+    fig = trajectory_figure(simulate(load_spec(SUITE / "quadrotor_gate.stl"), n=4))
+    renderer = fig.canvas.get_renderer()
+    seen = 0
+    for ax in fig.axes:
+        if ax.name == "3d" or not ax.texts:
+            continue
+        frame = ax.get_window_extent(renderer)
+        for t in ax.texts:
+            if t.get_zorder() != Z_LABEL:
+                continue
+            box = t.get_window_extent(renderer)
+            cx, cy = (box.x0 + box.x1) / 2, (box.y0 + box.y1) / 2
+            assert frame.x0 + 0.02 * frame.width < cx < frame.x1 - 0.02 * frame.width, \
+                t.get_text()
+            assert frame.y0 + 0.02 * frame.height < cy < frame.y1 - 0.02 * frame.height, \
+                t.get_text()
+            seen += 1
+    assert seen >= 6

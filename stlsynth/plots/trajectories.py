@@ -470,7 +470,7 @@ def _contours_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
                         zorder=Z_REGION, **({"hatches": ["///"]} if avoid else {}))
             ax.contour(a, b, vin.T, levels=[0], colors=[color], linewidths=1.5,
                        zorder=Z_OUTLINE)  # above the green bundle: visible in a crowd
-            j = np.unravel_index(np.argmax(vin), vin.shape)
+            j = _label_point(a, b, vin)
             ax.text(a[j[0]], b[j[1]], scene.label(name), color=color, ha="center",
                     va="center", fontsize=scene.fontsize, fontweight="bold", zorder=Z_LABEL,
                     path_effects=_HALO)
@@ -481,6 +481,22 @@ def _contours_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
             if (vout < 0).any() and (vout >= 0).any():
                 ax.contour(a, b, vout.T, levels=[0], colors=[color], linewidths=1.0,
                            linestyles="dashed", zorder=Z_OUTLINE)
+
+
+def _label_point(a: np.ndarray, b: np.ndarray, v: np.ndarray) -> tuple[int, int]:
+    """Grid index ``(i, j)`` of a shape's label on a panel with axes ``a [I]``, ``b [J]`` and
+    barrier values ``v [I, J]`` (>= 0 inside): the point deepest inside both the shape and
+    the panel, ``max min(v, distance to the panel's edge)``; among ties (a box's long
+    axis, a shape that fills the panel) the tied point nearest their centroid. The deepest
+    point of the shape alone sits on the panel's edge or corner when the shape reaches
+    beyond it (a wall, a long corridor), where the label is cut."""
+    edge = np.minimum.outer(np.minimum(a - a[0], a[-1] - a), np.minimum(b - b[0], b[-1] - b))
+    score = np.minimum(v, edge)
+    top = score.max()
+    ti, tj = np.nonzero(score >= top - 1e-9 * (1.0 + abs(top)))
+    x, y = a[ti], b[tj]
+    k = np.argmin((x - x.mean()) ** 2 + (y - y.mean()) ** 2)
+    return int(ti[k]), int(tj[k])
 
 
 def _init_outline_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
