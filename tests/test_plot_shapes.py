@@ -127,12 +127,14 @@ def test_label_sits_inside_both_its_shape_and_the_panel():
         np.minimum(a, 10 - a), np.minimum(b, 5 - b))).max()) and depth > 0.4
 
 
-def test_suite_labels_lie_inside_their_panels():
-    """quadrotor_gate's wall fills the y-z panel and its opening runs past the x-y one: each
-    label's centre lies inside its panel, away from the frame."""
+@pytest.mark.parametrize("name", ["quadrotor_gate", "pendulum_swingup"])
+def test_suite_labels_lie_inside_their_panels(name):
+    """quadrotor_gate's wall fills the y-z panel and its opening runs past the x-y one;
+    the pendulum's upright strip is narrower than its name, by the panel's edge: each
+    label's centre lies inside its panel, away from the frame, and its text within it."""
     from stlsynth.plots.trajectories import Z_LABEL, trajectory_figure
 
-    fig = trajectory_figure(simulate(load_spec(SUITE / "quadrotor_gate.stl"), n=4))
+    fig = trajectory_figure(simulate(load_spec(SUITE / f"{name}.stl"), n=4))
     renderer = fig.canvas.get_renderer()
     seen = 0
     for ax in fig.axes:
@@ -148,5 +150,6 @@ def test_suite_labels_lie_inside_their_panels():
                 t.get_text()
             assert frame.y0 + 0.02 * frame.height < cy < frame.y1 - 0.02 * frame.height, \
                 t.get_text()
+            assert frame.x0 <= box.x0 and box.x1 <= frame.x1, t.get_text()
             seen += 1
-    assert seen >= 6
+    assert seen >= {"quadrotor_gate": 6, "pendulum_swingup": 1}[name]

@@ -683,11 +683,12 @@ def trajectory_figure(result: SimulationResult, *, max_traj: int | None = 1000,
 
 
 def separate_labels(fig: Figure) -> None:
-    """Move each shape label of a 2-D panel that overlaps an earlier one up or down by
-    steps of its own height (nearest free place inside the panel first, at most four steps
-    each way; else it stays), so the names of adjacent narrow shapes (door_puzzle's two
-    doors) stay readable. Lays the figure out first; a no-op where the canvas cannot
-    measure text."""
+    """Shift each shape label of a 2-D panel sideways into the panel where its text runs
+    past the frame (a long name on a narrow strip by the edge), then move one that
+    overlaps an earlier label up or down by steps of its own height (nearest free place
+    inside the panel first, at most four steps each way; else it stays), so the names of
+    adjacent narrow shapes (door_puzzle's two doors) stay readable. Lays the figure out
+    first; a no-op where the canvas cannot measure text."""
     try:
         fig.draw_without_rendering()
         renderer = fig.canvas.get_renderer()
@@ -700,11 +701,17 @@ def separate_labels(fig: Figure) -> None:
         for t in ax.texts:
             if t.get_zorder() != Z_LABEL:
                 continue
-            start = t.get_position()
             box = t.get_window_extent(renderer)
+            frame = ax.get_window_extent(renderer)
+            pad = 0.4 * box.height  # a little air between the text and the frame
+            dx = max(frame.x0 + pad - box.x0, 0.0) - max(box.x1 + pad - frame.x1, 0.0)
+            if dx and box.width + 2 * pad < frame.width:
+                X, Y = ax.transData.transform(t.get_position())
+                t.set_position(ax.transData.inverted().transform((X + dx, Y)))
+                box = t.get_window_extent(renderer)
+            start = t.get_position()
             if any(box.overlaps(p) for p in placed):
                 X, Y = ax.transData.transform(start)
-                frame = ax.get_window_extent(renderer)
                 for k in (1, -1, 2, -2, 3, -3, 4, -4):
                     t.set_position(ax.transData.inverted().transform(
                         (X, Y + k * 1.15 * box.height)))
