@@ -28,6 +28,12 @@ CHUNK = BLOCK
 #: a multiple of the SIMD width finishes in a scalar loop whose ``exp``/``tanh`` may differ
 #: from the vector path in the last bit).
 ALIGN = 1024
+
+
+def padded_rows(m: int) -> int:
+    """The rows a batch of ``m`` scenarios occupies once padded: ``m`` rounded up to a
+    multiple of :data:`ALIGN`. A chunk size below it buys no memory, only more batches."""
+    return -(-int(m) // ALIGN) * ALIGN
 #: On the CPU, ``scores`` run on row slices of about this many trajectory steps (a multiple
 #: of :data:`ALIGN` rows), so every intermediate signal of the formula stays in the cache;
 #: the rows are independent, so the values do not change.
@@ -168,7 +174,8 @@ class ChunkRunner:
         spec, dynamics, controller: the closed loop; the controller is copied when it must
             move to ``device``/``dtype`` (default: its own), never changed.
         seed: scenario seed.
-        chunk_size: scenarios per batch in :meth:`chunks`.
+        chunk_size: scenarios per batch in :meth:`chunks`, rounded up to
+            :func:`padded_rows` (a smaller batch is padded to that many rows anyway).
         scores: named per-trajectory functions, e.g. ``{"robustness": exact_robustness(spec)}``.
     """
 
@@ -184,7 +191,7 @@ class ChunkRunner:
         if ref.device != self.device or ref.dtype != self.dtype:
             controller = copy.deepcopy(controller).to(device=self.device, dtype=self.dtype)
         self.spec, self.dynamics, self.controller = spec, dynamics, controller
-        self.seed, self.chunk_size = seed, chunk_size
+        self.seed, self.chunk_size = seed, padded_rows(chunk_size)
         self.scores = dict(scores or {})
         check_dynamics(spec, dynamics, controller, self.device, self.dtype)
 
@@ -193,7 +200,7 @@ class ChunkRunner:
         x0, params = sample_scenarios(self.spec, self.dynamics, start, stop, seed=self.seed,
                                       dtype=self.dtype, device=self.device)
         m = stop - start
-        pad = -m % ALIGN
+        pad = padded_rows(m) - m
         xp, pp = x0, params
         if pad:
             xp = torch.cat((x0, x0[:1].expand(pad, -1)))

@@ -48,6 +48,20 @@ def test_chunk_size_gives_bitwise_identical_results(model_path):
         assert r.mean_robustness == runs[0].mean_robustness
 
 
+def test_a_chunk_below_the_padding_runs_as_padded_batches(model_path):
+    """A batch is padded to ALIGN rows, so chunk=1 would simulate 1024 rows per scenario:
+    it runs as ALIGN-sized chunks instead (same bits, reported as what ran)."""
+    from stlsynth.rollout import ALIGN
+
+    calls = []
+    small = estimate_risk(model_path, n=2_500, betas=BETAS, chunk=1,
+                          progress=lambda done, total: calls.append(done))
+    whole = estimate_risk(model_path, n=2_500, betas=BETAS, chunk=2_500)
+    assert small.accumulator == whole.accumulator and small.levels == whole.levels
+    assert small.chunk == ALIGN and calls == [ALIGN, 2 * ALIGN, 2_500]
+    assert estimate_risk(model_path, n=500, betas=(0.9,), chunk=7).chunk == 500
+
+
 def test_thread_count_does_not_change_answer_and_is_restored(model_path):
     before = torch.get_num_threads()
     try:
@@ -112,9 +126,9 @@ def test_seed_changes_scenarios(model_path):
 
 def test_progress_reaches_n_and_report_is_json(model_path):
     calls = []
-    report = estimate_risk(model_path, n="5e3", betas=(0.95,), chunk=2_000,
+    report = estimate_risk(model_path, n="5e3", betas=(0.95,), chunk=2_048,
                            progress=lambda done, total: calls.append((done, total)))
-    assert calls == [(2_000, 5_000), (4_000, 5_000), (5_000, 5_000)]
+    assert calls == [(2_048, 5_000), (4_096, 5_000), (5_000, 5_000)]
     data = json.loads(json.dumps(report.to_dict()))
     assert data["n"] == 5_000 and data["levels"][0]["beta"] == 0.95
     assert sum(data["histogram"]["counts"]) == 5_000

@@ -79,8 +79,8 @@ def test_simulate_chunks_independent_of_chunk_size():
     dyn, spec = Unicycle(), unicycle_spec()
     c = _ctrl(dyn)
     whole = [ch.traj for ch in simulate_chunks(spec, dyn, c, 3000, seed=5, chunk_size=3000)]
-    parts = list(simulate_chunks(spec, dyn, c, 3000, seed=5, chunk_size=700))
-    assert [(ch.start, ch.stop) for ch in parts][:2] == [(0, 700), (700, 1400)]
+    parts = list(simulate_chunks(spec, dyn, c, 3000, seed=5, chunk_size=700))  # runs as 1024
+    assert [(ch.start, ch.stop) for ch in parts] == [(0, 1024), (1024, 2048), (2048, 3000)]
     assert parts[-1].stop == 3000 and not parts[-1].traj.requires_grad
     assert torch.allclose(torch.cat([ch.traj for ch in parts]), whole[0], atol=1e-6)
     x0, p = sample_scenarios(spec, dyn, 0, 3000, seed=5)

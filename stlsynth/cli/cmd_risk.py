@@ -43,7 +43,9 @@ def risk(
         help="Confidence of the VaR upper bound and the violation interval.")] = 0.95,
     seed: Annotated[int, typer.Option(help="Scenario seed (scenario i depends only on "
                                            "(seed, i)).")] = 0,
-    chunk: Annotated[str, typer.Option(help="Scenarios simulated at once (per worker).")]
+    chunk: Annotated[str, typer.Option(help="Scenarios simulated at once (per worker), "
+                                       "rounded up to a multiple of 1024 (every batch is "
+                                       "padded to one).")]
     = "65536",
     workers: Annotated[int | None, typer.Option(
         help="Processes (default 1; with --ray, the cluster's CPUs); the same result for any "

@@ -50,8 +50,9 @@ def estimate_risk(model: Any, n: Any = 1_000_000, betas: Iterable[float] = DEFAU
         betas: the levels beta in (0, 1); each needs ``N (1 - beta) >= 1``.
         seed: scenario seed.
         confidence: level of the VaR upper bound and of the violation interval.
-        chunk: scenarios simulated at once (per process); default
-            :data:`stlsynth.rollout.CHUNK`.
+        chunk: scenarios simulated at once (per process), rounded up to
+            :func:`~stlsynth.rollout.padded_rows` (the report's ``chunk`` is what ran);
+            default :data:`stlsynth.rollout.CHUNK`.
         workers: processes (default 1 locally; with ``ray``, the cluster's CPUs).
         device: ``cpu`` or ``cuda[:N]``.
         dtype: ``float32`` (default: fast; chunk-independent thanks to the padding) or
@@ -72,7 +73,7 @@ def estimate_risk(model: Any, n: Any = 1_000_000, betas: Iterable[float] = DEFAU
 
     import torch
 
-    from stlsynth.rollout import CHUNK, resolve_device
+    from stlsynth.rollout import CHUNK, padded_rows, resolve_device
     from stlsynth.spec import format_formula
 
     t0 = time.perf_counter()
@@ -102,7 +103,7 @@ def estimate_risk(model: Any, n: Any = 1_000_000, betas: Iterable[float] = DEFAU
     capacity = tail_capacity(n, betas, confidence)
     itemsize = torch.empty(0, dtype=tdtype).element_size()
     per = memory.bytes_per_scenario(trained.spec, itemsize)
-    chunk = min(chunk, n)
+    chunk = min(padded_rows(chunk), n)  # a smaller chunk is padded to as many rows anyway
     workers = min(workers, -(-n // chunk))
     # Ray tasks run one at a time per worker process, on other machines: check one.
     check_workers_here = 1 if cluster is not None else workers

@@ -14,9 +14,9 @@ def check_chunk(chunk: int, per_scenario: int, workers: int, capacity: int,
     """Refuse a chunk (times workers) whose buffers would not fit in the memory available."""
     if available is None:
         return
-    from stlsynth.rollout import ALIGN  # simulated batches are padded to a multiple of it
+    from stlsynth.rollout import ALIGN, padded_rows
 
-    padded = -(-chunk // ALIGN) * ALIGN
+    padded = padded_rows(chunk)
     tail_bytes = 4 * 8 * capacity  # top-k buffer (up to 2K) and its partition copy
     need = workers * (padded * per_scenario + tail_bytes) + tail_bytes
     budget = int(_MEMORY_FRACTION * available)
