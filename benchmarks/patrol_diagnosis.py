@@ -1,6 +1,6 @@
 """Why the suite's H = 100 patrol fails: its plans, and what a good plan's fit needs.
 
-    python benchmarks/patrol_diagnosis.py [--seed 0] [--search-steps 800]
+    python benchmarks/patrol_diagnosis.py [--seed 0] [--search-steps 800] [--train both]
 
 Two measurements on ``benchmarks/suite/patrol.stl`` (no training), one torch thread:
 
@@ -15,11 +15,18 @@ Two measurements on ``benchmarks/suite/patrol.stl`` (no training), one torch thr
    (mean absolute change between steps of the bounded control, in units of its half
    range: 0 for a constant control, 2 for one that jumps between its bounds every step),
    against the hand-made plan's, then each plan's fit.
+3. With ``--train both`` (or ``plan``): a default training (about 16 minutes here) whose
+   plan search is replaced by three hand-made oscillations (periods 16, 14 and 18 steps)
+   and, with ``both``, whose input scale of x and y is the workspace's (2.5 and 0.5, the
+   half ranges of the spec's boxes) instead of the exploration's: what training would do
+   with a planner that delivered such plans. Prints the validation over 1e4 fresh
+   scenarios.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import time
 from pathlib import Path
@@ -44,14 +51,42 @@ def problem(seed: int, normalize: bool = True) -> Problem:
                                       validation_samples=2000, normalize=normalize))
 
 
-def sine_plan(prob: Problem) -> P.Plan:
-    """The hand-made oscillation, raw controls ``[H, 2]``, with its exact robustness from
-    the initial set's centre."""
+def sine_plan(prob: Problem, period: int = 16) -> P.Plan:
+    """A hand-made oscillation of ``period`` steps from rest at A to B and back, raw
+    controls ``[H, 2]``, with its exact robustness from the initial set's centre."""
     H = prob.spec.horizon
     k = torch.arange(H, dtype=prob.dtype)
-    acc = torch.stack([0.3 * torch.cos(2 * math.pi * (k + 0.5) / 16), torch.zeros(H)], 1)
-    raw = torch.atanh(acc / 0.5)  # the double integrator's bound is 0.5 tanh(raw)
+    amp = 0.3 * (16 / period) ** 2  # the same stroke, x from 0.5 to about 4.4
+    acc = torch.stack([amp * torch.cos(2 * math.pi * (k + 0.5) / period), torch.zeros(H)], 1)
+    raw = torch.atanh(acc.clamp(-0.49, 0.49) / 0.5)  # the bound is 0.5 tanh(raw)
     return P.Plan(raw, float(centre_robustness(prob, raw)))
+
+
+@contextlib.contextmanager
+def given_plans(workspace_scale: bool):
+    """Training's plan search replaced by :func:`sine_plan` at periods 16, 14 and 18 and,
+    with ``workspace_scale``, the input scale of x and y set to 2.5 and 0.5."""
+    from stlsynth.train import problem as PR
+
+    norm, plans = PR.Problem._input_normalisation, PR.Problem.plans
+
+    def scaled(self):
+        shift, scale = norm(self)
+        if workspace_scale:
+            scale = scale.clone()
+            scale[0], scale[1] = 2.5, 0.5
+        return shift, scale
+
+    def made(self):
+        if self._plans is None:
+            self._plans = [sine_plan(self, T) for T in (16, 14, 18)]
+        return self._plans
+
+    PR.Problem._input_normalisation, PR.Problem.plans = scaled, made
+    try:
+        yield
+    finally:
+        PR.Problem._input_normalisation, PR.Problem.plans = norm, plans
 
 
 def centre_robustness(prob: Problem, raw: torch.Tensor) -> float:
@@ -86,6 +121,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--search-steps", type=int, default=800)
+    ap.add_argument("--train", choices=("both", "plan"), default=None,
+                    help="also train from hand-made plans (with the workspace's input scale: "
+                         "both)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     console = Console()
@@ -121,6 +159,20 @@ def main() -> None:
         table.add_row(str(i), f"{pl.rob:.3f}", f"{roughness(base, pl.raw):.3f}",
                       f"{100 * sat:.1f}%", f"{mean:.3f}")
     console.print(table)
+
+    if args.train:
+        from stlsynth.train import train
+
+        t = time.perf_counter()
+        with given_plans(args.train == "both"):
+            res = train(load_spec(SPEC), rho=0.05, seed=args.seed)
+        m = res.metrics
+        console.print(f"3. training from hand-made plans ({args.train}), seed {args.seed}: "
+                      f"{100 * m['satisfied']:.2f}% of {m.get('n', 10_000):,} satisfied, "
+                      f"E[perf] {m['E_performance']:.3f}, E[robustness] "
+                      f"{m['E_robustness']:.3f}, first feasible at iteration "
+                      f"{m['first_feasible_iteration']}, kept {res.best_iteration}, "
+                      f"{time.perf_counter() - t:.0f} s")
 
 
 if __name__ == "__main__":
