@@ -103,11 +103,12 @@ def estimate_risk(model: Any, n: Any = 1_000_000, betas: Iterable[float] = DEFAU
     capacity = tail_capacity(n, betas, confidence)
     itemsize = torch.empty(0, dtype=tdtype).element_size()
     per = memory.bytes_per_scenario(trained.spec, itemsize)
+    asked = min(chunk, n)  # the check pads it too, and names the value given
     chunk = min(padded_rows(chunk), n)  # a smaller chunk is padded to as many rows anyway
     workers = min(workers, -(-n // chunk))
     # Ray tasks run one at a time per worker process, on other machines: check one.
     check_workers_here = 1 if cluster is not None else workers
-    memory.check_chunk(chunk, per, check_workers_here, capacity, memory.memory_available(dev),
+    memory.check_chunk(asked, per, check_workers_here, capacity, memory.memory_available(dev),
                        str(dev))
 
     if cluster is not None:
