@@ -172,7 +172,7 @@ def main() -> None:
                       f"E[perf] {m['E_performance']:.3f}, E[robustness] "
                       f"{m['E_robustness']:.3f}, first feasible at iteration "
                       f"{m['first_feasible_iteration']}, kept {res.best_iteration}, "
-                      f"{time.perf_counter() - t:.0f} s")
+                      f"{time.perf_counter() - t:.0f} s", markup=False)
 
 
 if __name__ == "__main__":
