@@ -359,7 +359,9 @@ class Fuzzer:
         markers = [p for p in (case / MARKER, self.base / MARKER) if p.exists()]
         named = "--trust-plugins" in args or any(
             a.startswith("--dynamics=") and ":" in a for a in args)
-        if command in ("check", "eval", "train") and inputs[0].suffix != ".pt":
+        # a spec you pass yourself may import what its dynamics line names (docs/security.md);
+        # spec files here are named s*, model files m* (whatever their suffix)
+        if command in ("check", "eval", "train", "simulate") and inputs[0].name.startswith("s"):
             named = named or "dynamics" in inputs[0].read_text(errors="replace")
         if markers and not named:  # code the user named (a spec, --dynamics) may run
             problem = (problem or "") + " code from a model file ran"
