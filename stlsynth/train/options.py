@@ -16,6 +16,8 @@ DECIDE = ("sample", "quantile", "mean")
 SCHEDULES = ("constant", "cosine")
 TAIL_SETS = ("hinge", "cvar")
 WARM_STARTS = ("plan", "random")
+#: When the warm start's mixed-integer planner (:mod:`stlsynth.train.milp`) is asked.
+PLAN_MILP = ("fallback", "first", "off")
 BRANCHES = ("perf", "stl", "slow")  # the paper's lines 12 (both improved), 14 (STL), 16 (slow)
 
 #: Seed offset of the fixed validation set used during training (keep-best, progress).
@@ -67,6 +69,10 @@ class TrainOptions:
             enough plans reach rho and the best stops rising).
         plan_lr_scale: a candidate that begins from a plan trains at this times the step
             size (and keeps it, times the schedule, if it continues).
+        plan_milp: the mixed-integer planner (:mod:`stlsynth.train.milp`; linear dynamics
+            and piecewise-affine predicates only): ``fallback`` puts its plan first when no
+            searched plan reaches rho and its plan is better, ``first`` always, ``off``
+            never.
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
             every iteration, whatever the branch (they only tighten the lower bound J of the
             robustness; the paper updates them in the STL branch only).
@@ -150,6 +156,7 @@ class TrainOptions:
     plan_population: int | None = None
     plan_iters: int = 800
     plan_lr_scale: float = 0.2
+    plan_milp: str = "fallback"
     cbf_every_step: bool = True
     val_every: int = 100
     val_samples: int = 2000
@@ -273,6 +280,7 @@ def check_options(o: TrainOptions) -> None:
     _choice("lr_schedule", o.lr_schedule, SCHEDULES)
     _choice("tail_set", o.tail_set, TAIL_SETS)
     _choice("warm_start", o.warm_start, WARM_STARTS)
+    _choice("plan_milp", o.plan_milp, PLAN_MILP)
     for name in ("plan_population", "plan_iters"):
         v = getattr(o, name)
         need((v is None and name == "plan_population")
@@ -403,6 +411,10 @@ OPTION_HELP: dict[str, str] = {
                   "random.",
     "plan_population": "warm-start plan: open-loop sequences searched at once (default: "
                        "12800 / horizon, in [64, 512]).",
+    "plan_milp": "warm-start plan: the mixed-integer planner, for linear dynamics and "
+                 "piecewise-affine predicates: fallback (its plan leads when no searched "
+                 "plan reaches --rho and it does better) | first (its plan always leads) | "
+                 "off.",
     "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
                      "--lr.",
     "plan_iters": "warm-start plan: gradient steps of the plan search, at most (it stops "

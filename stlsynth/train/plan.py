@@ -20,6 +20,7 @@ that does not help costs only its candidate's iterations.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -58,11 +59,13 @@ def population_size(o, horizon: int) -> int:
 
 @dataclass(frozen=True)
 class Plan:
-    """One open-loop plan: raw controls ``raw [H, m]`` and the exact robustness ``rob`` of
-    its rollout from the initial set's centre."""
+    """One open-loop plan: raw controls ``raw [H, m]``, the exact robustness ``rob`` of
+    its rollout from the initial set's centre, and where it came from (``source``:
+    ``search`` for :func:`find_plans`, ``milp`` for :func:`milp_plan`)."""
 
     raw: Tensor
     rob: float
+    source: str = "search"
 
 
 class _OpenLoop:
@@ -354,3 +357,42 @@ def tighten(prob, theta: Tensor, phi: Tensor, *, steps: int = 100, lr: float = 0
             opt.step()
     out = ph.detach()
     return out if torch.isfinite(out).all() else phi
+
+
+def milp_plan(prob) -> Plan | None:
+    """The mixed-integer planner's plan (:mod:`stlsynth.train.milp`) from the initial set's
+    centre, or None where the problem is not linear with piecewise-affine predicates or no
+    plan is found. The predicates' states are kept within their geometry's hull widened by
+    its width on each side (:meth:`~stlsynth.train.problem.Problem.geometry`)."""
+    from stlsynth.spec import nnf
+    from stlsynth.train import milp
+
+    dyn, H = prob.dynamics, prob.spec.horizon
+    seed = prob.opts.seed + _PLAN_SEED_OFFSET
+    xc, pc = _centre(prob, 1, seed)
+    lo, hi = _control_box(dyn, torch.zeros((1, dyn.n_controls), dtype=prob.dtype,
+                                           device=prob.device))
+    spread = prob.in_scale if prob.in_scale is not None else torch.ones(dyn.n_states)
+    model = milp.linear_model(dyn, xc[0].cpu(), {k: v.cpu() for k, v in pc.items()}, H,
+                              lo.cpu(), hi.cpu(), spread.cpu(),
+                              torch.Generator().manual_seed(seed + 3))
+    if model is None:
+        return None
+    x0, _ = sample_scenarios(prob.spec, dyn, 0, _CENTRE_SAMPLES, seed=seed,
+                             dtype=torch.float64, device="cpu")
+    g_lo, g_hi = prob.geometry(x0)
+    width = torch.clamp(g_hi - g_lo, min=1e-3)
+    box_lo = torch.nan_to_num(g_lo - width, nan=-torch.inf).numpy()
+    box_hi = torch.nan_to_num(g_hi + width, nan=torch.inf).numpy()
+    res = milp.plan(nnf.resolve(prob.spec), model, xc[0].double().cpu().numpy(),
+                    lo.double().cpu().numpy(), hi.double().cpu().numpy(), box_lo, box_hi)
+    if res is None:
+        return None
+    raw = milp.invert_bound(dyn, torch.as_tensor(res.u))
+    if raw is None:
+        return None
+    raw = raw.to(dtype=prob.dtype, device=prob.device)
+    with torch.no_grad():
+        traj = rollout(dyn, _OpenLoop(dyn.n_states, raw.unsqueeze(0)), xc, pc, H)
+        rob = float(prob.rob_fn(traj).double()[0])
+    return Plan(raw, rob, "milp") if math.isfinite(rob) else None

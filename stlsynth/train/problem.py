@@ -26,6 +26,9 @@ from stlsynth.train.options import TrainOptions
 
 #: Seed offset of the scenarios that set the tail method's scales.
 _SCALE_SEED_OFFSET = 3_571
+#: The input scale of a state is at most this times the width of the spec's geometry along
+#: it (:meth:`Problem.geometry`).
+GEOMETRY_CAP = 2.0
 
 
 @dataclass(frozen=True)
@@ -190,11 +193,18 @@ class Problem:
         """The open-loop plans of the ``plan`` warm start, one per multi-start candidate
         after the first (found once, :func:`~stlsynth.train.plan.find_plans`)."""
         if self._plans is None:
-            from stlsynth.train.plan import find_plans
+            from stlsynth.train.plan import find_plans, milp_plan
 
-            o = self.opts
-            self._plans = find_plans(self, o.restarts - 1, population=o.plan_population,
-                                     iters=o.plan_iters) if o.restarts > 1 else []
+            o, count = self.opts, self.opts.restarts - 1
+            plans = (find_plans(self, count, population=o.plan_population,
+                                iters=o.plan_iters) if count else [])
+            if count and (o.plan_milp == "first" or (
+                    o.plan_milp == "fallback" and (not plans or plans[0].rob < o.rho))):
+                best = milp_plan(self)
+                if best is not None and (o.plan_milp == "first" or not plans
+                                         or best.rob > plans[0].rob):
+                    plans = [best, *plans[:count - 1]]
+            self._plans = plans
         return self._plans
 
     def _random_flat(self, start: int) -> tuple[Tensor, Tensor]:
@@ -246,7 +256,13 @@ class Problem:
         every step of seeded exploratory rollouts (the initial set, then raw controls drawn
         uniformly from [-2, 2] at every step through the dynamics' own bound), so the
         scale reflects the states the closed loop can reach, not the initial controller's
-        (which may barely move, or saturate); a state that does not vary keeps scale 1."""
+        (which may barely move, or saturate); a state that does not vary keeps scale 1.
+
+        The scale of a state is at most ``GEOMETRY_CAP`` times the width of the spec's
+        geometry along it (:meth:`geometry`): over a long horizon a random walk wanders
+        far beyond where the spec looks (an integrator's 100 steps spread x over +-100 when
+        the patrol's boxes span 5), and a controller whose first layer sees the workspace
+        as a speck cannot tell its boxes apart (docs/training.md, "Where it fails")."""
         n = max(self.opts.batch, 256)
         seed = self.opts.seed + _SCALE_SEED_OFFSET
         x0, p = sample_scenarios(self.spec, self.dynamics, 0, n, seed=seed, dtype=self.dtype,
@@ -260,7 +276,26 @@ class Problem:
         ok = torch.isfinite(sd) & (sd > 1e-9 * (shift.abs() + 1))
         scale = torch.where(ok, sd, torch.ones_like(sd))
         shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+        lo, hi = self.geometry(traj[:, 0].double())
+        cap = GEOMETRY_CAP * (hi - lo)
+        scale = torch.where(torch.isfinite(cap) & (cap > 0), torch.minimum(scale, cap), scale)
         return shift.to(self.dtype), scale.to(self.dtype)
+
+    def geometry(self, x0: Tensor) -> tuple[Tensor, Tensor]:
+        """Per state, the hull ``lo, hi [n]`` (float64) of the spec's thresholds along it
+        (:func:`stlsynth.spec.affine.thresholds`: ``x >= 4`` gives 4) and of the initial
+        states ``x0 [N, n]``; NaN for a state no predicate thresholds alone."""
+        from stlsynth.spec import nnf
+        from stlsynth.spec.affine import thresholds
+
+        lo = torch.full((x0.shape[-1],), math.nan, dtype=torch.float64)
+        hi = lo.clone()
+        start_lo, start_hi = x0.double().amin(0).cpu(), x0.double().amax(0).cpu()
+        for i, ts in enumerate(thresholds(nnf.resolve(self.spec))):
+            if ts:
+                lo[i] = min(min(ts), float(start_lo[i]))
+                hi[i] = max(max(ts), float(start_hi[i]))
+        return lo.to(x0.device), hi.to(x0.device)
 
     def scales(self) -> Scales:
         """The units in which the ``tail`` method weighs reward against the constraint, from

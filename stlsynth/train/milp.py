@@ -1,0 +1,411 @@
+"""A mixed-integer planner for linear problems (``plan_milp``): the plan of greatest
+robustness, then the smoothest plan near it.
+
+Where the dynamics are affine in the state and the bounded control (checked numerically
+at every step, :func:`linear_model`) and every predicate is piecewise affine
+(:func:`stlsynth.spec.affine.piecewise`), the best open-loop plan from the initial set's
+centre is a mixed-integer linear program (the encoding of Raman et al. 2014 and stlpy,
+here with one margin ``r``): each affine leaf of a predicate at a step gets a binary ``z``
+with ``leaf(x_t) >= r`` when ``z = 1`` (big-M, from a box around the spec's geometry);
+conjunctions, ``G`` and the until's prefix bound a [0, 1] value from above by each
+operand, disjunctions and ``F`` by the sum of their operands, and the formula's value is 1.
+The formula then holds with margin ``r`` under the binaries that are 1, so the largest
+``r`` is the largest exact robustness. HiGHS (scipy.optimize.milp) solves it twice: the
+greatest margin ``r*``, then the least total variation of the controls among plans whose
+margin is at least ``_KEEP`` of it. The gradient search of :mod:`stlsynth.train.plan`
+returns bang-bang sequences where a long horizon leaves the ascent many equivalent ways
+to fail (the patrol, docs/training.md "Where it fails"); a smooth plan that places every
+visit is what a feedback controller can be fitted to.
+
+Solves are bounded by node counts (deterministic) and a wall-clock guard.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from stlsynth.spec import nnf
+from stlsynth.spec.affine import Affine, MinMax, piecewise
+
+#: The fraction of the control box the plan may use: the bound's inverse (raw controls)
+#: stays finite, and the fitted controller has room to correct.
+_SHRINK = 0.95
+#: The second solve keeps plans whose margin is at least this fraction of the best one.
+_KEEP = 0.8
+#: Branch-and-bound nodes per solve (deterministic), and a wall-clock guard in seconds.
+_NODE_LIMIT = 300
+_TIME_LIMIT = 120.0
+#: The relative error up to which a step counts as affine.
+_AFFINE_TOL = 1e-6
+
+
+@dataclass(frozen=True)
+class LinearModel:
+    """``x[t+1] = A[t] x[t] + B[t] u[t] + c[t]`` with bounded controls ``u``:
+    ``A [H, n, n]``, ``B [H, n, m]``, ``c [H, n]`` (float64 numpy)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    c: np.ndarray
+
+
+@dataclass(frozen=True)
+class MilpResult:
+    """The planner's plan: bounded controls ``u [H, m]``, the states ``x [H+1, n]`` the
+    model predicts, the margin ``r`` of the plan, the first solve's ``r_best`` and the
+    solver's word on each solve (``status``)."""
+
+    u: np.ndarray
+    x: np.ndarray
+    r: float
+    r_best: float
+    status: tuple[str, ...]
+    seconds: float
+
+
+def linear_model(dyn, x0: Tensor, p: dict[str, Tensor], H: int, lo: Tensor, hi: Tensor,
+                 spread: Tensor, gen: torch.Generator) -> LinearModel | None:
+    """The affine model of ``dyn`` at every step ``k < H`` (parameters ``p {name: [1]}``),
+    or None where it is not affine: finite differences of unit steps from ``x0 [n]`` and the
+    control box's middle (``lo, hi [m]``), checked at 8 random points per step (states
+    ``x0 + spread * N(0, 1)``, ``spread [n]``; controls uniform in the box) to a relative
+    ``1e-6``."""
+    n, m = x0.shape[-1], lo.shape[-1]
+    dt = torch.float64
+    x0, lo, hi, spread = x0.to(dt), lo.to(dt), hi.to(dt), spread.to(dt)
+    mid = 0.5 * (lo + hi)
+    eye = torch.eye(n + m, dtype=dt)
+    A, B, c = np.zeros((H, n, n)), np.zeros((H, n, m)), np.zeros((H, n))
+    for k in range(H):
+        rx = x0 + spread * torch.randn((8, n), generator=gen, dtype=dt)
+        ru = lo + (hi - lo) * torch.rand((8, m), generator=gen, dtype=dt)
+        base = torch.cat([x0, mid])
+        z = torch.cat([base.unsqueeze(0), base + eye, torch.cat([rx, ru], 1)])
+        N = z.shape[0]
+        pk = {name: v.reshape(-1)[:1].to(dt).expand(N).contiguous() for name, v in p.items()}
+        try:
+            with torch.no_grad():
+                f = dyn.step(z[:, :n].contiguous(), z[:, n:].contiguous(), pk, k).to(dt)
+        except Exception:  # a plugin that cannot take float64 or this batch: no plan
+            return None
+        if not torch.isfinite(f).all():
+            return None
+        J = (f[1:1 + n + m] - f[0]).T  # [n, n+m]
+        off = f[0] - J @ base
+        pred = z[1 + n + m:] @ J.T + off
+        err = (pred - f[1 + n + m:]).abs()
+        if bool((err > _AFFINE_TOL * (1 + f[1 + n + m:].abs())).any()):
+            return None
+        A[k], B[k], c[k] = J[:, :n].numpy(), J[:, n:].numpy(), off.numpy()
+    return LinearModel(A, B, c)
+
+
+class _Unsupported(Exception):
+    pass
+
+
+def _range(a: Affine, box_lo: np.ndarray, box_hi: np.ndarray) -> tuple[float, float]:
+    """The least and greatest value of ``a`` over the box ``[box_lo, box_hi] [n]``."""
+    lo = hi = a.const
+    for i, c in enumerate(a.coef):
+        if c:
+            ends = (c * box_lo[i], c * box_hi[i])
+            lo, hi = lo + min(ends), hi + max(ends)
+    return lo, hi
+
+
+def _upper(nd: nnf.Node, problem: nnf.Problem, box_lo: np.ndarray, box_hi: np.ndarray
+           ) -> float:
+    """An upper bound of the robustness of ``nd`` over trajectories in the box (interval
+    propagation: a conjunction's is the least of its operands', a disjunction's the
+    greatest); inf where a predicate is not piecewise affine."""
+    def pw_upper(p) -> float:
+        if isinstance(p, Affine):
+            return _range(p, box_lo, box_hi)[1]
+        vals = [pw_upper(q) for q in p.args]
+        return min(vals) if p.op == "min" else max(vals)
+
+    if isinstance(nd, nnf.Atom):
+        p = piecewise(nd.expr, problem.states, problem.consts)
+        return math.inf if p is None else pw_upper(p)
+    if isinstance(nd, nnf.Const):
+        return nd.value
+    kids = [_upper(c, problem, box_lo, box_hi) for c in nnf.children(nd)]
+    if isinstance(nd, nnf.And | nnf.Always):
+        return min(kids)
+    if isinstance(nd, nnf.Until):  # min(right, left prefix) at best: right's bound
+        return kids[1] if nd.a == 0 else min(kids)
+    return max(kids)
+
+
+class _Program:
+    """Variables (bounds, integrality) and sparse rows of one mixed-integer program."""
+
+    def __init__(self):
+        self.lb: list[float] = []
+        self.ub: list[float] = []
+        self.integer: list[int] = []
+        self.rows: list[int] = []
+        self.cols: list[int] = []
+        self.vals: list[float] = []
+        self.row_lb: list[float] = []
+        self.row_ub: list[float] = []
+
+    def var(self, lb: float, ub: float, integer: bool = False) -> int:
+        self.lb.append(lb)
+        self.ub.append(ub)
+        self.integer.append(1 if integer else 0)
+        return len(self.lb) - 1
+
+    def row(self, terms: dict[int, float], lb: float, ub: float) -> None:
+        r = len(self.row_lb)
+        for j, v in terms.items():
+            if v:
+                self.rows.append(r)
+                self.cols.append(j)
+                self.vals.append(v)
+        self.row_lb.append(lb)
+        self.row_ub.append(ub)
+
+    def solve(self, objective: np.ndarray, time_limit: float):
+        from scipy.optimize import Bounds, LinearConstraint, milp
+        from scipy.sparse import csr_array
+
+        A = csr_array((self.vals, (self.rows, self.cols)),
+                      shape=(len(self.row_lb), len(self.lb)))
+        return milp(objective, integrality=np.array(self.integer),
+                    bounds=Bounds(np.array(self.lb), np.array(self.ub)),
+                    constraints=LinearConstraint(A, np.array(self.row_lb),
+                                                 np.array(self.row_ub)),
+                    options={"node_limit": _NODE_LIMIT, "time_limit": time_limit,
+                             "disp": False})
+
+
+#: A Boolean value of the encoding: a variable's index, or a constant.
+_Value = int | bool
+
+
+class _Encoder:
+    """The formula's satisfaction with margin ``r`` over the state variables ``X[t][i]``."""
+
+    def __init__(self, prog: _Program, problem: nnf.Problem, X: list[list[int]], r: int,
+                 box_lo: np.ndarray, box_hi: np.ndarray, r_hi: float):
+        self.prog, self.problem, self.X, self.r = prog, problem, X, r
+        self.box_lo, self.box_hi, self.r_hi = box_lo, box_hi, r_hi
+        self.memo: dict[tuple[int, int], _Value] = {}
+        self.keep: list[object] = []  # keeps memoised nodes alive (ids stay unique)
+
+    def all_(self, vals: list[_Value]) -> _Value:
+        if any(v is False for v in vals):
+            return False
+        vals = [v for v in vals if v is not True]
+        if not vals:
+            return True
+        if len(vals) == 1:
+            return vals[0]
+        y = self.prog.var(0.0, 1.0)
+        for v in vals:
+            self.prog.row({y: 1.0, v: -1.0}, -math.inf, 0.0)
+        return y
+
+    def any_(self, vals: list[_Value]) -> _Value:
+        if any(v is True for v in vals):
+            return True
+        vals = [v for v in vals if v is not False]
+        if not vals:
+            return False
+        if len(vals) == 1:
+            return vals[0]
+        y = self.prog.var(0.0, 1.0)
+        terms = {y: 1.0}
+        for v in vals:
+            terms[v] = terms.get(v, 0.0) - 1.0
+        self.prog.row(terms, -math.inf, 0.0)
+        return y
+
+    def leaves(self, group: list[Affine], t: int) -> _Value:
+        """One binary ``z`` with ``a(x_t) >= r`` for every ``a`` of ``group`` when
+        ``z = 1`` (a box is one binary, not four)."""
+        z = self.prog.var(0.0, 1.0, integer=True)
+        for a in group:
+            coef = np.array(a.coef)
+            used = np.nonzero(coef)[0]
+            low = _range(a, self.box_lo, self.box_hi)[0]
+            if not math.isfinite(low):
+                raise _Unsupported
+            M = self.r_hi - low + 1.0
+            terms = {self.X[t][i]: float(coef[i]) for i in used}
+            terms[self.r] = -1.0
+            terms[z] = -M
+            self.prog.row(terms, -a.const - M, math.inf)
+        return z
+
+    def pw(self, p, t: int) -> _Value:
+        if isinstance(p, Affine):
+            return self.leaves([p], t)
+        if p.op == "min" and all(isinstance(a, Affine) for a in p.args):
+            return self.leaves(list(p.args), t)
+        vals = [self.pw(a, t) for a in p.args]
+        return self.all_(vals) if p.op == "min" else self.any_(vals)
+
+    def conjunction(self, nd: nnf.And, t: int) -> _Value:
+        """An :class:`nnf.And` of predicates whose pieces are all affine leaves under
+        ``min`` is one group (:meth:`leaves`); any other is a conjunction of values."""
+        group: list[Affine] = []
+        for a in nd.args:
+            p = (piecewise(a.expr, self.problem.states, self.problem.consts)
+                 if isinstance(a, nnf.Atom) else None)
+            if isinstance(p, MinMax) and p.op == "min" and all(
+                    isinstance(q, Affine) for q in p.args):
+                group.extend(p.args)
+            elif isinstance(p, Affine):
+                group.append(p)
+            else:
+                return self.all_([self.node(a, t) for a in nd.args])
+        return self.leaves(group, t)
+
+    def node(self, nd: nnf.Node, t: int) -> _Value:
+        key = (id(nd), t)
+        if key not in self.memo:
+            self.keep.append(nd)
+            self.memo[key] = self._node(nd, t)
+        return self.memo[key]
+
+    def _node(self, nd: nnf.Node, t: int) -> _Value:
+        if t >= len(self.X):
+            raise _Unsupported
+        if isinstance(nd, nnf.Atom):
+            p = piecewise(nd.expr, self.problem.states, self.problem.consts)
+            if p is None:
+                raise _Unsupported
+            return self.pw(p, t)
+        if isinstance(nd, nnf.Const):
+            return nd.value > 0
+        if isinstance(nd, nnf.And):
+            return self.conjunction(nd, t)
+        if isinstance(nd, nnf.Or):
+            return self.any_([self.node(a, t) for a in nd.args])
+        if isinstance(nd, nnf.Always):
+            return self.all_([self.node(nd.arg, t + k) for k in range(nd.a, nd.b + 1)])
+        if isinstance(nd, nnf.Eventually):
+            return self.any_([self.node(nd.arg, t + k) for k in range(nd.a, nd.b + 1)])
+        if isinstance(nd, nnf.Until):
+            # max_k min(right[t+k], left[t+j] for j < k): the prefix is built once per t.
+            prefix: _Value = True
+            out = []
+            for k in range(nd.b + 1):
+                if k >= nd.a:
+                    out.append(self.all_([self.node(nd.right, t + k), prefix]))
+                prefix = self.all_([prefix, self.node(nd.left, t + k)])
+            return self.any_(out)
+        if isinstance(nd, nnf.Release):
+            prefix = False
+            out = []
+            for k in range(nd.b + 1):
+                if k >= nd.a:
+                    out.append(self.any_([self.node(nd.right, t + k), prefix]))
+                prefix = self.any_([prefix, self.node(nd.left, t + k)])
+            return self.all_(out)
+        raise _Unsupported
+
+
+def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarray,
+         hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray) -> MilpResult | None:
+    """The plan from ``x0 [n]`` under ``model`` with bounded controls in ``[lo, hi] [m]``
+    shrunk by ``_SHRINK`` about their middle, states of the predicates kept in
+    ``[box_lo, box_hi] [n]`` (inf where free); None when the formula is not encodable or no
+    plan is found."""
+    t0 = time.perf_counter()
+    H, n, m = model.B.shape
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * _SHRINK
+    prog = _Program()
+    X = [[prog.var(float(x0[i]), float(x0[i])) for i in range(n)]]
+    for _ in range(H):
+        X.append([prog.var(float(box_lo[i]), float(box_hi[i])) for i in range(n)])
+    U = [[prog.var(float(mid[j] - half[j]), float(mid[j] + half[j])) for j in range(m)]
+         for _ in range(H)]
+    for t in range(H):
+        for i in range(n):
+            terms = {X[t + 1][i]: 1.0}
+            for a in range(n):
+                terms[X[t][a]] = terms.get(X[t][a], 0.0) - float(model.A[t, i, a])
+            for j in range(m):
+                terms[U[t][j]] = -float(model.B[t, i, j])
+            prog.row(terms, float(model.c[t, i]), float(model.c[t, i]))
+    D = []  # |u[t+1] - u[t]| in half ranges
+    for t in range(H - 1):
+        D.append([])
+        for j in range(m):
+            d = prog.var(0.0, math.inf)
+            w = 1.0 / max(half[j], 1e-12)
+            prog.row({d: 1.0, U[t + 1][j]: -w, U[t][j]: w}, 0.0, math.inf)
+            prog.row({d: 1.0, U[t + 1][j]: w, U[t][j]: -w}, 0.0, math.inf)
+            D[-1].append(d)
+    finite = np.isfinite(box_lo) & np.isfinite(box_hi)
+    r_hi = float(np.max(np.where(finite, box_hi - box_lo, 0.0), initial=1.0))
+    r = prog.var(-r_hi, min(r_hi, _upper(problem.node, problem, box_lo, box_hi)))
+    enc = _Encoder(prog, problem, X, r, box_lo, box_hi, r_hi)
+    try:
+        top = enc.node(problem.node, 0)
+    except _Unsupported:
+        return None
+    if top is False:
+        return None
+    if top is not True:
+        prog.lb[top] = 1.0
+    nv = len(prog.lb)
+    tv = np.zeros(nv)
+    for row in D:
+        for d in row:
+            tv[d] = 1.0
+    statuses = []
+    # 1. the greatest margin (total variation only breaks ties)
+    c1 = -np.eye(nv)[r] + 1e-4 * tv / max(1, len(D) * m)
+    res = prog.solve(c1, _TIME_LIMIT)
+    statuses.append(f"{res.message} {time.perf_counter() - t0:.1f}s")
+    if res.x is None:
+        return None
+    r_best = float(res.x[r])
+    best = res.x
+    # 2. the smoothest plan with at least _KEEP of that margin
+    keep = _KEEP * r_best if r_best > 0 else r_best - 0.05 * r_hi
+    prog.lb[r] = keep
+    left = max(1.0, _TIME_LIMIT - (time.perf_counter() - t0))
+    res2 = prog.solve(tv, left)
+    statuses.append(f"{res2.message} {time.perf_counter() - t0:.1f}s")
+    if res2.x is not None:
+        best = res2.x
+    x = np.array([[best[v] for v in row] for row in X])
+    u = np.array([[best[v] for v in row] for row in U])
+    return MilpResult(u, x, float(best[r]), r_best, tuple(statuses),
+                      time.perf_counter() - t0)
+
+
+def invert_bound(dyn, u: Tensor, steps: int = 200) -> Tensor | None:
+    """Raw controls ``[H, m]`` whose bound is ``u [H, m]`` (L-BFGS from 0), or None when
+    the bound does not reach ``u`` to 1e-5 of its scale."""
+    raw = torch.zeros_like(u, dtype=torch.float64, requires_grad=True)
+    target = u.to(torch.float64)
+    opt = torch.optim.LBFGS([raw], lr=1.0, max_iter=steps, tolerance_grad=1e-14,
+                            tolerance_change=1e-16, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = ((dyn.bound(raw) - target) ** 2).sum()
+        loss.backward()
+        return loss
+
+    with torch.enable_grad():
+        opt.step(closure)
+    with torch.no_grad():
+        err = (dyn.bound(raw) - target).abs().max()
+        unit = target.abs().max() + 1e-12
+    if not torch.isfinite(raw).all() or float(err) > 1e-5 * float(unit):
+        return None
+    return raw.detach()
