@@ -14,8 +14,7 @@ from stlsynth.dynamics.registry import make as make_dynamics
 from stlsynth.errors import UsageError
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.spec import nnf, spec_from_text
-from stlsynth.train import Problem, make_options
-from stlsynth.train import milp
+from stlsynth.train import Problem, make_options, milp
 from stlsynth.train.plan import _control_box
 
 HEAD = """
