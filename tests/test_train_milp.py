@@ -148,3 +148,13 @@ spec G[0,80] F[0,20] A & G[0,80] F[0,20] B""", filename="p.stl")
     assert float(scale[0]) == pytest.approx(2 * 5.1, rel=1e-3)    # x: hull [-0.1, 5] (sampled)
     assert float(scale[1]) == pytest.approx(2 * 1.1, rel=1e-3)    # y: hull [-0.1, 1]
     assert 1.0 < float(scale[2]) < 10.0                          # vx: no geometry, explored
+    uncapped = Problem(spec, make_options(spec, None, rho=0.05, normalize_cap=0, **FAST))
+    assert float(uncapped.in_scale[0]) > 50.0                    # the explored spread
+    torch.testing.assert_close(uncapped.in_scale[2:], prob.in_scale[2:])
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), True, "2"])
+def test_a_bad_cap_is_named(bad):
+    spec = di_spec(TWO_WAYS)
+    with pytest.raises(UsageError, match="normalize_cap|normalize-cap"):
+        make_options(spec, None, rho=0.05, normalize_cap=bad)

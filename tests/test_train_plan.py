@@ -148,6 +148,7 @@ def test_a_planned_candidate_trains_at_the_smaller_step(warm, rho, factor):
     assert (rec["plan_robustness"] is None) is (factor == 1.0)
     if rec["plan_robustness"]:
         assert rec["plan_robustness"] == [pl.rob for pl in tr.prob.plans()]
+        assert rec["plan_sources"] == [pl.source for pl in tr.prob.plans()]
     assert rec["continued"] in (0, 1)
     assert rec["continued_from_plan"] is (factor != 1.0 and rec["continued"] == 1)
     assert tr.lr_base == (factor if rec["continued"] == 1 else 1.0)
@@ -158,7 +159,8 @@ def test_options_recorded_before_the_warm_start_reproduce_their_run():
 
     old = {"rho": 0.3, "restarts": 4, "betas": [0.95, 0.95]}  # a file from before the option
     assert training_options(old) == {"rho": 0.3, "restarts": 4, "betas": (0.95, 0.95),
-                                     "warm_start": "random"}
+                                     "warm_start": "random", "plan_milp": "off",
+                                     "normalize_cap": 0.0}
     assert training_options({**old, "warm_start": "plan"})["warm_start"] == "plan"
 
 

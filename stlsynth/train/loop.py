@@ -286,12 +286,14 @@ class _Trainer:
     def _multistart_record(self) -> dict:
         """Plain data on the multi-start: the warm start asked for, whether candidates 1..
         began from open-loop plans (and the plans' exact robustness from the initial set's
-        centre), and the candidate that continued (0 is the first, random one)."""
+        centre, and their source: ``search`` or ``milp``), and the candidate that continued
+        (0 is the first, random one)."""
         o, plans = self.prob.opts, self.prob._plans
         start = None if self.cand is None else int(self.cand["start"])
         return {"warm_start": o.warm_start, "starts": o.restarts,
                 "plans_used": bool(self.use_plans),
                 "plan_robustness": None if plans is None else [p.rob for p in plans],
+                "plan_sources": None if plans is None else [p.source for p in plans],
                 "continued": start,
                 "continued_from_plan": bool(self.use_plans and start
                                             and self.prob.has_plan(start))}

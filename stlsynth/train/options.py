@@ -84,6 +84,9 @@ class TrainOptions:
         val_every, val_samples: validation period (iterations) and size during training.
         normalize: train the controller on normalised states (:meth:`~stlsynth.train.
             problem.Problem.controller_views`; default on for ``tail``).
+        normalize_cap: a state's input scale is at most this times the width of the
+            spec's geometry along it (:meth:`~stlsynth.train.problem.Problem.geometry`);
+            0: no cap.
         robustness_first: ``tail``: the performance term weighs only ``first_perf_weight``
             and the multiplier is held until the batch first meets the tail constraint
             (again for each multi-start candidate).
@@ -161,6 +164,7 @@ class TrainOptions:
     val_every: int = 100
     val_samples: int = 2000
     normalize: bool = True
+    normalize_cap: float = 2.0
     robustness_first: bool = True
     first_perf_weight: float = 0.1
     tail_set: str = "hinge"
@@ -281,6 +285,10 @@ def check_options(o: TrainOptions) -> None:
     _choice("tail_set", o.tail_set, TAIL_SETS)
     _choice("warm_start", o.warm_start, WARM_STARTS)
     _choice("plan_milp", o.plan_milp, PLAN_MILP)
+    need(isinstance(o.normalize_cap, int | float) and not isinstance(o.normalize_cap, bool)
+         and math.isfinite(o.normalize_cap) and o.normalize_cap >= 0,
+         f"{arg('normalize_cap')} must be a number >= 0 (0: no cap), got "
+         f"{o.normalize_cap!r}.")
     for name in ("plan_population", "plan_iters"):
         v = getattr(o, name)
         need((v is None and name == "plan_population")
@@ -423,6 +431,8 @@ OPTION_HELP: dict[str, str] = {
                       "the STL branch (the paper).",
     "val_every": "Validate (keep-best) every N iterations.",
     "val_samples": "Validation samples during training.",
+    "normalize_cap": "A state's input scale is at most this times the width of the spec's "
+                     "thresholds and initial set along it (0: no cap).",
     "normalize": "Feed the controller states normalised by the mean and spread they have "
                  "in rollouts of the initial controller (folded into the first layer).",
     "robustness_first": "tail: ignore the performance until the batch meets the tail "

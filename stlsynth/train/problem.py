@@ -26,9 +26,6 @@ from stlsynth.train.options import TrainOptions
 
 #: Seed offset of the scenarios that set the tail method's scales.
 _SCALE_SEED_OFFSET = 3_571
-#: The input scale of a state is at most this times the width of the spec's geometry along
-#: it (:meth:`Problem.geometry`).
-GEOMETRY_CAP = 2.0
 
 
 @dataclass(frozen=True)
@@ -258,7 +255,7 @@ class Problem:
         scale reflects the states the closed loop can reach, not the initial controller's
         (which may barely move, or saturate); a state that does not vary keeps scale 1.
 
-        The scale of a state is at most ``GEOMETRY_CAP`` times the width of the spec's
+        The scale of a state is at most ``normalize_cap`` times the width of the spec's
         geometry along it (:meth:`geometry`): over a long horizon a random walk wanders
         far beyond where the spec looks (an integrator's 100 steps spread x over +-100 when
         the patrol's boxes span 5), and a controller whose first layer sees the workspace
@@ -276,9 +273,11 @@ class Problem:
         ok = torch.isfinite(sd) & (sd > 1e-9 * (shift.abs() + 1))
         scale = torch.where(ok, sd, torch.ones_like(sd))
         shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
-        lo, hi = self.geometry(traj[:, 0].double())
-        cap = GEOMETRY_CAP * (hi - lo)
-        scale = torch.where(torch.isfinite(cap) & (cap > 0), torch.minimum(scale, cap), scale)
+        if self.opts.normalize_cap > 0:
+            lo, hi = self.geometry(traj[:, 0].double())
+            cap = self.opts.normalize_cap * (hi - lo)
+            scale = torch.where(torch.isfinite(cap) & (cap > 0), torch.minimum(scale, cap),
+                                scale)
         return shift.to(self.dtype), scale.to(self.dtype)
 
     def geometry(self, x0: Tensor) -> tuple[Tensor, Tensor]:
