@@ -7,20 +7,22 @@ Two measurements on ``benchmarks/suite/patrol.stl`` (no training), one torch thr
 1. **A good plan's fit against the input scale.** A hand-made plan (acceleration
    ``0.3 cos(2 pi (k + 1/2) / 16)`` in x, none in y: a 16-step oscillation between A and
    B from rest) is cloned by :func:`~stlsynth.train.plan.imitate`, as a planned candidate
-   would be, with the controller's input scale of the positions set to the default (the
-   spread of the 100-step exploration), to smaller values, and with no normalisation.
+   would be, with the controller's input scale of the positions set to the uncapped
+   spread of the 100-step exploration (``normalize_cap 0``), to the default (that spread
+   capped at twice the spec's geometry), to other values, and with no normalisation.
    Each fit's closed loop is rolled out from 256 seeded scenarios.
 2. **The search's plans.** :func:`~stlsynth.train.plan.find_plans` at the default options
    (``--search-steps``): each plan's exact robustness, and how rough its controls are
    (mean absolute change between steps of the bounded control, in units of its half
    range: 0 for a constant control, 2 for one that jumps between its bounds every step),
-   against the hand-made plan's, then each plan's fit.
+   against the hand-made plan's, then each plan's fit; the same for the mixed-integer
+   planner's plan (:func:`~stlsynth.train.plan.milp_plan`).
 3. With ``--train both`` (or ``plan``): a default training (about 16 minutes here) whose
    plan search is replaced by three hand-made oscillations (periods 16, 14 and 18 steps)
    and, with ``both``, whose input scale of x and y is the workspace's (2.5 and 0.5, the
    half ranges of the spec's boxes) instead of the exploration's: what training would do
-   with a planner that delivered such plans. Prints the validation over 1e4 fresh
-   scenarios.
+   with a planner that delivered such plans; ``plan`` keeps the uncapped exploration
+   scale (``normalize_cap 0``). Prints the validation over 1e4 fresh scenarios.
 """
 
 from __future__ import annotations
@@ -44,11 +46,13 @@ from stlsynth.train import plan as P
 SPEC = Path(__file__).parent / "suite" / "patrol.stl"
 
 
-def problem(seed: int, normalize: bool = True) -> Problem:
-    """The patrol training problem at the suite's defaults (rho 0.05)."""
+def problem(seed: int, normalize: bool = True, cap: float | None = None) -> Problem:
+    """The patrol training problem at the suite's defaults (rho 0.05); ``cap``: the
+    ``normalize_cap`` option (None: its default)."""
     spec = load_spec(SPEC)
+    extra = {} if cap is None else {"normalize_cap": cap}
     return Problem(spec, make_options(spec, None, rho=0.05, seed=seed, certify_samples=0,
-                                      validation_samples=2000, normalize=normalize))
+                                      validation_samples=2000, normalize=normalize, **extra))
 
 
 def sine_plan(prob: Problem, period: int = 16) -> P.Plan:
@@ -133,15 +137,18 @@ def main() -> None:
         table.add_column(col, justify="right")
     base = problem(args.seed)
     plan = sine_plan(base)
-    default_scale = base.in_scale.clone()
-    for label, scale in (("default", None), ("12", 12.0), ("2", 2.0), ("no normalisation", 0)):
-        prob = problem(args.seed, normalize=scale != 0)
+    explored = problem(args.seed, cap=0).in_scale.clone()
+    capped = base.in_scale
+    rows = (("uncapped", None, 0.0), ("default", None, None), ("12", 12.0, 0.0),
+            ("2", 2.0, 0.0), ("no normalisation", 0, None))
+    for label, scale, cap in rows:
+        prob = problem(args.seed, normalize=scale != 0, cap=cap)
         if scale:
-            prob.in_scale = torch.cat([torch.full((2,), scale), default_scale[2:]])
+            prob.in_scale = torch.cat([torch.full((2,), scale), explored[2:]])
         t = time.perf_counter()
         sat, mean = fit(prob, plan)
-        shown = f"default ({default_scale[0]:.1f}, {default_scale[1]:.1f})" if scale is None \
-            else label
+        shown = {"uncapped": f"uncapped ({explored[0]:.1f}, {explored[1]:.1f})",
+                 "default": f"default ({capped[0]:.1f}, {capped[1]:.1f})"}.get(label, label)
         table.add_row(shown, f"{100 * sat:.1f}%", f"{mean:.3f}", f"{time.perf_counter() - t:.0f}")
     console.print(f"hand-made plan: robustness {plan.rob:.3f} from the centre, roughness "
                   f"{roughness(base, plan.raw):.3f}")
@@ -154,9 +161,14 @@ def main() -> None:
                         f"{time.perf_counter() - t:.0f} s)")
     for col in ("plan", "robustness", "roughness", "fit satisfied", "fit mean robustness"):
         table.add_column(col, justify="right")
-    for i, pl in enumerate(plans):
+    t = time.perf_counter()
+    best = P.milp_plan(base)
+    named = [(str(i), pl) for i, pl in enumerate(plans)]
+    if best is not None:
+        named.append((f"milp ({time.perf_counter() - t:.0f} s)", best))
+    for name, pl in named:
         sat, mean = fit(base, pl)
-        table.add_row(str(i), f"{pl.rob:.3f}", f"{roughness(base, pl.raw):.3f}",
+        table.add_row(name, f"{pl.rob:.3f}", f"{roughness(base, pl.raw):.3f}",
                       f"{100 * sat:.1f}%", f"{mean:.3f}")
     console.print(table)
 
@@ -164,8 +176,9 @@ def main() -> None:
         from stlsynth.train import train
 
         t = time.perf_counter()
+        cap = {} if args.train == "both" else {"normalize_cap": 0.0}
         with given_plans(args.train == "both"):
-            res = train(load_spec(SPEC), rho=0.05, seed=args.seed)
+            res = train(load_spec(SPEC), rho=0.05, seed=args.seed, **cap)
         m = res.metrics
         console.print(f"3. training from hand-made plans ({args.train}), seed {args.seed}: "
                       f"{100 * m['satisfied']:.2f}% of {m.get('n', 10_000):,} satisfied, "
