@@ -14,7 +14,7 @@ The formula then holds with margin ``r`` under the binaries that are 1, so the l
 greatest margin ``r*``, then the least total variation of the controls among plans whose
 margin is at least ``_KEEP`` of it. The gradient search of :mod:`stlsynth.train.plan`
 returns bang-bang sequences where a long horizon leaves the ascent many equivalent ways
-to fail (the patrol, docs/training.md "Where it fails"); a smooth plan that places every
+to fail (the patrol, docs/training.md "Where it failed"); a smooth plan that places every
 visit is what a feedback controller can be fitted to.
 
 Solves are bounded by node counts (deterministic) and a wall-clock guard.

@@ -259,7 +259,7 @@ class Problem:
         geometry along it (:meth:`geometry`): over a long horizon a random walk wanders
         far beyond where the spec looks (an integrator's 100 steps spread x over +-100 when
         the patrol's boxes span 5), and a controller whose first layer sees the workspace
-        as a speck cannot tell its boxes apart (docs/training.md, "Where it fails")."""
+        as a speck cannot tell its boxes apart (docs/training.md, "Where it failed")."""
         n = max(self.opts.batch, 256)
         seed = self.opts.seed + _SCALE_SEED_OFFSET
         x0, p = sample_scenarios(self.spec, self.dynamics, 0, n, seed=seed, dtype=self.dtype,
