@@ -38,9 +38,14 @@ from stlsynth.spec.affine import Affine, MinMax, piecewise
 _SHRINK = 0.95
 #: The second solve keeps plans whose margin is at least this fraction of the best one.
 _KEEP = 0.8
-#: Branch-and-bound nodes per solve (deterministic), and a wall-clock guard in seconds.
-_NODE_LIMIT = 300
-_TIME_LIMIT = 120.0
+#: Branch-and-bound nodes of the first solve (the greatest margin) and of the second (the
+#: smoothest plan near it): deterministic limits. With 300 for the first, di_two_goals'
+#: margin stays at -0.76 (3000: 0.5, the optimum; benchmarks/milp_plans.py).
+_NODES_BEST = 3_000
+_NODES_SMOOTH = 300
+#: A wall-clock guard in seconds over both solves (only a pathological problem reaches it;
+#: then the plan depends on the machine's speed).
+_TIME_LIMIT = 300.0
 #: The relative error up to which a step counts as affine.
 _AFFINE_TOL = 1e-6
 
@@ -173,7 +178,7 @@ class _Program:
         self.row_lb.append(lb)
         self.row_ub.append(ub)
 
-    def solve(self, objective: np.ndarray, time_limit: float):
+    def solve(self, objective: np.ndarray, nodes: int, time_limit: float):
         from scipy.optimize import Bounds, LinearConstraint, milp
         from scipy.sparse import csr_array
 
@@ -183,7 +188,7 @@ class _Program:
                     bounds=Bounds(np.array(self.lb), np.array(self.ub)),
                     constraints=LinearConstraint(A, np.array(self.row_lb),
                                                  np.array(self.row_ub)),
-                    options={"node_limit": _NODE_LIMIT, "time_limit": time_limit,
+                    options={"node_limit": nodes, "time_limit": time_limit,
                              "disp": False})
 
 
@@ -367,7 +372,7 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
     statuses = []
     # 1. the greatest margin (total variation only breaks ties)
     c1 = -np.eye(nv)[r] + 1e-4 * tv / max(1, len(D) * m)
-    res = prog.solve(c1, _TIME_LIMIT)
+    res = prog.solve(c1, _NODES_BEST, _TIME_LIMIT)
     statuses.append(f"{res.message} {time.perf_counter() - t0:.1f}s")
     if res.x is None:
         return None
@@ -377,7 +382,7 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
     keep = _KEEP * r_best if r_best > 0 else r_best - 0.05 * r_hi
     prog.lb[r] = keep
     left = max(1.0, _TIME_LIMIT - (time.perf_counter() - t0))
-    res2 = prog.solve(tv, left)
+    res2 = prog.solve(tv, _NODES_SMOOTH, left)
     statuses.append(f"{res2.message} {time.perf_counter() - t0:.1f}s")
     if res2.x is not None:
         best = res2.x
