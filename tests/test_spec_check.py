@@ -470,3 +470,17 @@ def test_absurd_horizon_is_refused_quickly():
     msg = check_error("signals x\nhorizon 100000000\nspec F[0,100000000] x > 0\n")
     assert msg.startswith("t.stl:2:1: A horizon of 100000000 steps is more than stlsynth "
                           "handles (at most 1,000,000")
+
+
+def test_a_spec_with_declaration_errors_does_not_import_its_plugin(tmp_path):
+    marker = tmp_path / "imported"
+    (tmp_path / "plant.py").write_text(f"open({str(marker)!r}, 'w').close()\n" + PLUGIN)
+    text = ("dynamics plant.py:Plant\nhorizon 3\nhorizon 4\ninit p in [0, 1], v = 0\n"
+            "reward p\nspec F[0,3] p > 1\n")
+    message = check_error(text, tmp_path)
+    assert 'Duplicate "horizon" declaration' in message
+    assert 'The plugin "plant.py:Plant" was not imported because of the errors above' in message
+    assert not marker.exists()
+    # fixed, the same spec imports it
+    spec = spec_from_text(text.replace("horizon 4\n", ""), "t.stl", tmp_path)
+    assert spec.states == ("p", "v") and marker.exists()

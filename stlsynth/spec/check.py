@@ -504,16 +504,24 @@ class _Checker:
         return formula
 
     def _states(self, dyn, sig) -> None:
+        earlier = bool(self.diags)  # errors in the declarations themselves (duplicates, depth)
         if dyn is not None and sig is not None:
             later = max(dyn, sig, key=lambda d: (d.pos.line, d.pos.column) if d.pos else (0, 0))
             self.err(later.pos, 'A spec declares either "dynamics" (a control problem) or '
                                 '"signals" (monitoring recorded traces), not both. Remove one.')
         if dyn is not None:
-            from stlsynth.dynamics.registry import UntrustedPluginError, lookup
+            from stlsynth.dynamics.registry import UntrustedPluginError, is_installed, lookup
 
             # A plugin named by the caller replaces the spec's (and may be code: they named it).
             name, base = ((self.dynamics_override, None) if self.dynamics_override is not None
                           else (dyn.name, self.base_dir))
+            if earlier and self.dynamics_override is None and not is_installed(name):
+                # A spec with errors in its declarations (a duplicate line, a declaration
+                # too deep) does not get to run code: the plugin waits until they are fixed.
+                self.err(dyn.pos, f'The plugin "{name}" was not imported because of the '
+                                  "errors above; fix them and check again.")
+                self.states_known = False
+                return
             try:
                 cls = lookup(name, base, allow_code=self.allow_code
                              or self.dynamics_override is not None)
