@@ -371,7 +371,8 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
             tv[d] = 1.0
     statuses = []
     # 1. the greatest margin (total variation only breaks ties)
-    c1 = -np.eye(nv)[r] + 1e-4 * tv / max(1, len(D) * m)
+    c1 = 1e-4 * tv / max(1, len(D) * m)
+    c1[r] -= 1.0
     res = prog.solve(c1, _NODES_BEST, _TIME_LIMIT)
     statuses.append(f"{res.message} {time.perf_counter() - t0:.1f}s")
     if res.x is None:
