@@ -206,27 +206,32 @@ class _Encoder:
         self.memo: dict[tuple[int, int], _Value] = {}
         self.keep: list[object] = []  # keeps memoised nodes alive (ids stay unique)
 
+    @staticmethod
+    def _fold(vals: list[_Value], absorbing: bool) -> _Value | list[int]:
+        """``absorbing`` if any operand is that constant, the lone operand, else the
+        variables left once the other constant is dropped (at least two)."""
+        if any(v is absorbing for v in vals):
+            return absorbing
+        rest = [v for v in vals if v is not (not absorbing)]
+        if not rest:
+            return not absorbing
+        return rest[0] if len(rest) == 1 else rest
+
     def all_(self, vals: list[_Value]) -> _Value:
-        if any(v is False for v in vals):
-            return False
-        vals = [v for v in vals if v is not True]
-        if not vals:
-            return True
-        if len(vals) == 1:
-            return vals[0]
+        """A value at most each of ``vals`` (a conjunction)."""
+        vals = self._fold(vals, False)
+        if not isinstance(vals, list):
+            return vals
         y = self.prog.var(0.0, 1.0)
         for v in vals:
             self.prog.row({y: 1.0, v: -1.0}, -math.inf, 0.0)
         return y
 
     def any_(self, vals: list[_Value]) -> _Value:
-        if any(v is True for v in vals):
-            return True
-        vals = [v for v in vals if v is not False]
-        if not vals:
-            return False
-        if len(vals) == 1:
-            return vals[0]
+        """A value at most the sum of ``vals`` (a disjunction)."""
+        vals = self._fold(vals, True)
+        if not isinstance(vals, list):
+            return vals
         y = self.prog.var(0.0, 1.0)
         terms = {y: 1.0}
         for v in vals:
@@ -258,6 +263,19 @@ class _Encoder:
             return self.leaves(list(p.args), t)
         vals = [self.pw(a, t) for a in p.args]
         return self.all_(vals) if p.op == "min" else self.any_(vals)
+
+    def _until(self, nd: nnf.Until | nnf.Release, t: int) -> _Value:
+        """Until: ``max_k min(right[t+k], left[t+j] for j < k)``; release: the dual. The
+        prefix over ``left`` is built once per ``t``."""
+        inner, outer = ((self.all_, self.any_) if isinstance(nd, nnf.Until)
+                        else (self.any_, self.all_))
+        prefix: _Value = isinstance(nd, nnf.Until)  # the empty prefix: true / false
+        out = []
+        for k in range(nd.b + 1):
+            if k >= nd.a:
+                out.append(inner([self.node(nd.right, t + k), prefix]))
+            prefix = inner([prefix, self.node(nd.left, t + k)])
+        return outer(out)
 
     def conjunction(self, nd: nnf.And, t: int) -> _Value:
         """An :class:`nnf.And` of predicates whose pieces are all affine leaves under
@@ -300,23 +318,8 @@ class _Encoder:
             return self.all_([self.node(nd.arg, t + k) for k in range(nd.a, nd.b + 1)])
         if isinstance(nd, nnf.Eventually):
             return self.any_([self.node(nd.arg, t + k) for k in range(nd.a, nd.b + 1)])
-        if isinstance(nd, nnf.Until):
-            # max_k min(right[t+k], left[t+j] for j < k): the prefix is built once per t.
-            prefix: _Value = True
-            out = []
-            for k in range(nd.b + 1):
-                if k >= nd.a:
-                    out.append(self.all_([self.node(nd.right, t + k), prefix]))
-                prefix = self.all_([prefix, self.node(nd.left, t + k)])
-            return self.any_(out)
-        if isinstance(nd, nnf.Release):
-            prefix = False
-            out = []
-            for k in range(nd.b + 1):
-                if k >= nd.a:
-                    out.append(self.any_([self.node(nd.right, t + k), prefix]))
-                prefix = self.any_([prefix, self.node(nd.left, t + k)])
-            return self.all_(out)
+        if isinstance(nd, nnf.Until | nnf.Release):
+            return self._until(nd, t)
         raise _Unsupported
 
 
