@@ -28,13 +28,6 @@ from stlsynth.train import Problem, make_options, milp
 from stlsynth.train import plan as P
 
 
-def roughness(prob: Problem, raw: torch.Tensor) -> float:
-    """Mean ``|u[k+1] - u[k]|`` of the bounded controls of ``raw [H, m]``, in half ranges."""
-    lo, hi = P._control_box(prob.dynamics, raw)
-    u = prob.dynamics.bound(raw) / (0.5 * (hi - lo))
-    return float((u[1:] - u[:-1]).abs().mean())
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--problems", default=",".join(suite.PROBLEMS))
@@ -69,7 +62,7 @@ def main() -> None:
             row += ["n/a", "-", "-", "-"]
         else:
             row += [f"{t_milp:.1f}", f"{res.r_best:.3f}", f"{best.rob:.3f}",
-                    f"{roughness(prob, best.raw):.3f}"]
+                    f"{P.roughness(prob.dynamics, best.raw):.3f}"]
         if args.no_search:
             row += ["-", "-", "-"]
         else:
@@ -78,7 +71,7 @@ def main() -> None:
                                  iters=prob.opts.plan_iters)
             t_search = time.perf_counter() - t
             row += [f"{t_search:.1f}", f"{plans[0].rob:.3f}" if plans else "-",
-                    f"{roughness(prob, plans[0].raw):.3f}" if plans else "-"]
+                    f"{P.roughness(prob.dynamics, plans[0].raw):.3f}" if plans else "-"]
         table.add_row(*row)
         Console().print(f"{name}: done", style="dim")
     Console().print(table)

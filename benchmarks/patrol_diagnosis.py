@@ -101,13 +101,6 @@ def centre_robustness(prob: Problem, raw: torch.Tensor) -> float:
     return float(prob.rob_fn(traj))
 
 
-def roughness(prob: Problem, raw: torch.Tensor) -> float:
-    """Mean ``|u[k+1] - u[k]|`` of the bounded controls of ``raw [H, m]``, in half ranges."""
-    lo, hi = P._control_box(prob.dynamics, raw)
-    u = prob.dynamics.bound(raw) / (0.5 * (hi - lo))
-    return float((u[1:] - u[:-1]).abs().mean())
-
-
 def fit(prob: Problem, plan: P.Plan) -> tuple[float, float]:
     """Satisfied fraction and mean exact robustness of ``plan``'s fit in closed loop."""
     theta, _ = prob.initial_flat(1)
@@ -151,7 +144,7 @@ def main() -> None:
                  "default": f"default ({capped[0]:.1f}, {capped[1]:.1f})"}.get(label, label)
         table.add_row(shown, f"{100 * sat:.1f}%", f"{mean:.3f}", f"{time.perf_counter() - t:.0f}")
     console.print(f"hand-made plan: robustness {plan.rob:.3f} from the centre, roughness "
-                  f"{roughness(base, plan.raw):.3f}")
+                  f"{P.roughness(base.dynamics, plan.raw):.3f}")
     console.print(table)
 
     t = time.perf_counter()
@@ -168,7 +161,7 @@ def main() -> None:
         named.append((f"milp ({time.perf_counter() - t:.0f} s)", best))
     for name, pl in named:
         sat, mean = fit(base, pl)
-        table.add_row(name, f"{pl.rob:.3f}", f"{roughness(base, pl.raw):.3f}",
+        table.add_row(name, f"{pl.rob:.3f}", f"{P.roughness(base.dynamics, pl.raw):.3f}",
                       f"{100 * sat:.1f}%", f"{mean:.3f}")
     console.print(table)
 

@@ -158,3 +158,12 @@ def test_a_bad_cap_is_named(bad):
     spec = di_spec(TWO_WAYS)
     with pytest.raises(UsageError, match="normalize_cap|normalize-cap"):
         make_options(spec, None, rho=0.05, normalize_cap=bad)
+
+
+def test_roughness_is_in_half_ranges_of_the_bound():
+    from stlsynth.train.plan import roughness
+
+    dyn = make_dynamics("double_integrator")
+    assert roughness(dyn, torch.full((10, 2), 0.3)) == 0.0
+    flip = torch.tensor([[30.0, -30.0], [-30.0, 30.0]]).repeat(5, 1)  # saturated, alternating
+    assert roughness(dyn, flip) == pytest.approx(2.0, abs=1e-6)

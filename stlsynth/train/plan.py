@@ -212,6 +212,15 @@ def _control_box(dyn, raw: Tensor) -> tuple[Tensor, Tensor]:
     return ends.amin(0), ends.amax(0)
 
 
+def roughness(dyn, raw: Tensor) -> float:
+    """Mean ``|u[k+1] - u[k]|`` of the bounded controls of ``raw [H, m]``, in half ranges
+    of the bound's box: 0 for a constant control, 2 for one jumping between its bounds at
+    every step (how hard a plan is for a feedback controller to follow)."""
+    lo, hi = _control_box(dyn, raw)
+    u = dyn.bound(raw) / (0.5 * (hi - lo))
+    return float((u[1:] - u[:-1]).abs().mean())
+
+
 def _lqr_gains(dyn, raw: Tensor, ref: Tensor, p: dict[str, Tensor], scale: Tensor
                ) -> Tensor:
     """Time-varying LQR gains ``K [H, m, n]`` along the plan ``raw [H, m]`` with its

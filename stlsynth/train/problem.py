@@ -188,7 +188,8 @@ class Problem:
 
     def plans(self) -> list:
         """The open-loop plans of the ``plan`` warm start, one per multi-start candidate
-        after the first (found once, :func:`~stlsynth.train.plan.find_plans`)."""
+        after the first (found once, :func:`~stlsynth.train.plan.find_plans`; with
+        ``plan_milp``, :func:`~stlsynth.train.plan.milp_plan`'s may lead)."""
         if self._plans is None:
             from stlsynth.train.plan import find_plans, milp_plan
 
