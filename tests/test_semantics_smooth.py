@@ -515,3 +515,50 @@ def test_every_dispatch_is_exhaustive():
     slot = layout.ParamSlot("x", "temperature", (), None, "a", ())
     with pytest.raises(TypeError, match="temperature"):
         SmoothCBF._initial(slot, None, 1.0, torch.Generator(), 5.0)
+
+
+@pytest.mark.parametrize("form", sorted(WEIGHT_FORMS))
+@pytest.mark.parametrize("batched", [False, True])
+def test_operands_first_reductions_equal_operands_last(form, batched):
+    """The and/or nodes reduce over a leading operand dim (faster); every form gives the
+    value of the operands-last layout, shared or per-trajectory parameters alike."""
+    from stlsynth.semantics import smooth
+
+    g = torch.Generator().manual_seed(3)
+    v = torch.randn(5, 7, 4, generator=g, dtype=torch.float64)       # [batch, L, c]
+    beta = (torch.randn(5, 1, 4, generator=g, dtype=torch.float64) if batched
+            else torch.randn(4, generator=g, dtype=torch.float64))
+    k = (torch.rand(5, generator=g, dtype=torch.float64) * 5 if batched
+         else torch.tensor(3.0, dtype=torch.float64))
+    sharp = k if WEIGHT_FORMS[form].sharpness else None
+    last = smooth.disjoin(v, beta, form, sharp)
+    first = smooth.disjoin(v.movedim(-1, 0), beta, form, sharp, dim=0)
+    assert torch.allclose(last, first, atol=1e-12)
+    eta = torch.rand(5, 1, dtype=torch.float64) + 1 if batched else torch.tensor(2.0)
+    eta3 = eta[..., None] if batched else eta
+    assert torch.allclose(smooth.softmin(v, eta3, eta), smooth.softmin(v.movedim(-1, 0), eta,
+                                                                        eta, 0), atol=1e-12)
+
+
+def test_finite_operands_skip_the_guards_with_the_same_value():
+    """``never_infinite``: the static check behind skipping boltzmann's +-inf guards. It
+    accepts polynomials and bounded functions, refuses division, exp, log, negative powers
+    and the constants true / false; and the unguarded value equals the guarded one."""
+    from stlsynth.semantics import smooth
+    from stlsynth.spec.parser import parse_expr
+
+    for text in ("x - 1", "2*x*y + y^2", "abs(x) - min(y, 3)", "sqrt(x^2 + 1) - cos(y)"):
+        assert ast.never_infinite(parse_expr(text)), text
+    for text in ("1/x", "exp(x)", "log(x)", "x^-1", "x^0.5", "tan(x)"):
+        assert not ast.never_infinite(parse_expr(text)), text
+    atom = nnf.Atom(parse_expr("x - 1"))
+    assert smooth.never_infinite(nnf.make_or((atom, nnf.Atom(parse_expr("y")))))
+    assert not smooth.never_infinite(nnf.Or((atom, nnf.TRUE)))
+    assert not smooth.never_infinite(nnf.make_eventually(0, 2, nnf.Atom(parse_expr("1/x"))))
+    g = torch.Generator().manual_seed(4)
+    v = torch.randn(6, 3, 5, generator=g, dtype=torch.float64)
+    beta, k = torch.randn(5, generator=g, dtype=torch.float64), torch.tensor(4.0)
+    assert torch.equal(smooth.boltzmann(v, beta, k, finite=True), smooth.boltzmann(v, beta, k))
+    inf = torch.tensor([[1.0, -math.inf, 2.0]])
+    assert float(smooth.boltzmann(inf, torch.zeros(3), torch.tensor(1.0))) == pytest.approx(
+        (math.e * 1 + math.e ** 2 * 2) / (math.e + math.e ** 2))

@@ -49,6 +49,7 @@ from stlsynth.semantics import nnf
 from stlsynth.semantics.expr import Columns, Window, lower_columns
 from stlsynth.semantics.inputs import check_traj
 from stlsynth.semantics.layout import ParamSlot, param_layout
+from stlsynth.spec import ast
 from stlsynth.spec.model import (
     DEFAULT_WEIGHTS,
     WEIGHT_FORMS,
@@ -241,12 +242,15 @@ def inverse_softplus(k: float) -> float:
     return k + math.log(-math.expm1(-k))
 
 
-def softmin(v: torch.Tensor, eta3: torch.Tensor, eta2: torch.Tensor) -> torch.Tensor:
-    """``-log(sum_i exp(-eta v_i)) / eta`` over the last dim: ``[..., L, k] -> [..., L]``.
+def softmin(v: torch.Tensor, eta3: torch.Tensor, eta2: torch.Tensor, dim: int = -1
+            ) -> torch.Tensor:
+    """``-log(sum_i exp(-eta v_i)) / eta`` over ``dim``: ``[..., L, k] -> [..., L]`` (or,
+    ``dim=0``, operands first: ``[k, ..., L] -> [..., L]``).
 
     ``eta3`` broadcasts against ``v`` and ``eta2`` against the result (the same scalar, or
-    ``[*batch, 1, 1]`` and ``[*batch, 1]`` for per-trajectory eta)."""
-    return -torch.logsumexp(v * -eta3, -1) / eta2
+    ``[*batch, 1, 1]`` and ``[*batch, 1]`` for per-trajectory eta; with ``dim=0`` both are
+    ``eta2``)."""
+    return -torch.logsumexp(v * -eta3, dim) / eta2
 
 
 def weights_of(beta: torch.Tensor, form: str) -> torch.Tensor:
@@ -279,41 +283,69 @@ def _lift(k: torch.Tensor, extra: int) -> torch.Tensor:
 
 
 def boltzmann(v: torch.Tensor, beta: torch.Tensor, k: torch.Tensor,
-              mask: torch.Tensor | None = None) -> torch.Tensor:
-    """``sum_i v_i softmax(beta + k v)_i`` over the last dim: ``[..., L, c] -> [..., L]``.
+              mask: torch.Tensor | None = None, dim: int = -1, finite: bool = False
+              ) -> torch.Tensor:
+    """``sum_i v_i softmax(beta + k v)_i`` over ``dim``: ``[..., L, c] -> [..., L]``.
 
-    ``beta`` broadcasts against ``v`` (``[c]`` or ``[*batch, 1, c]``), ``k`` against the
-    result with one more trailing dim; ``mask`` (bool, broadcasting) drops operands. A
-    convex combination, so never above the maximum; +-inf operands weigh 1 / 0."""
+    ``beta`` broadcasts against ``v`` (``[c]`` or ``[*batch, 1, c]``; operands first:
+    ``[c, 1..]`` or ``[c, *batch, 1]``), ``k`` against the result with the operand dim
+    added; ``mask`` (bool, broadcasting) drops operands. A convex combination, so never
+    above the maximum; +-inf operands weigh 1 / 0. ``finite``: the caller knows no operand
+    is +-inf, so the guards (a clamp and a select, a sixth of a patrol step) are skipped;
+    the value is the same."""
+    if finite and mask is None:
+        p = torch.softmax(beta + k * v, dim)
+        return (p * v).sum(dim)
     logits = beta + (k * v).clamp(-_LOGIT_CLAMP, _LOGIT_CLAMP)
     if mask is not None:
         logits = logits.masked_fill(~mask, -math.inf)
-    p = torch.softmax(logits, -1)
+    p = torch.softmax(logits, dim)
     used = p > 0 if mask is None else (p > 0) & mask
-    return (p * torch.where(used, v, 0)).sum(-1)
+    return (p * torch.where(used, v, 0)).sum(dim)
 
 
 def prior_lse(v: torch.Tensor, beta: torch.Tensor, k: torch.Tensor, k_out: torch.Tensor,
-              mask: torch.Tensor | None = None) -> torch.Tensor:
-    """``log(sum_i softmax(beta)_i exp(k v_i)) / k`` over the last dim (``k`` broadcasting
+              mask: torch.Tensor | None = None, dim: int = -1) -> torch.Tensor:
+    """``log(sum_i softmax(beta)_i exp(k v_i)) / k`` over ``dim`` (``k`` broadcasting
     against ``v``, ``k_out`` the same values against the result): ``[..., L, c] -> [..., L]``.
     The prior weights sum to one, so the value is at most ``max v``."""
     if mask is not None:
         beta = beta.masked_fill(~mask, -math.inf)
-    return torch.logsumexp(torch.log_softmax(beta, -1) + k * v, -1) / k_out
+    return torch.logsumexp(torch.log_softmax(beta, dim) + k * v, dim) / k_out
 
 
-def disjoin(v: torch.Tensor, beta: torch.Tensor, form: str, k: torch.Tensor | None
-            ) -> torch.Tensor:
-    """The form's sound lower bound of ``max`` over the last dim of ``v[..., L, c]``, with
+def _front(beta: torch.Tensor, ndim: int) -> torch.Tensor:
+    """Operand weights ``[c]`` / ``[*batch, 1, c]`` moved to the front, to broadcast against
+    an operands-first ``[c, *batch, L]`` (``ndim`` dims): ``[c, 1, .., 1]`` / ``[c, *batch, 1]``."""
+    if beta.ndim == 1:
+        return beta.reshape(-1, *(1,) * (ndim - 1))
+    return beta.movedim(-1, 0)
+
+
+def disjoin(v: torch.Tensor, beta: torch.Tensor, form: str, k: torch.Tensor | None,
+            dim: int = -1, finite: bool = False) -> torch.Tensor:
+    """The form's sound lower bound of ``max`` over the operand dim of ``v``, with
     ``beta[c]`` (or ``[*batch, 1, c]``) and the node's sharpness ``k`` (``[]`` or ``[*batch]``;
-    None for the paper's forms) -> ``[..., L]``."""
-    if form in ("squared", "softmax"):
-        return wavg(v, beta, form)
-    if form == "boltzmann":
-        return boltzmann(v, beta, _lift(k, 2))
-    if form == "lse":
-        return prior_lse(v, beta, _lift(k, 2), _lift(k, 1))
+    None for the paper's forms): ``[..., L, c] -> [..., L]`` (``dim=-1``) or, operands
+    first, ``[c, ..., L] -> [..., L]`` (``dim=0``: a reduction over the leading dim runs
+    along contiguous memory, several times faster for the few operands of ``&`` / ``|``).
+    ``finite``: no operand can be +-inf (:func:`boltzmann`)."""
+    if dim == -1:
+        if form in ("squared", "softmax"):
+            return wavg(v, beta, form)
+        if form == "boltzmann":
+            return boltzmann(v, beta, _lift(k, 2), finite=finite)
+        if form == "lse":
+            return prior_lse(v, beta, _lift(k, 2), _lift(k, 1))
+    elif dim == 0:
+        if form in ("squared", "softmax"):
+            return (_front(weights_of(beta, form), v.ndim).to(v.dtype) * v).sum(0)
+        if form == "boltzmann":
+            return boltzmann(v, _front(beta, v.ndim), _lift(k, 1), dim=0, finite=finite)
+        if form == "lse":
+            return prior_lse(v, _front(beta, v.ndim), _lift(k, 1), _lift(k, 1), dim=0)
+    else:
+        raise ValueError(f"disjoin: the operand dim is -1 or 0, not {dim}.")
     raise ValueError(f"The smooth semantics has no lowering for weight form {form!r}.")
 
 
@@ -338,15 +370,18 @@ class _Lowering:
             return lambda C, P: Window(C, lo, hi).full(value)
         lam, beta, kname = self.lam_of.get(path, "lam"), self.beta_of.get(path), self.k_of.get(path)
 
-        def disj(v, P):
-            return disjoin(v, P[beta], form, P[kname] if kname is not None else None)
+        finite = never_infinite(node)
+
+        def disj(v, P, dim=-1):
+            return disjoin(v, P[beta], form, P[kname] if kname is not None else None, dim,
+                           finite)
 
         if isinstance(node, nnf.And | nnf.Or):
             def stacked(C, P):
-                return torch.stack([k(C, P) for k in kids], -1)      # [..., L, c]
+                return torch.stack([k(C, P) for k in kids], 0)       # [c, ..., L]
             if isinstance(node, nnf.And):
-                return lambda C, P: softmin(stacked(C, P), *P[lam])
-            return lambda C, P: disj(stacked(C, P), P)
+                return lambda C, P: softmin(stacked(C, P), P[lam][1], P[lam][1], 0)
+            return lambda C, P: disj(stacked(C, P), P, 0)
         if isinstance(node, nnf.Always | nnf.Eventually):
             (g,) = kids
             width = node.b - node.a + 1
@@ -365,6 +400,18 @@ class _Lowering:
             return _release(node.a, node.b, *kids, lam, beta, form)
         raise TypeError(f"The smooth semantics has no lowering for {type(node).__name__}; add "
                         "it to stlsynth.semantics.smooth._Lowering.run.")
+
+
+def never_infinite(node: nnf.Node) -> bool:
+    """Whether the smooth value of ``node`` is never +-inf on finite trajectories: no
+    ``true`` / ``false`` constant and only predicates that are
+    :func:`~stlsynth.spec.ast.never_infinite` (softmin, the forms and until of finite
+    values are finite)."""
+    if isinstance(node, nnf.Atom):
+        return ast.never_infinite(node.expr)
+    if isinstance(node, nnf.Const):
+        return math.isfinite(node.value)
+    return all(never_infinite(c) for c in nnf.children(node))
 
 
 def _until(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str,

@@ -85,6 +85,9 @@ FUNCTION_TABLE: dict[str, tuple[int | None, Callable[..., float]]] = {
 }
 #: Functions allowed in expressions, with their arity (None: one or more arguments).
 FUNCTIONS: dict[str, int | None] = {name: arity for name, (arity, _) in FUNCTION_TABLE.items()}
+#: Functions of :data:`FUNCTION_TABLE` that are never +-inf at finite arguments (``exp``
+#: overflows, ``log`` has -inf at 0, ``tan`` poles; ``sqrt`` of a negative is NaN, not inf).
+FINITE_FUNCTIONS = frozenset({"sqrt", "sin", "cos", "tanh", "abs", "min", "max"})
 #: Binary operators of expressions and their value on floats (constant folding).
 BINARY_OPS: dict[str, Callable[[float, float], float]] = {
     "+": operator.add, "-": operator.sub, "*": operator.mul, "/": operator.truediv,
@@ -93,6 +96,29 @@ BINARY_OPS: dict[str, Callable[[float, float], float]] = {
 
 #: Built-in constants usable in every expression.
 BUILTIN_CONSTANTS: dict[str, float] = {"pi": 3.141592653589793, "e": 2.718281828459045}
+
+
+def never_infinite(expr: Expr) -> bool:
+    """Whether ``expr`` is finite (or NaN, never +-inf) wherever its names are finite: sums,
+    products, non-negative integer powers and :data:`FINITE_FUNCTIONS` of such (float
+    overflow of a huge polynomial aside). Division, ``exp``, ``log``, ``tan`` and other
+    powers are not. Lets the smooth semantics skip its +-inf guards where no operand can
+    be infinite."""
+    if isinstance(expr, Num | Name):
+        return True
+    if isinstance(expr, Neg):
+        return never_infinite(expr.arg)
+    if isinstance(expr, BinOp):
+        if expr.op in ("+", "-", "*"):
+            return never_infinite(expr.left) and never_infinite(expr.right)
+        if expr.op == "^":
+            r = expr.right
+            return (isinstance(r, Num) and float(r.value).is_integer() and r.value >= 0
+                    and never_infinite(expr.left))
+        return False
+    if isinstance(expr, Call):
+        return expr.func in FINITE_FUNCTIONS and all(never_infinite(a) for a in expr.args)
+    return False
 
 # --------------------------------------------------------------------------- formulas
 
