@@ -1,0 +1,113 @@
+"""The default training step of suite problems against an earlier revision's smooth
+semantics, in the same run.
+
+    python benchmarks/bench_step.py [--against 7223f60] [--problems door_puzzle,patrol]
+                                    [--reps 6] [--json out.json]
+
+For each problem (a spec under ``benchmarks/suite/`` or any spec path) the default
+options' ``tail`` step (batch 1000, one plain backward pass) is built twice: once as it is,
+once with the smooth CBF module of ``--against`` (``git show REV:stlsynth/semantics/
+smooth.py``, imported beside this checkout's other modules, loaded with the same parameter
+values). Both steps take the same arguments; they are timed round-robin (``--reps`` rounds
+of three steps each, medians), and the largest difference of their outputs is printed, so
+a speed-up that changed the numbers beyond rounding shows. Needs git (a checkout). One
+thread; numbers are of this machine and this run only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from stlsynth.spec import load_spec
+from stlsynth.train.options import make_options
+from stlsynth.train.problem import Problem
+from stlsynth.train.step import make_step
+
+ROOT = Path(__file__).resolve().parents[1]
+#: The last revision before the operands-first and/or reductions.
+BEFORE = "7223f60"
+
+
+def smooth_at(rev: str):
+    """The ``stlsynth.semantics.smooth`` module of git revision ``rev``, as a separate module."""
+    text = subprocess.run(["git", "show", f"{rev}:stlsynth/semantics/smooth.py"], cwd=ROOT,
+                          check=True, capture_output=True, text=True).stdout
+    path = Path(tempfile.mkdtemp()) / f"smooth_{rev}.py"
+    path.write_text(text)
+    spec = importlib.util.spec_from_file_location(f"smooth_{rev}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def spec_path(name: str) -> Path:
+    p = Path(name)
+    return p if p.suffix == ".stl" else ROOT / "benchmarks" / "suite" / f"{name}.stl"
+
+
+def bench(name: str, old_smooth, reps: int) -> dict:
+    """Median ms per step of both, and the largest output difference."""
+    spec = load_spec(spec_path(name))
+    opts = make_options(spec, None, rho=0.05)
+    now = Problem(spec, opts)
+    then = Problem(spec, opts)
+    old = old_smooth.SmoothCBF(spec, lam_init=opts.lam_init, beta_init=opts.beta_init,
+                               **then.cbf_config)
+    old.load_state_dict(then.cbf.state_dict())
+    then.cbf = old
+    steps = {"now": make_step(now), "before": make_step(then)}
+    theta, phi = now.initial_flat(0)
+    P, Q = theta.numel(), phi.numel()
+    zeros = [torch.zeros(n, dtype=theta.dtype) for n in (P, P, P + Q, P + Q)]
+    x0, p = now.draw(opts.batch)
+    args = (theta, phi, *zeros, torch.tensor(1.0), torch.tensor(1.0), x0, p, x0[:1],
+            {k: v[:1] for k, v in p.items()})
+    outs = {k: s(*args) for k, s in steps.items()}
+    diff = max(float((a - b).abs().max()) for a, b in zip(outs["now"][:6], outs["before"][:6],
+                                                           strict=True))
+    times: dict[str, list[float]] = {k: [] for k in steps}
+    for _ in range(reps):
+        for k, s in steps.items():
+            t0 = time.perf_counter()
+            for _ in range(3):
+                s(*args)
+            times[k].append((time.perf_counter() - t0) / 3 * 1000)
+    now_ms, before_ms = statistics.median(times["now"]), statistics.median(times["before"])
+    return {"problem": name, "horizon": spec.horizon, "ms_now": now_ms, "ms_before": before_ms,
+            "speedup": before_ms / now_ms, "max_abs_diff": diff}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--against", default=BEFORE, help="git revision of the baseline")
+    ap.add_argument("--problems", default="di_reach_avoid,di_two_goals,door_puzzle,"
+                    "multitarget,stepping_stones,sequencing,patrol,quadrotor_gate")
+    ap.add_argument("--reps", type=int, default=6)
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    old = smooth_at(a.against)
+    rows = []
+    print(f"training step (batch 1000, 1 thread): this checkout vs smooth.py of {a.against}")
+    for name in a.problems.split(","):
+        r = bench(name, old, a.reps)
+        rows.append(r)
+        print(f"{name:>22}  H={r['horizon']:<4} now {r['ms_now']:7.1f} ms   before "
+              f"{r['ms_before']:7.1f} ms   {r['speedup']:.2f}x   max|diff| "
+              f"{r['max_abs_diff']:.1e}", flush=True)
+    if a.json:
+        a.json.write_text(json.dumps({"against": a.against, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
