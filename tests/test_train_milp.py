@@ -167,3 +167,41 @@ def test_roughness_is_in_half_ranges_of_the_bound():
     assert roughness(dyn, torch.full((10, 2), 0.3)) == 0.0
     flip = torch.tensor([[30.0, -30.0], [-30.0, 30.0]]).repeat(5, 1)  # saturated, alternating
     assert roughness(dyn, flip) == pytest.approx(2.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["fallback", "off"])
+def test_the_planner_rescues_a_multi_start_with_no_feasible_candidate(mode):
+    """Searched plans reached rho (so ``fallback`` did not ask the planner) but no candidate
+    met the requirement: the planner is asked at the end of the multi-start and one more
+    candidate begins from its fitted plan, recorded and checkpointed; ``off`` never asks."""
+    from stlsynth.train.loop import _Trainer
+
+    spec = di_spec(TWO_WAYS)
+    o = make_options(spec, None, rho=0.5, seed=3, iters=40, plan_milp=mode,
+                     **{**FAST, "restarts": 2, "restart_iters": 5})
+    tr = _Trainer(Problem(spec, o), None)
+    tr.it = 5
+    tr._multistart()                       # candidate 0 (random) ends; 1 begins at a plan
+    assert tr.use_plans and "milp" not in [p.source for p in tr.prob.plans()]
+    assert tr.prob.plans()[0].rob >= o.rho  # why fallback did not ask
+    tr.it = 10
+    tr._multistart()                       # candidate 1 ends: none met the requirement
+    assert tr.cand["score"][0] == 0.0
+    assert tr.rescued is (mode == "fallback")
+    if mode == "off":
+        assert tr._multistart_end() == 10 and tr._multistart_record()["rescue_robustness"] is None
+        return
+    assert tr.rescue_rob > 0.8 - 1e-3       # the planner's margin (r* = 1 for these boxes)
+    assert tr.lr_base == o.plan_lr_scale and tr._multistart_end() == 15
+    snap = tr.snapshot()
+    assert snap["rescued"] is True and snap["rescue_robustness"] == tr.rescue_rob
+    fitted = tr.theta.clone()
+    tr.it = 15
+    tr._multistart()                       # the rescue candidate ends; the best continues
+    rec = tr._multistart_record()
+    assert rec["rescue_robustness"] == snap["rescue_robustness"]
+    assert rec["continued_from_plan"] is (rec["continued"] in (1, 2))
+    if rec["continued"] == 2:
+        assert torch.equal(tr.theta, fitted)
+    again = _Trainer(Problem(spec, o), snap)   # a resumed run keeps the rescue's record
+    assert again.rescued and again._multistart_end() == 15
