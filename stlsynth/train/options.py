@@ -71,9 +71,8 @@ class TrainOptions:
             size (and keeps it, times the schedule, if it continues).
         plan_milp: the mixed-integer planner (:mod:`stlsynth.train.milp`; linear dynamics
             and piecewise-affine predicates only): ``fallback`` puts its plan first when no
-            searched plan reaches rho and its plan is better, and otherwise asks it when
-            no multi-start candidate met the requirement (one more candidate, the rescue),
-            ``first`` always puts it first, ``off`` never asks it.
+            searched plan reaches rho and its plan is better, ``first`` always, ``off``
+            never.
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
             every iteration, whatever the branch (they only tighten the lower bound J of the
             robustness; the paper updates them in the STL branch only).
@@ -422,9 +421,8 @@ OPTION_HELP: dict[str, str] = {
                        "12800 / horizon, in [64, 512]).",
     "plan_milp": "warm-start plan: the mixed-integer planner, for linear dynamics and "
                  "piecewise-affine predicates: fallback (its plan leads when no searched "
-                 "plan reaches --rho and it does better; else, when no multi-start "
-                 "candidate met the requirement, one more candidate starts from it) | "
-                 "first (its plan always leads) | off.",
+                 "plan reaches --rho and it does better) | first (its plan always leads) | "
+                 "off.",
     "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
                      "--lr.",
     "plan_iters": "warm-start plan: gradient steps of the plan search, at most (it stops "
