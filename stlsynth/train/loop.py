@@ -153,8 +153,6 @@ class _Trainer:
         self.perf_on = not o.robustness_first
         self.lr_base = 1.0  # the candidate's step-size factor (plan_lr_scale when planned)
         self.use_plans: bool | None = None  # decided when the first candidate ends
-        self.rescued = False  # an extra candidate began from the planner's plan (rescue)
-        self.rescue_rob: float | None = None  # that plan's robustness
         self.branches = dict.fromkeys(BRANCHES, 0)
         self.best: tuple | None = None  # (perf, iteration, theta, phi)
         self.effort: tuple | None = None  # (score, iteration, theta, phi): the best effort
@@ -175,9 +173,7 @@ class _Trainer:
         s = {"theta": self.theta.cpu(), "phi": self.phi.cpu(), "m1": self.m1.cpu(),
              "v1": self.v1.cpu(), "m2": self.m2.cpu(), "v2": self.v2.cpu(), "w": self.w.cpu(),
              "t": self.t, "perf_on": self.perf_on, "lr_base": self.lr_base,
-             "use_plans": self.use_plans, "rescued": self.rescued,
-             "rescue_robustness": self.rescue_rob, "iteration": self.it,
-             "branches": dict(self.branches),
+             "use_plans": self.use_plans, "iteration": self.it, "branches": dict(self.branches),
              "rng": self.prob.gen.get_state(), "runtime_s": self.runtime_before,
              "best": None, "effort": None, "first_feasible": self.first_feasible}
         for key, kept in (("best", self.best), ("effort", self.effort)):
@@ -200,8 +196,6 @@ class _Trainer:
         self.perf_on = bool(s["perf_on"])
         self.lr_base = float(s.get("lr_base", 1.0))
         self.use_plans = s.get("use_plans")
-        self.rescued = bool(s.get("rescued", False))
-        self.rescue_rob = s.get("rescue_robustness")
         self.branches = {k: int(v) for k, v in s["branches"].items()}
         self.prob.gen.set_state(s["rng"])
         self.runtime_before = float(s["runtime_s"])
@@ -251,16 +245,10 @@ class _Trainer:
         requirement on the validation set nor satisfies the spec (robustness >= 0) on a
         ``beta`` fraction of it: gradient ascent has not found the satisfying behaviour,
         so explore. Otherwise (it satisfies and lacks only margin, which more gradient
-        steps give) they start from random initialisations, as with ``random``.
-
-        The rescue: when no candidate met the requirement and the mixed-integer planner was
-        not asked (``plan_milp`` ``fallback``, whose searched plans reached rho at the
-        initial set's centre), it is asked now, and where it has a plan one more candidate
-        begins from it (``restart_iters`` more iterations of the multi-start). Runs whose
-        multi-start finds a feasible candidate are untouched."""
+        steps give) they start from random initialisations, as with ``random``."""
         o = self.prob.opts
         R, K = o.restart_iters, o.restarts
-        if K <= 1 or self.it == 0 or self.it % R or self.it > self._multistart_end():
+        if K <= 1 or self.it == 0 or self.it % R or self.it > K * R:
             return
         v = self._validate_small()
         feasible = v["val_stat"] >= o.rho
@@ -276,11 +264,16 @@ class _Trainer:
                               and v["val_satisfied"] < o.beta)
         if self.it < K * R:
             start = self.it // R
+            self.theta, self.phi = self.prob.initial_flat(start, plan=self.use_plans)
             planned = self.use_plans and self.prob.has_plan(start)
-            self._begin(*self.prob.initial_flat(start, plan=self.use_plans), planned)
-        elif self.it == K * R and (plan := self._rescue_plan()) is not None:
-            self.rescued, self.rescue_rob = True, plan.rob
-            self._begin(*self.prob.fitted_flat(K, plan), True)
+            self.lr_base = o.plan_lr_scale if planned else 1.0
+            for buf in (self.m1, self.v1, self.m2, self.v2):
+                buf.zero_()
+            self.w.fill_(initial_multiplier(self.prob.opts))
+            self.t = 0
+            self.perf_on = not o.robustness_first
+            if planned:  # the fit itself may beat what its training makes of it
+                self._track(self._validate_small())
         else:
             c = self.cand
             self.theta, self.phi = c["theta"].clone(), c["phi"].clone()
@@ -289,40 +282,6 @@ class _Trainer:
             self.t = int(c["t"])
             self.perf_on = bool(c["perf_on"])
             self.lr_base = float(c["lr_base"])
-
-    def _begin(self, theta: Tensor, phi: Tensor, planned: bool) -> None:
-        """Start a multi-start candidate from ``(theta, phi)``: fresh Adam moments and
-        multiplier; a planned one (a fit) steps at ``plan_lr_scale`` and is validated at
-        once, since the fit itself may beat what its training makes of it."""
-        o = self.prob.opts
-        self.theta, self.phi = theta, phi
-        self.lr_base = o.plan_lr_scale if planned else 1.0
-        for buf in (self.m1, self.v1, self.m2, self.v2):
-            buf.zero_()
-        self.w.fill_(initial_multiplier(o))
-        self.t = 0
-        self.perf_on = not o.robustness_first
-        if planned:
-            self._track(self._validate_small())
-
-    def _rescue_plan(self):
-        """The planner's plan for the rescue candidate (see :meth:`_multistart`), or None:
-        some candidate met the requirement, the planner was asked already or is off, it
-        does not apply (nonlinear dynamics, predicates not piecewise affine) or found
-        nothing, or the run has no room for one more candidate."""
-        o = self.prob.opts
-        if (o.warm_start != "plan" or self.rescued or self.cand is None
-                or self.cand["score"][0] > 0
-                or self.it + o.restart_iters > o.iters):
-            return None
-        return self.prob.rescue_plan()
-
-    def _multistart_end(self) -> int:
-        """The iteration at which the multi-start ends (0 without one)."""
-        o = self.prob.opts
-        if o.restarts <= 1:
-            return 0
-        return (o.restarts + (1 if self.rescued else 0)) * o.restart_iters
 
     def _multistart_record(self) -> dict:
         """Plain data on the multi-start: the warm start asked for, whether candidates 1..
@@ -335,11 +294,9 @@ class _Trainer:
                 "plans_used": bool(self.use_plans),
                 "plan_robustness": None if plans is None else [p.rob for p in plans],
                 "plan_sources": None if plans is None else [p.source for p in plans],
-                "rescue_robustness": self.rescue_rob,
                 "continued": start,
-                "continued_from_plan": bool(
-                    (self.use_plans and start and self.prob.has_plan(start))
-                    or (self.rescued and start == o.restarts))}
+                "continued_from_plan": bool(self.use_plans and start
+                                            and self.prob.has_plan(start))}
 
     # ----------------------------------------------------------------- loop
     def _tail_controls(self) -> dict:
@@ -347,7 +304,7 @@ class _Trainer:
         ``lr_scale`` (the candidate's factor times the schedule after the multi-start)."""
         o = self.prob.opts
         scale = self.lr_base
-        start = self._multistart_end()
+        start = o.restarts * o.restart_iters if o.restarts > 1 else 0
         if o.lr_schedule == "cosine" and self.it >= start and o.iters > start:
             frac = (self.it - start) / (o.iters - start)
             scale *= o.lr_final + (1 - o.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))

@@ -139,7 +139,6 @@ class Problem:
         self._init_cbf = {k: v.detach().clone() for k, v in self.cbf.named_parameters()}
         self._scales: Scales | None = None
         self._plans: list | None = None
-        self._milp_asked = False  # the planner was asked (for plans() or a rescue)
         self.in_shift: Tensor | None = None
         self.in_scale: Tensor | None = None
         if opts.normalize:
@@ -175,18 +174,13 @@ class Problem:
         if start == 0:
             return (self.theta_layout.flatten(dict(self._init_ctrl)),
                     self.phi_layout.flatten(dict(self._init_cbf)))
-        if plan and self.has_plan(start):
-            return self.fitted_flat(start, self.plans()[start - 1])
-        return self._random_flat(start)
-
-    def fitted_flat(self, start: int, plan) -> tuple[Tensor, Tensor]:
-        """``(theta, phi)`` of candidate ``start`` fitted to ``plan``: candidate ``start``'s
-        fresh initialisation imitating the plan, then CBF parameters fitted to it."""
-        from stlsynth.train.plan import imitate, tighten
-
         theta, phi = self._random_flat(start)
-        theta = imitate(self, theta, plan)
-        return theta, tighten(self, theta, phi)
+        if plan and self.has_plan(start):
+            from stlsynth.train.plan import imitate, tighten
+
+            theta = imitate(self, theta, self.plans()[start - 1])
+            phi = tighten(self, theta, phi)
+        return theta, phi
 
     def has_plan(self, start: int) -> bool:
         """Whether the plan search found a plan for multi-start candidate ``start``."""
@@ -205,23 +199,11 @@ class Problem:
             if count and (o.plan_milp == "first" or (
                     o.plan_milp == "fallback" and (not plans or plans[0].rob < o.rho))):
                 best = milp_plan(self)
-                self._milp_asked = True
                 if best is not None and (o.plan_milp == "first" or not plans
                                          or best.rob > plans[0].rob):
                     plans = [best, *plans[:count - 1]]
             self._plans = plans
         return self._plans
-
-    def rescue_plan(self):
-        """The mixed-integer planner's plan for a rescue candidate (the multi-start found
-        no feasible one), or None where ``plan_milp`` is ``off``, the planner was asked
-        for :meth:`plans` already, or it has no plan. Asked once."""
-        if self.opts.plan_milp == "off" or self._milp_asked:
-            return None
-        from stlsynth.train.plan import milp_plan
-
-        self._milp_asked = True
-        return milp_plan(self)
 
     def _random_flat(self, start: int) -> tuple[Tensor, Tensor]:
         """Flat ``(theta, phi)`` of a fresh initialisation seeded by ``seed`` and ``start``."""
