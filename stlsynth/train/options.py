@@ -17,7 +17,7 @@ SCHEDULES = ("constant", "cosine")
 TAIL_SETS = ("hinge", "cvar")
 WARM_STARTS = ("plan", "random")
 #: When the warm start's mixed-integer planner (:mod:`stlsynth.train.milp`) is asked.
-PLAN_MILP = ("fallback", "first", "off")
+PLAN_MILP = ("best", "fallback", "first", "off")
 BRANCHES = ("perf", "stl", "slow")  # the paper's lines 12 (both improved), 14 (STL), 16 (slow)
 
 #: Seed offset of the fixed validation set used during training (keep-best, progress).
@@ -70,9 +70,11 @@ class TrainOptions:
         plan_lr_scale: a candidate that begins from a plan trains at this times the step
             size (and keeps it, times the schedule, if it continues).
         plan_milp: the mixed-integer planner (:mod:`stlsynth.train.milp`; linear dynamics
-            and piecewise-affine predicates only): ``fallback`` puts its plan first when no
-            searched plan reaches rho and its plan is better, ``first`` always, ``off``
-            never.
+            and piecewise-affine predicates only), asked where it applies when plans are
+            used: ``best`` puts its plan first when it is more robust than the best
+            searched plan (from the initial set's centre), ``fallback`` the same but asks
+            it only when no searched plan reaches rho (the default of files recorded before
+            ``best``), ``first`` always puts it first, ``off`` never asks it.
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
             every iteration, whatever the branch (they only tighten the lower bound J of the
             robustness; the paper updates them in the STL branch only).
@@ -159,7 +161,7 @@ class TrainOptions:
     plan_population: int | None = None
     plan_iters: int = 800
     plan_lr_scale: float = 0.2
-    plan_milp: str = "fallback"
+    plan_milp: str = "best"
     cbf_every_step: bool = True
     val_every: int = 100
     val_samples: int = 2000
@@ -420,9 +422,9 @@ OPTION_HELP: dict[str, str] = {
     "plan_population": "warm-start plan: open-loop sequences searched at once (default: "
                        "12800 / horizon, in [64, 512]).",
     "plan_milp": "warm-start plan: the mixed-integer planner, for linear dynamics and "
-                 "piecewise-affine predicates: fallback (its plan leads when no searched "
-                 "plan reaches --rho and it does better) | first (its plan always leads) | "
-                 "off.",
+                 "piecewise-affine predicates: best (its plan leads when it is more robust "
+                 "than the best searched plan) | fallback (the same, asked only when no "
+                 "searched plan reaches --rho) | first (its plan always leads) | off.",
     "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
                      "--lr.",
     "plan_iters": "warm-start plan: gradient steps of the plan search, at most (it stops "

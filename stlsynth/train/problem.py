@@ -196,7 +196,7 @@ class Problem:
             o, count = self.opts, self.opts.restarts - 1
             plans = (find_plans(self, count, population=o.plan_population,
                                 iters=o.plan_iters) if count else [])
-            if count and (o.plan_milp == "first" or (
+            if count and (o.plan_milp in ("best", "first") or (
                     o.plan_milp == "fallback" and (not plans or plans[0].rob < o.rho))):
                 best = milp_plan(self)
                 if best is not None and (o.plan_milp == "first" or not plans
