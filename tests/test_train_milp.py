@@ -117,6 +117,33 @@ formula right = x >= 3 & x <= 5 & y >= -1 & y <= 1
 spec F[1,10] (left | right)"""
 
 
+def test_best_lets_the_planner_lead_exactly_when_its_plan_is_more_robust():
+    """``best`` (the default) asks the planner even where searched plans reach rho; its plan
+    leads (replacing the worst searched one) iff its robustness beats the best searched
+    plan's, else the candidates are exactly the searched plans (the training unchanged)."""
+    from stlsynth.train.plan import milp_plan
+
+    dodge = """formula goal = x >= 4 & x <= 5 & y >= -0.5 & y <= 0.5
+formula obs = x >= 1.5 & x <= 2.5 & y >= -1 & y <= 1
+spec F[1,10] goal & G[0,10] !obs"""
+    led = []
+    for body in (TWO_WAYS, dodge):  # the search wins the first, the planner the second
+        spec = di_spec(body)
+        prob = Problem(spec, make_options(spec, None, rho=0.05, seed=3, **FAST))
+        assert prob.opts.plan_milp == "best"
+        searched = Problem(spec, make_options(spec, None, rho=0.05, seed=3, plan_milp="off",
+                                              **FAST)).plans()
+        planned = milp_plan(prob)
+        plans = prob.plans()
+        led.append(planned.rob > searched[0].rob)
+        if led[-1]:
+            assert plans[0].source == "milp" and plans[0].rob == planned.rob
+            assert [p.rob for p in plans[1:]] == [p.rob for p in searched[:-1]]
+        else:
+            assert [p.rob for p in plans] == [p.rob for p in searched]
+    assert led == [False, True]
+
+
 @pytest.mark.parametrize("mode", ["first", "fallback", "off"])
 def test_the_warm_start_asks_the_planner_as_told(mode):
     spec = di_spec(TWO_WAYS)
