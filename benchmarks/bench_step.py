@@ -4,7 +4,7 @@ semantics, in the same run.
     python benchmarks/bench_step.py [--against 7223f60] [--problems door_puzzle,patrol]
                                     [--reps 6] [--json out.json]
 
-For each problem (a spec under ``benchmarks/suite/`` or any spec path) the default
+For each problem (a name of ``benchmarks/suite.py``'s table, with its rho) the default
 options' ``tail`` step (batch 1000, one plain backward pass) is built twice: once as it is,
 once with the smooth CBF module of ``--against`` (``git show REV:stlsynth/semantics/
 smooth.py``, imported beside this checkout's other modules, loaded with the same parameter
@@ -26,6 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import suite  # benchmarks/suite.py: the problems and their rho
 import torch
 
 from stlsynth.spec import load_spec
@@ -50,15 +51,11 @@ def smooth_at(rev: str):
     return mod
 
 
-def spec_path(name: str) -> Path:
-    p = Path(name)
-    return p if p.suffix == ".stl" else ROOT / "benchmarks" / "suite" / f"{name}.stl"
-
-
 def bench(name: str, old_smooth, reps: int) -> dict:
     """Median ms per step of both, and the largest output difference."""
-    spec = load_spec(spec_path(name))
-    opts = make_options(spec, None, rho=0.05)
+    path, rho, _ = suite.ALL_PROBLEMS[name]
+    spec = load_spec(path)
+    opts = make_options(spec, None, rho=rho)
     now = Problem(spec, opts)
     then = Problem(spec, opts)
     old = old_smooth.SmoothCBF(spec, lam_init=opts.lam_init, beta_init=opts.beta_init,

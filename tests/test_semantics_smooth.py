@@ -547,6 +547,7 @@ def test_finite_operands_skip_the_guards_with_the_same_value():
     from stlsynth.semantics import smooth
     from stlsynth.spec.parser import parse_expr
 
+    assert ast.FINITE_FUNCTIONS <= set(ast.FUNCTION_TABLE)   # a subset of the one table
     for text in ("x - 1", "2*x*y + y^2", "abs(x) - min(y, 3)", "sqrt(x^2 + 1) - cos(y)"):
         assert ast.never_infinite(parse_expr(text)), text
     for text in ("1/x", "exp(x)", "log(x)", "x^-1", "x^0.5", "tan(x)"):
