@@ -121,7 +121,7 @@ def test_best_lets_the_planner_lead_exactly_when_its_plan_is_more_robust():
     """``best`` (the default) asks the planner even where searched plans reach rho; its plan
     leads (replacing the worst searched one) iff its robustness beats the best searched
     plan's, else the candidates are exactly the searched plans (the training unchanged)."""
-    from stlsynth.train.plan import milp_plan
+    from stlsynth.train.plan import milp_margin_floor, milp_plan
 
     dodge = """formula goal = x >= 4 & x <= 5 & y >= -0.5 & y <= 0.5
 formula obs = x >= 1.5 & x <= 2.5 & y >= -1 & y <= 1
@@ -133,15 +133,36 @@ spec F[1,10] goal & G[0,10] !obs"""
         assert prob.opts.plan_milp == "best"
         searched = Problem(spec, make_options(spec, None, rho=0.05, seed=3, plan_milp="off",
                                               **FAST)).plans()
-        planned = milp_plan(prob)
+        planned = milp_plan(prob, milp_margin_floor("best", searched))
         plans = prob.plans()
-        led.append(planned.rob > searched[0].rob)
+        led.append(planned is not None and planned.rob > searched[0].rob)
         if led[-1]:
             assert plans[0].source == "milp" and plans[0].rob == planned.rob
             assert [p.rob for p in plans[1:]] == [p.rob for p in searched[:-1]]
         else:
             assert [p.rob for p in plans] == [p.rob for p in searched]
     assert led == [False, True]
+
+
+def test_the_planner_seeks_only_plans_that_could_lead():
+    """Under ``best`` the first solve is floored at the margin from which its kept plan
+    beats the best searched one: above the reachable optimum there is no plan, below it the
+    plan is as robust as the unfloored one."""
+    from stlsynth.train import milp
+    from stlsynth.train.plan import Plan, milp_margin_floor, milp_plan
+
+    spec = di_spec(TWO_WAYS)
+    prob = Problem(spec, make_options(spec, None, rho=0.05, seed=3, **FAST))
+    free = milp_plan(prob)
+    assert free is not None and free.rob > 0.79               # r* = 1, kept 0.8 of it
+    raw = torch.zeros(1)
+    assert milp_margin_floor("best", [Plan(raw, 0.4)]) == pytest.approx(0.4 / milp._KEEP)
+    for mode, searched in (("fallback", [Plan(raw, 0.4)]), ("first", [Plan(raw, 0.4)]),
+                           ("best", [Plan(raw, -0.3)]), ("best", [])):
+        assert milp_margin_floor(mode, searched) is None
+    assert milp_plan(prob, r_min=1.2) is None                  # above the optimum
+    floored = milp_plan(prob, r_min=0.5)
+    assert floored is not None and floored.rob == pytest.approx(free.rob, abs=1e-4)
 
 
 @pytest.mark.parametrize("mode", ["first", "fallback", "off"])

@@ -324,11 +324,14 @@ class _Encoder:
 
 
 def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarray,
-         hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray) -> MilpResult | None:
+         hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, r_min: float | None = None
+         ) -> MilpResult | None:
     """The plan from ``x0 [n]`` under ``model`` with bounded controls in ``[lo, hi] [m]``
     shrunk by ``_SHRINK`` about their middle, states of the predicates kept in
     ``[box_lo, box_hi] [n]`` (inf where free); None when the formula is not encodable or no
-    plan is found."""
+    plan is found. ``r_min``: the first solve seeks only plans of margin at least that (a
+    lower bound on ``r``: branches that cannot reach it are pruned; None when a bound
+    already shows it unreachable)."""
     t0 = time.perf_counter()
     H, n, m = model.B.shape
     mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * _SHRINK
@@ -357,7 +360,10 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
             D[-1].append(d)
     finite = np.isfinite(box_lo) & np.isfinite(box_hi)
     r_hi = float(np.max(np.where(finite, box_hi - box_lo, 0.0), initial=1.0))
-    r = prog.var(-r_hi, min(r_hi, _upper(problem.node, problem, box_lo, box_hi)))
+    r_up = min(r_hi, _upper(problem.node, problem, box_lo, box_hi))
+    if r_min is not None and r_min > r_up:
+        return None
+    r = prog.var(-r_hi if r_min is None else max(-r_hi, r_min), r_up)
     enc = _Encoder(prog, problem, X, r, box_lo, box_hi, r_hi)
     try:
         top = enc.node(problem.node, 0)

@@ -368,11 +368,27 @@ def tighten(prob, theta: Tensor, phi: Tensor, *, steps: int = 100, lr: float = 0
     return out if torch.isfinite(out).all() else phi
 
 
-def milp_plan(prob) -> Plan | None:
+def milp_margin_floor(mode: str, searched: list[Plan]) -> float | None:
+    """The least margin the planner's first solve may return under ``plan_milp`` ``mode``,
+    given the searched plans (best first): under ``best`` its plan leads only if it beats
+    the best searched one, whose robustness ``r > 0`` its kept plan (``milp._KEEP`` of the
+    greatest margin) exceeds only from a margin of ``r / _KEEP``; asking for that lets the
+    solver prune what could not lead (stepping_stones seed 1: r* 0.013 -> 0.140 within the
+    same nodes; docs/training.md). None (no floor) for the other modes, or where no searched
+    plan has positive robustness (a negative floor prunes almost nothing)."""
+    from stlsynth.train import milp
+
+    if mode != "best" or not searched or not searched[0].rob > 0:
+        return None
+    return searched[0].rob / milp._KEEP
+
+
+def milp_plan(prob, r_min: float | None = None) -> Plan | None:
     """The mixed-integer planner's plan (:mod:`stlsynth.train.milp`) from the initial set's
     centre, or None where the problem is not linear with piecewise-affine predicates or no
-    plan is found. The predicates' states are kept within their geometry's hull widened by
-    its width on each side (:meth:`~stlsynth.train.problem.Problem.geometry`)."""
+    plan is found (with ``r_min``: none of margin at least ``r_min``). The predicates'
+    states are kept within their geometry's hull widened by its width on each side
+    (:meth:`~stlsynth.train.problem.Problem.geometry`)."""
     from stlsynth.spec import nnf
     from stlsynth.train import milp
 
@@ -394,7 +410,8 @@ def milp_plan(prob) -> Plan | None:
     box_lo = torch.nan_to_num(g_lo - width, nan=-torch.inf).numpy()
     box_hi = torch.nan_to_num(g_hi + width, nan=torch.inf).numpy()
     res = milp.plan(nnf.resolve(prob.spec), model, xc[0].double().cpu().numpy(),
-                    lo.double().cpu().numpy(), hi.double().cpu().numpy(), box_lo, box_hi)
+                    lo.double().cpu().numpy(), hi.double().cpu().numpy(), box_lo, box_hi,
+                    r_min)
     if res is None:
         return None
     raw = milp.invert_bound(dyn, torch.as_tensor(res.u))

@@ -191,14 +191,14 @@ class Problem:
         after the first (found once, :func:`~stlsynth.train.plan.find_plans`; with
         ``plan_milp``, :func:`~stlsynth.train.plan.milp_plan`'s may lead)."""
         if self._plans is None:
-            from stlsynth.train.plan import find_plans, milp_plan
+            from stlsynth.train.plan import find_plans, milp_margin_floor, milp_plan
 
             o, count = self.opts, self.opts.restarts - 1
             plans = (find_plans(self, count, population=o.plan_population,
                                 iters=o.plan_iters) if count else [])
             if count and (o.plan_milp in ("best", "first") or (
                     o.plan_milp == "fallback" and (not plans or plans[0].rob < o.rho))):
-                best = milp_plan(self)
+                best = milp_plan(self, milp_margin_floor(o.plan_milp, plans))
                 if best is not None and (o.plan_milp == "first" or not plans
                                          or best.rob > plans[0].rob):
                     plans = [best, *plans[:count - 1]]
