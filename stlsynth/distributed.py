@@ -17,9 +17,12 @@ the answer is unchanged, bitwise.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
+import signal
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -66,27 +69,53 @@ def connect(address: str, num_cpus: int | None = None) -> Cluster:
     t0 = time.perf_counter()
     started = False
     if not ray.is_initialized():
-        opts: dict[str, Any] = dict(include_dashboard=False, log_to_driver=False,
-                                    configure_logging=False)
-        if address == "local":
-            ray.init(num_cpus=num_cpus, **opts)
-            started = True
-        elif address == "auto":
-            try:
-                ray.init(address="auto", **opts)
-            except (ConnectionError, RuntimeError, ValueError):
-                ray.init(num_cpus=num_cpus, **opts)  # none running: start one here
-                started = True
-        else:
-            try:
-                ray.init(address=address, **opts)
-            except Exception as exc:  # noqa: BLE001 - any failure to reach it is the address
-                raise UsageError(f'Cannot reach a Ray cluster at "{address}": '
-                                 f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}. "
-                                 "Start one (ray start --head) or use auto or local."
-                                 ) from None
+        with _signals_kept():
+            started = _init(ray, address, num_cpus)
     cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
     return Cluster(address, cpus, started, time.perf_counter() - t0)
+
+
+@contextlib.contextmanager
+def _signals_kept():
+    """Restore this process's SIGINT / SIGTERM handlers after ``ray.init``, which installs
+    its own SIGTERM handler (a stack dump and abort, exit 134, instead of the caller's
+    handling: ``train``'s clean stop, or the default exit). Only in the main thread, the
+    one that can set handlers."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    kept = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in kept.items():
+            if handler is not None and signal.getsignal(sig) is not handler:
+                signal.signal(sig, handler)
+
+
+def _init(ray, address: str, num_cpus: int | None) -> bool:
+    """``ray.init`` for :func:`connect`'s ``address``; whether it started a local instance."""
+    started = False
+    opts: dict[str, Any] = dict(include_dashboard=False, log_to_driver=False,
+                                configure_logging=False)
+    if address == "local":
+        ray.init(num_cpus=num_cpus, **opts)
+        started = True
+    elif address == "auto":
+        try:
+            ray.init(address="auto", **opts)
+        except (ConnectionError, RuntimeError, ValueError):
+            ray.init(num_cpus=num_cpus, **opts)  # none running: start one here
+            started = True
+    else:
+        try:
+            ray.init(address=address, **opts)
+        except Exception as exc:  # noqa: BLE001 - any failure to reach it is the address
+            raise UsageError(f'Cannot reach a Ray cluster at "{address}": '
+                             f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}. "
+                             "Start one (ray start --head) or use auto or local."
+                             ) from None
+    return started
 
 
 # ------------------------------------------------------------------------------------------

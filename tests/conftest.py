@@ -31,7 +31,7 @@ def ray_local():
 
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     cluster = connect("local", num_cpus=2)
-    for sig, handler in handlers.items():  # ray.init installs its own; other tests check them
-        signal.signal(sig, handler)
+    # ray.init installs its own; connect puts these back, and other tests check them
+    assert {s: signal.getsignal(s) for s in handlers} == handlers
     yield cluster
     ray.shutdown()

@@ -91,3 +91,29 @@ def test_killed_worker_is_retried_and_answer_unchanged(model_path, ray_local,
     assert killed is not None, "no risk task was seen running, so none was killed"
     assert "error" not in result, result.get("error")
     assert _numbers(result["report"].to_dict()) == local_two_workers
+
+
+def test_connect_keeps_the_process_signal_handlers(tmp_path):
+    """``ray.init`` installs its own SIGTERM handler (a stack dump and abort, exit 134);
+    :func:`stlsynth.distributed.connect` puts the caller's back, so SIGTERM during a
+    ``--ray`` run ends the process as it would without Ray (here: exit 143, no dump)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "term.py"
+    script.write_text(
+        "import os, signal, sys, time\n"
+        "from stlsynth.distributed import connect\n"
+        "mine = lambda *a: None\n"
+        "signal.signal(signal.SIGINT, mine)\n"
+        "connect('local', num_cpus=1)\n"
+        "assert signal.getsignal(signal.SIGINT) is mine\n"
+        "assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL\n"
+        "print('kept', flush=True)\n"
+        "os.kill(os.getpid(), signal.SIGTERM)\n"
+        "time.sleep(30)\n")
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=120)
+    assert "kept" in res.stdout, res.stderr[-2000:]
+    assert res.returncode == -signal.SIGTERM, (res.returncode, res.stderr[-2000:])
+    assert "SIGTERM received" not in res.stderr
