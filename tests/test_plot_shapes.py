@@ -153,3 +153,22 @@ def test_suite_labels_lie_inside_their_panels(name):
             assert frame.x0 <= box.x0 and box.x1 <= frame.x1, t.get_text()
             seen += 1
     assert seen >= {"quadrotor_gate": 6, "pendulum_swingup": 1}[name]
+
+
+def test_3d_surfaces_stay_inside_their_panel():
+    """mplot3d does not clip: quadrotor_gate's wall and opening (unbounded along some axes)
+    are cut at the 3-D panel's box, so no surface point lies outside its axis limits."""
+    from stlsynth.plots import trajectories as T
+
+    scene = T._Scene(simulate(load_spec(SUITE / "quadrotor_gate.stl"), n=4), 1000)
+    drawn = 0
+    for name, inside, _outside in scene.regions:
+        surf = T._level_surface(scene, name, inside)             # [theta, phi, 3]
+        if surf is None:
+            continue
+        pts = surf.reshape(-1, 3)
+        pts = pts[np.isfinite(pts).all(1)]
+        assert len(pts), name
+        assert (pts >= scene.lo).all() and (pts <= scene.hi).all(), name
+        drawn += 1
+    assert drawn >= 2                                           # the wall, the opening

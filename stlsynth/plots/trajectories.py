@@ -547,7 +547,10 @@ def _level_surface(scene: _Scene, name: str, fn, n_theta: int = 18, n_phi: int =
     th, ph = np.meshgrid(np.linspace(0, np.pi, n_theta), np.linspace(0, 2 * np.pi, n_phi),
                          indexing="ij")
     dirs = np.stack((np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)), -1)
-    return _ray_boundary(scene, fn, c, 1.5 * dirs * (scene.hi - scene.lo))
+    pts = _ray_boundary(scene, fn, c, 1.5 * dirs * (scene.hi - scene.lo))
+    # mplot3d does not clip to the axes: an unbounded region (a wall, a slab) is cut at the
+    # panel's box instead of spilling over the neighbouring panels
+    return None if pts is None else np.clip(pts, scene.lo, scene.hi)
 
 
 def _panel_3d(ax, scene: _Scene) -> None:
