@@ -72,7 +72,9 @@ class TrainOptions:
         plan_milp: the mixed-integer planner (:mod:`stlsynth.train.milp`; linear dynamics
             and piecewise-affine predicates only), asked where it applies when plans are
             used: ``best`` puts its plan first when it is more robust than the best
-            searched plan (from the initial set's centre), ``fallback`` the same but asks
+            searched plan (from the initial set's centre), and its first solve seeks only
+            such plans (:func:`~stlsynth.train.plan.milp_margin_floor`), ``fallback`` the
+            same (without the floor) but asks
             it only when no searched plan reaches rho (the default of files recorded before
             ``best``), ``first`` always puts it first, ``off`` never asks it.
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
@@ -422,8 +424,8 @@ OPTION_HELP: dict[str, str] = {
     "plan_population": "warm-start plan: open-loop sequences searched at once (default: "
                        "12800 / horizon, in [64, 512]).",
     "plan_milp": "warm-start plan: the mixed-integer planner, for linear dynamics and "
-                 "piecewise-affine predicates: best (its plan leads when it is more robust "
-                 "than the best searched plan) | fallback (the same, asked only when no "
+                 "piecewise-affine predicates: best (it seeks only plans more robust than "
+                 "the best searched one, and such a plan leads) | fallback (the same, asked only when no "
                  "searched plan reaches --rho) | first (its plan always leads) | off.",
     "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
                      "--lr.",
