@@ -425,8 +425,9 @@ OPTION_HELP: dict[str, str] = {
                        "12800 / horizon, in [64, 512]).",
     "plan_milp": "warm-start plan: the mixed-integer planner, for linear dynamics and "
                  "piecewise-affine predicates: best (it seeks only plans more robust than "
-                 "the best searched one, and such a plan leads) | fallback (the same, asked only when no "
-                 "searched plan reaches --rho) | first (its plan always leads) | off.",
+                 "the best searched one, and such a plan leads) | fallback (asked only "
+                 "when no searched plan reaches --rho) | first (its plan always leads) | "
+                 "off.",
     "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
                      "--lr.",
     "plan_iters": "warm-start plan: gradient steps of the plan search, at most (it stops "
