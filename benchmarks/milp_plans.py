@@ -10,7 +10,11 @@ others are listed as not applicable), one torch thread, default training options
   dynamics (an independent check of the encoding), and the plan's roughness (mean change
   of the bounded control per step, in half ranges: 0 constant, 2 bang-bang);
 - the gradient search (:func:`stlsynth.train.plan.find_plans`, as training runs it; skip
-  with ``--no-search``): wall time, its best plan's robustness and roughness.
+  with ``--no-search``): wall time, its best plan's robustness and roughness;
+- the planner as ``--plan-milp best`` asks it in training, floored at the margin from which
+  its plan would beat the search's best (:func:`stlsynth.train.plan.milp_margin_floor`;
+  needs the search): wall time, its margin r* ("none" where no plan reaches the floor) and
+  whether its plan leads the candidates.
 """
 
 from __future__ import annotations
@@ -37,7 +41,8 @@ def main() -> None:
     torch.set_num_threads(1)
     table = Table(title=f"open-loop plans from the initial set's centre (seed {args.seed})")
     for col in ("problem", "rho", "milp s", "r*", "milp plan rob", "roughness",
-                "search s", "search best rob", "roughness "):
+                "search s", "search best rob", "roughness ", "floored s", "floored r*",
+                "leads"):
         table.add_column(col, justify="right")
     results = {}
     orig = milp.plan
@@ -64,7 +69,7 @@ def main() -> None:
             row += [f"{t_milp:.1f}", f"{res.r_best:.3f}", f"{best.rob:.3f}",
                     f"{P.roughness(prob.dynamics, best.raw):.3f}"]
         if args.no_search:
-            row += ["-", "-", "-"]
+            row += ["-"] * 6
         else:
             t = time.perf_counter()
             plans = P.find_plans(prob, prob.opts.restarts - 1, population=None,
@@ -72,9 +77,17 @@ def main() -> None:
             t_search = time.perf_counter() - t
             row += [f"{t_search:.1f}", f"{plans[0].rob:.3f}" if plans else "-",
                     f"{P.roughness(prob.dynamics, plans[0].raw):.3f}" if plans else "-"]
+            results.clear()
+            t = time.perf_counter()
+            floored = P.milp_plan(prob, P.milp_margin_floor("best", plans))
+            t_floor = time.perf_counter() - t
+            res = results.get("last")
+            leads = floored is not None and (not plans or floored.rob > plans[0].rob)
+            row += [f"{t_floor:.1f}", f"{res.r_best:.3f}" if floored and res else "none",
+                    "yes" if leads else "no"]
         table.add_row(*row)
         Console().print(f"{name}: done", style="dim")
-    Console().print(table)
+    Console(width=200).print(table)
 
 
 if __name__ == "__main__":
