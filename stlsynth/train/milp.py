@@ -330,8 +330,8 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
     shrunk by ``_SHRINK`` about their middle, states of the predicates kept in
     ``[box_lo, box_hi] [n]`` (inf where free); None when the formula is not encodable or no
     plan is found. ``r_min``: the first solve seeks only plans of margin at least that (a
-    lower bound on ``r``: branches that cannot reach it are pruned; None when a bound
-    already shows it unreachable)."""
+    lower bound on ``r``, so branches that cannot reach it are pruned); None at once where
+    the formula's bound on ``r`` is below it."""
     t0 = time.perf_counter()
     H, n, m = model.B.shape
     mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * _SHRINK

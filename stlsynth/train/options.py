@@ -73,10 +73,10 @@ class TrainOptions:
             and piecewise-affine predicates only), asked where it applies when plans are
             used: ``best`` puts its plan first when it is more robust than the best
             searched plan (from the initial set's centre), and its first solve seeks only
-            such plans (:func:`~stlsynth.train.plan.milp_margin_floor`), ``fallback`` the
-            same (without the floor) but asks
-            it only when no searched plan reaches rho (the default of files recorded before
-            ``best``), ``first`` always puts it first, ``off`` never asks it.
+            such plans (:func:`~stlsynth.train.plan.milp_margin_floor`); ``fallback`` the
+            same without the floor, but asks it only when no searched plan reaches rho (the
+            default of files recorded before ``best``); ``first`` always puts it first;
+            ``off`` never asks it.
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
             every iteration, whatever the branch (they only tighten the lower bound J of the
             robustness; the paper updates them in the STL branch only).
