@@ -5,6 +5,8 @@ smooth CBF's parameter layout say; the spec layer imports neither."""
 
 from __future__ import annotations
 
+import math
+
 from stlsynth.spec.model import BallSet, BoxSet, Spec
 from stlsynth.spec.printer import format_expr, format_formula, format_number
 
@@ -37,13 +39,17 @@ def _init_data(item: BoxSet | BallSet) -> dict:
 def spec_summary(spec: Spec) -> dict:
     """Everything ``stlsynth check`` reports, as JSON-ready data.
 
-    Keys: file, dynamics, states, controls, horizon, needed_steps, formula, regions, init
+    Keys: file, dynamics, states, controls, horizon, needed_steps, formula,
+    robustness_ceiling (no trajectory's robustness exceeds it; None: unbounded),
+    ceiling_set_by (the sub-formula that sets it), regions, init
     ([{text, short, kind, names, lo/hi or center/radius}]),
     params, fixed_params, default_params (plugin parameters the spec leaves at their
     nominal value), reward, weights, cbf_layout ([{name, size, description}]), n_beta,
     n_cbf_params.
     """
     from stlsynth.semantics.layout import cbf_layout
+    from stlsynth.spec import nnf
+    from stlsynth.spec.ceiling import limiting_subformula, robustness_ceiling
 
     controls: list[str] = []
     defaults: dict[str, float] = {}
@@ -63,6 +69,8 @@ def spec_summary(spec: Spec) -> dict:
         r = spec.reward
         reward = {"expr": format_expr(r.expr), "discount": r.discount, "start": r.start,
                   "end": r.end}
+    problem = nnf.resolve(spec)
+    top = robustness_ceiling(problem)
     return {
         "file": spec.filename,
         "dynamics": spec.dynamics,
@@ -71,6 +79,8 @@ def spec_summary(spec: Spec) -> dict:
         "horizon": spec.horizon,
         "needed_steps": spec.needed_steps,
         "formula": format_formula(spec.formula),
+        "robustness_ceiling": top if math.isfinite(top) else None,
+        "ceiling_set_by": limiting_subformula(problem).label if math.isfinite(top) else None,
         "regions": [{"name": r.name, "inside": format_expr(r.inside),
                      "outside": None if r.outside is None else format_expr(r.outside)}
                     for r in spec.regions.values()],

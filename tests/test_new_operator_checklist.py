@@ -103,8 +103,15 @@ def _layout():
     param_layout(nnf.Or((nnf.Atom(ast.Name("x")), CORE_NODE)))
 
 
+def _ceiling():
+    from stlsynth.spec.ceiling import robustness_ceiling
+
+    robustness_ceiling(nnf.Problem(nnf.And((nnf.Atom(ast.Name("x")), CORE_NODE)), ("x",), {}))
+
+
 LOWERINGS = {
     "exact robustness (semantics/exact.py)": _exact,
+    "robustness ceiling (spec/ceiling.py)": _ceiling,
     "smooth CBF (semantics/smooth.py)": _smooth,
     "CBF layout (semantics/layout.py)": _layout,
 }

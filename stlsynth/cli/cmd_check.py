@@ -92,6 +92,10 @@ def _check_table(s: dict) -> Table:
     elif s["dynamics"] is not None:
         table.add_row("reward", "none (simulate and risk work; stlsynth train needs one)")
     table.add_row("formula", s["formula"])
+    top = s["robustness_ceiling"]
+    table.add_row("robustness", "unbounded above" if top is None else
+                  f"at most {top:.4g} on any trajectory (set by {s['ceiling_set_by']}); "
+                  "a --rho above it can never be met")
     table.add_row("weights", f"{s['weights']}: {WEIGHT_FORMS[s['weights']].formula}")
     table.add_row("CBF parameters", f"{s['n_cbf_params']} ({s['n_beta']} beta weights)")
     return table

@@ -32,6 +32,7 @@ from torch import Tensor
 
 from stlsynth.spec import nnf
 from stlsynth.spec.affine import Affine, MinMax, piecewise
+from stlsynth.spec.ceiling import robustness_ceiling
 
 #: The fraction of the control box the plan may use: the bound's inverse (raw controls)
 #: stays finite, and the fitted controller has room to correct.
@@ -123,30 +124,6 @@ def _range(a: Affine, box_lo: np.ndarray, box_hi: np.ndarray) -> tuple[float, fl
             ends = (c * box_lo[i], c * box_hi[i])
             lo, hi = lo + min(ends), hi + max(ends)
     return lo, hi
-
-
-def _upper(nd: nnf.Node, problem: nnf.Problem, box_lo: np.ndarray, box_hi: np.ndarray
-           ) -> float:
-    """An upper bound of the robustness of ``nd`` over trajectories in the box (interval
-    propagation: a conjunction's is the least of its operands', a disjunction's the
-    greatest); inf where a predicate is not piecewise affine."""
-    def pw_upper(p) -> float:
-        if isinstance(p, Affine):
-            return _range(p, box_lo, box_hi)[1]
-        vals = [pw_upper(q) for q in p.args]
-        return min(vals) if p.op == "min" else max(vals)
-
-    if isinstance(nd, nnf.Atom):
-        p = piecewise(nd.expr, problem.states, problem.consts)
-        return math.inf if p is None else pw_upper(p)
-    if isinstance(nd, nnf.Const):
-        return nd.value
-    kids = [_upper(c, problem, box_lo, box_hi) for c in nnf.children(nd)]
-    if isinstance(nd, nnf.And | nnf.Always):
-        return min(kids)
-    if isinstance(nd, nnf.Until):  # min(right, left prefix) at best: right's bound
-        return kids[1] if nd.a == 0 else min(kids)
-    return max(kids)
 
 
 class _Program:
@@ -360,7 +337,8 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
             D[-1].append(d)
     finite = np.isfinite(box_lo) & np.isfinite(box_hi)
     r_hi = float(np.max(np.where(finite, box_hi - box_lo, 0.0), initial=1.0))
-    r_up = min(r_hi, _upper(problem.node, problem, box_lo, box_hi))
+    # interval propagation only: the program itself is the joint bound (spec.ceiling)
+    r_up = min(r_hi, robustness_ceiling(problem, box_lo, box_hi, lp=False))
     if r_min is not None and r_min > r_up:
         return None
     r = prog.var(-r_hi if r_min is None else max(-r_hi, r_min), r_up)

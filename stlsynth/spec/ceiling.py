@@ -1,0 +1,298 @@
+"""The robustness ceiling: a sound upper bound on the exact robustness of a formula over
+every trajectory, whatever the dynamics (torch-free).
+
+No trajectory's robustness exceeds :func:`robustness_ceiling`, so a requirement
+``robustness >= rho`` with ``rho`` above it can never hold: ``train`` refuses it before
+training, and ``check`` reports the ceiling. It is also what the mixed-integer planner bounds
+its margin variable with.
+
+How it is bounded (states free, or inside ``[box_lo, box_hi]`` where given):
+
+* a predicate: its largest value over the states. Piecewise-affine ones
+  (:func:`~stlsynth.spec.affine.piecewise`) exactly, over the box, per affine leaf;
+  others by interval arithmetic over the expression tree (``c - (x-a)^2 - (y-b)^2`` is at
+  most ``c``: a disc's margin written with squared distances never exceeds ``r^2``);
+* with ``lp``, a conjunction at one step of piecewise-affine predicates (a box written as
+  ``x >= 0 & x <= 1``, and ``|`` inside it, as a union of such) jointly: the largest
+  ``min_i (a_i . x + c_i)`` is a linear program (the box's half width, 0.5);
+* ``&`` and ``G``: the least of the operands' ceilings; ``|`` and ``F``: the greatest; until:
+  the right operand's (and the left's, when the window starts after 0); release: the
+  right operand's when the window starts at 0, else the greater of both.
+
+Every bound is a sup over states chosen freely at each step, so it ignores the dynamics and
+the initial set: sound, but not necessarily reached.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+from stlsynth.spec import ast, nnf
+from stlsynth.spec.affine import Affine, MinMax, piecewise
+
+#: A conjunction expanded into more alternatives than this (a product of disjunctions) is
+#: bounded operand by operand instead of by one linear program per alternative.
+MAX_ALTERNATIVES = 64
+#: Added to each linear program's optimum, relative to its size, so solver tolerance never
+#: makes the bound fall below the true supremum.
+_LP_SLACK = 1e-7
+
+Interval = tuple[float, float]
+_FULL: Interval = (-math.inf, math.inf)
+
+
+def robustness_ceiling(problem: nnf.Problem, box_lo: Sequence[float] | None = None,
+                       box_hi: Sequence[float] | None = None, lp: bool = True) -> float:
+    """The most robustness any trajectory can have: ``problem.node``'s exact robustness is
+    at most this (+inf when unbounded) for every trajectory whose states lie in
+    ``[box_lo, box_hi]`` (``[n]`` each, in ``problem.states`` order; free where omitted or
+    infinite). ``lp``: bound conjunctions of piecewise-affine predicates jointly (one small
+    linear program per alternative); without it every operand is bounded on its own."""
+    n = len(problem.states)
+    lo = tuple(-math.inf for _ in range(n)) if box_lo is None else tuple(map(float, box_lo))
+    hi = tuple(math.inf for _ in range(n)) if box_hi is None else tuple(map(float, box_hi))
+    return _Ceiling(problem, lo, hi, lp).node(problem.node)
+
+
+def limiting_subformula(problem: nnf.Problem) -> nnf.Node:
+    """The sub-formula that sets :func:`robustness_ceiling` (states free; its ``label`` is
+    its text): from
+    the top, the operand that decides each bound (the least under ``&`` / ``G``, the
+    greatest under ``|`` / ``F``), down to a predicate or a conjunction bounded jointly."""
+    c = _Ceiling(problem, *((tuple(-math.inf for _ in problem.states),
+                              tuple(math.inf for _ in problem.states))), True)
+    nd = problem.node
+    while True:
+        pick = c.deciding(nd)
+        if pick is None:
+            return nd
+        nd = pick
+
+
+class _Ceiling:
+    def __init__(self, problem: nnf.Problem, lo: tuple[float, ...], hi: tuple[float, ...],
+                 lp: bool):
+        self.problem, self.lo, self.hi, self.lp = problem, lo, hi, lp
+        self.names = {s: (lo[i], hi[i]) for i, s in enumerate(problem.states)}
+
+    def node(self, nd: nnf.Node) -> float:
+        if isinstance(nd, nnf.Atom):
+            pw = self._pw(nd)
+            return self._pw_sup(pw) if pw is not None else self.interval(nd.expr)[1]
+        if isinstance(nd, nnf.Const):
+            return nd.value
+        if isinstance(nd, nnf.And) and self.lp:
+            return self._conjunction(nd)
+        kids = [self.node(c) for c in nnf.children(nd)]
+        if isinstance(nd, nnf.And | nnf.Always):
+            return min(kids)
+        if isinstance(nd, nnf.Or | nnf.Eventually):
+            return max(kids)
+        if isinstance(nd, nnf.Until):  # right at t+k, left at t .. t+k-1 (k >= a)
+            return kids[1] if nd.a == 0 else min(kids)
+        if isinstance(nd, nnf.Release):  # k = a = 0 leaves right(t) alone
+            return kids[1] if nd.a == 0 else max(kids)
+        raise nnf.unhandled(nd, "robustness_ceiling")
+
+    def deciding(self, nd: nnf.Node) -> nnf.Node | None:
+        """The operand of ``nd`` whose ceiling is ``nd``'s, or None where ``nd`` is a
+        predicate, a constant or a jointly bounded conjunction."""
+        if isinstance(nd, nnf.Atom | nnf.Const):
+            return None
+        kids = nnf.children(nd)
+        if isinstance(nd, nnf.And) and self.lp:
+            joint = [k for k in kids if self._pw(k) is not None]
+            other = [k for k in kids if self._pw(k) is None]
+            joint_val = (math.inf if not joint else self.node(joint[0]) if len(joint) == 1
+                         else self._pw_sup(MinMax("min", tuple(self._pw(k) for k in joint))))
+            if other and min(map(self.node, other)) <= joint_val:
+                return min(other, key=self.node)
+            return joint[0] if len(joint) == 1 else None
+        vals = [self.node(k) for k in kids]
+        if isinstance(nd, nnf.Until | nnf.Release) and nd.a == 0:
+            return kids[1]
+        least = isinstance(nd, nnf.And | nnf.Always | nnf.Until)
+        return kids[vals.index(min(vals) if least else max(vals))]
+
+    # ------------------------------------------------------------ piecewise-affine parts
+
+    def _pw(self, nd: nnf.Node) -> Affine | MinMax | None:
+        """A step-local node (predicates under ``&`` / ``|``) as one min / max tree of
+        affine leaves, or None."""
+        if isinstance(nd, nnf.Atom):
+            return piecewise(nd.expr, self.problem.states, self.problem.consts)
+        if isinstance(nd, nnf.And | nnf.Or):
+            kids = [self._pw(c) for c in nd.args]
+            if any(k is None for k in kids):
+                return None
+            return MinMax("min" if isinstance(nd, nnf.And) else "max", tuple(kids))
+        return None
+
+    def _conjunction(self, nd: nnf.And) -> float:
+        joint, other = [], []
+        for c in nd.args:
+            pw = self._pw(c)
+            (joint if pw is not None else other).append(pw if pw is not None else c)
+        bounds = [self.node(c) for c in other]
+        if joint:
+            bounds.append(self._pw_sup(MinMax("min", tuple(joint)) if len(joint) > 1
+                                       else joint[0]))
+        return min(bounds)
+
+    def _pw_sup(self, pw: Affine | MinMax) -> float:
+        """``sup`` of a min / max tree over the box: exact (one linear program per
+        alternative of its disjunctive form) with ``lp``, else leaf by leaf."""
+        if not self.lp:
+            return self._pw_interval(pw)
+        alts = _alternatives(pw)
+        if alts is None:
+            return self._pw_interval(pw)
+        return max(self._lp(conj) for conj in alts)
+
+    def _pw_interval(self, pw: Affine | MinMax) -> float:
+        if isinstance(pw, Affine):
+            return self._affine_max(pw)
+        vals = [self._pw_interval(a) for a in pw.args]
+        return min(vals) if pw.op == "min" else max(vals)
+
+    def _affine_max(self, a: Affine) -> float:
+        top = a.const
+        for c, l, h in zip(a.coef, self.lo, self.hi, strict=True):
+            if c:
+                top += max(c * l, c * h)
+        return top
+
+    def _lp(self, conj: list[Affine]) -> float:
+        """``max_x min_i (a_i . x + c_i)`` over the box."""
+        return self._affine_max(conj[0]) if len(conj) == 1 else self._lp_solve(conj)
+
+    def _lp_solve(self, conj: list[Affine]) -> float:
+        """Maximise r subject to r <= a_i . x + c_i for every leaf, x in the box."""
+        import numpy as np
+        from scipy.optimize import linprog
+
+        n = len(self.lo)
+        A = np.array([[-c for c in a.coef] + [1.0] for a in conj])   # r - a.x <= c
+        b = np.array([a.const for a in conj])
+        cost = np.zeros(n + 1)
+        cost[-1] = -1.0
+        bounds = [(None if math.isinf(l) else l, None if math.isinf(h) else h)
+                  for l, h in zip(self.lo, self.hi, strict=True)] + [(None, None)]
+        res = linprog(cost, A_ub=A, b_ub=b, bounds=bounds, method="highs")
+        if res.status == 3:          # unbounded: r grows without limit
+            return math.inf
+        if res.status != 0:          # no answer: fall back to the leaves' own bounds
+            return min(self._affine_max(a) for a in conj)
+        r = -float(res.fun)
+        return r + _LP_SLACK * (1.0 + abs(r) + float(np.abs(b).max(initial=0.0)))
+
+    # ------------------------------------------------------------ interval arithmetic
+
+    def interval(self, e: ast.Expr) -> Interval:
+        """An interval holding every value of ``e`` over the box (NaN values aside)."""
+        consts: Mapping[str, float] = self.problem.consts
+        if isinstance(e, ast.Num):
+            return (e.value, e.value)
+        if isinstance(e, ast.Name):
+            if e.id in self.names:
+                return self.names[e.id]
+            if e.id in consts:
+                v = float(consts[e.id])
+                return (v, v)
+            return _FULL
+        if isinstance(e, ast.Neg):
+            lo, hi = self.interval(e.arg)
+            return (-hi, -lo)
+        if isinstance(e, ast.BinOp):
+            return _binop(e, self.interval(e.left), self.interval(e.right))
+        if isinstance(e, ast.Call):
+            return _call(e.func, [self.interval(a) for a in e.args])
+        return _FULL
+
+
+def _alternatives(pw: Affine | MinMax) -> list[list[Affine]] | None:
+    """The disjunctive form of a min / max tree: a list of conjunctions (lists of leaves)
+    whose greatest minimum is the tree's value; None past :data:`MAX_ALTERNATIVES`."""
+    if isinstance(pw, Affine):
+        return [[pw]]
+    parts = [_alternatives(a) for a in pw.args]
+    if any(p is None for p in parts):
+        return None
+    if pw.op == "max":
+        out = [c for p in parts for c in p]
+        return out if len(out) <= MAX_ALTERNATIVES else None
+    out = [[]]
+    for p in parts:
+        out = [c + d for c in out for d in p]
+        if len(out) > MAX_ALTERNATIVES:
+            return None
+    return out
+
+
+def _safe(v: float) -> float:
+    return -math.inf if math.isnan(v) else v
+
+
+def _pow(a: float, p: int) -> float:
+    try:
+        return a ** p
+    except OverflowError:
+        return math.copysign(math.inf, a) if p % 2 else math.inf
+
+
+def _mul(a: float, b: float) -> float:
+    return 0.0 if a == 0.0 or b == 0.0 else a * b
+
+
+def _binop(e: ast.BinOp, l: Interval, r: Interval) -> Interval:
+    if e.op == "+":
+        lo, hi = l[0] + r[0], l[1] + r[1]
+        return (-math.inf if math.isnan(lo) else lo, math.inf if math.isnan(hi) else hi)
+    if e.op == "-":
+        lo, hi = l[0] - r[1], l[1] - r[0]
+        return (-math.inf if math.isnan(lo) else lo, math.inf if math.isnan(hi) else hi)
+    if e.op == "*":
+        ends = [_mul(a, b) for a in l for b in r]
+        return (min(ends), max(ends))
+    if e.op == "/":
+        if r[0] > 0 or r[1] < 0:
+            inv = (1.0 / r[1], 1.0 / r[0])
+            ends = [_mul(a, b) for a in l for b in inv]
+            return (min(ends), max(ends))
+        return _FULL
+    if e.op == "^" and isinstance(e.right, ast.Num) and float(e.right.value).is_integer() \
+            and e.right.value >= 0:
+        p = int(e.right.value)
+        if p == 0:
+            return (1.0, 1.0)
+        if p % 2 or l[0] >= 0:
+            return (_pow(l[0], p), _pow(l[1], p))
+        if l[1] <= 0:
+            return (_pow(l[1], p), _pow(l[0], p))
+        return (0.0, _pow(max(-l[0], l[1]), p))
+    return _FULL
+
+
+def _call(func: str, args: list[Interval]) -> Interval:
+    if func in ("min", "max"):
+        pick = min if func == "min" else max
+        return (pick(a[0] for a in args), pick(a[1] for a in args))
+    (lo, hi), = args if len(args) == 1 else (_FULL,)
+    if func == "abs":
+        if lo >= 0:
+            return (lo, hi)
+        if hi <= 0:
+            return (-hi, -lo)
+        return (0.0, max(-lo, hi))
+    if func == "sqrt":
+        return (math.sqrt(max(lo, 0.0)), math.sqrt(max(hi, 0.0)))
+    if func in ("exp", "tanh"):
+        f = math.tanh if func == "tanh" else (lambda v: math.exp(v) if v < 709 else math.inf)
+        return (f(lo), f(hi))
+    if func == "log":
+        return (_safe(math.log(lo)) if lo > 0 else -math.inf,
+                math.log(hi) if hi > 0 else -math.inf)
+    if func in ("sin", "cos"):
+        return (-1.0, 1.0)
+    return _FULL
