@@ -74,6 +74,18 @@ def test_every_suite_spec_passes_check(path):
     assert spec.needed_steps <= spec.horizon
 
 
+def test_every_suite_requirement_is_below_its_formulas_ceiling():
+    """No problem asks for a margin that no trajectory can have (quadrotor_gate's squared
+    goal once did: ceiling 0.0009 against rho 0.002)."""
+    from benchmarks.suite import ALL_PROBLEMS
+    from stlsynth.spec import nnf
+    from stlsynth.spec.ceiling import robustness_ceiling
+
+    for name, (path, rho, _) in ALL_PROBLEMS.items():
+        top = robustness_ceiling(nnf.resolve(load_spec(path)))
+        assert rho <= 0.5 * top, (name, rho, top)
+
+
 def test_the_suite_has_the_problems_the_issue_asks_for():
     from benchmarks.suite import PROBLEMS
 
