@@ -3,6 +3,7 @@ controller has, and compare performance at that tail.
 
     python benchmarks/matched.py [--seeds 0-2] [--runs benchmarks/matched_runs]
         [--figure docs/figures/matched.png] [--json docs/matched.json]
+        [--only unicycle_vs_ppo] [--iters N]
 
 Each comparison is one ``stlsynth sweep`` (:func:`stlsynth.sweep.run_sweep`: train with the
 default options and ``--rho R --beta B``, then ``risk`` on 1e6 scenarios) whose requirement is
@@ -14,6 +15,9 @@ the reference's own -VaR_B:
   this repository's own PPO runs, ``docs/rl_baseline_runs/unicycle_seed*.json``, drawn as
   well): rho 0.71, beta 0.99.
 
+``--iters N`` trains each with an iteration budget of N instead of the default (every
+other option at its default; the step-size schedule spans the N iterations): how much
+time the comparison needs. ``--only`` runs some comparisons (comma-separated names).
 Finished runs in ``--runs`` are reused (the sweep resumes). Prints a table, writes the JSON
 and a picture (E[perf] against -VaR_B: stlsynth's runs, the references).
 """
@@ -56,16 +60,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=Path, default=ROOT / "benchmarks" / "matched_runs")
     ap.add_argument("--figure", type=Path, default=ROOT / "docs" / "figures" / "matched.png")
     ap.add_argument("--json", type=Path, default=ROOT / "docs" / "matched.json")
+    ap.add_argument("--only", default=",".join(COMPARISONS),
+                    help="comma-separated comparisons: " + ", ".join(COMPARISONS))
+    ap.add_argument("--iters", type=int, default=None,
+                    help="iteration budget of every training (default: the trainer's)")
     a = ap.parse_args(argv)
+    only = [n.strip() for n in a.only.split(",") if n.strip()]
+    unknown = [n for n in only if n not in COMPARISONS]
+    if unknown or not only:
+        ap.error(f"--only: unknown comparison {unknown or a.only!r}; choose from "
+                 + ", ".join(COMPARISONS))
+    if a.iters is not None and a.iters < 1:
+        ap.error("--iters must be >= 1")
+    options = {} if a.iters is None else {"iters": a.iters}
     out = {}
-    for name, (spec, rho, beta, ref, ref_perf, ref_var) in COMPARISONS.items():
+    for name in only:
+        spec, rho, beta, ref, ref_perf, ref_var = COMPARISONS[name]
         res = run_sweep(ROOT / spec, [rho], a.seeds, a.runs / name, beta=[beta], jobs=1,
-                        var_beta=beta, plot=False)
+                        var_beta=beta, plot=False, train_options=options)
         sweep = json.loads(Path(res.files["json"]).read_text())
         runs = [{k: r[k] for k in ("seed", "E_performance", "E_robustness", "satisfied",
                                    "rob_var", "rob_cvar", "violation_p", "train_seconds",
                                    "risk_n")} for r in sweep["runs"]]
-        out[name] = {"spec": spec, "rho": rho, "beta": beta, "reference": ref,
+        out[name] = {"spec": spec, "rho": rho, "beta": beta, "iters": a.iters, "reference": ref,
                      "reference_E_performance": ref_perf, "reference_neg_var": ref_var,
                      "runs": runs,
                      "dominates": [r["E_performance"] > ref_perf and r["rob_var"] >= ref_var
@@ -92,12 +109,13 @@ def _figure(out: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(out), figsize=(5.2 * len(out), 4.4))
-    for ax, (name, c) in zip(axes, out.items(), strict=True):
+    fig, axes = plt.subplots(1, len(out), figsize=(5.2 * len(out), 4.4), squeeze=False)
+    for ax, (name, c) in zip(axes[0], out.items(), strict=True):
         xs = [r["rob_var"] for r in c["runs"]]
         ys = [r["E_performance"] for r in c["runs"]]
+        budget = "" if c["iters"] is None else f" --iters {c['iters']}"
         ax.scatter(xs, ys, color="tab:blue", zorder=3,
-                   label=f"stlsynth --rho {c['rho']} --beta {c['beta']} (seeds)")
+                   label=f"stlsynth --rho {c['rho']} --beta {c['beta']}{budget} (seeds)")
         ax.scatter([c["reference_neg_var"]], [c["reference_E_performance"]], color="tab:red",
                    marker="*", s=160, zorder=3, label=c["reference"])
         if name == "unicycle_vs_ppo":

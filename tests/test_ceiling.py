@@ -117,3 +117,13 @@ def test_cli_train_exits_2_and_check_reports_the_ceiling(tmp_path):
     assert data["ceiling_set_by"] == "(x - 3)^2 + (y - 3)^2 <= 0.5^2"
     res = run_cli("check", str(path))
     assert "at most 0.25" in res.output
+
+
+def test_a_sweep_refuses_an_unreachable_rho_before_training(tmp_path):
+    from stlsynth.sweep import run_sweep
+
+    path = tmp_path / "disc.stl"
+    path.write_text(SPEC)
+    with pytest.raises(UsageError, match="0.3 can never be met"):
+        run_sweep(path, "0.1,0.3", "0", tmp_path / "sweep", jobs=1, plot=False)
+    assert not (tmp_path / "sweep").exists()

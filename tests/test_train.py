@@ -89,8 +89,8 @@ def _adam(d, t, o, betas):
 @pytest.mark.parametrize("grad_perf, grad_stl, rho, expect", [
     ("max", "max", -1e9, {2}),                  # always above the margin: slow step
     ("mean", "violators", -1e9, {2}),
-    ("max", "max", 1e9, {0, 1}),                # always below: perf or STL step
-    ("mean", "mean", 1e9, {0, 1}),
+    ("max", "max", 1.0, {0, 1}),                # at the ceiling: perf or STL step
+    ("mean", "mean", 1.0, {0, 1}),
 ])
 def test_step_takes_the_candidate_of_its_branch(spec, grad_perf, grad_stl, rho, expect):
     prob, tr, x0, p, xd, pd = _setup(spec, grad_perf=grad_perf, grad_stl=grad_stl, rho=rho,
@@ -313,7 +313,7 @@ def test_no_feasible_iterate_returns_the_best_effort(spec, tmp_path):
     # certified bound on the validation set) is >= 0, else the highest statistic. The
     # unmet statement names it.
     jl = tmp_path / "log.jsonl"
-    r = train(spec, iters=60, rho=50.0, restarts=1, lr=0.3, log=jl, log_every=10, **FAST)
+    r = train(spec, iters=60, rho=1.0, restarts=1, lr=0.3, log=jl, log_every=10, **FAST)
     recs = [json.loads(x) for x in jl.read_text().splitlines()[1:]]
     ok = [x for x in recs if x["val_stat"] >= 0]
     want = (max(ok, key=lambda x: x["val_performance"]) if ok
@@ -322,7 +322,7 @@ def test_no_feasible_iterate_returns_the_best_effort(spec, tmp_path):
     cert = r.metrics["certificate"]
     assert not cert["holds"] and not cert["feasible_found"]
     assert f"best effort there (iteration {r.best_iteration}:" in cert["statement"]
-    last = train(spec, iters=60, rho=50.0, restarts=1, lr=0.3, keep_best=False, **FAST)
+    last = train(spec, iters=60, rho=1.0, restarts=1, lr=0.3, keep_best=False, **FAST)
     assert last.best_iteration == 60
 
 

@@ -213,7 +213,7 @@ def test_an_unmet_requirement_says_that_plans_were_tried(prob):
     from stlsynth.train.problem import certify
 
     p = Problem(prob.spec, make_options(prob.spec, None, **{**FAST, "certify_samples": 300},
-                                        rho=50.0, seed=3))
+                                        rho=1.0, seed=3))
     theta, phi = p.initial_flat(0)
     assert "open-loop plans" not in certify(p, p.plain(theta), phi)["statement"]
     plans = p.plans()

@@ -45,8 +45,8 @@ def test_tail_mean_is_the_mean_of_the_worst_k():
 
 
 @pytest.mark.parametrize("tail_set", ["hinge", "cvar"])
-@pytest.mark.parametrize("rho, w0, kappa", [(5.0, 0.5, 0.0), (-100.0, 0.5, 0.0),
-                                            (-100.0, 0.0, 0.0), (5.0, 0.5, 0.7),
+@pytest.mark.parametrize("rho, w0, kappa", [(1.0, 0.5, 0.0), (-100.0, 0.5, 0.0),
+                                            (-100.0, 0.0, 0.0), (1.0, 0.5, 0.7),
                                             ("mid", 0.5, 0.0)])
 def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0, kappa, tail_set):
     """One sample at a time: its own gradients of perf and J; the k worst J by sorting;
@@ -107,7 +107,7 @@ def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0, kappa, tail_set):
         assert w < w0 or w == 0.0
 
 
-@pytest.mark.parametrize("rho", [0.6, 50.0])  # 50: none feasible, the best effort is kept
+@pytest.mark.parametrize("rho", [0.6, 1.0])  # 1 (the ceiling): none feasible, best effort kept
 def test_tail_multiplier_through_resume_bit_for_bit(spec, tmp_path, rho):
     kw = dict(FAST, seed=2, restarts=2, restart_iters=6, reset_every=5, dual_lr=2.0,
               rho=rho, robustness_first=False)
@@ -161,7 +161,7 @@ def test_certified_bound_is_the_hand_computed_order_statistic():
     assert (r2, rank2) == (-math.inf, 0)
 
 
-@pytest.mark.parametrize("rho, holds", [(-1e6, True), (50.0, False)])
+@pytest.mark.parametrize("rho, holds", [(-1e6, True), (1.0, False)])
 def test_certificate_statement(spec, rho, holds):
     o = make_options(spec, **FAST, rho=rho)
     prob = Problem(spec, o)
@@ -209,8 +209,8 @@ def test_default_certification_size_comes_from_the_order_statistic(spec):
     assert certification_samples(o) == max(10_000, 10 * samples_needed(0.999, 0.95))
 
 
-@pytest.mark.parametrize("rho, strict, code", [(-1e6, True, 0), (50.0, True, 1),
-                                              (50.0, False, 0)])
+@pytest.mark.parametrize("rho, strict, code", [(-1e6, True, 0), (1.0, True, 1),
+                                              (1.0, False, 0)])
 def test_strict_exit_codes(tmp_path, rho, strict, code):
     out = tmp_path / "m.pt"
     args = ["train", SPEC, "--iters", "3", "--batch", "20", "--beta", "0.8", "--restarts", "1",
@@ -344,10 +344,10 @@ def test_signal_handlers_are_not_installed_off_the_main_thread(spec):
 
 def test_robustness_first_holds_the_multiplier_until_the_tail_is_met(spec, tmp_path):
     log = tmp_path / "l.jsonl"
-    r = train(spec, iters=12, rho=100.0, multiplier=2.5, log=log, log_every=3, **FAST)
+    r = train(spec, iters=12, rho=1.0, multiplier=2.5, log=log, log_every=3, **FAST)
     assert [json.loads(x)["multiplier"] for x in log.read_text().splitlines()[1:]] == [2.5] * 4
     assert r.metrics["multiplier"] == 2.5
-    r = train(spec, iters=12, rho=100.0, multiplier=2.5, robustness_first=False, **FAST)
+    r = train(spec, iters=12, rho=1.0, multiplier=2.5, robustness_first=False, **FAST)
     assert r.metrics["multiplier"] > 2.5  # without the phase the dual ascent starts at once
 
 

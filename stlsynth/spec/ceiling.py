@@ -28,12 +28,17 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
+from stlsynth.errors import UsageError, arg
 from stlsynth.spec import ast, nnf
 from stlsynth.spec.affine import Affine, MinMax, piecewise
+from stlsynth.spec.model import Spec
 
 #: A conjunction expanded into more alternatives than this (a product of disjunctions) is
 #: bounded operand by operand instead of by one linear program per alternative.
 MAX_ALTERNATIVES = 64
+#: At most this many distinct linear programs per formula (a few ms each); past it a
+#: conjunction is bounded leaf by leaf (still sound, looser).
+MAX_PROGRAMS = 256
 #: Added to each linear program's optimum, relative to its size, so solver tolerance never
 #: makes the bound fall below the true supremum.
 _LP_SLACK = 1e-7
@@ -70,13 +75,42 @@ def limiting_subformula(problem: nnf.Problem) -> nnf.Node:
         nd = pick
 
 
+def check_reachable(spec: Spec, rho: float) -> None:
+    """:class:`UsageError` when no trajectory can have robustness ``rho``: above the
+    formula's :func:`~stlsynth.spec.ceiling.robustness_ceiling` the requirement can never
+    hold, whatever the controller."""
+    problem = nnf.resolve(spec)
+    top = robustness_ceiling(problem)
+    if rho <= top or top == -math.inf:  # -inf: `false`, which training refuses as such
+        return
+    where = limiting_subformula(problem)
+    units = ("" if not isinstance(where, nnf.Atom) or piecewise(
+        where.expr, problem.states, problem.consts) is not None else
+             " A margin is in the predicate's own units: a squared distance `d^2 <= r^2` "
+             "reaches at most r^2, while `sqrt(d^2) <= r` measures it in the states' units.")
+    raise UsageError(
+        f"{arg('rho')} {rho:g} can never be met: no trajectory has robustness above "
+        f"{top:.4g} for this formula, whatever the controller and the dynamics (the bound "
+        f"is set by `{where.label}`). Choose {arg('rho')} at most {top:.4g}.{units}")
+
+
 class _Ceiling:
     def __init__(self, problem: nnf.Problem, lo: tuple[float, ...], hi: tuple[float, ...],
                  lp: bool):
         self.problem, self.lo, self.hi, self.lp = problem, lo, hi, lp
         self.names = {s: (lo[i], hi[i]) for i, s in enumerate(problem.states)}
+        # by id: a written-out formula shares its named sub-formulas' node objects
+        self._memo: dict[int, tuple[nnf.Node, float]] = {}
+        self._pw_memo: dict[int, tuple[nnf.Node, Affine | MinMax | None]] = {}
+        self._programs: dict[tuple[Affine, ...], float] = {}
 
     def node(self, nd: nnf.Node) -> float:
+        hit = self._memo.get(id(nd))
+        if hit is None or hit[0] is not nd:
+            hit = self._memo[id(nd)] = (nd, self._node(nd))
+        return hit[1]
+
+    def _node(self, nd: nnf.Node) -> float:
         if isinstance(nd, nnf.Atom):
             pw = self._pw(nd)
             return self._pw_sup(pw) if pw is not None else self.interval(nd.expr)[1]
@@ -120,6 +154,12 @@ class _Ceiling:
     def _pw(self, nd: nnf.Node) -> Affine | MinMax | None:
         """A step-local node (predicates under ``&`` / ``|``) as one min / max tree of
         affine leaves, or None."""
+        hit = self._pw_memo.get(id(nd))
+        if hit is None or hit[0] is not nd:
+            hit = self._pw_memo[id(nd)] = (nd, self._pw_tree(nd))
+        return hit[1]
+
+    def _pw_tree(self, nd: nnf.Node) -> Affine | MinMax | None:
         if isinstance(nd, nnf.Atom):
             return piecewise(nd.expr, self.problem.states, self.problem.consts)
         if isinstance(nd, nnf.And | nnf.Or):
@@ -164,8 +204,16 @@ class _Ceiling:
         return top
 
     def _lp(self, conj: list[Affine]) -> float:
-        """``max_x min_i (a_i . x + c_i)`` over the box."""
-        return self._affine_max(conj[0]) if len(conj) == 1 else self._lp_solve(conj)
+        """``max_x min_i (a_i . x + c_i)`` over the box (each distinct program solved once,
+        at most :data:`MAX_PROGRAMS` of them)."""
+        if len(conj) == 1:
+            return self._affine_max(conj[0])
+        key = tuple(sorted(set(conj), key=repr))
+        if key not in self._programs:
+            if len(self._programs) >= MAX_PROGRAMS:
+                return min(self._affine_max(a) for a in key)
+            self._programs[key] = self._lp_solve(list(key))
+        return self._programs[key]
 
     def _lp_solve(self, conj: list[Affine]) -> float:
         """Maximise r subject to r <= a_i . x + c_i for every leaf, x in the box."""

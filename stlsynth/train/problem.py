@@ -21,9 +21,7 @@ from stlsynth.semantics import satisfied
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.semantics.reward import performance
 from stlsynth.semantics.smooth import SmoothCBF
-from stlsynth.spec import nnf
-from stlsynth.spec.affine import piecewise
-from stlsynth.spec.ceiling import limiting_subformula, robustness_ceiling
+from stlsynth.spec.ceiling import check_reachable
 from stlsynth.spec.model import Spec
 from stlsynth.train.options import TrainOptions
 
@@ -98,25 +96,6 @@ class _Explorer:
 def _k_init(o: TrainOptions) -> dict:
     """``{"k_init": ...}`` when the options set it (else the semantics' default applies)."""
     return {} if o.k_init is None else {"k_init": float(o.k_init)}
-
-
-def check_reachable(spec: Spec, rho: float) -> None:
-    """:class:`UsageError` when no trajectory can have robustness ``rho``: above the
-    formula's :func:`~stlsynth.spec.ceiling.robustness_ceiling` the requirement can never
-    hold, whatever the controller."""
-    problem = nnf.resolve(spec)
-    top = robustness_ceiling(problem)
-    if rho <= top:
-        return
-    where = limiting_subformula(problem)
-    units = ("" if not isinstance(where, nnf.Atom) or piecewise(
-        where.expr, problem.states, problem.consts) is not None else
-             " A margin is in the predicate's own units: a squared distance `d^2 <= r^2` "
-             "reaches at most r^2, while `sqrt(d^2) <= r` measures it in the states' units.")
-    raise UsageError(
-        f"{arg('rho')} {rho:g} can never be met: no trajectory has robustness above "
-        f"{top:.4g} for this formula, whatever the controller and the dynamics (the bound "
-        f"is set by `{where.label}`). Choose {arg('rho')} at most {top:.4g}.{units}")
 
 
 class Problem:
