@@ -177,6 +177,8 @@ def test_certificate_statement(spec, rho, holds):
     assert c["rank"] == m and c["bound"] == pytest.approx(sorted(rob.tolist())[m - 1])
     assert c["below_rho"] == int((rob < rho).sum())
     assert c["statement"].startswith("Certified" if holds else "NOT certified")
+    assert holds or c["statement"].endswith("(No trajectory of this formula can have "
+                                            "robustness above 1, whatever the controller.)")
     if not holds:
         assert "Tried:" in c["statement"]
 

@@ -21,7 +21,8 @@ from stlsynth.semantics import satisfied
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.semantics.reward import performance
 from stlsynth.semantics.smooth import SmoothCBF
-from stlsynth.spec.ceiling import check_reachable
+from stlsynth.spec import nnf
+from stlsynth.spec.ceiling import check_reachable, robustness_ceiling
 from stlsynth.spec.model import Spec
 from stlsynth.train.options import TrainOptions
 
@@ -470,12 +471,15 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
                  f"; the controller returned is the best effort there (iteration "
                  f"{returned}: the best performance among the iterates satisfying the spec "
                  f"at {o.beta:g} without the margin, else the one closest to it)."))
+        top = robustness_ceiling(nnf.resolve(prob.spec))
+        ceiling = ("" if not math.isfinite(top) else f" (No trajectory of this formula can "
+                   f"have robustness above {top:.4g}, whatever the controller.)")
         text = (f"NOT certified: {req} at confidence {o.confidence:g} needs the robustness "
                 f"of all but {max(m - 1, 0)} of {n} fresh scenarios (seed {o.certify_seed}) to "
                 f"be >= {o.rho:g}; the smallest such value is {r:.4f} ({below} of {n} below "
                 f"{o.rho:g}).{found} Tried: "
                 f"{tried}. A smaller rho or beta, more iterations, a larger batch or larger "
-                "hidden layers may reach it.")
+                f"hidden layers may reach it.{ceiling}")
     return {"holds": holds, "bound": r, "rank": m, "samples": n, "seed": o.certify_seed,
             "rho": o.rho, "beta": o.beta, "confidence": o.confidence, "below_rho": below,
             "feasible_found": feasible_found, "statement": text}
