@@ -41,7 +41,7 @@ def test_no_trajectory_exceeds_the_ceiling(f, data):
         flat = data.draw(st.lists(values, min_size=2 * steps, max_size=2 * steps))
         trace = np.array(flat, dtype=np.float64).reshape(steps, 2).tolist()
         rob = oracle.robustness(f, trace, 0, STATES, STRATEGY_REGIONS)
-        assert math.isnan(rob) or rob <= top, (rob, top)
+        assert math.isnan(rob) or rob <= top + 1e-9, (rob, top)  # float rounding aside
 
 
 @pytest.mark.parametrize("text, want", [
@@ -127,3 +127,21 @@ def test_a_sweep_refuses_an_unreachable_rho_before_training(tmp_path):
     with pytest.raises(UsageError, match="0.3 can never be met"):
         run_sweep(path, "0.1,0.3", "0", tmp_path / "sweep", jobs=1, plot=False)
     assert not (tmp_path / "sweep").exists()
+
+
+@settings(max_examples=150, deadline=None)
+@given(leaves=st.lists(st.tuples(st.integers(0, 2), st.sampled_from([-2.0, -1.0, -0.5, 0.0,
+                                                                     0.5, 1.0, 3.0]),
+                                 st.floats(-5, 5, allow_nan=False)), min_size=2, max_size=7),
+       box=st.booleans())
+def test_the_one_state_shortcut_agrees_with_the_linear_program(leaves, box):
+    from stlsynth.spec.affine import Affine
+    from stlsynth.spec.ceiling import _Ceiling
+
+    conj = tuple(Affine(tuple(a if j == i else 0.0 for j in range(3)), c)
+                 for i, a, c in leaves)
+    lo, hi = ((-1.0, -2.0, 0.0), (1.0, 3.0, 0.5)) if box else ((-math.inf,) * 3,
+                                                                (math.inf,) * 3)
+    c = _Ceiling(nnf.Problem(nnf.TRUE, ("x", "y", "z"), {}), lo, hi, True)
+    fast, lp = c._separable(conj), c._lp_solve(list(conj))
+    assert fast == pytest.approx(lp, rel=1e-6, abs=1e-6) or fast == lp == math.inf

@@ -20,7 +20,8 @@ How it is bounded (states free, or inside ``[box_lo, box_hi]`` where given):
   right operand's when the window starts at 0, else the greater of both.
 
 Every bound is a sup over states chosen freely at each step, so it ignores the dynamics and
-the initial set: sound, but not necessarily reached.
+the initial set: sound, but not necessarily reached. It is a bound in real arithmetic: a
+float evaluation of a predicate can exceed it by its rounding error (``(x + 0.01) - x``).
 """
 
 from __future__ import annotations
@@ -81,8 +82,9 @@ def check_reachable(spec: Spec, rho: float) -> None:
     hold, whatever the controller."""
     problem = nnf.resolve(spec)
     top = robustness_ceiling(problem)
-    if rho <= top or top == -math.inf:  # -inf: `false`, which training refuses as such
-        return
+    # in real arithmetic; a float evaluation may exceed it by rounding, hence the slack
+    if rho <= top + 1e-9 * (1.0 + abs(top)) or top == -math.inf:  # -inf: `false`, refused
+        return                                                   # as such by training
     where = limiting_subformula(problem)
     units = ("" if not isinstance(where, nnf.Atom) or piecewise(
         where.expr, problem.states, problem.consts) is not None else
@@ -210,10 +212,34 @@ class _Ceiling:
             return self._affine_max(conj[0])
         key = tuple(sorted(set(conj), key=repr))
         if key not in self._programs:
-            if len(self._programs) >= MAX_PROGRAMS:
+            if all(sum(1 for c in a.coef if c) <= 1 for a in key):
+                self._programs[key] = self._separable(key)
+            elif len(self._programs) >= MAX_PROGRAMS:
                 return min(self._affine_max(a) for a in key)
-            self._programs[key] = self._lp_solve(list(key))
+            else:
+                self._programs[key] = self._lp_solve(list(key))
         return self._programs[key]
+
+    def _separable(self, conj: tuple[Affine, ...]) -> float:
+        """The program when every leaf involves one state at most (boxes, slabs): per
+        state, the greatest ``min_j (a_j x + c_j)`` of a concave piecewise-linear function
+        of one variable, at a crossing of a rising and a falling line or at the box's
+        end; the least over the states (and the constant leaves)."""
+        best = min((a.const for a in conj if a.is_const), default=math.inf)
+        for i, (lo, hi) in enumerate(zip(self.lo, self.hi, strict=True)):
+            lines = [(a.coef[i], a.const) for a in conj if a.coef[i]]
+            if not lines:
+                continue
+            points = [x for x in (lo, hi) if math.isfinite(x)]
+            up = [ln for ln in lines if ln[0] > 0]
+            down = [ln for ln in lines if ln[0] < 0]
+            points += [min(max((cd - cu) / (au - ad), lo), hi)
+                       for au, cu in up for ad, cd in down]
+            if not down and hi == math.inf or not up and lo == -math.inf:
+                continue                                   # rises without limit
+            top = max(min(a * x + c for a, c in lines) for x in points)
+            best = min(best, top + _LP_SLACK * (1.0 + abs(top)))
+        return best
 
     def _lp_solve(self, conj: list[Affine]) -> float:
         """Maximise r subject to r <= a_i . x + c_i for every leaf, x in the box."""
