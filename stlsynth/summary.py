@@ -79,7 +79,7 @@ def spec_summary(spec: Spec) -> dict:
         "horizon": spec.horizon,
         "needed_steps": spec.needed_steps,
         "formula": format_formula(spec.formula),
-        "robustness_ceiling": top if math.isfinite(top) else None,
+        "robustness_ceiling": float(f"{top:.12g}") if math.isfinite(top) else None,
         "ceiling_set_by": limiting_subformula(problem).label if math.isfinite(top) else None,
         "regions": [{"name": r.name, "inside": format_expr(r.inside),
                      "outside": None if r.outside is None else format_expr(r.outside)}

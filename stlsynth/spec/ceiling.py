@@ -224,7 +224,8 @@ class _Ceiling:
         """The program when every leaf involves one state at most (boxes, slabs): per
         state, the greatest ``min_j (a_j x + c_j)`` of a concave piecewise-linear function
         of one variable, at a crossing of a rising and a falling line or at the box's
-        end; the least over the states (and the constant leaves)."""
+        end; the least over the states (and the constant leaves). Exact up to float
+        rounding (no solver tolerance, so no slack)."""
         best = min((a.const for a in conj if a.is_const), default=math.inf)
         for i, (lo, hi) in enumerate(zip(self.lo, self.hi, strict=True)):
             lines = [(a.coef[i], a.const) for a in conj if a.coef[i]]
@@ -238,7 +239,7 @@ class _Ceiling:
             if not down and hi == math.inf or not up and lo == -math.inf:
                 continue                                   # rises without limit
             top = max(min(a * x + c for a, c in lines) for x in points)
-            best = min(best, top + _LP_SLACK * (1.0 + abs(top)))
+            best = min(best, top)
         return best
 
     def _lp_solve(self, conj: list[Affine]) -> float:
