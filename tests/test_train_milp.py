@@ -69,6 +69,47 @@ def test_the_linear_model_is_the_dynamics_and_a_nonlinear_one_is_refused():
                              torch.ones(3), torch.Generator().manual_seed(0)) is None
 
 
+def test_nearly_affine_dynamics_get_their_tangent_model():
+    """The quadrotor's g tan(u) is not affine, but nearly so within its 0.1 rad tilt: the
+    tangent model predicts it to 1e-3 over the box (the unicycle's and the pendulum's
+    errors are far larger: none for them, above)."""
+    quad = make_dynamics("quadrotor")
+    lo, hi = _control_box(quad, torch.zeros(1, 3))
+    p = {"delta": torch.zeros(1)}
+    model = milp.linear_model(quad, torch.zeros(6), p, 4, lo, hi, 0.05 * torch.ones(6),
+                              torch.Generator().manual_seed(0))
+    assert model is not None
+    x = 0.05 * torch.randn(16, 6, dtype=torch.float64)
+    u = lo.double() + (hi - lo).double() * torch.rand(16, 3, dtype=torch.float64)
+    want = quad.step(x, u, {"delta": torch.zeros(16, dtype=torch.float64)}, 2)
+    got = x @ torch.as_tensor(model.A[2]).T + u @ torch.as_tensor(model.B[2]).T
+    assert float((got + torch.as_tensor(model.c[2]) - want).abs().max()) < 5e-4
+    assert model.B[2][3, 0] == pytest.approx(0.05 * 9.81, rel=1e-3)   # vx+ = vx + T g u1
+    pend = make_dynamics("pendulum")
+    lo, hi = _control_box(pend, torch.zeros(1, 1))
+    assert milp.linear_model(pend, torch.tensor([3.0, 0.0]), {"mass": torch.ones(1)}, 3,
+                             lo, hi, torch.ones(2), torch.Generator().manual_seed(0)) is None
+
+
+def test_a_nearly_affine_problem_is_planned():
+    """A quadrotor hover that gradient search from random starts misses: the planner
+    finds a satisfying plan through the tangent model, scored on the true dynamics."""
+    from stlsynth.train.plan import milp_plan
+
+    spec = spec_from_text("""
+dynamics quadrotor
+horizon 25
+init ball(x, y, z, vx, vy, vz) center [0, 0, 0, 0, 0, 0] radius 0.01
+param delta in [-0.01, 0.01]
+formula target = abs(x - 0.15) <= 0.02 & abs(y + 0.05) <= 0.02 & abs(z - 0.05) <= 0.02
+reward -(vx^2 + vy^2 + vz^2) over [1, 25]
+spec F[0,15] G[0,10] target & G[0,25] z <= 0.08
+""", filename="hover.stl")
+    prob = Problem(spec, make_options(spec, None, rho=0.002, seed=0))
+    plan = milp_plan(prob)
+    assert plan is not None and plan.source == "milp" and plan.rob > 0.002
+
+
 @pytest.mark.parametrize("body", [
     "spec F[0,10] (x >= 2 & x <= 3 & y >= -0.5 & y <= 0.5)",
     "formula O = x >= 0.5 & x <= 1.5 & y >= -0.5 & y <= 0.5\n"

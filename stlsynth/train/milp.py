@@ -49,6 +49,15 @@ _NODES_SMOOTH = 300
 _TIME_LIMIT = 300.0
 #: The relative error up to which a step counts as affine.
 _AFFINE_TOL = 1e-6
+#: Dynamics that are not affine but nearly so over the control box and the states' spread
+#: (the quadrotor's ``g tan(u)``, tilt within 0.1 rad: 1.5e-4) are planned with their
+#: tangent model when its relative error stays below this; the plan is only a warm start,
+#: scored on the true dynamics before it is used (the unicycle's and the pendulum's
+#: errors are 0.2-1: no model).
+_NEAR_AFFINE_TOL = 1e-3
+#: Central-difference step of the tangent model, relative to the states' spread and the
+#: control box's half width.
+_TANGENT_STEP = 1e-4
 
 
 @dataclass(frozen=True)
@@ -77,11 +86,67 @@ class MilpResult:
 
 def linear_model(dyn, x0: Tensor, p: dict[str, Tensor], H: int, lo: Tensor, hi: Tensor,
                  spread: Tensor, gen: torch.Generator) -> LinearModel | None:
-    """The affine model of ``dyn`` at every step ``k < H`` (parameters ``p {name: [1]}``),
-    or None where it is not affine: finite differences of unit steps from ``x0 [n]`` and the
-    control box's middle (``lo, hi [m]``), checked at 8 random points per step (states
-    ``x0 + spread * N(0, 1)``, ``spread [n]``; controls uniform in the box) to a relative
-    ``1e-6``."""
+    """The affine model of ``dyn`` at every step ``k < H`` (parameters ``p {name: [1]}``):
+    finite differences of unit steps from ``x0 [n]`` and the control box's middle
+    (``lo, hi [m]``), checked at 8 random points per step (states ``x0 + spread * N(0, 1)``,
+    ``spread [n]``; controls uniform in the box) to a relative ``1e-6``. Where that check
+    fails, the tangent model there (:func:`tangent_model`) if the dynamics are nearly
+    affine; else None."""
+    exact = _unit_model(dyn, x0, p, H, lo, hi, spread, gen)
+    if exact is not False:
+        return exact
+    return tangent_model(dyn, x0, p, H, lo, hi, spread, gen)
+
+
+def tangent_model(dyn, x0: Tensor, p: dict[str, Tensor], H: int, lo: Tensor, hi: Tensor,
+                  spread: Tensor, gen: torch.Generator) -> LinearModel | None:
+    """The tangent model of ``dyn`` at ``x0 [n]`` and the control box's middle (central
+    differences of steps :data:`_TANGENT_STEP` times the states' ``spread`` and the box's
+    half width), or None where its relative error at 8 random points per step (as in
+    :func:`linear_model`) exceeds :data:`_NEAR_AFFINE_TOL`."""
+    n, m = x0.shape[-1], lo.shape[-1]
+    dt = torch.float64
+    x0, lo, hi, spread = x0.to(dt), lo.to(dt), hi.to(dt), spread.to(dt)
+    mid = 0.5 * (lo + hi)
+    h = _TANGENT_STEP * torch.cat([spread, 0.5 * (hi - lo)]).clamp_min(1e-12)
+    base = torch.cat([x0, mid])
+    A, B, c = np.zeros((H, n, n)), np.zeros((H, n, m)), np.zeros((H, n))
+    q = n + m
+    for k in range(H):
+        rx = x0 + spread * torch.randn((8, n), generator=gen, dtype=dt)
+        ru = lo + (hi - lo) * torch.rand((8, m), generator=gen, dtype=dt)
+        z = torch.cat([base.unsqueeze(0), base + torch.diag(h), base - torch.diag(h),
+                       torch.cat([rx, ru], 1)])
+        f = _steps(dyn, z, n, p, k)
+        if f is None:
+            return None
+        J = ((f[1:1 + q] - f[1 + q:1 + 2 * q]) / (2 * h[:, None])).T   # [n, n+m]
+        off = f[0] - J @ base
+        pred = z[1 + 2 * q:] @ J.T + off
+        if bool(((pred - f[1 + 2 * q:]).abs() > _NEAR_AFFINE_TOL
+                 * (1 + f[1 + 2 * q:].abs())).any()):
+            return None
+        A[k], B[k], c[k] = J[:, :n].numpy(), J[:, n:].numpy(), off.numpy()
+    return LinearModel(A, B, c)
+
+
+def _steps(dyn, z: Tensor, n: int, p: dict[str, Tensor], k: int) -> Tensor | None:
+    """``dyn.step`` at the rows of ``z [N, n+m]`` (states, then controls), float64; None
+    where the plugin fails on them or returns non-finite values."""
+    N = z.shape[0]
+    pk = {name: v.reshape(-1)[:1].to(z.dtype).expand(N).contiguous() for name, v in p.items()}
+    try:
+        with torch.no_grad():
+            f = dyn.step(z[:, :n].contiguous(), z[:, n:].contiguous(), pk, k).to(z.dtype)
+    except Exception:  # noqa: BLE001 - a plugin that cannot take float64 or this batch
+        return None
+    return f if bool(torch.isfinite(f).all()) else None
+
+
+def _unit_model(dyn, x0: Tensor, p: dict[str, Tensor], H: int, lo: Tensor, hi: Tensor,
+                spread: Tensor, gen: torch.Generator) -> LinearModel | None | bool:
+    """:func:`linear_model`'s exact check: the model, None (the plugin fails or is not
+    finite: no model at all) or False (finite but not affine: try the tangent model)."""
     n, m = x0.shape[-1], lo.shape[-1]
     dt = torch.float64
     x0, lo, hi, spread = x0.to(dt), lo.to(dt), hi.to(dt), spread.to(dt)
@@ -101,13 +166,13 @@ def linear_model(dyn, x0: Tensor, p: dict[str, Tensor], H: int, lo: Tensor, hi: 
         except Exception:  # a plugin that cannot take float64 or this batch: no plan
             return None
         if not torch.isfinite(f).all():
-            return None
+            return False   # e.g. tan beyond the box's unit steps: the tangent model may do
         J = (f[1:1 + n + m] - f[0]).T  # [n, n+m]
         off = f[0] - J @ base
         pred = z[1 + n + m:] @ J.T + off
         err = (pred - f[1 + n + m:]).abs()
         if bool((err > _AFFINE_TOL * (1 + f[1 + n + m:].abs())).any()):
-            return None
+            return False
         A[k], B[k], c[k] = J[:, :n].numpy(), J[:, n:].numpy(), off.numpy()
     return LinearModel(A, B, c)
 
