@@ -61,7 +61,19 @@ PAPER_PROBLEMS: dict[str, tuple[Path, float, str]] = {
     "quadrotor": (ROOT / "specs" / "quadrotor.stl", 0.1, "the paper's quadrotor, rho 0.1"),
     "unicycle_rho0.5": (ROOT / "specs" / "unicycle.stl", 0.5, "the paper's unicycle, rho 0.5"),
 }
-ALL_PROBLEMS = {**PROBLEMS, **PAPER_PROBLEMS}
+HELDOUT = SUITE / "heldout"
+#: Problems written after the defaults were fixed (round 11), spec and rho fixed before
+#: any training and not changed after: how the defaults do on problems nobody tuned them
+#: for (docs/suite.md, "Held-out problems"; not part of the default suite).
+HELD_OUT: dict[str, tuple[Path, float, str]] = {
+    "unicycle_wall": (HELDOUT / "unicycle_wall.stl", 0.05, "unicycle around a box wall"),
+    "di_until": (HELDOUT / "di_until.stl", 0.05, "stay left until A, then B (U)"),
+    "pendulum_balance": (HELDOUT / "pendulum_balance.stl", 0.02,
+                         "keep a pushed pendulum upright, settle it"),
+    "quadrotor_hover": (HELDOUT / "quadrotor_hover.stl", 0.002,
+                        "fly to a 4 cm box, hover 10 steps (near the reachable limit)"),
+}
+ALL_PROBLEMS = {**PROBLEMS, **PAPER_PROBLEMS, **HELD_OUT}
 COLUMNS = ("satisfied", "neg_var_0.99", "E_performance", "wall_s", "ms_per_iteration",
            "iterations", "first_feasible_iteration", "best_iteration")
 

@@ -67,7 +67,10 @@ def test_gradcheck(cls, n, m, param):
                                     (x, raw, p))
 
 
-@pytest.mark.parametrize("path", SUITE, ids=[p.stem for p in SUITE])
+HELD_OUT = sorted((ROOT / "benchmarks" / "suite" / "heldout").glob("*.stl"))
+
+
+@pytest.mark.parametrize("path", SUITE + HELD_OUT, ids=[p.stem for p in SUITE + HELD_OUT])
 def test_every_suite_spec_passes_check(path):
     spec = load_spec(path)
     assert spec.dynamics is not None and spec.reward is not None
@@ -87,10 +90,12 @@ def test_every_suite_requirement_is_below_its_formulas_ceiling():
 
 
 def test_the_suite_has_the_problems_the_issue_asks_for():
+    from benchmarks.suite import HELD_OUT as held_out
     from benchmarks.suite import PROBLEMS
 
     assert len(PROBLEMS) >= 8
     assert {p for p, _, _ in PROBLEMS.values()} == set(SUITE)
+    assert {p for p, _, _ in held_out.values()} == set(HELD_OUT)
     assert max(load_spec(p).horizon for p in SUITE) >= 100
     dyn = {load_spec(p).dynamics for p in SUITE}
     assert {"double_integrator", "pendulum", "quadrotor", "unicycle"} <= dyn
