@@ -181,6 +181,13 @@ def test_certificate_statement(spec, rho, holds):
                                             "robustness above 1, whatever the controller.)")
     if not holds:
         assert "Tried:" in c["statement"]
+        J = prob.evaluate(theta, phi, x0, p)[1].double()
+        gap = float((rob - J).mean())
+        eta = float(prob.phi_layout.views(phi)["lam"]) ** 2 + 1
+        assert (f"averages {gap:.3g} below the exact robustness here, more than rho (eta = "
+                f"{eta:.3g})" in c["statement"]) is (gap > rho)
+    else:
+        assert "averages" not in c["statement"]
 
 
 def test_normalisation_is_folded_into_the_saved_controller(spec, tmp_path):

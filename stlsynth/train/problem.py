@@ -444,13 +444,15 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
     """
     o = prob.opts
     n = certification_samples(o)
-    robs = []
+    robs, Js = [], []
     with torch.no_grad():
         for a in range(0, n, chunk):
             b = min(n, a + chunk)
             x0, p = sample_scenarios(prob.spec, prob.dynamics, a, b, seed=o.certify_seed,
                                      dtype=prob.dtype, device=prob.device)
-            robs.append(prob.rob_fn(prob.evaluate(theta, phi, x0, p)[2]))
+            _, J, traj = prob.evaluate(theta, phi, x0, p)
+            robs.append(prob.rob_fn(traj))
+            Js.append(J)
     rob = torch.cat(robs).double()
     r, m, _ = certified_bound(rob, o.beta, o.confidence)
     holds = bool(math.isfinite(r) and r >= o.rho)
@@ -471,6 +473,14 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
                  f"; the controller returned is the best effort there (iteration "
                  f"{returned}: the best performance among the iterates satisfying the spec "
                  f"at {o.beta:g} without the margin, else the one closest to it)."))
+        gap = float((rob - torch.cat(Js).double()).mean())
+        etas = [float(v) ** 2 + 1 for k, v in prob.phi_layout.views(phi).items()
+                if k.startswith("lam") and v.numel() == 1]
+        loose = ("" if not (gap > o.rho and etas) else
+                 f" The smooth bound J that training raises averages {gap:.3g} below the "
+                 f"exact robustness here, more than rho (eta = {min(etas):.3g}): a larger "
+                 "initial eta tightens it (--lam-init L, or lam_init, gives eta = L^2 + 1; "
+                 "docs/training.md).")
         top = robustness_ceiling(nnf.resolve(prob.spec))
         ceiling = ("" if not math.isfinite(top) else f" (No trajectory of this formula can "
                    f"have robustness above {top:.4g}, whatever the controller.)")
@@ -479,7 +489,7 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
                 f"be >= {o.rho:g}; the smallest such value is {r:.4f} ({below} of {n} below "
                 f"{o.rho:g}).{found} Tried: "
                 f"{tried}. A smaller rho or beta, more iterations, a larger batch or larger "
-                f"hidden layers may reach it.{ceiling}")
+                f"hidden layers may reach it.{loose}{ceiling}")
     return {"holds": holds, "bound": r, "rank": m, "samples": n, "seed": o.certify_seed,
             "rho": o.rho, "beta": o.beta, "confidence": o.confidence, "below_rho": below,
             "feasible_found": feasible_found, "statement": text}
