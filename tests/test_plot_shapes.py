@@ -172,3 +172,15 @@ def test_3d_surfaces_stay_inside_their_panel():
         assert (pts >= scene.lo).all() and (pts <= scene.hi).all(), name
         drawn += 1
     assert drawn >= 2                                           # the wall, the opening
+
+
+def test_an_unbounded_shape_does_not_stretch_the_panel():
+    """``x <= 2`` has no deepest point: gradient ascent runs off to the left. The panel
+    stays near the trajectories and the shapes they meet (it spanned x in [-60, 10]
+    before the half-plane was anchored where it meets them)."""
+    from stlsynth.plots.trajectories import trajectory_figure
+
+    sim = simulate(load_spec(SUITE / "heldout" / "di_until.stl"), n=4)
+    ax = trajectory_figure(sim).axes[0]
+    x0, x1 = ax.get_xlim()
+    assert x1 - x0 < 25 and x0 > -15

@@ -156,14 +156,22 @@ class _Scene:
             c = self._deepest(inside, mid, span)
             if c is None:
                 continue
-            self.centres[name] = c
             edge = _ray_boundary(self, inside, c, dirs * (8 * span))
-            edge = edge[np.isfinite(edge).all(1)]
-            # an unbounded shape (a band, a half-plane) would stretch the box without end:
-            # keep what lies within twice the larger of the trajectories' span and the
-            # shape's distance from them, around the shape's deepest point
-            reach = 2 * max(float(span.max()), float(np.abs(c - mid).max()))
-            box = np.clip(np.concatenate((edge, c[None])), c - reach, c + reach)
+            if not np.isfinite(edge).all():
+                # unbounded (a band, a half-plane): its "deepest" point runs off with the
+                # ascent. Anchor it where it meets the line from the trajectories' middle
+                # (the middle itself if inside), and let it stretch the box only within
+                # twice the trajectories' span of there; its label moves there too
+                q = _ray_boundary(self, inside, c, (mid - c)[None])[0]
+                anchor = mid if not np.isfinite(q).all() else q
+                near = np.clip(c, anchor - span, anchor + span)
+                if self.eval(inside, near[None])[0] >= 0:
+                    c = near
+                edge = _ray_boundary(self, inside, c, dirs * (8 * span))
+                edge = np.clip(edge[np.isfinite(edge).all(1)], anchor - 2 * span,
+                               anchor + 2 * span)
+            box = np.concatenate((edge, c[None]))
+            self.centres[name] = c
             lo, hi = np.minimum(lo, box.min(0)), np.maximum(hi, box.max(0))
         pad = 0.08 * np.maximum(hi - lo, 1e-9)
         return lo - pad, hi + pad
