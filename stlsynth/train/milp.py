@@ -118,7 +118,7 @@ def tangent_model(dyn, x0: Tensor, p: dict[str, Tensor], H: int, lo: Tensor, hi:
         z = torch.cat([base.unsqueeze(0), base + torch.diag(h), base - torch.diag(h),
                        torch.cat([rx, ru], 1)])
         f = _steps(dyn, z, n, p, k)
-        if f is None:
+        if f is None or not bool(torch.isfinite(f).all()):
             return None
         J = ((f[1:1 + q] - f[1 + q:1 + 2 * q]) / (2 * h[:, None])).T   # [n, n+m]
         off = f[0] - J @ base
@@ -132,15 +132,14 @@ def tangent_model(dyn, x0: Tensor, p: dict[str, Tensor], H: int, lo: Tensor, hi:
 
 def _steps(dyn, z: Tensor, n: int, p: dict[str, Tensor], k: int) -> Tensor | None:
     """``dyn.step`` at the rows of ``z [N, n+m]`` (states, then controls), float64; None
-    where the plugin fails on them or returns non-finite values."""
+    where the plugin fails on them (one that cannot take float64 or this batch)."""
     N = z.shape[0]
     pk = {name: v.reshape(-1)[:1].to(z.dtype).expand(N).contiguous() for name, v in p.items()}
     try:
         with torch.no_grad():
-            f = dyn.step(z[:, :n].contiguous(), z[:, n:].contiguous(), pk, k).to(z.dtype)
-    except Exception:  # noqa: BLE001 - a plugin that cannot take float64 or this batch
+            return dyn.step(z[:, :n].contiguous(), z[:, n:].contiguous(), pk, k).to(z.dtype)
+    except Exception:  # noqa: BLE001 - any plugin failure: no model
         return None
-    return f if bool(torch.isfinite(f).all()) else None
 
 
 def _unit_model(dyn, x0: Tensor, p: dict[str, Tensor], H: int, lo: Tensor, hi: Tensor,
@@ -158,12 +157,8 @@ def _unit_model(dyn, x0: Tensor, p: dict[str, Tensor], H: int, lo: Tensor, hi: T
         ru = lo + (hi - lo) * torch.rand((8, m), generator=gen, dtype=dt)
         base = torch.cat([x0, mid])
         z = torch.cat([base.unsqueeze(0), base + eye, torch.cat([rx, ru], 1)])
-        N = z.shape[0]
-        pk = {name: v.reshape(-1)[:1].to(dt).expand(N).contiguous() for name, v in p.items()}
-        try:
-            with torch.no_grad():
-                f = dyn.step(z[:, :n].contiguous(), z[:, n:].contiguous(), pk, k).to(dt)
-        except Exception:  # a plugin that cannot take float64 or this batch: no plan
+        f = _steps(dyn, z, n, p, k)
+        if f is None:
             return None
         if not torch.isfinite(f).all():
             return False   # e.g. tan beyond the box's unit steps: the tangent model may do
