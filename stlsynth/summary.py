@@ -49,7 +49,7 @@ def spec_summary(spec: Spec) -> dict:
     """
     from stlsynth.semantics.layout import cbf_layout
     from stlsynth.spec import nnf
-    from stlsynth.spec.ceiling import limiting_subformula, robustness_ceiling
+    from stlsynth.spec.ceiling import ceiling_and_source
 
     controls: list[str] = []
     defaults: dict[str, float] = {}
@@ -69,8 +69,7 @@ def spec_summary(spec: Spec) -> dict:
         r = spec.reward
         reward = {"expr": format_expr(r.expr), "discount": r.discount, "start": r.start,
                   "end": r.end}
-    problem = nnf.resolve(spec)
-    top = robustness_ceiling(problem)
+    top, source = ceiling_and_source(nnf.resolve(spec))
     return {
         "file": spec.filename,
         "dynamics": spec.dynamics,
@@ -80,7 +79,7 @@ def spec_summary(spec: Spec) -> dict:
         "needed_steps": spec.needed_steps,
         "formula": format_formula(spec.formula),
         "robustness_ceiling": float(f"{top:.12g}") if math.isfinite(top) else None,
-        "ceiling_set_by": limiting_subformula(problem).label if math.isfinite(top) else None,
+        "ceiling_set_by": source.label if math.isfinite(top) else None,
         "regions": [{"name": r.name, "inside": format_expr(r.inside),
                      "outside": None if r.outside is None else format_expr(r.outside)}
                     for r in spec.regions.values()],

@@ -281,8 +281,7 @@ def run_sweep(spec_path: str | Path, rho: Any, seed: Any, out: str | Path, *,
     if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
         raise UsageError(f"{arg('jobs')} must be a whole number >= 1; got {jobs!r}.")
     spec = load_spec(spec_path)
-    for r in rhos:
-        check_reachable(spec, r)
+    check_reachable(spec, max(rhos))   # the largest rho is the one that could be out of reach
     grid = [SweepRun(r, s, b) for r in rhos for b in beta_list for s in seeds]
     options = {run: resolve_options(spec, run, preset, train_options) for run in grid}
     outdir = Path(out)

@@ -17,7 +17,7 @@ import stlsynth.cli  # noqa: F401  (registers the commands)
 from stlsynth.cli.app import app
 from stlsynth.errors import UsageError
 from stlsynth.spec import load_spec, nnf
-from stlsynth.spec.ceiling import limiting_subformula, robustness_ceiling
+from stlsynth.spec.ceiling import ceiling_and_source, robustness_ceiling
 from stlsynth.spec.parser import parse_formula
 from stlsynth.train.options import make_options
 from stlsynth.train.problem import Problem
@@ -74,7 +74,9 @@ def test_without_lp_each_operand_is_bounded_alone_and_a_box_constrains():
 def test_the_limiting_subformula_is_named():
     problem = nnf.resolve(parse_formula(
         "G[0,5] (x >= -5 & x <= 5) & F[0,5] (x - 1)^2 + y^2 <= 0.03^2"), states=["x", "y"])
-    assert limiting_subformula(problem).label == "(x - 1)^2 + y^2 <= 0.03^2"
+    top, source = ceiling_and_source(problem)
+    assert source.label == "(x - 1)^2 + y^2 <= 0.03^2"
+    assert top == robustness_ceiling(problem) == pytest.approx(0.0009)
 
 
 SPEC = """\

@@ -61,19 +61,17 @@ def robustness_ceiling(problem: nnf.Problem, box_lo: Sequence[float] | None = No
     return _Ceiling(problem, lo, hi, lp).node(problem.node)
 
 
-def limiting_subformula(problem: nnf.Problem) -> nnf.Node:
-    """The sub-formula that sets :func:`robustness_ceiling` (states free; its ``label`` is
-    its text): from
-    the top, the operand that decides each bound (the least under ``&`` / ``G``, the
-    greatest under ``|`` / ``F``), down to a predicate or a conjunction bounded jointly."""
-    c = _Ceiling(problem, *((tuple(-math.inf for _ in problem.states),
-                              tuple(math.inf for _ in problem.states))), True)
+def ceiling_and_source(problem: nnf.Problem) -> tuple[float, nnf.Node]:
+    """:func:`robustness_ceiling` (states free) and the sub-formula that sets it (its
+    ``label`` is its text): from the top, the operand that decides each bound (the least
+    under ``&`` / ``G``, the greatest under ``|`` / ``F``), down to a predicate or a
+    conjunction bounded jointly. One computation serves both."""
+    n = len(problem.states)
+    c = _Ceiling(problem, (-math.inf,) * n, (math.inf,) * n, True)
     nd = problem.node
-    while True:
-        pick = c.deciding(nd)
-        if pick is None:
-            return nd
+    while (pick := c.deciding(nd)) is not None:
         nd = pick
+    return c.node(problem.node), nd
 
 
 def check_reachable(spec: Spec, rho: float) -> None:
@@ -81,11 +79,10 @@ def check_reachable(spec: Spec, rho: float) -> None:
     formula's :func:`~stlsynth.spec.ceiling.robustness_ceiling` the requirement can never
     hold, whatever the controller."""
     problem = nnf.resolve(spec)
-    top = robustness_ceiling(problem)
+    top, where = ceiling_and_source(problem)
     # in real arithmetic; a float evaluation may exceed it by rounding, hence the slack
     if rho <= top + 1e-9 * (1.0 + abs(top)) or top == -math.inf:  # -inf: `false`, refused
         return                                                   # as such by training
-    where = limiting_subformula(problem)
     units = ("" if not isinstance(where, nnf.Atom) or piecewise(
         where.expr, problem.states, problem.consts) is not None else
              " A margin is in the predicate's own units: a squared distance `d^2 <= r^2` "
@@ -101,7 +98,8 @@ class _Ceiling:
                  lp: bool):
         self.problem, self.lo, self.hi, self.lp = problem, lo, hi, lp
         self.names = {s: (lo[i], hi[i]) for i, s in enumerate(problem.states)}
-        # by id: a written-out formula shares its named sub-formulas' node objects
+        # by id (hashing a deep frozen tree would cost its size per lookup): `deciding`
+        # asks for the same operands' bounds again
         self._memo: dict[int, tuple[nnf.Node, float]] = {}
         self._pw_memo: dict[int, tuple[nnf.Node, Affine | MinMax | None]] = {}
         self._programs: dict[tuple[Affine, ...], float] = {}
@@ -138,11 +136,8 @@ class _Ceiling:
             return None
         kids = nnf.children(nd)
         if isinstance(nd, nnf.And) and self.lp:
-            joint = [k for k in kids if self._pw(k) is not None]
-            other = [k for k in kids if self._pw(k) is None]
-            joint_val = (math.inf if not joint else self.node(joint[0]) if len(joint) == 1
-                         else self._pw_sup(MinMax("min", tuple(self._pw(k) for k in joint))))
-            if other and min(map(self.node, other)) <= joint_val:
+            joint, other = self._split(nd)
+            if other and min(map(self.node, other)) <= self._joint_sup(joint):
                 return min(other, key=self.node)
             return joint[0] if len(joint) == 1 else None
         vals = [self.node(k) for k in kids]
@@ -171,16 +166,22 @@ class _Ceiling:
             return MinMax("min" if isinstance(nd, nnf.And) else "max", tuple(kids))
         return None
 
+    def _split(self, nd: nnf.And) -> tuple[list[nnf.Node], list[nnf.Node]]:
+        """A conjunction's operands: those bounded jointly (piecewise affine at one step)
+        and the others."""
+        joint = [k for k in nd.args if self._pw(k) is not None]
+        return joint, [k for k in nd.args if self._pw(k) is None]
+
+    def _joint_sup(self, joint: list[nnf.Node]) -> float:
+        """The jointly bounded operands' ``sup`` of their minimum (+inf for none)."""
+        if not joint:
+            return math.inf
+        trees = [self._pw(k) for k in joint]
+        return self._pw_sup(trees[0] if len(trees) == 1 else MinMax("min", tuple(trees)))
+
     def _conjunction(self, nd: nnf.And) -> float:
-        joint, other = [], []
-        for c in nd.args:
-            pw = self._pw(c)
-            (joint if pw is not None else other).append(pw if pw is not None else c)
-        bounds = [self.node(c) for c in other]
-        if joint:
-            bounds.append(self._pw_sup(MinMax("min", tuple(joint)) if len(joint) > 1
-                                       else joint[0]))
-        return min(bounds)
+        joint, other = self._split(nd)
+        return min([self._joint_sup(joint), *map(self.node, other)])
 
     def _pw_sup(self, pw: Affine | MinMax) -> float:
         """``sup`` of a min / max tree over the box: exact (one linear program per
