@@ -45,10 +45,11 @@ import torch
 from torch import nn
 
 from stlsynth.errors import UsageError
-from stlsynth.semantics import nnf
+from stlsynth.semantics import nnf, sliding
 from stlsynth.semantics.expr import Columns, Window, lower_columns
 from stlsynth.semantics.inputs import check_traj
 from stlsynth.semantics.layout import ParamSlot, param_layout
+from stlsynth.semantics.sliding import floored
 from stlsynth.spec import ast
 from stlsynth.spec.model import (
     DEFAULT_WEIGHTS,
@@ -250,7 +251,7 @@ def softmin(v: torch.Tensor, eta3: torch.Tensor, eta2: torch.Tensor, dim: int = 
     ``eta3`` broadcasts against ``v`` and ``eta2`` against the result (the same scalar, or
     ``[*batch, 1, 1]`` and ``[*batch, 1]`` for per-trajectory eta; with ``dim=0`` both are
     ``eta2``)."""
-    return -torch.logsumexp(v * -eta3, dim) / eta2
+    return -torch.logsumexp(floored(v * -eta3, dim), dim) / eta2
 
 
 def weights_of(beta: torch.Tensor, form: str) -> torch.Tensor:
@@ -294,7 +295,7 @@ def boltzmann(v: torch.Tensor, beta: torch.Tensor, k: torch.Tensor,
     is +-inf, so the guards (a clamp and a select, a sixth of a patrol step) are skipped;
     the value is the same."""
     if finite and mask is None:
-        p = torch.softmax(beta + k * v, dim)
+        p = torch.softmax(floored(beta + k * v, dim), dim)
         return (p * v).sum(dim)
     logits = beta + (k * v).clamp(-_LOGIT_CLAMP, _LOGIT_CLAMP)
     if mask is not None:
@@ -311,7 +312,7 @@ def prior_lse(v: torch.Tensor, beta: torch.Tensor, k: torch.Tensor, k_out: torch
     The prior weights sum to one, so the value is at most ``max v``."""
     if mask is not None:
         beta = beta.masked_fill(~mask, -math.inf)
-    return torch.logsumexp(torch.log_softmax(beta, dim) + k * v, dim) / k_out
+    return torch.logsumexp(floored(torch.log_softmax(beta, dim) + k * v, dim), dim) / k_out
 
 
 def _front(beta: torch.Tensor, ndim: int) -> torch.Tensor:
@@ -390,8 +391,12 @@ class _Lowering:
             if isinstance(node, nnf.Always):
                 if width == 1:
                     return g
-                return lambda C, P: softmin(windows(C, P), *P[lam])
-            return lambda C, P: disj(windows(C, P), P)
+                direct = (lambda C, P: softmin(windows(C, P), *P[lam]))
+            else:
+                direct = (lambda C, P: disj(windows(C, P), P))
+            if finite and sliding.usable(width, hi - lo + 1):
+                return _blocked(node, width, g, direct, form, lam, beta, kname)
+            return direct
         if isinstance(node, nnf.Until):
             return _until(node.a, node.b, *kids, lam, disj)
         if isinstance(node, nnf.Release):
@@ -412,6 +417,42 @@ def never_infinite(node: nnf.Node) -> bool:
     if isinstance(node, nnf.Const):
         return math.isfinite(node.value)
     return all(never_infinite(c) for c in nnf.children(node))
+
+
+def _blocked(node: nnf.Always | nnf.Eventually, width: int, g: SmoothFn, direct: SmoothFn,
+             form: str, lam: str, beta: str | None, kname: str | None) -> SmoothFn:
+    """``G`` / ``F`` over many overlapping windows of finite values by
+    :mod:`~stlsynth.semantics.sliding` (the same values as ``direct`` up to rounding, a
+    fraction of the cost); ``direct`` where it does not apply (per-trajectory betas, the
+    paper's forms of ``F``)."""
+    always = isinstance(node, nnf.Always)
+
+    def per_row(x, R):                          # [] or [*batch, (1)] -> [] or [R, 1]
+        return x if x.ndim == 0 else x.reshape(R, 1)
+
+    def blocked(C, P):
+        v = g(C, P)                                              # [..., L + width - 1]
+        lead, R = v.shape[:-1], math.prod(v.shape[:-1])
+        flat = v.reshape(R, v.shape[-1])                         # [R, L + width - 1]
+        if always:
+            eta = per_row(P[lam][1], R)                          # [] or [R, 1]
+            out = sliding.sliding_logsumexp(flat * -eta, width) / -eta
+            return out.reshape(*lead, -1)
+        b = P[beta]
+        if b.ndim != 1:
+            return direct(C, P)
+        k = per_row(P[kname], R)                                 # [] or [R, 1]
+        if form == "boltzmann":
+            out = sliding.sliding_boltzmann(flat, width, b, k)
+        elif form == "lse":
+            out = sliding.sliding_logsumexp(k * flat, width, torch.log_softmax(b, -1)) / k
+        else:
+            raise ValueError(f"_blocked: {form!r} has no blocked window form.")
+        return out.reshape(*lead, -1)
+
+    if not always and not WEIGHT_FORMS[form].sharpness:
+        return direct
+    return blocked
 
 
 def _until(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str,

@@ -1,0 +1,191 @@
+"""Fast exponential sums: floored logits, and sliding windows without materialising them.
+
+``exp`` of an argument below about -87 (where float32 underflows) takes a scalar slow path,
+about 15 times slower per element, and a softmin over a far-away trajectory is mostly such
+terms: :func:`floored` raises every logit to at least ``EXP_FLOOR`` below the largest,
+which changes no bit of a ``logsumexp`` or ``softmax`` (``exp(-80)`` is 1.8e-35 of the
+largest term, far below the last bit of a sum that holds a 1).
+
+A temporal operator inside another one (``G[0,80] F[0,20] A``, ``F[0,40] G[0,20] p``)
+reduces a signal ``[..., L + w - 1]`` over ``L`` overlapping windows of width ``w``. The
+direct form builds the ``[..., L, w]`` windows and takes ``L * w`` exponentials (and, on the
+CPU, a softmax over a short last dim, which vectorises badly): most of a long-horizon
+training step. Here the signal is cut into blocks of ``w`` steps; each window starting in
+block ``i`` lies inside blocks ``i, i+1``, so one stabiliser serves all of them, every
+step's exponential is taken twice instead of ``w`` times, and the window sums are one banded
+(Toeplitz) matrix product per block pair.
+
+The stabiliser of a block is the lowest of its windows' largest logits, so every window's
+sum holds a term of at least one; the other logits of the block pair may rise far above it.
+So before summing, :func:`row_groups` bounds that rise per trajectory: within float32's
+budget its sums run in the signal's dtype, within float64's in float64, and beyond both (an
+untrained controller flying far away) that trajectory takes the direct form. No sum
+overflows or loses its leading terms, and the values are the direct form's up to rounding.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+#: Exponent floor below a reduction's largest logit (see the module docstring); -80 leaves
+#: room for the ``log(n)`` a backward pass subtracts before it exponentiates again.
+EXP_FLOOR = -80.0
+#: Windows at least this wide take the blocked path (narrower ones gain nothing measurable).
+MIN_WIDTH = 8
+#: Per dtype: the most a block pair's largest logit may exceed its stabiliser, the most
+#: the kernel's log range may be, and the floor of ``logit - stabiliser`` (fast ``exp``).
+#: Within them no sum overflows, each window's sum is at least ``exp(-kernel range)``, and
+#: what the floor adds is below ``2w exp(floor + kernel range)`` of it (< 1e-20).
+_BUDGET = {torch.float32: (60.0, 30.0, -86.0), torch.float64: (600.0, 100.0, -700.0)}
+
+
+def floored(z: torch.Tensor, dim: int) -> torch.Tensor:
+    """The logits ``z`` with every entry raised to at least ``max_dim z + EXP_FLOOR`` (the
+    max detached): the same ``logsumexp`` / ``softmax`` over ``dim`` to the last bit, fast.
+    +-inf and NaN entries behave as before."""
+    return torch.maximum(z, z.amax(dim, keepdim=True).detach() + EXP_FLOOR)
+
+
+def usable(width: int, length: int) -> bool:
+    """Whether ``length`` windows of ``width`` steps should take the blocked path."""
+    return width >= MIN_WIDTH and length > 1 and not torch.compiler.is_compiling()
+
+
+def _band(kernel: torch.Tensor, w: int) -> torch.Tensor:
+    """``K [2w, w]`` with ``K[s, i] = kernel[s - i]`` for ``0 <= s - i < w``, else 0
+    (differentiable in ``kernel [w]``)."""
+    idx = torch.arange(2 * w, device=kernel.device)[:, None] - torch.arange(
+        w, device=kernel.device)[None, :]
+    inside = (idx >= 0) & (idx < w)
+    return torch.where(inside, kernel[idx.clamp(0, w - 1)], kernel.new_zeros(()))
+
+
+def _pairs(x: torch.Tensor, w: int, fill: float) -> torch.Tensor:
+    """``x [..., L + w - 1]`` -> block pairs ``[..., blocks, 2w]`` (``blocks = ceil(L / w)``;
+    block ``i`` holds steps ``i w .. i w + 2w - 1``), padded at the end with ``fill``."""
+    n_in = x.shape[-1]
+    blocks = -(-(n_in - w + 1) // w)
+    return torch.nn.functional.pad(x, (0, blocks * w + w - n_in), value=fill).unfold(
+        -1, 2 * w, w)
+
+
+def _stabiliser(z: torch.Tensor, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per block of windows, the lowest of the windows' largest logits, ``m [R, blocks, 1]``
+    (every window's sum then holds a term of at least ``exp(0)`` times its kernel weight),
+    and per row how far any logit of a block pair rises above it, ``over [R]``."""
+    zd = z.detach()
+    length = zd.shape[-1] - w + 1
+    blocks = -(-length // w)
+    top = torch.nn.functional.max_pool1d(zd.unsqueeze(-2), w, 1).squeeze(-2)   # [R, L]
+    top = torch.nn.functional.pad(top, (0, blocks * w - length), value=math.inf)
+    m = top.unflatten(-1, (blocks, w)).amin(-1, keepdim=True)                  # [R, blocks, 1]
+    over = (_pairs(zd, w, -math.inf).amax(-1, keepdim=True) - m).amax(-1).amax(-1)
+    return m, over
+
+
+def row_groups(z: torch.Tensor, w: int, log_kernel_range: float
+               ) -> list[tuple[torch.dtype | None, torch.Tensor | None]]:
+    """Rows of logits ``z [R, L + w - 1]`` grouped by the dtype in which their blocked sums
+    stay within :data:`_BUDGET`: ``[(dtype, rows)]`` with ``rows`` an index tensor, or None
+    for every row; dtype None: the direct form."""
+    _, over = _stabiliser(z, w)
+
+    def fits(dtype):
+        budget = _BUDGET.get(dtype)
+        if budget is None or log_kernel_range >= budget[1]:
+            return torch.zeros_like(over, dtype=torch.bool)
+        return over < budget[0]
+
+    native = fits(z.dtype)
+    if bool(native.all()):
+        return [(z.dtype, None)]
+    wide = fits(torch.float64) & ~native
+    groups = [(z.dtype, native), (torch.float64, wide), (None, ~(native | wide))]
+    return [(dtype, rows.nonzero().squeeze(1)) for dtype, rows in groups if bool(rows.any())]
+
+
+def _by_rows(z: torch.Tensor, w: int, log_kernel_range: float, fast, direct) -> torch.Tensor:
+    """``fast(rows, dtype) [r, L]`` on the rows whose sums are safe in ``dtype``,
+    ``direct(rows) [r, L]`` on the others (``rows`` an index tensor, or None: all),
+    reassembled in row order: ``[R, L]``."""
+    groups = row_groups(z, w, log_kernel_range)
+    if len(groups) == 1:
+        dtype, rows = groups[0]
+        return direct(rows) if dtype is None else fast(rows, dtype)
+    parts = [direct(rows) if dtype is None else fast(rows, dtype) for dtype, rows in groups]
+    order = torch.cat([rows for _, rows in groups])
+    return torch.cat(parts)[torch.argsort(order)]
+
+
+def _rows(x: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
+    """``x [R, ...]`` at ``rows`` (all when None); a ``[]`` x broadcasts."""
+    return x if rows is None or x.ndim == 0 else x[rows]
+
+
+def window_sums(z: torch.Tensor, w: int, kernel: torch.Tensor,
+                values: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """For logits ``z [R, L + w - 1]`` and windows ``t = 0 .. L-1`` (steps ``t .. t+w-1``):
+    ``den[r, t] = sum_j kernel[j] exp(z[t+j] - m[t])`` and, with ``values`` (the shape of
+    ``z``), ``num[r, t] = sum_j kernel[j] exp(z[t+j] - m[t]) values[t+j]``; ``m [R, L]`` is
+    the (detached) stabiliser of the window's block (:func:`_stabiliser`). Returns
+    ``(den, num or None, m)``. ``z`` must be finite, ``kernel [w] >= 0`` with largest entry
+    1, and the dtype one whose :data:`_BUDGET` the row fits (:func:`row_groups`)."""
+    n_in = z.shape[-1]
+    length = n_in - w + 1
+    m, _ = _stabiliser(z, w)                                      # [R, blocks, 1]
+    floor = _BUDGET[z.dtype][2]
+    valid = _pairs(torch.ones(n_in, dtype=torch.bool, device=z.device), w, False)
+    u = torch.exp((_pairs(z, w, 0.0) - m).clamp(min=floor)).masked_fill(~valid, 0.0)
+    band = _band(kernel.to(z.dtype), w)                           # [2w, w]
+    den = (u @ band).flatten(-2)[..., :length]                    # [R, L]
+    num = None
+    if values is not None:
+        num = ((u * _pairs(values, w, 0.0)) @ band).flatten(-2)[..., :length]
+    m = m.expand(*m.shape[:-1], w).flatten(-2)[..., :length]
+    return den, num, m
+
+
+def sliding_logsumexp(z: torch.Tensor, w: int, log_weights: torch.Tensor | None = None
+                      ) -> torch.Tensor:
+    """``log(sum_j exp(log_weights[j] + z[r, t+j]))`` for every window: ``[R, L+w-1] ->
+    [R, L]`` (``log_weights [w]``; None: all zero)."""
+    if log_weights is None:
+        shift, kernel, spread = 0.0, z.new_ones(w), 0.0
+    else:
+        shift = log_weights.amax().detach()
+        kernel = torch.exp(log_weights - shift)
+        spread = float(shift - log_weights.detach().amin())
+
+    def fast(rows, dtype):
+        den, _, m = window_sums(_rows(z, rows).to(dtype), w, kernel.to(dtype))
+        return (torch.log(den) + m).to(z.dtype) + shift
+
+    def direct(rows):
+        logits = _rows(z, rows).unfold(-1, w, 1)                  # [r, L, w]
+        if log_weights is not None:
+            logits = logits + log_weights
+        return torch.logsumexp(floored(logits, -1), -1)
+
+    return _by_rows(z, w, spread, fast, direct)
+
+
+def sliding_boltzmann(v: torch.Tensor, w: int, beta: torch.Tensor, k: torch.Tensor
+                      ) -> torch.Tensor:
+    """``sum_j v[r, t+j] softmax_j(beta[j] + k v[r, t+j])`` for every window:
+    ``[R, L+w-1] -> [R, L]``, ``beta [w]``, ``k`` ``[]`` or ``[R, 1]``."""
+    top = beta.amax().detach()
+    z = k * v
+
+    def fast(rows, dtype):
+        den, num, _ = window_sums(_rows(z, rows).to(dtype), w,
+                                  torch.exp(beta - top).to(dtype), _rows(v, rows).to(dtype))
+        return (num / den).to(v.dtype)
+
+    def direct(rows):
+        p = torch.softmax(floored(beta + _rows(z, rows).unfold(-1, w, 1), -1), -1)
+        return (p * _rows(v, rows).unfold(-1, w, 1)).sum(-1)
+
+    return _by_rows(z, w, float(top - beta.detach().amin()), fast, direct)

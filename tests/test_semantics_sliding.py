@@ -1,0 +1,159 @@
+"""Blocked sliding windows and floored exponentials: the same smooth values as the direct
+forms (to rounding, and to the last bit for the floor), on tame and far-flung trajectories."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from stlsynth.semantics import sliding
+from stlsynth.semantics.sliding import floored
+from stlsynth.semantics.smooth import SmoothCBF
+from stlsynth.spec import spec_from_text
+from stlsynth.spec.model import WEIGHT_FORMS
+
+NESTED = {
+    "G_F": "G[0,30] F[0,12] (x > 1 & y < 2)",
+    "F_G": "F[0,25] G[0,9] abs(x) < 0.5",
+    "F_G_F": "F[0,6] G[0,10] F[0,8] (x > 0 | y > 1)",
+}
+
+
+def _spec(formula: str, weights: str):
+    horizon = 60
+    return spec_from_text(f"signals x, y\nhorizon {horizon}\nweights {weights}\n"
+                          f"spec {formula}\n")
+
+
+def _pair(formula: str, weights: str, dtype, seed: int = 0):
+    """A CBF evaluated blocked and one forced onto the direct forms, same parameters."""
+    spec = _spec(formula, weights)
+    gen = torch.Generator().manual_seed(seed)
+    blocked = SmoothCBF(spec, generator=gen).to(dtype)
+    with torch.no_grad():
+        for p in blocked.parameters():
+            p.add_(torch.randn(p.shape, generator=gen, dtype=dtype) * 0.5)
+    saved = sliding.MIN_WIDTH
+    sliding.MIN_WIDTH = 10**9
+    try:
+        direct = SmoothCBF(spec, generator=gen).to(dtype)
+    finally:
+        sliding.MIN_WIDTH = saved
+    direct.load_state_dict(blocked.state_dict())
+    return blocked, direct
+
+
+def _value_and_grads(cbf, traj):
+    traj = traj.clone().requires_grad_(True)
+    J = cbf(traj)
+    grads = torch.autograd.grad(J.sum(), [traj, *cbf.parameters()])
+    return J.detach(), grads
+
+
+def _close(a, b, dtype):
+    tol = 1e-4 if dtype == torch.float32 else 1e-10
+    scale = max(1.0, float(b.abs().max()))
+    assert float((a - b).abs().max()) <= tol * scale, float((a - b).abs().max())
+
+
+def _trajectories(n: int, dtype, wild: float = 0.0, seed: int = 1) -> torch.Tensor:
+    """``[n, 61, 2]``: smooth random walks; rows ``0, 3, 6 ..`` scaled by ``wild`` too."""
+    gen = torch.Generator().manual_seed(seed)
+    steps = torch.randn(n, 61, 2, generator=gen, dtype=torch.float64) * 0.3
+    traj = steps.cumsum(1)
+    if wild:
+        traj[::3] *= wild * torch.linspace(0, 1, 61, dtype=torch.float64)[:, None]
+    return traj.to(dtype)
+
+
+@pytest.mark.parametrize("form", list(WEIGHT_FORMS))
+@pytest.mark.parametrize("name", list(NESTED))
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_blocked_windows_equal_the_direct_forms(form, name, dtype):
+    blocked, direct = _pair(NESTED[name], form, dtype)
+    traj = _trajectories(40, dtype)
+    (Jb, gb), (Jd, gd) = _value_and_grads(blocked, traj), _value_and_grads(direct, traj)
+    _close(Jb, Jd, dtype)
+    for a, b in zip(gb, gd, strict=True):
+        _close(a, b, dtype)
+
+
+@pytest.mark.parametrize("form", ["boltzmann", "lse", "squared"])
+@pytest.mark.parametrize("wild", [30.0, 3000.0])
+@pytest.mark.parametrize("name", list(NESTED))
+def test_far_flung_rows_take_float64_or_the_direct_form_row_by_row(form, wild, name):
+    """In float32, rows beyond its safe range go to float64 or to the direct form: the
+    result is about as close to a float64 evaluation as float32's own direct form is (both
+    are limited by the float32 rounding of logits in the thousands)."""
+    blocked, direct = _pair(NESTED[name], form, torch.float32)
+    _, truth = _pair(NESTED[name], form, torch.float64)
+    truth.load_state_dict({k: v.double() for k, v in blocked.state_dict().items()})
+    traj = _trajectories(30, torch.float32, wild=wild)
+    (Jb, gb), (Jd, gd) = _value_and_grads(blocked, traj), _value_and_grads(direct, traj)
+    Jt, gt = _value_and_grads(truth, traj.double())
+    for b, d, t in zip((Jb, *gb), (Jd, *gd), (Jt, *gt), strict=True):
+        assert torch.isfinite(b).all()
+        err_b, err_d = (b.double() - t).abs().max(), (d.double() - t).abs().max()
+        assert err_b <= 4 * err_d + 3e-4 * max(1.0, float(t.abs().max())), (err_b, err_d)
+
+
+def test_row_groups_split_by_range():
+    z = torch.zeros(4, 40)
+    z[1] = torch.linspace(0, 500, 40)       # beyond float32's budget, within float64's
+    z[3] = torch.linspace(0, 50000, 40)     # beyond both
+    z[2, ::7] = -1e4                        # far below: floored, within float32's budget
+    groups = sliding.row_groups(z, 10, 0.0)
+    by = {dtype: rows.tolist() for dtype, rows in groups}
+    assert by == {torch.float32: [0, 2], torch.float64: [1], None: [3]}
+    assert sliding.row_groups(z[[0, 2]], 10, 0.0) == [(torch.float32, None)]
+    # the kernel's own log range counts against the same budget
+    assert [d for d, _ in sliding.row_groups(z[[0, 2]], 10, 60.0)] == [torch.float64]
+
+
+def test_per_trajectory_parameters_match_shared_ones_on_the_blocked_path():
+    for form in ("boltzmann", "lse", "squared"):
+        cbf, _ = _pair(NESTED["F_G_F"], form, torch.float64)
+        traj = _trajectories(5, torch.float64)
+        shared = cbf(traj)
+        batched = cbf(traj, params={k: v.detach().expand(5, *v.shape).clone()
+                                    for k, v in cbf.named_parameters()})
+        assert torch.allclose(shared, batched, rtol=0, atol=1e-10)
+
+
+def test_narrow_or_single_windows_keep_the_direct_form(monkeypatch):
+    calls = []
+    monkeypatch.setattr(sliding, "window_sums",
+                        lambda *a, **k: calls.append(1) or (_ for _ in ()).throw(AssertionError))
+    for formula in ("G[0,30] F[0,5] x > 1", "F[0,40] x > 1"):
+        cbf = SmoothCBF(_spec(formula, "boltzmann"))
+        cbf(_trajectories(3, torch.float32))
+    assert not calls
+
+
+@settings(max_examples=60, deadline=None)
+@given(scale=st.sampled_from([1.0, 50.0, 150.0, 1e4]), n=st.integers(1, 30),
+       dtype=st.sampled_from([torch.float32, torch.float64]), seed=st.integers(0, 99))
+def test_floored_logits_change_no_bit_of_logsumexp_or_softmax(scale, n, dtype, seed):
+    gen = torch.Generator().manual_seed(seed)
+    z = (torch.randn(n, 7, generator=gen, dtype=torch.float64) * scale).to(dtype)
+    for dim in (0, -1):
+        assert torch.equal(torch.logsumexp(floored(z, dim), dim), torch.logsumexp(z, dim))
+        a = torch.softmax(floored(z, dim), dim)
+        b = torch.softmax(z, dim)
+        assert torch.equal(a, b) or float((a - b).abs().max()) < 1e-30
+
+
+def test_floored_keeps_infinities_and_nan():
+    z = torch.tensor([[0.0, -math.inf, 3.0], [math.inf, 1.0, 2.0], [-math.inf, -math.inf,
+                                                                     -math.inf]])
+    assert torch.equal(torch.logsumexp(floored(z, -1), -1), torch.logsumexp(z, -1))
+    assert torch.isnan(floored(torch.tensor([0.0, math.nan]), -1)).any()
+
+
+def test_the_floor_is_what_smooth_uses():
+    assert sliding.EXP_FLOOR > math.log(torch.finfo(torch.float32).tiny) + math.log(1e3)
+    assert math.exp(sliding.EXP_FLOOR) < torch.finfo(torch.float32).eps * 1e-20
