@@ -391,9 +391,12 @@ class _Lowering:
             if isinstance(node, nnf.Always):
                 if width == 1:
                     return g
-                direct = (lambda C, P: softmin(windows(C, P), *P[lam]))
+
+                def direct(C, P):
+                    return softmin(windows(C, P), *P[lam])
             else:
-                direct = (lambda C, P: disj(windows(C, P), P))
+                def direct(C, P):
+                    return disj(windows(C, P), P)
             if finite and sliding.usable(width, hi - lo + 1):
                 return _blocked(node, width, g, direct, form, lam, beta, kname)
             return direct
