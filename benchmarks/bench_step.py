@@ -2,7 +2,7 @@
 semantics, in the same run.
 
     python benchmarks/bench_step.py [--against 7223f60] [--problems door_puzzle,patrol]
-                                    [--reps 6] [--json out.json]
+                                    [--reps 6] [--models DIR] [--json out.json]
 
 For each problem (a name of ``benchmarks/suite.py``'s table, with its rho) the default
 options' ``tail`` step (batch 1000, one plain backward pass) is built twice: once as it is,
@@ -10,8 +10,11 @@ once with the smooth CBF module of ``--against`` (``git show REV:stlsynth/semant
 smooth.py``, imported beside this checkout's other modules, loaded with the same parameter
 values). Both steps take the same arguments; they are timed round-robin (``--reps`` rounds
 of three steps each, medians), and the largest difference of their outputs is printed, so
-a speed-up that changed the numbers beyond rounding shows. Needs git (a checkout). One
-thread; numbers are of this machine and this run only.
+a speed-up that changed the numbers beyond rounding shows. The step is taken at the first
+iterate (an untrained controller, whose trajectories may fly far away) and, with
+``--models DIR``, also at a trained one: ``DIR/<problem>__default__s0.pt`` (a suite run's
+model file), whose trajectories are what most of a training run sees. Needs git (a
+checkout). One thread; numbers are of this machine and this run only.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from pathlib import Path
 import suite  # benchmarks/suite.py: the problems and their rho
 import torch
 
+from stlsynth.modelfile import load_model
 from stlsynth.spec import load_spec
 from stlsynth.train.options import make_options
 from stlsynth.train.problem import Problem
@@ -51,19 +55,35 @@ def smooth_at(rev: str):
     return mod
 
 
-def bench(name: str, old_smooth, reps: int) -> dict:
-    """Median ms per step of both, and the largest output difference."""
+def _load_trained(prob: Problem, model: Path) -> tuple[torch.Tensor, torch.Tensor]:
+    """The flat parameters of a trained model file, in ``prob``'s layout (its input
+    normalisation dropped: a model file holds the plain controller)."""
+    m = load_model(model)
+    prob.controller.load_state_dict(m.controller.state_dict())
+    prob.cbf.load_state_dict(m.cbf.state_dict())
+    prob.in_shift = prob.in_scale = None
+    theta = prob.theta_layout.flatten(dict(prob.controller.named_parameters())).detach()
+    return theta, prob.phi_layout.flatten(dict(prob.cbf.named_parameters())).detach()
+
+
+def bench(name: str, old_smooth, reps: int, model: Path | None = None) -> dict:
+    """Median ms per step of both, and the largest output difference, at the first iterate
+    or (``model``) a trained one."""
     path, rho, _ = suite.ALL_PROBLEMS[name]
     spec = load_spec(path)
     opts = make_options(spec, None, rho=rho)
     now = Problem(spec, opts)
     then = Problem(spec, opts)
+    if model is not None:
+        theta, phi = _load_trained(now, model)
+        _load_trained(then, model)
+    else:
+        theta, phi = now.initial_flat(0)
     old = old_smooth.SmoothCBF(spec, lam_init=opts.lam_init, beta_init=opts.beta_init,
                                **then.cbf_config)
     old.load_state_dict(then.cbf.state_dict())
     then.cbf = old
     steps = {"now": make_step(now), "before": make_step(then)}
-    theta, phi = now.initial_flat(0)
     P, Q = theta.numel(), phi.numel()
     zeros = [torch.zeros(n, dtype=theta.dtype) for n in (P, P, P + Q, P + Q)]
     x0, p = now.draw(opts.batch)
@@ -80,7 +100,8 @@ def bench(name: str, old_smooth, reps: int) -> dict:
                 s(*args)
             times[k].append((time.perf_counter() - t0) / 3 * 1000)
     now_ms, before_ms = statistics.median(times["now"]), statistics.median(times["before"])
-    return {"problem": name, "horizon": spec.horizon, "ms_now": now_ms, "ms_before": before_ms,
+    return {"problem": name, "horizon": spec.horizon, "iterate": "trained" if model else "first",
+            "ms_now": now_ms, "ms_before": before_ms,
             "speedup": before_ms / now_ms, "max_abs_diff": diff}
 
 
@@ -90,6 +111,8 @@ def main() -> None:
     ap.add_argument("--problems", default="di_reach_avoid,di_two_goals,door_puzzle,"
                     "multitarget,stepping_stones,sequencing,patrol,quadrotor_gate")
     ap.add_argument("--reps", type=int, default=6)
+    ap.add_argument("--models", type=Path, help="also time the step at DIR/<problem>"
+                    "__default__s0.pt's parameters (a trained iterate)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     torch.set_num_threads(1)
@@ -97,11 +120,15 @@ def main() -> None:
     rows = []
     print(f"training step (batch 1000, 1 thread): this checkout vs smooth.py of {a.against}")
     for name in a.problems.split(","):
-        r = bench(name, old, a.reps)
-        rows.append(r)
-        print(f"{name:>22}  H={r['horizon']:<4} now {r['ms_now']:7.1f} ms   before "
-              f"{r['ms_before']:7.1f} ms   {r['speedup']:.2f}x   max|diff| "
-              f"{r['max_abs_diff']:.1e}", flush=True)
+        models = [None]
+        if a.models is not None and (a.models / f"{name}__default__s0.pt").exists():
+            models.append(a.models / f"{name}__default__s0.pt")
+        for model in models:
+            r = bench(name, old, a.reps, model)
+            rows.append(r)
+            print(f"{name:>22}  H={r['horizon']:<4} {r['iterate']:>7}  now {r['ms_now']:7.1f} ms"
+                  f"   before {r['ms_before']:7.1f} ms   {r['speedup']:.2f}x   max|diff| "
+                  f"{r['max_abs_diff']:.1e}", flush=True)
     if a.json:
         a.json.write_text(json.dumps({"against": a.against, "rows": rows}, indent=1))
 
