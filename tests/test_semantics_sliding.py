@@ -140,11 +140,18 @@ def test_narrow_or_single_windows_keep_the_direct_form(monkeypatch):
 def test_floored_logits_change_no_bit_of_logsumexp_or_softmax(scale, n, dtype, seed):
     gen = torch.Generator().manual_seed(seed)
     z = (torch.randn(n, 7, generator=gen, dtype=torch.float64) * scale).to(dtype)
+    w = torch.randn(n, 7, generator=gen, dtype=torch.float64).to(dtype)
     for dim in (0, -1):
         assert torch.equal(torch.logsumexp(floored(z, dim), dim), torch.logsumexp(z, dim))
         a = torch.softmax(floored(z, dim), dim)
         b = torch.softmax(z, dim)
-        assert torch.equal(a, b) or float((a - b).abs().max()) < 1e-30
+        assert float((a - b).abs().max()) < 1e-30
+        # gradients: the floored entries get none instead of one below 1e-30
+        for f in (lambda x: torch.logsumexp(x, dim), lambda x: torch.softmax(x, dim) * w):
+            zf, zp = z.clone().requires_grad_(True), z.clone().requires_grad_(True)
+            (gf,) = torch.autograd.grad(f(floored(zf, dim)).sum(), zf)
+            (gp,) = torch.autograd.grad(f(zp).sum(), zp)
+            assert float((gf - gp).abs().max()) < 1e-30
 
 
 def test_floored_keeps_infinities_and_nan():
