@@ -48,9 +48,16 @@ def floored(z: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.maximum(z, z.amax(dim, keepdim=True).detach() + EXP_FLOOR)
 
 
+def _compiling() -> bool:
+    """Whether torch.compile is tracing (``torch.compiler.is_compiling``, torch >= 2.3)."""
+    check = getattr(getattr(torch, "compiler", None), "is_compiling", None)
+    return bool(check()) if check is not None else False
+
+
 def usable(width: int, length: int) -> bool:
-    """Whether ``length`` windows of ``width`` steps should take the blocked path."""
-    return width >= MIN_WIDTH and length > 1 and not torch.compiler.is_compiling()
+    """Whether ``length`` windows of ``width`` steps should take the blocked path (not under
+    torch.compile, whose graphs keep the direct form: the path picks dtypes from values)."""
+    return width >= MIN_WIDTH and length > 1 and not _compiling()
 
 
 def _band(kernel: torch.Tensor, w: int) -> torch.Tensor:
