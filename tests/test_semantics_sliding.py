@@ -147,7 +147,7 @@ def test_floored_logits_change_no_bit_of_logsumexp_or_softmax(scale, n, dtype, s
         b = torch.softmax(z, dim)
         assert float((a - b).abs().max()) < 1e-30
         # gradients: the floored entries get none instead of one below 1e-30
-        for f in (lambda x: torch.logsumexp(x, dim), lambda x: torch.softmax(x, dim) * w):
+        for f in (lambda x, d=dim: torch.logsumexp(x, d), lambda x, d=dim: torch.softmax(x, d) * w):
             zf, zp = z.clone().requires_grad_(True), z.clone().requires_grad_(True)
             (gf,) = torch.autograd.grad(f(floored(zf, dim)).sum(), zf)
             (gp,) = torch.autograd.grad(f(zp).sum(), zp)
@@ -161,6 +161,6 @@ def test_floored_keeps_infinities_and_nan():
     assert torch.isnan(floored(torch.tensor([0.0, math.nan]), -1)).any()
 
 
-def test_the_floor_is_what_smooth_uses():
+def test_the_floor_keeps_exp_fast_and_below_the_last_bit():
     assert sliding.EXP_FLOOR > math.log(torch.finfo(torch.float32).tiny) + math.log(1e3)
     assert math.exp(sliding.EXP_FLOOR) < torch.finfo(torch.float32).eps * 1e-20

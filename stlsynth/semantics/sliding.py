@@ -1,10 +1,4 @@
-"""Fast exponential sums: floored logits, and sliding windows without materialising them.
-
-``exp`` of an argument below about -87 (where float32 underflows) takes a scalar slow path,
-about 15 times slower per element, and a softmin over a far-away trajectory is mostly such
-terms: :func:`floored` raises every logit to at least ``EXP_FLOOR`` below the largest,
-which changes no bit of a ``logsumexp`` or ``softmax`` (``exp(-80)`` is 1.8e-35 of the
-largest term, far below the last bit of a sum that holds a 1).
+"""Sliding-window exponential sums without materialising the windows.
 
 A temporal operator inside another one (``G[0,80] F[0,20] A``, ``F[0,40] G[0,20] p``)
 reduces a signal ``[..., L + w - 1]`` over ``L`` overlapping windows of width ``w``. The
@@ -21,6 +15,12 @@ So before summing, :func:`row_groups` bounds that rise per trajectory: within fl
 budget its sums run in the signal's dtype, within float64's in float64, and beyond both (an
 untrained controller flying far away) that trajectory takes the direct form. No sum
 overflows or loses its leading terms, and the values are the direct form's up to rounding.
+
+``exp`` of an argument below about -87 (where float32 underflows) takes a scalar slow path,
+about 15 times slower per element, and windows of a far-flung trajectory are mostly such
+terms: the blocked sums floor their arguments (:data:`_BUDGET`), and the direct form on such
+rows raises every logit to at least ``EXP_FLOOR`` below its window's largest
+(:func:`floored`), which changes no bit of a ``logsumexp`` or ``softmax``.
 """
 
 from __future__ import annotations
@@ -29,8 +29,9 @@ import math
 
 import torch
 
-#: Exponent floor below a reduction's largest logit (see the module docstring); -80 leaves
-#: room for the ``log(n)`` a backward pass subtracts before it exponentiates again.
+#: Exponent floor below a reduction's largest logit (see the module docstring): ``exp(-80)``
+#: is 1.8e-35 of the largest term, far below the last bit of a sum that holds a 1, and -80
+#: leaves room for the ``log(n)`` a backward pass subtracts before it exponentiates again.
 EXP_FLOOR = -80.0
 #: Windows at least this wide take the blocked path (narrower ones gain nothing measurable).
 MIN_WIDTH = 8

@@ -49,7 +49,6 @@ from stlsynth.semantics import nnf, sliding
 from stlsynth.semantics.expr import Columns, Window, lower_columns
 from stlsynth.semantics.inputs import check_traj
 from stlsynth.semantics.layout import ParamSlot, param_layout
-from stlsynth.semantics.sliding import floored
 from stlsynth.spec import ast
 from stlsynth.spec.model import (
     DEFAULT_WEIGHTS,
@@ -251,7 +250,7 @@ def softmin(v: torch.Tensor, eta3: torch.Tensor, eta2: torch.Tensor, dim: int = 
     ``eta3`` broadcasts against ``v`` and ``eta2`` against the result (the same scalar, or
     ``[*batch, 1, 1]`` and ``[*batch, 1]`` for per-trajectory eta; with ``dim=0`` both are
     ``eta2``)."""
-    return -torch.logsumexp(floored(v * -eta3, dim), dim) / eta2
+    return -torch.logsumexp(v * -eta3, dim) / eta2
 
 
 def weights_of(beta: torch.Tensor, form: str) -> torch.Tensor:
@@ -295,7 +294,7 @@ def boltzmann(v: torch.Tensor, beta: torch.Tensor, k: torch.Tensor,
     is +-inf, so the guards (a clamp and a select, a sixth of a patrol step) are skipped;
     the value is the same."""
     if finite and mask is None:
-        p = torch.softmax(floored(beta + k * v, dim), dim)
+        p = torch.softmax(beta + k * v, dim)
         return (p * v).sum(dim)
     logits = beta + (k * v).clamp(-_LOGIT_CLAMP, _LOGIT_CLAMP)
     if mask is not None:
@@ -312,7 +311,7 @@ def prior_lse(v: torch.Tensor, beta: torch.Tensor, k: torch.Tensor, k_out: torch
     The prior weights sum to one, so the value is at most ``max v``."""
     if mask is not None:
         beta = beta.masked_fill(~mask, -math.inf)
-    return torch.logsumexp(floored(torch.log_softmax(beta, dim) + k * v, dim), dim) / k_out
+    return torch.logsumexp(torch.log_softmax(beta, dim) + k * v, dim) / k_out
 
 
 def _front(beta: torch.Tensor, ndim: int) -> torch.Tensor:
