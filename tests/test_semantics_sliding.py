@@ -16,15 +16,17 @@ from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.spec import spec_from_text
 from stlsynth.spec.model import WEIGHT_FORMS
 
+# each inner window is at least sliding.MIN_ENTRIES (width x windows) per row
 NESTED = {
-    "G_F": "G[0,30] F[0,12] (x > 1 & y < 2)",
-    "F_G": "F[0,25] G[0,9] abs(x) < 0.5",
-    "F_G_F": "F[0,6] G[0,10] F[0,8] (x > 0 | y > 1)",
+    "G_F": "G[0,40] F[0,15] (x > 1 & y < 2)",
+    "F_G": "F[0,40] G[0,12] abs(x) < 0.5",
+    "F_G_F": "F[0,30] G[0,16] F[0,16] (x > 0 | y > 1)",
 }
+STEPS = 71
 
 
 def _spec(formula: str, weights: str):
-    horizon = 60
+    horizon = STEPS - 1
     return spec_from_text(f"signals x, y\nhorizon {horizon}\nweights {weights}\n"
                           f"spec {formula}\n")
 
@@ -61,12 +63,12 @@ def _close(a, b, dtype):
 
 
 def _trajectories(n: int, dtype, wild: float = 0.0, seed: int = 1) -> torch.Tensor:
-    """``[n, 61, 2]``: smooth random walks; rows ``0, 3, 6 ..`` scaled by ``wild`` too."""
+    """``[n, STEPS, 2]``: smooth random walks; rows ``0, 3, 6 ..`` scaled by ``wild`` too."""
     gen = torch.Generator().manual_seed(seed)
-    steps = torch.randn(n, 61, 2, generator=gen, dtype=torch.float64) * 0.3
+    steps = torch.randn(n, STEPS, 2, generator=gen, dtype=torch.float64) * 0.3
     traj = steps.cumsum(1)
     if wild:
-        traj[::3] *= wild * torch.linspace(0, 1, 61, dtype=torch.float64)[:, None]
+        traj[::3] *= wild * torch.linspace(0, 1, STEPS, dtype=torch.float64)[:, None]
     return traj.to(dtype)
 
 
@@ -124,11 +126,11 @@ def test_per_trajectory_parameters_match_shared_ones_on_the_blocked_path():
         assert torch.allclose(shared, batched, rtol=0, atol=1e-10)
 
 
-def test_narrow_or_single_windows_keep_the_direct_form(monkeypatch):
+def test_narrow_single_or_few_windows_keep_the_direct_form(monkeypatch):
     calls = []
     monkeypatch.setattr(sliding, "window_sums",
                         lambda *a, **k: calls.append(1) or (_ for _ in ()).throw(AssertionError))
-    for formula in ("G[0,30] F[0,5] x > 1", "F[0,40] x > 1"):
+    for formula in ("G[0,30] F[0,5] x > 1", "F[0,40] x > 1", "G[0,10] F[0,10] x > 1"):
         cbf = SmoothCBF(_spec(formula, "boltzmann"))
         cbf(_trajectories(3, torch.float32))
     assert not calls
@@ -164,3 +166,14 @@ def test_floored_keeps_infinities_and_nan():
 def test_the_floor_keeps_exp_fast_and_below_the_last_bit():
     assert sliding.EXP_FLOOR > math.log(torch.finfo(torch.float32).tiny) + math.log(1e3)
     assert math.exp(sliding.EXP_FLOOR) < torch.finfo(torch.float32).eps * 1e-20
+
+
+def test_the_nested_cases_take_the_blocked_path(monkeypatch):
+    """Every NESTED formula reaches window_sums (else the comparisons above test nothing)."""
+    calls = []
+    real = sliding.window_sums
+    monkeypatch.setattr(sliding, "window_sums", lambda *a, **k: calls.append(1) or real(*a, **k))
+    for formula in NESTED.values():
+        calls.clear()
+        SmoothCBF(_spec(formula, "boltzmann"))(_trajectories(3, torch.float32))
+        assert calls, formula

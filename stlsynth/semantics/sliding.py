@@ -33,8 +33,12 @@ import torch
 #: is 1.8e-35 of the largest term, far below the last bit of a sum that holds a 1, and -80
 #: leaves room for the ``log(n)`` a backward pass subtracts before it exponentiates again.
 EXP_FLOOR = -80.0
-#: Windows at least this wide take the blocked path (narrower ones gain nothing measurable).
+#: Windows at least this wide, with at least this many entries in the direct form's
+#: ``[L, w]`` block of a row, take the blocked path. Measured (benchmarks/bench_step.py
+#: --models): 1.3-1.6x on a trained step at 21 x 41 and 21 x 81 (the pendulum, patrol);
+#: 0.92-1.00x at 11 x 16 and 15 x 16, where the direct form is already cheap.
 MIN_WIDTH = 8
+MIN_ENTRIES = 512
 #: Per dtype: the most a block pair's largest logit may exceed its stabiliser, the most
 #: the kernel's log range may be, and the floor of ``logit - stabiliser`` (fast ``exp``).
 #: Within them no sum overflows, each window's sum is at least ``exp(-kernel range)``, and
@@ -58,7 +62,8 @@ def _compiling() -> bool:
 def usable(width: int, length: int) -> bool:
     """Whether ``length`` windows of ``width`` steps should take the blocked path (not under
     torch.compile, whose graphs keep the direct form: the path picks dtypes from values)."""
-    return width >= MIN_WIDTH and length > 1 and not _compiling()
+    return (width >= MIN_WIDTH and length > 1 and width * length >= MIN_ENTRIES
+            and not _compiling())
 
 
 def _band(kernel: torch.Tensor, w: int) -> torch.Tensor:
