@@ -1,17 +1,12 @@
-"""Blocked sliding windows and floored exponentials: the same smooth values as the direct
-forms (to rounding, and to the last bit for the floor), on tame and far-flung trajectories."""
+"""Blocked sliding windows: the same smooth values and gradients as the direct forms (to
+rounding), on tame and far-flung trajectories."""
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from stlsynth.semantics import sliding
-from stlsynth.semantics.sliding import floored
 from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.spec import spec_from_text
 from stlsynth.spec.model import WEIGHT_FORMS
@@ -107,7 +102,7 @@ def test_row_groups_split_by_range():
     z = torch.zeros(4, 40)
     z[1] = torch.linspace(0, 500, 40)       # beyond float32's budget, within float64's
     z[3] = torch.linspace(0, 50000, 40)     # beyond both
-    z[2, ::7] = -1e4                        # far below: floored, within float32's budget
+    z[2, ::7] = -1e4                        # far below the rest: no rise, float32
     groups = sliding.row_groups(z, 10, 0.0)
     by = {dtype: rows.tolist() for dtype, rows in groups}
     assert by == {torch.float32: [0, 2], torch.float64: [1], None: [3]}
@@ -134,38 +129,6 @@ def test_narrow_single_or_few_windows_keep_the_direct_form(monkeypatch):
         cbf = SmoothCBF(_spec(formula, "boltzmann"))
         cbf(_trajectories(3, torch.float32))
     assert not calls
-
-
-@settings(max_examples=60, deadline=None)
-@given(scale=st.sampled_from([1.0, 50.0, 150.0, 1e4]), n=st.integers(1, 30),
-       dtype=st.sampled_from([torch.float32, torch.float64]), seed=st.integers(0, 99))
-def test_floored_logits_change_no_bit_of_logsumexp_or_softmax(scale, n, dtype, seed):
-    gen = torch.Generator().manual_seed(seed)
-    z = (torch.randn(n, 7, generator=gen, dtype=torch.float64) * scale).to(dtype)
-    w = torch.randn(n, 7, generator=gen, dtype=torch.float64).to(dtype)
-    for dim in (0, -1):
-        assert torch.equal(torch.logsumexp(floored(z, dim), dim), torch.logsumexp(z, dim))
-        a = torch.softmax(floored(z, dim), dim)
-        b = torch.softmax(z, dim)
-        assert float((a - b).abs().max()) < 1e-30
-        # gradients: the floored entries get none instead of one below 1e-30
-        for f in (lambda x, d=dim: torch.logsumexp(x, d), lambda x, d=dim: torch.softmax(x, d) * w):
-            zf, zp = z.clone().requires_grad_(True), z.clone().requires_grad_(True)
-            (gf,) = torch.autograd.grad(f(floored(zf, dim)).sum(), zf)
-            (gp,) = torch.autograd.grad(f(zp).sum(), zp)
-            assert float((gf - gp).abs().max()) < 1e-30
-
-
-def test_floored_keeps_infinities_and_nan():
-    z = torch.tensor([[0.0, -math.inf, 3.0], [math.inf, 1.0, 2.0], [-math.inf, -math.inf,
-                                                                     -math.inf]])
-    assert torch.equal(torch.logsumexp(floored(z, -1), -1), torch.logsumexp(z, -1))
-    assert torch.isnan(floored(torch.tensor([0.0, math.nan]), -1)).any()
-
-
-def test_the_floor_keeps_exp_fast_and_below_the_last_bit():
-    assert sliding.EXP_FLOOR > math.log(torch.finfo(torch.float32).tiny) + math.log(1e3)
-    assert math.exp(sliding.EXP_FLOOR) < torch.finfo(torch.float32).eps * 1e-20
 
 
 def test_the_nested_cases_take_the_blocked_path(monkeypatch):

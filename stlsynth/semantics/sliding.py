@@ -17,10 +17,8 @@ untrained controller flying far away) that trajectory takes the direct form. No 
 overflows or loses its leading terms, and the values are the direct form's up to rounding.
 
 ``exp`` of an argument below about -87 (where float32 underflows) takes a scalar slow path,
-about 15 times slower per element, and windows of a far-flung trajectory are mostly such
-terms: the blocked sums floor their arguments (:data:`_BUDGET`), and the direct form on such
-rows raises every logit to at least ``EXP_FLOOR`` below its window's largest
-(:func:`floored`), which changes no bit of a ``logsumexp`` or ``softmax``.
+about 15 times slower per element: the blocked sums floor their arguments
+(:data:`_BUDGET`), which changes their sums by less than 1e-20 of themselves.
 """
 
 from __future__ import annotations
@@ -29,10 +27,6 @@ import math
 
 import torch
 
-#: Exponent floor below a reduction's largest logit (see the module docstring): ``exp(-80)``
-#: is 1.8e-35 of the largest term, far below the last bit of a sum that holds a 1, and -80
-#: leaves room for the ``log(n)`` a backward pass subtracts before it exponentiates again.
-EXP_FLOOR = -80.0
 #: Windows at least this wide, with at least this many entries in the direct form's
 #: ``[L, w]`` block of a row, take the blocked path. Measured (benchmarks/bench_step.py
 #: --models): 1.3-1.6x on a trained step at 21 x 41 and 21 x 81 (the pendulum, patrol);
@@ -44,13 +38,6 @@ MIN_ENTRIES = 512
 #: Within them no sum overflows, each window's sum is at least ``exp(-kernel range)``, and
 #: what the floor adds is below ``2w exp(floor + kernel range)`` of it (< 1e-20).
 _BUDGET = {torch.float32: (60.0, 30.0, -86.0), torch.float64: (600.0, 100.0, -700.0)}
-
-
-def floored(z: torch.Tensor, dim: int) -> torch.Tensor:
-    """The logits ``z`` with every entry raised to at least ``max_dim z + EXP_FLOOR`` (the
-    max detached): the same ``logsumexp`` / ``softmax`` over ``dim`` to the last bit, fast.
-    +-inf and NaN entries behave as before."""
-    return torch.maximum(z, z.amax(dim, keepdim=True).detach() + EXP_FLOOR)
 
 
 def _compiling() -> bool:
@@ -180,7 +167,7 @@ def sliding_logsumexp(z: torch.Tensor, w: int, log_weights: torch.Tensor | None 
         logits = _rows(z, rows).unfold(-1, w, 1)                  # [r, L, w]
         if log_weights is not None:
             logits = logits + log_weights
-        return torch.logsumexp(floored(logits, -1), -1)
+        return torch.logsumexp(logits, -1)
 
     return _by_rows(z, w, spread, fast, direct)
 
@@ -198,7 +185,7 @@ def sliding_boltzmann(v: torch.Tensor, w: int, beta: torch.Tensor, k: torch.Tens
         return (num / den).to(v.dtype)
 
     def direct(rows):
-        p = torch.softmax(floored(beta + _rows(z, rows).unfold(-1, w, 1), -1), -1)
+        p = torch.softmax(beta + _rows(z, rows).unfold(-1, w, 1), -1)
         return (p * _rows(v, rows).unfold(-1, w, 1)).sum(-1)
 
     return _by_rows(z, w, float(top - beta.detach().amin()), fast, direct)
