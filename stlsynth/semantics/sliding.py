@@ -85,12 +85,13 @@ def _stabiliser(z: torch.Tensor, w: int) -> tuple[torch.Tensor, torch.Tensor]:
     return m, over
 
 
-def row_groups(z: torch.Tensor, w: int, log_kernel_range: float
+def row_groups(z: torch.Tensor, w: int, log_kernel_range: float, over: torch.Tensor | None = None
                ) -> list[tuple[torch.dtype | None, torch.Tensor | None]]:
     """Rows of logits ``z [R, L + w - 1]`` grouped by the dtype in which their blocked sums
     stay within :data:`_BUDGET`: ``[(dtype, rows)]`` with ``rows`` an index tensor, or None
-    for every row; dtype None: the direct form."""
-    _, over = _stabiliser(z, w)
+    for every row; dtype None: the direct form. ``over``: :func:`_stabiliser`'s, if known."""
+    if over is None:
+        _, over = _stabiliser(z, w)
 
     def fits(dtype):
         budget = _BUDGET.get(dtype)
@@ -107,14 +108,18 @@ def row_groups(z: torch.Tensor, w: int, log_kernel_range: float
 
 
 def _by_rows(z: torch.Tensor, w: int, log_kernel_range: float, fast, direct) -> torch.Tensor:
-    """``fast(rows, dtype) [r, L]`` on the rows whose sums are safe in ``dtype``,
-    ``direct(rows) [r, L]`` on the others (``rows`` an index tensor, or None: all),
-    reassembled in row order: ``[R, L]``."""
-    groups = row_groups(z, w, log_kernel_range)
+    """``fast(rows, dtype, m) [r, L]`` on the rows whose sums are safe in ``dtype`` (``m``:
+    their stabilisers), ``direct(rows) [r, L]`` on the others (``rows`` an index tensor, or
+    None: all), reassembled in row order: ``[R, L]``."""
+    m, over = _stabiliser(z, w)
+    groups = row_groups(z, w, log_kernel_range, over)
+
+    def part(dtype, rows):
+        return direct(rows) if dtype is None else fast(rows, dtype, _rows(m, rows).to(dtype))
+
     if len(groups) == 1:
-        dtype, rows = groups[0]
-        return direct(rows) if dtype is None else fast(rows, dtype)
-    parts = [direct(rows) if dtype is None else fast(rows, dtype) for dtype, rows in groups]
+        return part(*groups[0])
+    parts = [part(dtype, rows) for dtype, rows in groups]
     order = torch.cat([rows for _, rows in groups])
     return torch.cat(parts)[torch.argsort(order)]
 
@@ -125,17 +130,19 @@ def _rows(x: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
 
 
 def window_sums(z: torch.Tensor, w: int, kernel: torch.Tensor,
-                values: torch.Tensor | None = None
+                values: torch.Tensor | None = None, m: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
     """For logits ``z [R, L + w - 1]`` and windows ``t = 0 .. L-1`` (steps ``t .. t+w-1``):
     ``den[r, t] = sum_j kernel[j] exp(z[t+j] - m[t])`` and, with ``values`` (the shape of
     ``z``), ``num[r, t] = sum_j kernel[j] exp(z[t+j] - m[t]) values[t+j]``; ``m [R, L]`` is
-    the (detached) stabiliser of the window's block (:func:`_stabiliser`). Returns
-    ``(den, num or None, m)``. ``z`` must be finite, ``kernel [w] >= 0`` with largest entry
-    1, and the dtype one whose :data:`_BUDGET` the row fits (:func:`row_groups`)."""
+    the (detached) stabiliser of the window's block (:func:`_stabiliser`; pass its
+    ``[R, blocks, 1]`` as ``m`` if known). Returns ``(den, num or None, m)``. ``z`` must be
+    finite, ``kernel [w] >= 0`` with largest entry 1, and the dtype one whose
+    :data:`_BUDGET` the row fits (:func:`row_groups`)."""
     n_in = z.shape[-1]
     length = n_in - w + 1
-    m, _ = _stabiliser(z, w)                                      # [R, blocks, 1]
+    if m is None:
+        m, _ = _stabiliser(z, w)                                  # [R, blocks, 1]
     floor = _BUDGET[z.dtype][2]
     valid = _pairs(torch.ones(n_in, dtype=torch.bool, device=z.device), w, False)
     u = torch.exp((_pairs(z, w, 0.0) - m).clamp(min=floor)).masked_fill(~valid, 0.0)
@@ -159,8 +166,8 @@ def sliding_logsumexp(z: torch.Tensor, w: int, log_weights: torch.Tensor | None 
         kernel = torch.exp(log_weights - shift)
         spread = float(shift - log_weights.detach().amin())
 
-    def fast(rows, dtype):
-        den, _, m = window_sums(_rows(z, rows).to(dtype), w, kernel.to(dtype))
+    def fast(rows, dtype, m):
+        den, _, m = window_sums(_rows(z, rows).to(dtype), w, kernel.to(dtype), m=m)
         return (torch.log(den) + m).to(z.dtype) + shift
 
     def direct(rows):
@@ -179,9 +186,9 @@ def sliding_boltzmann(v: torch.Tensor, w: int, beta: torch.Tensor, k: torch.Tens
     top = beta.amax().detach()
     z = k * v
 
-    def fast(rows, dtype):
-        den, num, _ = window_sums(_rows(z, rows).to(dtype), w,
-                                  torch.exp(beta - top).to(dtype), _rows(v, rows).to(dtype))
+    def fast(rows, dtype, m):
+        den, num, _ = window_sums(_rows(z, rows).to(dtype), w, torch.exp(beta - top).to(dtype),
+                                  _rows(v, rows).to(dtype), m)
         return (num / den).to(v.dtype)
 
     def direct(rows):
