@@ -49,7 +49,8 @@ class TrainOptions:
         betas, betas_stl: Adam decay rates of the two moment buffers (betas_stl None: betas).
         eps: added to the second moment under the square root.
         bias_correction: Adam's bias correction (the authors' code has none).
-        reset_every: zero both moment buffers every so many iterations (0: never).
+        reset_every: zero both moment buffers every so many iterations (0: never; the
+            per-sample methods: 1000, the paper's).
         grad_perf, grad_stl: reduction of per-sample gradients: max | mean | violators.
         decide: what the switching rule judges: sample | quantile | mean.
         decide_samples: fresh initial states for ``decide="sample"`` (the paper: 1).
@@ -150,7 +151,7 @@ class TrainOptions:
     betas_stl: tuple[float, float] | None = None
     eps: float = 1e-7
     bias_correction: bool = True
-    reset_every: int = 1000
+    reset_every: int = 0
     grad_perf: str = "mean"
     grad_stl: str = "violators"
     decide: str = "quantile"
@@ -231,7 +232,7 @@ DEFAULT_MULTIPLIER = {"tail": 1.0, "paper": 0.0, "lagrangian": 1.0, "primal-dual
 #: per-sample methods keep the budget they were tuned on (docs/training.md).
 METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
     m: dict(iters=40000, batch=60, restart_iters=2500, val_samples=1000, compile=True,
-         normalize=False, init_out_scale=1.0, warm_start="random")
+         normalize=False, init_out_scale=1.0, warm_start="random", reset_every=1000)
     for m in ("paper", "lagrangian", "primal-dual")}
 
 
