@@ -335,6 +335,25 @@ def test_paper_preset_sets_the_authors_settings(spec):
     assert (q.lr, q.batch, q.betas_stl, q.reset_every, q.tau) == (0.01, 20, (0.5, 0.5), 400, 10.0)
 
 
+def test_moment_reset_defaults_per_method_and_is_wired(spec):
+    """``tail`` never resets Adam's moments by default (the first step after a reset is a
+    full-lr sign step, docs/training.md); the per-sample methods keep the paper's 1000. A
+    reset every 3 iterations changes training from iteration 4 on, not before."""
+    assert make_options(spec).reset_every == 0
+    for m in ("paper", "lagrangian", "primal-dual"):
+        assert make_options(spec, method=m).reset_every == 1000
+    kw = dict(method="tail", batch=20, beta=0.8, val_samples=32, validation_samples=64,
+              val_every=100, certify_samples=100, restarts=1, seed=3, keep_best=False,
+              compile=False)
+
+    def theta(iters, reset):
+        r = train(spec, iters=iters, reset_every=reset, **kw)
+        return torch.cat([q.detach().flatten() for q in r.controller.parameters()])
+
+    assert torch.equal(theta(3, 3), theta(3, 0))
+    assert not torch.equal(theta(5, 3), theta(5, 0))
+
+
 def test_logs_jsonl_and_csv(spec, tmp_path):
     from stlsynth.plots.training import plot_training, read_log
 
