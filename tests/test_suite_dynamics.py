@@ -118,3 +118,32 @@ def test_smoke_training_on_each_new_dynamics(name, rho, iters):
     for key in ("E_J", "E_robustness", "E_performance"):
         assert math.isfinite(after[key]), (key, after)
     assert after["E_J"] > before["E_J"] + 0.1, (before["E_J"], after["E_J"])
+
+
+def test_suite_ab_counts_satisfied_certified_and_wins(tmp_path):
+    """Two runs folders, one problem, two seeds: the table and counts of suite_ab.py, the
+    certificate read from each run's model (the shipped default model is certified, the
+    rho 0.3 ``--method paper`` one is not)."""
+    import json
+
+    from benchmarks.suite_ab import compare, main, markdown
+
+    models = {"a": ROOT / "models" / "unicycle_rho0.3_paper.pt",
+              "b": ROOT / "models" / "unicycle_rho0.3.pt"}
+    scores = {("a", 0): (0.95, 0.1, 30.0), ("b", 0): (1.0, 0.4, 31.0),
+              ("a", 1): (1.0, 0.2, 35.0), ("b", 1): (0.999, 0.3, 34.0)}
+    for (side, seed), (sat, var, perf) in scores.items():
+        d = tmp_path / side
+        d.mkdir(exist_ok=True)
+        (d / f"unicycle__default__s{seed}.json").write_text(json.dumps(
+            {"satisfied": sat, "neg_var_0.99": var, "E_performance": perf, "wall_s": 9.0,
+             "model": str(models[side])}))
+    pairs = compare(tmp_path / "a", tmp_path / "b", ["unicycle", "quadrotor"], [0, 1, 2])
+    assert [(q["problem"], q["seed"]) for q in pairs] == [("unicycle", 0), ("unicycle", 1)]
+    text = markdown(pairs, "old", "new")
+    assert "| unicycle | 0 | 95.00% / 100.00% | 0.100 / 0.400 | 30.000 / 31.000 | **no** / yes" \
+        in text
+    assert "at >= 99% satisfied: old 1 of 2, new 2 of 2" in text
+    assert "certified: old 0 of 2, new 2 of 2" in text
+    assert "certified in both: 0;" in text
+    assert main([str(tmp_path / "a"), str(tmp_path / "nowhere")]) == 2
