@@ -8,7 +8,8 @@
         docs/seeds/s2/results.json [--readme README.md]
 
 Prints the Markdown table (one line per row and seed, then the paper's Table I / III values)
-and, with ``--readme``, writes it between the ``<!-- seeds -->`` markers. Every number is
+and, with ``--readme FILE`` (README.md, docs/training.md), writes it between the
+``<!-- seeds -->`` markers of that file. Every number is
 read from the files: the training wall time and the certification recorded in the model,
 the validation (1e4 fresh samples) and the risk run (1e6 scenarios) of the script.
 """
