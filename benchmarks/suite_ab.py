@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         args.md.write_text(text)
     if args.json:
         keep = ("satisfied", "neg_var_0.99", "E_performance", "E_robustness", "certified",
-                "wall_s", "best_iteration", "first_feasible_iteration")
+                "wall_s", "best_iteration", "first_feasible_iteration", "options")
         slim = [{"problem": q["problem"], "seed": q["seed"],
                  args.label_a: {k: q["a"].get(k) for k in keep},
                  args.label_b: {k: q["b"].get(k) for k in keep}} for q in pairs]
