@@ -150,10 +150,9 @@ def test_suite_ab_counts_satisfied_certified_and_wins(tmp_path):
 
 
 def test_eta_scale_counts_the_softmins_on_the_deepest_path():
-    """A (:func:`softmin_log_arity`, benchmarks/eta_scale.py): log of each conjunctive
-    arity along the worst path; ``|`` and ``F`` add nothing; an until adds log(b + 1)."""
-    from benchmarks.eta_scale import main
-    from stlsynth.semantics.smooth import softmin_log_arity as log_arity
+    """benchmarks/eta_scale.py's A: log of each conjunctive arity along the worst path;
+    ``|`` and ``F`` add nothing; an until adds log(b + 1)."""
+    from benchmarks.eta_scale import log_arity, main
     from stlsynth.spec import nnf
 
     t = nnf.TRUE

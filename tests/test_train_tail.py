@@ -384,31 +384,3 @@ def test_training_runs_on_one_thread_and_restores_the_count(spec, monkeypatch):
     assert seen == [1] and torch.get_num_threads() == before
     with pytest.raises(UsageError, match="^threads must"):
         make_options(spec, threads=-1)
-
-
-@pytest.mark.parametrize("scale", [True, False])
-def test_scale_eta_raises_eta_when_no_candidate_is_feasible_and_j_is_loose(scale):
-    """The held-out hover (centimetre margins): after a multi-start with no feasible
-    candidate, J sits far more than rho below the robustness, so eta is raised to A /
-    ceiling and the raise is recorded; ``scale_eta=False`` leaves eta where training had
-    it."""
-    import math as m
-
-    from stlsynth.semantics.smooth import softmin_log_arity
-    from stlsynth.spec import nnf
-    from stlsynth.spec.ceiling import robustness_ceiling
-
-    hover = load_spec("benchmarks/suite/heldout/quadrotor_hover.stl")
-    r = train(hover, rho=0.002, iters=8, restart_iters=3, warm_start="random",
-              scale_eta=scale, **{**FAST, "restarts": 2})
-    rec = r.metrics["multistart"]["eta_scaled"]
-    problem = nnf.resolve(hover)
-    target = softmin_log_arity(problem.node) / robustness_ceiling(problem)
-    eta = float(r.cbf.lam.detach()) ** 2 + 1
-    if not scale:
-        assert rec is None and eta < 3
-        return
-    assert rec["iteration"] == 6 and rec["gap"] > 0.002
-    assert rec["target_eta"] == pytest.approx(target) and target > 100
-    assert [x["name"] for x in rec["raised"]] == ["lam"] and rec["raised"][0]["from"] < 3
-    assert m.isclose(eta, target, rel_tol=0.05)  # two more steps moved it a little

@@ -237,28 +237,6 @@ class SmoothCBF(nn.Module):
 # --------------------------------------------------------------------------- lowering
 
 
-def softmin_log_arity(node: nnf.Node) -> float:
-    """The largest sum of log(arity) of the softmins on a path from ``node`` to a predicate:
-    an ``&`` of k operands adds log k, ``G[a,b]`` log(b - a + 1), an until log(b + 1) (its
-    prefix minimum), a release log 2; ``|`` and ``F`` add nothing. A softmin of n operands is
-    at most log(n) / eta below their least, so A / eta bounds how far the nested softmins
-    sit below the exact minima (the disjunctions' own forms aside)."""
-    if isinstance(node, nnf.Atom | nnf.Const):
-        return 0.0
-    if isinstance(node, nnf.And):
-        return math.log(len(node.args)) + max(softmin_log_arity(c) for c in node.args)
-    if isinstance(node, nnf.Or):
-        return max(softmin_log_arity(c) for c in node.args)
-    if isinstance(node, nnf.Always):
-        return math.log(node.b - node.a + 1) + softmin_log_arity(node.arg)
-    if isinstance(node, nnf.Eventually):
-        return softmin_log_arity(node.arg)
-    if isinstance(node, nnf.Until | nnf.Release):
-        own = math.log(node.b + 1) if isinstance(node, nnf.Until) else math.log(2)
-        return own + max(softmin_log_arity(node.left), softmin_log_arity(node.right))
-    raise nnf.unhandled(node, "softmin_log_arity")
-
-
 def inverse_softplus(k: float) -> float:
     """``kappa`` with ``softplus(kappa) = k`` (k > 0)."""
     return k + math.log(-math.expm1(-k))

@@ -20,7 +20,7 @@ from stlsynth.errors import TrainingError, UsageError, arg
 from stlsynth.outputs import check_output_path
 from stlsynth.sampling import sample_scenarios
 from stlsynth.semantics import satisfied
-from stlsynth.semantics.smooth import SmoothCBF, softmin_log_arity
+from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.spec.model import Spec
 from stlsynth.train.log import TrainLog
 from stlsynth.train.options import (
@@ -157,7 +157,6 @@ class _Trainer:
         self.best: tuple | None = None  # (perf, iteration, theta, phi)
         self.effort: tuple | None = None  # (score, iteration, theta, phi): the best effort
         self.first_feasible: int | None = None  # the first validated iteration meeting rho
-        self.eta_scaled: dict | None = None  # what scale_eta did at the multi-start's end
         self.cand: dict | None = None  # best multi-start candidate so far (score + state)
         self.runtime_before = 0.0
         self.history: list[dict] = []
@@ -176,8 +175,7 @@ class _Trainer:
              "t": self.t, "perf_on": self.perf_on, "lr_base": self.lr_base,
              "use_plans": self.use_plans, "iteration": self.it, "branches": dict(self.branches),
              "rng": self.prob.gen.get_state(), "runtime_s": self.runtime_before,
-             "best": None, "effort": None, "first_feasible": self.first_feasible,
-             "eta_scaled": self.eta_scaled}
+             "best": None, "effort": None, "first_feasible": self.first_feasible}
         for key, kept in (("best", self.best), ("effort", self.effort)):
             if kept is not None:
                 s[key] = {"perf": kept[0], "iteration": kept[1], "theta": kept[2].cpu(),
@@ -202,7 +200,6 @@ class _Trainer:
         self.prob.gen.set_state(s["rng"])
         self.runtime_before = float(s["runtime_s"])
         self.first_feasible = s.get("first_feasible")
-        self.eta_scaled = s.get("eta_scaled")
         for key in ("best", "effort"):
             b = s.get(key)
             if b is not None:
@@ -285,35 +282,6 @@ class _Trainer:
             self.t = int(c["t"])
             self.perf_on = bool(c["perf_on"])
             self.lr_base = float(c["lr_base"])
-            if o.scale_eta and not c["score"][0]:
-                self._scale_eta()
-
-    def _scale_eta(self) -> None:
-        """No candidate met the requirement. If the kept one's mean J on the validation set
-        sits more than ``rho`` below its mean exact robustness, the smooth bound is too
-        loose for the margin: raise every eta = lambda^2 + 1 below A / ceiling to it (A:
-        :func:`softmin_log_arity`), so that the softmins' worst-case looseness starts at
-        the formula's robustness ceiling. Recorded in :attr:`eta_scaled` (also when the
-        gap did not call for it)."""
-        from stlsynth.spec import nnf
-        from stlsynth.spec.ceiling import robustness_ceiling
-
-        prob, o = self.prob, self.prob.opts
-        problem = nnf.resolve(prob.spec)
-        top = robustness_ceiling(problem)
-        v = self._validate_small()
-        gap = v["val_robustness"] - v["val_J"]
-        target = softmin_log_arity(problem.node) / top if 0 < top < math.inf else math.nan
-        record = {"iteration": self.it, "gap": gap, "target_eta": target, "raised": []}
-        if gap > o.rho and target > 1:
-            phi = self.phi.clone()
-            for name, lam in prob.phi_layout.views(phi).items():
-                if name.startswith("lam") and float(lam) ** 2 + 1 < target:
-                    sign = -1.0 if float(lam) < 0 else 1.0
-                    record["raised"].append({"name": name, "from": float(lam) ** 2 + 1})
-                    lam.fill_(sign * math.sqrt(target - 1))
-            self.phi = phi
-        self.eta_scaled = record
 
     def _multistart_record(self) -> dict:
         """Plain data on the multi-start: the warm start asked for, whether candidates 1..
@@ -328,8 +296,7 @@ class _Trainer:
                 "plan_sources": None if plans is None else [p.source for p in plans],
                 "continued": start,
                 "continued_from_plan": bool(self.use_plans and start
-                                            and self.prob.has_plan(start)),
-                "eta_scaled": self.eta_scaled}
+                                            and self.prob.has_plan(start))}
 
     # ----------------------------------------------------------------- loop
     def _tail_controls(self) -> dict:

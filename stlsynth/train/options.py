@@ -114,12 +114,6 @@ class TrainOptions:
             feed the raw step index, ``time_scale=1``).
         weights: weighted-average form (None: the spec's), per_operator_lambda.
         beta_init, lam_init: initial CBF parameters (lam_init None: U[-1, 1]).
-        scale_eta: ``tail``: when no multi-start candidate met the requirement and the kept
-            one's mean J on the validation set sits more than ``rho`` below its mean exact
-            robustness, raise every eta (lambda^2 + 1) to A / ceiling for the rest of the
-            run (A: :func:`~stlsynth.semantics.smooth.softmin_log_arity`; the formula's
-            robustness ceiling): the softmins' looseness is in absolute units, too loose
-            at small margins (docs/training.md, "Small margins").
         k_init: initial sharpness of the value-dependent weight forms (``boltzmann``,
             ``lse``; trained from there): small k averages over the steps of ``F`` and the
             operands of ``|``, large k approaches their max (None: the semantics'
@@ -192,7 +186,6 @@ class TrainOptions:
     beta_init: float = 1.0
     k_init: float | None = None
     lam_init: float | None = None
-    scale_eta: bool = True
     method: str = "tail"
     multiplier: float | None = None
     dual_lr: float = 1.0
@@ -239,8 +232,7 @@ DEFAULT_MULTIPLIER = {"tail": 1.0, "paper": 0.0, "lagrangian": 1.0, "primal-dual
 #: per-sample methods keep the budget they were tuned on (docs/training.md).
 METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
     m: dict(iters=40000, batch=60, restart_iters=2500, val_samples=1000, compile=True,
-         normalize=False, init_out_scale=1.0, warm_start="random", reset_every=1000,
-         scale_eta=False)
+         normalize=False, init_out_scale=1.0, warm_start="random", reset_every=1000)
     for m in ("paper", "lagrangian", "primal-dual")}
 
 
@@ -470,8 +462,6 @@ OPTION_HELP: dict[str, str] = {
     "init_out_scale": "Factor on the initial output layer (small: raw outputs start near 0).",
     "k_init": "Initial sharpness k of the boltzmann / lse weight forms (trained from there).",
     "lam_init": "Initial lambda (default: U[-1, 1]).",
-    "scale_eta": "tail: if no multi-start candidate meets the requirement and J sits more "
-                 "than rho below the robustness, raise eta to A / ceiling (the formula's).",
     "method": "tail (P(robustness >= rho) >= beta via the batch's tail, the default) | paper "
               "(Algorithm 2) | lagrangian (eq. 9, fixed multiplier) | primal-dual.",
     "multiplier": "Initial multiplier (lagrangian: the fixed one).",
@@ -498,6 +488,5 @@ BOOL_FLAGS: dict[str, str] = {
     "per_operator_lambda": "--per-operator-lambda/--one-lambda",
     "normalize": "--normalize/--no-normalize",
     "robustness_first": "--robustness-first/--no-robustness-first",
-    "scale_eta": "--scale-eta/--no-scale-eta",
     "compile": "--compile/--no-compile",
 }
