@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from suite import ALL_PROBLEMS  # noqa: E402
+from suite import ALL_PROBLEMS, parse_problems  # noqa: E402
 
 
 def log_arity(node) -> float:
@@ -50,11 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--problems", default=",".join(ALL_PROBLEMS))
     args = ap.parse_args(argv)
-    names = [p for p in args.problems.split(",") if p]
-    bad = [p for p in names if p not in ALL_PROBLEMS]
-    if bad:
-        print(f"Unknown problem {bad[0]!r}; choose from {', '.join(ALL_PROBLEMS)}.",
-              file=sys.stderr)
+    names = parse_problems(args.problems)
+    if names is None:
         return 2
     print("| problem | rho | A | ceiling | A / ceiling | lam_init |\n|---|---|---|---|---|---|")
     for name in names:

@@ -82,6 +82,18 @@ def run_name(problem: str, form: str, seed: int) -> str:
     return f"{problem}__{form}__s{seed}"
 
 
+def parse_problems(text: str) -> list[str] | None:
+    """``"a,b"`` -> the named problems of :data:`ALL_PROBLEMS`; None (after saying which
+    name is unknown and what the choices are, on stderr) if one is not."""
+    problems = [p for p in text.split(",") if p]
+    bad = [p for p in problems if p not in ALL_PROBLEMS]
+    if bad:
+        print(f"Unknown problem {bad[0]!r}; choose from {', '.join(ALL_PROBLEMS)}.",
+              file=sys.stderr)
+        return None
+    return problems
+
+
 def parse_options(items: list[str]) -> dict:
     """``["key=value", ...]`` -> training options (values read as JSON when they parse:
     numbers, true/false; else strings)."""
@@ -269,11 +281,8 @@ def main(argv: list[str] | None = None) -> int:
                 run_one(p, f, int(s), a.iters, a.n_eval, a.runs, parse_options(a.option))
                 print(f"{run_name(p, f, int(s))} done", flush=True)
         return 0
-    problems = [p for p in a.problems.split(",") if p]
-    bad = [p for p in problems if p not in ALL_PROBLEMS]
-    if bad:
-        print(f"Unknown problem {bad[0]!r}; choose from {', '.join(ALL_PROBLEMS)}.",
-              file=sys.stderr)
+    problems = parse_problems(a.problems)
+    if problems is None:
         return 2
     forms = [f for f in a.weights.split(",") if f]
     seeds = [int(s) for s in a.seeds.split(",") if s]

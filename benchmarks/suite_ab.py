@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from suite import ALL_PROBLEMS, run_name  # noqa: E402
+from suite import ALL_PROBLEMS, parse_problems, run_name  # noqa: E402
 
 
 def _record(runs: Path, problem: str, seed: int) -> dict | None:
@@ -97,11 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--md", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
-    problems = [p for p in args.problems.split(",") if p]
-    bad = [p for p in problems if p not in ALL_PROBLEMS]
-    if bad:
-        print(f"Unknown problem {bad[0]!r}; choose from {', '.join(ALL_PROBLEMS)}.",
-              file=sys.stderr)
+    problems = parse_problems(args.problems)
+    if problems is None:
         return 2
     for d in (args.a, args.b):
         if not d.is_dir():
