@@ -20,30 +20,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from suite import ALL_PROBLEMS, parse_problems  # noqa: E402
 
 
-def log_arity(node) -> float:
-    """A of an NNF node: an ``&`` of k operands adds log k, ``G[a,b]`` log(b - a + 1), an
-    until (release) log(b + 1) (log 2) for its inner minimum (maximum's dual); ``|`` and
-    ``F`` add nothing (their forms are not softmins)."""
-    from stlsynth.spec import nnf
-
-    if isinstance(node, nnf.Atom | nnf.Const):
-        return 0.0
-    if isinstance(node, nnf.And):
-        return math.log(len(node.args)) + max(log_arity(c) for c in node.args)
-    if isinstance(node, nnf.Or):
-        return max(log_arity(c) for c in node.args)
-    if isinstance(node, nnf.Always):
-        return math.log(node.b - node.a + 1) + log_arity(node.arg)
-    if isinstance(node, nnf.Eventually):
-        return log_arity(node.arg)
-    if isinstance(node, nnf.Until):
-        return math.log(node.b + 1) + max(log_arity(node.left), log_arity(node.right))
-    if isinstance(node, nnf.Release):
-        return math.log(2) + max(log_arity(node.left), log_arity(node.right))
-    raise nnf.unhandled(node, "log_arity")
-
-
 def main(argv: list[str] | None = None) -> int:
+    from stlsynth.semantics.smooth import scale_eta, softmin_depth
     from stlsynth.spec import load_spec, nnf
     from stlsynth.spec.ceiling import robustness_ceiling
 
@@ -57,8 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         path, rho, _ = ALL_PROBLEMS[name]
         prob = nnf.resolve(load_spec(path))
-        a, c = log_arity(prob.node), robustness_ceiling(prob)
-        eta = a / c
+        a, c, eta = softmin_depth(prob.node), robustness_ceiling(prob), scale_eta(prob)
         lam = math.sqrt(eta - 1) if eta > 1 else 0.0
         print(f"| {name} | {rho:g} | {a:.2f} | {c:.4g} | {eta:.1f} | {lam:.2f} |")
     return 0

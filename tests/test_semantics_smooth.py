@@ -111,6 +111,40 @@ def test_conjunctive_formulas_tend_to_exact_as_eta_grows(f, data):
     assert gaps[2] < 1e-2
 
 
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(f=_conjunctive(), lam=st.floats(0.0, 20.0), data=st.data())
+def test_conjunctive_looseness_is_at_most_the_softmin_depth_over_eta(f, lam, data):
+    """J >= exact - A / eta with one eta, A = :func:`softmin_depth` (the bound that the
+    trainer's eta escalation scales by)."""
+    from stlsynth.semantics.smooth import softmin_depth
+
+    cbf = _cbf(f)
+    traj = _traj(data.draw, cbf.horizon + 1)
+    exact = exact_robustness(f, states=STATES, regions=STRATEGY_REGIONS)(traj)
+    smooth = cbf(traj, {"lam": torch.tensor(lam, dtype=torch.float64)})
+    depth = softmin_depth(cbf.node)
+    assert ((exact - smooth) <= depth / (lam ** 2 + 1) + 1e-9).all()
+
+
+def test_softmin_depth_counts_the_softmins_on_the_deepest_path():
+    """A: log of each conjunctive arity along the worst path; ``|`` and ``F`` add
+    nothing; an until adds log(b + 1), a release log(b - a + 1); scale_eta divides by the
+    ceiling (0 where it is unbounded)."""
+    from stlsynth.semantics.smooth import scale_eta, softmin_depth
+
+    t = nnf.TRUE
+    node = nnf.Always(0, 9, nnf.And((t, nnf.Or((t, nnf.And((t, t)))), t)))
+    assert softmin_depth(node) == pytest.approx(math.log(10) + math.log(3) + math.log(2))
+    until = nnf.Until(0, 4, t, nnf.Eventually(0, 3, nnf.And((t, t))))
+    assert softmin_depth(until) == pytest.approx(math.log(5) + math.log(2))
+    release = nnf.Release(2, 4, nnf.And((t, t, t)), t)
+    assert softmin_depth(release) == pytest.approx(math.log(3) + math.log(3))
+    box = ast.And((ast.Compare(">", X, num(0)), ast.Compare("<", X, num(2))))
+    assert scale_eta(nnf.resolve(ast.Always(0, 4, box), states=STATES)) == pytest.approx(
+        (math.log(5) + math.log(2)) / 1.0)
+    assert scale_eta(nnf.resolve(ast.Compare(">", X, num(0)), states=STATES)) == 0.0
+
+
 def test_one_hot_squared_weights_select_exactly():
     f = ast.Or((ast.Eventually(0, 4, ast.Compare(">=", X, num(0))),
                 ast.Compare(">", Y, num(1))))

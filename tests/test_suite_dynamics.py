@@ -149,15 +149,8 @@ def test_suite_ab_counts_satisfied_certified_and_wins(tmp_path):
     assert main([str(tmp_path / "a"), str(tmp_path / "nowhere")]) == 2
 
 
-def test_eta_scale_counts_the_softmins_on_the_deepest_path():
-    """benchmarks/eta_scale.py's A: log of each conjunctive arity along the worst path;
-    ``|`` and ``F`` add nothing; an until adds log(b + 1)."""
-    from benchmarks.eta_scale import log_arity, main
-    from stlsynth.spec import nnf
+def test_eta_scale_rejects_an_unknown_problem():
+    """benchmarks/eta_scale.py: an unknown problem name exits 2."""
+    from benchmarks.eta_scale import main
 
-    t = nnf.TRUE
-    node = nnf.Always(0, 9, nnf.And((t, nnf.Or((t, nnf.And((t, t)))), t)))
-    assert log_arity(node) == pytest.approx(math.log(10) + math.log(3) + math.log(2))
-    until = nnf.Until(0, 4, t, nnf.Eventually(0, 3, nnf.And((t, t))))
-    assert log_arity(until) == pytest.approx(math.log(5) + math.log(2))
     assert main(["--problems", "nowhere"]) == 2

@@ -160,7 +160,7 @@ def test_options_recorded_before_the_warm_start_reproduce_their_run():
     old = {"rho": 0.3, "restarts": 4, "betas": [0.95, 0.95]}  # a file from before the option
     assert training_options(old) == {"rho": 0.3, "restarts": 4, "betas": (0.95, 0.95),
                                      "warm_start": "random", "plan_milp": "off",
-                                     "normalize_cap": 0.0}
+                                     "normalize_cap": 0.0, "escalate": False}
     assert training_options({**old, "warm_start": "plan"})["warm_start"] == "plan"
 
 

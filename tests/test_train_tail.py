@@ -110,7 +110,7 @@ def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0, kappa, tail_set):
 @pytest.mark.parametrize("rho", [0.6, 1.0])  # 1 (the ceiling): none feasible, best effort kept
 def test_tail_multiplier_through_resume_bit_for_bit(spec, tmp_path, rho):
     kw = dict(FAST, seed=2, restarts=2, restart_iters=6, reset_every=5, dual_lr=2.0,
-              rho=rho, robustness_first=False)
+              rho=rho, robustness_first=False, plan_iters=40, plan_population=32)
     full_log, part_log = tmp_path / "full.jsonl", tmp_path / "part.jsonl"
     full = train(spec, iters=24, log=full_log, log_every=2, **kw)
     ck = tmp_path / "ck.pt"
@@ -143,6 +143,59 @@ def test_tail_multiplier_through_resume_bit_for_bit(spec, tmp_path, rho):
                 else max(recs, key=lambda x: x["val_stat"]))
         assert full.best_iteration == want["iteration"]
         assert not full.metrics["certificate"]["feasible_found"]
+        # no candidate met rho = 1: the second round ran (and resumed across it)
+        assert full.metrics["multistart"]["rounds"] == 2 and full.iterations == 36
+
+
+def test_escalation_reruns_the_multistart_at_the_scale_eta(spec, tmp_path, monkeypatch):
+    """No candidate meets rho (1 is the unicycle's ceiling): a second round of the
+    multi-start starts every eta at A / ceiling and adds restarts * restart_iters
+    iterations; the first round is the same as without escalation; a given lam_init or
+    --no-escalate keeps one round."""
+    from stlsynth.semantics.smooth import scale_eta
+    from stlsynth.spec import nnf
+    from stlsynth.train.problem import Problem
+
+    starts = []
+    real = Problem.initial_flat
+
+    def spy(self, start, plan=False):
+        theta, phi = real(self, start, plan)
+        lam = [v.item() for k, v in self.phi_layout.views(phi).items() if k.startswith("lam")]
+        starts.append((self.escalated_eta, lam))
+        return theta, phi
+
+    monkeypatch.setattr(Problem, "initial_flat", spy)
+    kw = dict(FAST, seed=1, restarts=2, restart_iters=4, rho=1.0, warm_start="random",
+              log_every=2)
+    esc = train(spec, iters=16, log=tmp_path / "a.jsonl", **kw)
+    eta = scale_eta(nnf.resolve(spec))
+    assert eta == pytest.approx(3.69, abs=0.01)
+    ms = esc.metrics["multistart"]
+    assert ms["rounds"] == 2 and esc.iterations == 24
+    assert ms["escalation"]["iteration"] == 8 and ms["escalation"]["eta"] == pytest.approx(eta)
+    assert ms["continued_round"] in (1, 2)
+    round2 = [lam for e, lam in starts if e is not None]
+    assert len(round2) == 3  # its two candidates and the step's scales: lambda = sqrt(eta - 1)
+    assert all(v == pytest.approx(math.sqrt(eta - 1)) for lam in round2 for v in lam)
+    assert f"then 2 more with every eta started at {eta:.3g}" in \
+        esc.metrics["certificate"]["statement"]
+    from stlsynth.cli.cmd_train import _multistart_text
+
+    assert (f"2 starts met no requirement, so 2 more ran with every eta started at {eta:.3g}"
+            in _multistart_text(ms))
+    one = train(spec, iters=16, log=tmp_path / "b.jsonl", escalate=False, **kw)
+    assert one.metrics["multistart"]["rounds"] == 1 and one.iterations == 16
+
+    def recs(name):
+        return [json.loads(x) for x in (tmp_path / name).read_text().splitlines()[1:]]
+
+    first = [(r["iteration"], r["val_J"]) for r in recs("a.jsonl") if r["iteration"] <= 8]
+    assert first == [(r["iteration"], r["val_J"]) for r in recs("b.jsonl")
+                     if r["iteration"] <= 8]
+    given = train(spec, iters=16, lam_init=0.5, **kw)
+    assert given.metrics["multistart"]["rounds"] == 1 and given.iterations == 16
+    assert _multistart_text(one.metrics["multistart"]).startswith("2 starts; continued from")
 
 
 # --------------------------------------------------------------------------- certification

@@ -172,6 +172,19 @@ def _run_with_progress(run, spec, opts, *, quiet: bool, **kw):
         return run(spec, progress=progress, **kw, **opts)
 
 
+def _multistart_text(ms: dict) -> str:
+    """One line on the multi-start record (``metrics["multistart"]``) for the summary."""
+    where = f"start {ms['continued']}" + (" (fitted to an open-loop plan)"
+                                          if ms.get("continued_from_plan") else "")
+    esc = ms.get("escalation")
+    if not esc:
+        return f"{ms['starts']} starts; continued from {where}"
+    return (f"{ms['starts']} starts met no requirement, so {ms['starts']} more ran with every "
+            f"eta started at {esc['eta']:.3g} (A / ceiling, from iteration "
+            f"{esc['iteration']}); continued from {where} of round "
+            f"{ms.get('continued_round', 1)}")
+
+
 def _print_summary(s: dict) -> None:
     from rich.markup import escape
     from rich.table import Table
@@ -191,6 +204,9 @@ def _print_summary(s: dict) -> None:
         t.add_row("E\\[performance]", f"{m['E_performance']:.4f}")
         t.add_row("E\\[J] / E\\[robustness]", f"{m['E_J']:.4f} / {m['E_robustness']:.4f}")
         t.add_row("satisfied", f"{m['satisfied']:.2%}")
+    ms = m.get("multistart")
+    if ms and ms.get("starts", 1) > 1 and ms.get("continued") is not None:
+        t.add_row("multi-start", escape(_multistart_text(ms)))
     cert = s.get("certificate")
     if cert is not None:
         colour = "green" if cert["holds"] else "red"

@@ -421,6 +421,44 @@ def never_infinite(node: nnf.Node) -> bool:
     return all(never_infinite(c) for c in nnf.children(node))
 
 
+def softmin_depth(node: nnf.Node) -> float:
+    """A: the largest sum of ``log(arity)`` of the softmins on a path from ``node`` to a
+    predicate, so that with one eta J is at most ``A / eta`` below the exact robustness.
+    An ``&`` of k operands adds log k, ``G[a,b]`` log(b - a + 1), an until log(b + 1) (its
+    inner flat softmin), a release log(b - a + 1) (its outer softmin); ``|`` and ``F`` add
+    nothing (their forms are convex combinations, not softmins)."""
+    if isinstance(node, nnf.Atom | nnf.Const):
+        return 0.0
+    if isinstance(node, nnf.And):
+        return math.log(len(node.args)) + max(softmin_depth(c) for c in node.args)
+    if isinstance(node, nnf.Or):
+        return max(softmin_depth(c) for c in node.args)
+    if isinstance(node, nnf.Always):
+        return math.log(node.b - node.a + 1) + softmin_depth(node.arg)
+    if isinstance(node, nnf.Eventually):
+        return softmin_depth(node.arg)
+    if isinstance(node, nnf.Until):
+        return math.log(node.b + 1) + max(softmin_depth(node.left), softmin_depth(node.right))
+    if isinstance(node, nnf.Release):
+        return (math.log(node.b - node.a + 1)
+                + max(softmin_depth(node.left), softmin_depth(node.right)))
+    raise nnf.unhandled(node, "softmin_depth")
+
+
+def scale_eta(problem: nnf.Problem) -> float:
+    """The eta that puts the softmins' worst-case looseness ``A / eta``
+    (:func:`softmin_depth`) at the formula's robustness ceiling
+    (:func:`~stlsynth.spec.ceiling.robustness_ceiling`): ``A / ceiling``, so J's
+    looseness is on the scale of the margins it can have; 0 where the ceiling is unbounded
+    or not positive (no scale to match)."""
+    from stlsynth.spec.ceiling import robustness_ceiling
+
+    top = robustness_ceiling(problem)
+    if not (math.isfinite(top) and top > 0):
+        return 0.0
+    return softmin_depth(problem.node) / top
+
+
 def _blocked(node: nnf.Always | nnf.Eventually, width: int, g: SmoothFn, direct: SmoothFn,
              form: str, lam: str, beta: str | None, kname: str | None) -> SmoothFn:
     """``G`` / ``F`` over many overlapping windows of finite values by

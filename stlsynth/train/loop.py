@@ -153,6 +153,9 @@ class _Trainer:
         self.perf_on = not o.robustness_first
         self.lr_base = 1.0  # the candidate's step-size factor (plan_lr_scale when planned)
         self.use_plans: bool | None = None  # decided when the first candidate ends
+        self.planned = False  # the current candidate began from a plan
+        self.rounds = 1  # multi-start rounds (2 after an escalation)
+        self.escalation: dict | None = None  # when and to which eta (plain data)
         self.branches = dict.fromkeys(BRANCHES, 0)
         self.best: tuple | None = None  # (perf, iteration, theta, phi)
         self.effort: tuple | None = None  # (score, iteration, theta, phi): the best effort
@@ -173,7 +176,8 @@ class _Trainer:
         s = {"theta": self.theta.cpu(), "phi": self.phi.cpu(), "m1": self.m1.cpu(),
              "v1": self.v1.cpu(), "m2": self.m2.cpu(), "v2": self.v2.cpu(), "w": self.w.cpu(),
              "t": self.t, "perf_on": self.perf_on, "lr_base": self.lr_base,
-             "use_plans": self.use_plans, "iteration": self.it, "branches": dict(self.branches),
+             "use_plans": self.use_plans, "planned": self.planned, "rounds": self.rounds,
+             "escalation": self.escalation, "iteration": self.it, "branches": dict(self.branches),
              "rng": self.prob.gen.get_state(), "runtime_s": self.runtime_before,
              "best": None, "effort": None, "first_feasible": self.first_feasible}
         for key, kept in (("best", self.best), ("effort", self.effort)):
@@ -196,6 +200,11 @@ class _Trainer:
         self.perf_on = bool(s["perf_on"])
         self.lr_base = float(s.get("lr_base", 1.0))
         self.use_plans = s.get("use_plans")
+        self.planned = bool(s.get("planned", False))
+        self.rounds = int(s.get("rounds", 1))
+        self.escalation = s.get("escalation")
+        if self.escalation is not None:
+            self.prob.escalate(self.escalation["eta"])
         self.branches = {k: int(v) for k, v in s["branches"].items()}
         self.prob.gen.set_state(s["rng"])
         self.runtime_before = float(s["runtime_s"])
@@ -238,41 +247,63 @@ class _Trainer:
                    cbf_config=prob.cbf_config, options=plain_options(prob.opts),
                    seed=prob.opts.seed, metrics=metrics, extra=extra)
 
-    def _multistart(self) -> None:
+    def total_iters(self) -> int:
+        """``iters``, plus ``restarts * restart_iters`` after an escalation (the second
+        multi-start round), so the training after the multi-start is as long either way."""
+        o = self.prob.opts
+        return o.iters + (self.rounds - 1) * o.restarts * o.restart_iters
+
+    def _multistart(self) -> bool:
         """At a candidate boundary: score the candidate that ends, start the next one, or
         (after the last) continue from the best. With ``warm_start="plan"`` the candidates
         after the first begin from open-loop plans when the first one neither meets the
         requirement on the validation set nor satisfies the spec (robustness >= 0) on a
         ``beta`` fraction of it: gradient ascent has not found the satisfying behaviour,
         so explore. Otherwise (it satisfies and lacks only margin, which more gradient
-        steps give) they start from random initialisations, as with ``random``."""
+        steps give) they start from random initialisations, as with ``random``.
+
+        After the last candidate of the first round, when none met the requirement,
+        :meth:`_escalation_eta` may start a second round (the same candidates, plans found
+        afresh, every eta started higher); the best candidate of both rounds continues.
+        Returns whether it did (the step's scales are then found again)."""
         o = self.prob.opts
         R, K = o.restart_iters, o.restarts
-        if K <= 1 or self.it == 0 or self.it % R or self.it > K * R:
-            return
+        end = self.rounds * K * R
+        if K <= 1 or self.it == 0 or self.it % R or self.it > end:
+            return False
         v = self._validate_small()
         feasible = v["val_stat"] >= o.rho
         score = [1.0 if feasible else 0.0,
                  v["val_performance"] if feasible else v["val_stat"]]
         if self.cand is None or score > self.cand["score"]:
-            self.cand = {"score": score, "start": self.it // R - 1, "theta": self.theta.clone(),
+            self.cand = {"score": score, "start": (self.it // R - 1) % K,
+                         "round": self.rounds, "planned": self.planned,
+                         "theta": self.theta.clone(),
                          "phi": self.phi.clone(), "m1": self.m1.clone(), "v1": self.v1.clone(),
                          "m2": self.m2.clone(), "v2": self.v2.clone(), "w": self.w.clone(),
                          "t": self.t, "perf_on": self.perf_on, "lr_base": self.lr_base}
         if self.use_plans is None:
             self.use_plans = (o.warm_start == "plan" and not feasible
                               and v["val_satisfied"] < o.beta)
-        if self.it < K * R:
-            start = self.it // R
-            self.theta, self.phi = self.prob.initial_flat(start, plan=self.use_plans)
-            planned = self.use_plans and self.prob.has_plan(start)
-            self.lr_base = o.plan_lr_scale if planned else 1.0
+        eta = self._escalation_eta() if self.it == end else None
+        if eta is not None:
+            self.rounds += 1
+            end += K * R
+            self.escalation = {"iteration": self.it, "eta": eta,
+                               "first_round_plans_used": bool(self.use_plans)}
+            self.prob.escalate(eta)
+            self.use_plans = None  # decided again when the round's first candidate ends
+        if self.it < end:
+            start = (self.it // R) % K
+            self.theta, self.phi = self.prob.initial_flat(start, plan=bool(self.use_plans))
+            self.planned = bool(self.use_plans) and self.prob.has_plan(start)
+            self.lr_base = o.plan_lr_scale if self.planned else 1.0
             for buf in (self.m1, self.v1, self.m2, self.v2):
                 buf.zero_()
             self.w.fill_(initial_multiplier(self.prob.opts))
             self.t = 0
             self.perf_on = not o.robustness_first
-            if planned:  # the fit itself may beat what its training makes of it
+            if self.planned:  # the fit itself may beat what its training makes of it
                 self._track(self._validate_small())
         else:
             c = self.cand
@@ -282,21 +313,41 @@ class _Trainer:
             self.t = int(c["t"])
             self.perf_on = bool(c["perf_on"])
             self.lr_base = float(c["lr_base"])
+            self.planned = bool(c.get("planned", False))
+        return eta is not None
+
+    def _escalation_eta(self) -> float | None:
+        """The eta a second multi-start round starts at, or None for no second round: only
+        with ``escalate``, without a given ``lam_init``, in the first round, when no
+        candidate met the requirement, and when :func:`~stlsynth.semantics.smooth.scale_eta`
+        (A / ceiling) is above the default draw's range (eta = lam^2 + 1 <= 2): a formula
+        whose margins are small against the number of minima it takes has a smooth bound
+        far looser than the margins, and a start there is what the first round lacked."""
+        from stlsynth.semantics.smooth import scale_eta
+        from stlsynth.spec import nnf
+
+        o = self.prob.opts
+        if not o.escalate or o.lam_init is not None or self.rounds > 1:
+            return None
+        if self.cand is None or self.cand["score"][0] > 0:
+            return None
+        eta = scale_eta(nnf.resolve(self.prob.spec))
+        return eta if eta > _DRAW_ETA_MAX else None
 
     def _multistart_record(self) -> dict:
         """Plain data on the multi-start: the warm start asked for, whether candidates 1..
         began from open-loop plans (and the plans' exact robustness from the initial set's
         centre, and their source: ``search`` or ``milp``), and the candidate that continued
         (0 is the first, random one)."""
-        o, plans = self.prob.opts, self.prob._plans
-        start = None if self.cand is None else int(self.cand["start"])
+        o, plans, c = self.prob.opts, self.prob._plans, self.cand
         return {"warm_start": o.warm_start, "starts": o.restarts,
                 "plans_used": bool(self.use_plans),
                 "plan_robustness": None if plans is None else [p.rob for p in plans],
                 "plan_sources": None if plans is None else [p.source for p in plans],
-                "continued": start,
-                "continued_from_plan": bool(self.use_plans and start
-                                            and self.prob.has_plan(start))}
+                "continued": None if c is None else int(c["start"]),
+                "continued_from_plan": bool(c is not None and c.get("planned", False)),
+                "rounds": self.rounds, "continued_round": None if c is None else
+                int(c.get("round", 1)), "escalation": self.escalation}
 
     # ----------------------------------------------------------------- loop
     def _tail_controls(self) -> dict:
@@ -304,9 +355,10 @@ class _Trainer:
         ``lr_scale`` (the candidate's factor times the schedule after the multi-start)."""
         o = self.prob.opts
         scale = self.lr_base
-        start = o.restarts * o.restart_iters if o.restarts > 1 else 0
-        if o.lr_schedule == "cosine" and self.it >= start and o.iters > start:
-            frac = (self.it - start) / (o.iters - start)
+        start = self.rounds * o.restarts * o.restart_iters if o.restarts > 1 else 0
+        total = self.total_iters()
+        if o.lr_schedule == "cosine" and self.it >= start and total > start:
+            frac = (self.it - start) / (total - start)
             scale *= o.lr_final + (1 - o.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
         return {"first": not self.perf_on, "lr_scale": scale}
 
@@ -366,10 +418,11 @@ class _Trainer:
         dec_n = o.decide_samples
         stop = _StopRequest()
         try:
-            while self.it < o.iters:
+            while self.it < self.total_iters():
                 if stop.requested:
                     raise KeyboardInterrupt
-                self._multistart()
+                if self._multistart():
+                    step, _ = compiled_step(prob)  # its scales at the escalated eta
                 if o.reset_every and self.it % o.reset_every == 0:
                     for buf in (self.m1, self.v1, self.m2, self.v2):
                         buf.zero_()
@@ -391,10 +444,10 @@ class _Trainer:
                 b = BRANCHES[int(so.branch)] if o.method == "paper" else o.method
                 self.branches[b] = self.branches.get(b, 0) + 1
                 since[b] = since.get(b, 0) + 1
-                due_val = self.it % o.val_every == 0 or self.it == o.iters
-                due_log = self.it % log_every == 0 or self.it == o.iters
-                due_prog = progress is not None and (self.it % progress_every == 0
-                                                     or self.it == o.iters)
+                last = self.it == self.total_iters()
+                due_val = self.it % o.val_every == 0 or last
+                due_log = self.it % log_every == 0 or last
+                due_prog = progress is not None and (self.it % progress_every == 0 or last)
                 if due_val or due_log or due_prog:
                     last_val = self._validate_small()
                     if not math.isfinite(last_val["val_J"]):
@@ -417,7 +470,7 @@ class _Trainer:
                         self.history.append(rec)
                         logger.write(rec)
                     if due_prog:
-                        progress({**rec, "iters": o.iters, "iters_done": self.it})
+                        progress({**rec, "iters": self.total_iters(), "iters_done": self.it})
                     since = dict.fromkeys(BRANCHES, 0)
                 if checkpoint is not None and checkpoint_every and self.it % checkpoint_every == 0:
                     self.runtime_before += time.perf_counter() - t_start
@@ -465,6 +518,10 @@ class _Trainer:
                            best_iteration=best_it, branches=dict(self.branches),
                            runtime_s=runtime, interrupted=interrupted, out=out,
                            history=self.history)
+
+
+#: The largest eta of the default initial draw (lam ~ U[-1, 1], eta = lam^2 + 1).
+_DRAW_ETA_MAX = 2.0
 
 
 class _StopRequest:

@@ -64,6 +64,13 @@ class TrainOptions:
             controller fitted to one of the best distinct open-loop plans that a population
             search finds, :mod:`stlsynth.train.plan`, random where it finds fewer; when it
             meets it, as ``random``) or ``random`` (differently seeded initialisations).
+        escalate: when no multi-start candidate meets the requirement on the validation
+            set, run the multi-start once more with every eta started at
+            :func:`~stlsynth.semantics.smooth.scale_eta` (A / ceiling: J's worst-case
+            looseness at the formula's robustness ceiling), fresh plans included, where that
+            is above the default draw's range (eta > 2) and ``lam_init`` is not given; the
+            second round adds ``restarts * restart_iters`` iterations, and the best candidate
+            of both rounds continues.
         plan_population, plan_iters: the plan search: open-loop sequences optimised at
             once (None: 12800 / horizon, clipped to [64, 512]), and their gradient steps at
             most (the worse half resampled near the best every 50; an early stop once
@@ -161,6 +168,7 @@ class TrainOptions:
     restarts: int = 4
     restart_iters: int = 200
     warm_start: str = "plan"
+    escalate: bool = True
     plan_population: int | None = None
     plan_iters: int = 800
     plan_lr_scale: float = 0.2
@@ -232,7 +240,8 @@ DEFAULT_MULTIPLIER = {"tail": 1.0, "paper": 0.0, "lagrangian": 1.0, "primal-dual
 #: per-sample methods keep the budget they were tuned on (docs/training.md).
 METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
     m: dict(iters=40000, batch=60, restart_iters=2500, val_samples=1000, compile=True,
-         normalize=False, init_out_scale=1.0, warm_start="random", reset_every=1000)
+         normalize=False, init_out_scale=1.0, warm_start="random", reset_every=1000,
+         escalate=False)
     for m in ("paper", "lagrangian", "primal-dual")}
 
 
@@ -422,6 +431,9 @@ OPTION_HELP: dict[str, str] = {
     "warm_start": "Multi-start candidates after the first: plan (when the first misses the "
                   "requirement, fitted to the best open-loop plans of a population search) | "
                   "random.",
+    "escalate": "When no multi-start candidate meets the requirement, run the multi-start "
+                "once more with eta started at A / ceiling (the smooth bound's looseness at "
+                "the formula's robustness ceiling; without --lam-init).",
     "plan_population": "warm-start plan: open-loop sequences searched at once (default: "
                        "12800 / horizon, in [64, 512]).",
     "plan_milp": "warm-start plan: the mixed-integer planner, for linear dynamics and "
@@ -484,6 +496,7 @@ BOOL_FLAGS: dict[str, str] = {
     "fresh_batch": "--fresh-batch/--fixed-batch",
     "bias_correction": "--bias-correction/--no-bias-correction",
     "keep_best": "--keep-best/--keep-last",
+    "escalate": "--escalate/--no-escalate",
     "cbf_every_step": "--cbf-every-step/--cbf-stl-branch-only",
     "per_operator_lambda": "--per-operator-lambda/--one-lambda",
     "normalize": "--normalize/--no-normalize",

@@ -142,6 +142,7 @@ class Problem:
         self._init_cbf = {k: v.detach().clone() for k, v in self.cbf.named_parameters()}
         self._scales: Scales | None = None
         self._plans: list | None = None
+        self.escalated_eta: float | None = None  # every eta's start after an escalation
         self.in_shift: Tensor | None = None
         self.in_scale: Tensor | None = None
         if opts.normalize:
@@ -176,14 +177,35 @@ class Problem:
         fitted to it, and CBF parameters fitted to that controller."""
         if start == 0:
             return (self.theta_layout.flatten(dict(self._init_ctrl)),
-                    self.phi_layout.flatten(dict(self._init_cbf)))
+                    self._escalated(self.phi_layout.flatten(dict(self._init_cbf))))
         theta, phi = self._random_flat(start)
+        phi = self._escalated(phi)
         if plan and self.has_plan(start):
             from stlsynth.train.plan import imitate, tighten
 
             theta = imitate(self, theta, self.plans()[start - 1])
             phi = tighten(self, theta, phi)
         return theta, phi
+
+    def escalate(self, eta: float) -> None:
+        """Start every eta of the candidates (and of the plan search) at ``eta`` from now on
+        (the loop's second multi-start round): the plans and the step's scales are found
+        again at it."""
+        self.escalated_eta = float(eta)
+        self._plans = None
+        self._scales = None
+
+    def _escalated(self, phi: Tensor) -> Tensor:
+        """``phi [Q]`` with every lambda set to ``sqrt(escalated_eta - 1)`` (a copy; ``phi``
+        itself before an escalation)."""
+        if self.escalated_eta is None:
+            return phi
+        phi = phi.clone()
+        lam = math.sqrt(self.escalated_eta - 1)
+        for name, view in self.phi_layout.views(phi).items():
+            if name.startswith("lam"):
+                view.fill_(lam)
+        return phi
 
     def has_plan(self, start: int) -> bool:
         """Whether the plan search found a plan for multi-start candidate ``start``."""
@@ -466,8 +488,13 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
         plans = prob._plans
         planned = ("" if not plans else f" ({len(plans)} from open-loop plans, the best with "
                    f"robustness {plans[0].rob:.4f} from the initial set's centre)")
-        tried = (f"{o.restarts} start(s){planned}, {o.iters} iterations, method {o.method}, "
-                 f"batch {o.batch}")
+        iters, again = o.iters, ""
+        if prob.escalated_eta is not None:
+            iters += o.restarts * o.restart_iters
+            again = (f", then {o.restarts} more with every eta started at "
+                     f"{prob.escalated_eta:.3g} (A / ceiling; none of the first met it)")
+        tried = (f"{o.restarts} start(s){planned}{again}, {iters} iterations, method "
+                 f"{o.method}, batch {o.batch}")
         found = ("" if feasible_found else " No iterate met it on the validation set "
                  "during training either" + ("." if returned is None else
                  f"; the controller returned is the best effort there (iteration "

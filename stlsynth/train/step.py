@@ -121,7 +121,8 @@ def compiled_step(prob: Problem) -> tuple[Callable, bool]:
     compiler's own on-disk cache makes a new process fast too); eager on failure."""
     o = prob.opts
     key = (prob.spec.source, replace(o, seed=0, iters=0, validation_samples=0,
-                                     validation_seed=0, val_every=1, keep_best=False))
+                                     validation_seed=0, val_every=1, keep_best=False),
+           prob.escalated_eta)
     eager = make_step(prob)
     if not o.compile:
         return eager, False
