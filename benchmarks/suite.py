@@ -72,6 +72,15 @@ HELD_OUT: dict[str, tuple[Path, float, str]] = {
                          "keep a pushed pendulum upright, settle it"),
     "quadrotor_hover": (HELDOUT / "quadrotor_hover.stl", 0.002,
                         "fly to a 4 cm box, hover 10 steps (near the reachable limit)"),
+    # Round 14, after the eta escalation was written with the hover in view (so the hover
+    # no longer measures generality for it): written, rho fixed, before any training.
+    "di_slit": (HELDOUT / "di_slit.stl", 0.02, "through a 0.2-wide slit, settle in a goal"),
+    "pendulum_tight": (HELDOUT / "pendulum_tight.stl", 0.005,
+                       "catch a pushed pendulum, hold it within 0.05 rad"),
+    "quadrotor_two_boxes": (HELDOUT / "quadrotor_two_boxes.stl", 0.002,
+                            "visit a 5 cm box, then another"),
+    "unicycle_gates": (HELDOUT / "unicycle_gates.stl", 0.05,
+                       "a gate box, then a goal box, around a rock"),
 }
 ALL_PROBLEMS = {**PROBLEMS, **PAPER_PROBLEMS, **HELD_OUT}
 COLUMNS = ("satisfied", "neg_var_0.99", "E_performance", "wall_s", "ms_per_iteration",

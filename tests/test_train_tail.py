@@ -143,19 +143,32 @@ def test_tail_multiplier_through_resume_bit_for_bit(spec, tmp_path, rho):
                 else max(recs, key=lambda x: x["val_stat"]))
         assert full.best_iteration == want["iteration"]
         assert not full.metrics["certificate"]["feasible_found"]
-        # no candidate met rho = 1: the second round ran (and resumed across it)
-        assert full.metrics["multistart"]["rounds"] == 2 and full.iterations == 36
 
 
-def test_escalation_reruns_the_multistart_at_the_scale_eta(spec, tmp_path, monkeypatch):
-    """No candidate meets rho (1 is the unicycle's ceiling): a second round of the
+#: The unicycle asked to end in a 4 cm box: ceiling 0.02, so at the default eta (1 to 2)
+#: J is far looser than any margin it can have.
+_SMALL_BOX = """
+dynamics unicycle
+horizon 20
+init x in [0.6, 1.4], y in [0.6, 1.4], theta in [2*pi/5, 3*pi/5]
+param delta in [-0.01, 0.01]
+formula box = abs(x - 5) <= 0.02 & abs(y - 5) <= 0.02
+reward -0.01*((x - 5)^2 + (y - 5)^2) over [1, 20]
+spec F[10,20] box & G[1,20] x <= 9
+"""
+
+
+def test_escalation_reruns_the_multistart_at_the_scale_eta(tmp_path, monkeypatch):
+    """No candidate meets rho and J is looser than the ceiling: a second round of the
     multi-start starts every eta at A / ceiling and adds restarts * restart_iters
-    iterations; the first round is the same as without escalation; a given lam_init or
-    --no-escalate keeps one round."""
+    iterations; the first round is the same as without escalation; it resumes bit for bit
+    across the escalation; a given lam_init or --no-escalate keeps one round."""
+    from stlsynth.cli.cmd_train import _multistart_text
     from stlsynth.semantics.smooth import scale_eta
     from stlsynth.spec import nnf
     from stlsynth.train.problem import Problem
 
+    spec = spec_from_text(_SMALL_BOX, "box.stl")
     starts = []
     real = Problem.initial_flat
 
@@ -166,11 +179,11 @@ def test_escalation_reruns_the_multistart_at_the_scale_eta(spec, tmp_path, monke
         return theta, phi
 
     monkeypatch.setattr(Problem, "initial_flat", spy)
-    kw = dict(FAST, seed=1, restarts=2, restart_iters=4, rho=1.0, warm_start="random",
+    kw = dict(FAST, seed=1, restarts=2, restart_iters=4, rho=0.01, warm_start="random",
               log_every=2)
     esc = train(spec, iters=16, log=tmp_path / "a.jsonl", **kw)
     eta = scale_eta(nnf.resolve(spec))
-    assert eta == pytest.approx(3.69, abs=0.01)
+    assert eta > 100
     ms = esc.metrics["multistart"]
     assert ms["rounds"] == 2 and esc.iterations == 24
     assert ms["escalation"]["iteration"] == 8 and ms["escalation"]["eta"] == pytest.approx(eta)
@@ -180,12 +193,25 @@ def test_escalation_reruns_the_multistart_at_the_scale_eta(spec, tmp_path, monke
     assert all(v == pytest.approx(math.sqrt(eta - 1)) for lam in round2 for v in lam)
     assert f"then 2 more with every eta started at {eta:.3g}" in \
         esc.metrics["certificate"]["statement"]
-    from stlsynth.cli.cmd_train import _multistart_text
-
     assert (f"2 starts met no requirement, so 2 more ran with every eta started at {eta:.3g}"
             in _multistart_text(ms))
+
+    ck = tmp_path / "ck.pt"
+
+    def stop_at_12(d):
+        if d["iteration"] == 12:
+            raise KeyboardInterrupt
+
+    part = train(spec, iters=16, out=ck, progress=stop_at_12, progress_every=2, **kw)
+    assert part.interrupted and part.iterations == 12
+    resumed = train(spec, iters=16, resume=ck)
+    assert resumed.iterations == 24 and resumed.best_iteration == esc.best_iteration
+    for a, b in zip(esc.controller.parameters(), resumed.controller.parameters(), strict=True):
+        assert torch.equal(a, b)
+
     one = train(spec, iters=16, log=tmp_path / "b.jsonl", escalate=False, **kw)
     assert one.metrics["multistart"]["rounds"] == 1 and one.iterations == 16
+    assert _multistart_text(one.metrics["multistart"]).startswith("2 starts; continued from")
 
     def recs(name):
         return [json.loads(x) for x in (tmp_path / name).read_text().splitlines()[1:]]
@@ -195,7 +221,25 @@ def test_escalation_reruns_the_multistart_at_the_scale_eta(spec, tmp_path, monke
                      if r["iteration"] <= 8]
     given = train(spec, iters=16, lam_init=0.5, **kw)
     assert given.metrics["multistart"]["rounds"] == 1 and given.iterations == 16
-    assert _multistart_text(one.metrics["multistart"]).startswith("2 starts; continued from")
+
+
+def test_escalation_needs_no_feasible_candidate_and_a_bound_looser_than_the_ceiling():
+    """The trigger: the kept candidate infeasible and its J further below its exact
+    robustness (on average) than the ceiling (0.02 here); escalate=False never."""
+    from stlsynth.semantics.smooth import scale_eta
+    from stlsynth.spec import nnf
+
+    spec = spec_from_text(_SMALL_BOX, "box.stl")
+    opts = dict(FAST, restarts=2, restart_iters=4, rho=0.01, warm_start="random")
+    tr = _Trainer(Problem(spec, make_options(spec, **opts)), None)
+    eta = scale_eta(nnf.resolve(spec))
+    for score, gap, want in (([0.0, -1.0], 0.021, eta), ([0.0, -1.0], 0.019, None),
+                             ([1.0, -0.5], 0.5, None)):
+        tr.cand = {"score": score, "gap": gap}
+        assert tr._escalation_eta() == want
+    tr = _Trainer(Problem(spec, make_options(spec, **opts, escalate=False)), None)
+    tr.cand = {"score": [0.0, -1.0], "gap": 0.5}
+    assert tr._escalation_eta() is None
 
 
 # --------------------------------------------------------------------------- certification

@@ -278,6 +278,7 @@ class _Trainer:
         if self.cand is None or score > self.cand["score"]:
             self.cand = {"score": score, "start": (self.it // R - 1) % K,
                          "round": self.rounds, "planned": self.planned,
+                         "gap": v["val_robustness"] - v["val_J"],
                          "theta": self.theta.clone(),
                          "phi": self.phi.clone(), "m1": self.m1.clone(), "v1": self.v1.clone(),
                          "m2": self.m2.clone(), "v2": self.v2.clone(), "w": self.w.clone(),
@@ -317,21 +318,29 @@ class _Trainer:
         return eta is not None
 
     def _escalation_eta(self) -> float | None:
-        """The eta a second multi-start round starts at, or None for no second round: only
-        with ``escalate``, without a given ``lam_init``, in the first round, when no
-        candidate met the requirement, and when :func:`~stlsynth.semantics.smooth.scale_eta`
-        (A / ceiling) is above the default draw's range (eta = lam^2 + 1 <= 2): a formula
-        whose margins are small against the number of minima it takes has a smooth bound
-        far looser than the margins, and a start there is what the first round lacked."""
+        """The eta a second multi-start round starts at, or None for no second round.
+
+        :func:`~stlsynth.semantics.smooth.scale_eta` (A / ceiling, the eta at which the
+        softmins' worst-case looseness is the formula's robustness ceiling), only with
+        ``escalate``, without a given ``lam_init``, in the first round, when no candidate
+        met the requirement and the kept one's smooth bound is looser than the ceiling
+        itself (its mean exact robustness minus its mean J on the validation set): then J
+        cannot tell a satisfying margin from none, which is what a formula with margins
+        small against the number of minima it takes gives at the default eta (1 to 2);
+        and only where that eta is above the default draw's range."""
         from stlsynth.semantics.smooth import scale_eta
         from stlsynth.spec import nnf
+        from stlsynth.spec.ceiling import robustness_ceiling
 
-        o = self.prob.opts
+        o, c = self.prob.opts, self.cand
         if not o.escalate or o.lam_init is not None or self.rounds > 1:
             return None
-        if self.cand is None or self.cand["score"][0] > 0:
+        if c is None or c["score"][0] > 0:
             return None
-        eta = scale_eta(nnf.resolve(self.prob.spec))
+        problem = nnf.resolve(self.prob.spec)
+        if not c.get("gap", 0.0) > robustness_ceiling(problem):
+            return None
+        eta = scale_eta(problem)
         return eta if eta > _DRAW_ETA_MAX else None
 
     def _multistart_record(self) -> dict:
