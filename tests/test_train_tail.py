@@ -159,7 +159,7 @@ spec F[10,20] box & G[1,20] x <= 9
 
 
 def test_escalation_reruns_the_multistart_at_the_scale_eta(tmp_path, monkeypatch):
-    """No candidate meets rho and J is looser than the ceiling: a second round of the
+    """No candidate meets rho and eta is below A / ceiling: a second round of the
     multi-start starts every eta at A / ceiling and adds restarts * restart_iters
     iterations; the first round is the same as without escalation; it resumes bit for bit
     across the escalation; a given lam_init or --no-escalate keeps one round."""
@@ -223,9 +223,9 @@ def test_escalation_reruns_the_multistart_at_the_scale_eta(tmp_path, monkeypatch
     assert given.metrics["multistart"]["rounds"] == 1 and given.iterations == 16
 
 
-def test_escalation_needs_no_feasible_candidate_and_a_bound_looser_than_the_ceiling():
-    """The trigger: the kept candidate infeasible and its J further below its exact
-    robustness (on average) than the ceiling (0.02 here); escalate=False never."""
+def test_escalation_needs_no_feasible_candidate_and_an_eta_below_the_scale():
+    """The trigger: the kept candidate infeasible and its largest eta below A / ceiling
+    (about 184 here); escalate=False never."""
     from stlsynth.semantics.smooth import scale_eta
     from stlsynth.spec import nnf
 
@@ -233,12 +233,12 @@ def test_escalation_needs_no_feasible_candidate_and_a_bound_looser_than_the_ceil
     opts = dict(FAST, restarts=2, restart_iters=4, rho=0.01, warm_start="random")
     tr = _Trainer(Problem(spec, make_options(spec, **opts)), None)
     eta = scale_eta(nnf.resolve(spec))
-    for score, gap, want in (([0.0, -1.0], 0.021, eta), ([0.0, -1.0], 0.019, None),
-                             ([1.0, -0.5], 0.5, None)):
-        tr.cand = {"score": score, "gap": gap}
+    for score, kept, want in (([0.0, -1.0], eta - 1, eta), ([0.0, -1.0], eta + 1, None),
+                              ([1.0, -0.5], 2.0, None)):
+        tr.cand = {"score": score, "eta": kept}
         assert tr._escalation_eta() == want
     tr = _Trainer(Problem(spec, make_options(spec, **opts, escalate=False)), None)
-    tr.cand = {"score": [0.0, -1.0], "gap": 0.5}
+    tr.cand = {"score": [0.0, -1.0], "eta": 2.0}
     assert tr._escalation_eta() is None
 
 

@@ -278,7 +278,7 @@ class _Trainer:
         if self.cand is None or score > self.cand["score"]:
             self.cand = {"score": score, "start": (self.it // R - 1) % K,
                          "round": self.rounds, "planned": self.planned,
-                         "gap": v["val_robustness"] - v["val_J"],
+                         "eta": self._largest_eta(),
                          "theta": self.theta.clone(),
                          "phi": self.phi.clone(), "m1": self.m1.clone(), "v1": self.v1.clone(),
                          "m2": self.m2.clone(), "v2": self.v2.clone(), "w": self.w.clone(),
@@ -317,31 +317,36 @@ class _Trainer:
             self.planned = bool(c.get("planned", False))
         return eta is not None
 
+    def _largest_eta(self) -> float:
+        """The largest eta (lam^2 + 1) of the current CBF parameters (inf without any)."""
+        lams = [v for k, v in self.prob.phi_layout.views(self.phi).items()
+                if k.startswith("lam")]
+        return max((float(x) ** 2 + 1 for v in lams for x in v.flatten().tolist()),
+                   default=math.inf)
+
     def _escalation_eta(self) -> float | None:
         """The eta a second multi-start round starts at, or None for no second round.
 
         :func:`~stlsynth.semantics.smooth.scale_eta` (A / ceiling, the eta at which the
         softmins' worst-case looseness is the formula's robustness ceiling), only with
         ``escalate``, without a given ``lam_init``, in the first round, when no candidate
-        met the requirement and the kept one's smooth bound is looser than the ceiling
-        itself (its mean exact robustness minus its mean J on the validation set): then J
-        cannot tell a satisfying margin from none, which is what a formula with margins
-        small against the number of minima it takes gives at the default eta (1 to 2);
-        and only where that eta is above the default draw's range."""
+        met the requirement and the kept one's largest eta is still below it: training
+        has not tightened the bound to the formula's scale by itself (at the default
+        start, 1 to 2, a formula with margins small against the number of minima it takes
+        has J far looser than any margin it can have); and only where that eta is above
+        the default draw's range."""
         from stlsynth.semantics.smooth import scale_eta
         from stlsynth.spec import nnf
-        from stlsynth.spec.ceiling import robustness_ceiling
 
         o, c = self.prob.opts, self.cand
         if not o.escalate or o.lam_init is not None or self.rounds > 1:
             return None
         if c is None or c["score"][0] > 0:
             return None
-        problem = nnf.resolve(self.prob.spec)
-        if not c.get("gap", 0.0) > robustness_ceiling(problem):
+        eta = scale_eta(nnf.resolve(self.prob.spec))
+        if eta <= _DRAW_ETA_MAX or not c.get("eta", math.inf) < eta:
             return None
-        eta = scale_eta(problem)
-        return eta if eta > _DRAW_ETA_MAX else None
+        return eta
 
     def _multistart_record(self) -> dict:
         """Plain data on the multi-start: the warm start asked for, whether candidates 1..

@@ -65,13 +65,12 @@ class TrainOptions:
             search finds, :mod:`stlsynth.train.plan`, random where it finds fewer; when it
             meets it, as ``random``) or ``random`` (differently seeded initialisations).
         escalate: when no multi-start candidate meets the requirement on the validation
-            set and the kept one's J is, on average, further below its exact robustness
-            than the formula's robustness ceiling, run the multi-start once more with every
-            eta started at :func:`~stlsynth.semantics.smooth.scale_eta` (A / ceiling: J's
-            worst-case looseness at the ceiling), fresh plans included, where that is above
-            the default draw's range (eta > 2) and ``lam_init`` is not given; the second
-            round adds ``restarts * restart_iters`` iterations, and the best candidate of
-            both rounds continues.
+            set and the kept one's eta is below :func:`~stlsynth.semantics.smooth.
+            scale_eta` (A / ceiling: J's worst-case looseness at the formula's robustness
+            ceiling), run the multi-start once more with every eta started there, fresh
+            plans included, where that is above the default draw's range (eta > 2) and
+            ``lam_init`` is not given; the second round adds ``restarts *
+            restart_iters`` iterations, and the best candidate of both rounds continues.
         plan_population, plan_iters: the plan search: open-loop sequences optimised at
             once (None: 12800 / horizon, clipped to [64, 512]), and their gradient steps at
             most (the worse half resampled near the best every 50; an early stop once
@@ -432,9 +431,10 @@ OPTION_HELP: dict[str, str] = {
     "warm_start": "Multi-start candidates after the first: plan (when the first misses the "
                   "requirement, fitted to the best open-loop plans of a population search) | "
                   "random.",
-    "escalate": "When no multi-start candidate meets the requirement and J is looser than "
-                "the formula's robustness ceiling, run the multi-start once more with eta "
-                "started at A / ceiling (without --lam-init).",
+    "escalate": "When no multi-start candidate meets the requirement and the kept one's "
+                "eta is below A / ceiling (J looser than the formula's robustness ceiling "
+                "allows), run the multi-start once more with eta started there (without "
+                "--lam-init).",
     "plan_population": "warm-start plan: open-loop sequences searched at once (default: "
                        "12800 / horizon, in [64, 512]).",
     "plan_milp": "warm-start plan: the mixed-integer planner, for linear dynamics and "
