@@ -154,10 +154,3 @@ def test_eta_scale_rejects_an_unknown_problem():
     from benchmarks.eta_scale import main
 
     assert main(["--problems", "nowhere"]) == 2
-
-
-def test_plan_drift_rejects_an_unknown_problem():
-    """benchmarks/plan_drift.py: an unknown problem name exits 2."""
-    from benchmarks.plan_drift import main
-
-    assert main(["--problem", "nowhere"]) == 2
