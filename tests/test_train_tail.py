@@ -242,28 +242,6 @@ def test_escalation_needs_no_feasible_candidate_and_an_eta_below_the_scale():
     assert tr._escalation_eta() is None
 
 
-def test_a_planned_candidate_warms_up_and_uses_its_own_scales(spec):
-    """A candidate fitted to a plan: its step size rises linearly over ``plan_warmup``
-    steps, and its reward / J units are measured at its own start (``plan_scales="fit"``);
-    a random candidate has neither."""
-    prob = Problem(spec, make_options(spec, **{**FAST, "plan_warmup": 40}))
-    tr = _Trainer(prob, None)
-    tr.planned, tr.lr_base, tr.t = True, 0.2, 10
-    theta, phi = prob.initial_flat(2)
-    tr.scales = list(prob.scales(theta, phi))
-    c = tr._tail_controls()
-    assert c["lr_scale"] == pytest.approx(0.2 * 10 / 40)
-    assert c["scales"] == tuple(prob.scales(theta, phi)) != tuple(prob.scales())
-    tr.t = 41
-    assert tr._tail_controls()["lr_scale"] == pytest.approx(0.2)
-    tr.planned, tr.scales, tr.lr_base = False, None, 1.0
-    assert tr._tail_controls() == {"first": not tr.perf_on, "lr_scale": 1.0, "scales": None}
-    with pytest.raises(UsageError, match="plan_warmup"):
-        make_options(spec, plan_warmup=-1)
-    with pytest.raises(UsageError, match="plan_scales"):
-        make_options(spec, plan_scales="mid")
-
-
 # --------------------------------------------------------------------------- certification
 
 

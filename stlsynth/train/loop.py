@@ -154,7 +154,6 @@ class _Trainer:
         self.lr_base = 1.0  # the candidate's step-size factor (plan_lr_scale when planned)
         self.use_plans: bool | None = None  # decided when the first candidate ends
         self.planned = False  # the current candidate began from a plan
-        self.scales: list[float] | None = None  # its reward / J units (None: the problem's)
         self.rounds = 1  # multi-start rounds (2 after an escalation)
         self.escalation: dict | None = None  # when and to which eta (plain data)
         self.branches = dict.fromkeys(BRANCHES, 0)
@@ -178,7 +177,6 @@ class _Trainer:
              "v1": self.v1.cpu(), "m2": self.m2.cpu(), "v2": self.v2.cpu(), "w": self.w.cpu(),
              "t": self.t, "perf_on": self.perf_on, "lr_base": self.lr_base,
              "use_plans": self.use_plans, "planned": self.planned, "rounds": self.rounds,
-             "scales": self.scales,
              "escalation": self.escalation, "iteration": self.it, "branches": dict(self.branches),
              "rng": self.prob.gen.get_state(), "runtime_s": self.runtime_before,
              "best": None, "effort": None, "first_feasible": self.first_feasible}
@@ -203,7 +201,6 @@ class _Trainer:
         self.lr_base = float(s.get("lr_base", 1.0))
         self.use_plans = s.get("use_plans")
         self.planned = bool(s.get("planned", False))
-        self.scales = s.get("scales")
         self.rounds = int(s.get("rounds", 1))
         self.escalation = s.get("escalation")
         if self.escalation is not None:
@@ -281,7 +278,6 @@ class _Trainer:
         if self.cand is None or score > self.cand["score"]:
             self.cand = {"score": score, "start": (self.it // R - 1) % K,
                          "round": self.rounds, "planned": self.planned,
-                         "scales": self.scales,
                          "eta": self._largest_eta(),
                          "theta": self.theta.clone(),
                          "phi": self.phi.clone(), "m1": self.m1.clone(), "v1": self.v1.clone(),
@@ -303,8 +299,6 @@ class _Trainer:
             self.theta, self.phi = self.prob.initial_flat(start, plan=bool(self.use_plans))
             self.planned = bool(self.use_plans) and self.prob.has_plan(start)
             self.lr_base = o.plan_lr_scale if self.planned else 1.0
-            self.scales = (list(self.prob.scales(self.theta, self.phi))
-                           if self.planned and o.plan_scales == "fit" else None)
             for buf in (self.m1, self.v1, self.m2, self.v2):
                 buf.zero_()
             self.w.fill_(initial_multiplier(self.prob.opts))
@@ -321,7 +315,6 @@ class _Trainer:
             self.perf_on = bool(c["perf_on"])
             self.lr_base = float(c["lr_base"])
             self.planned = bool(c.get("planned", False))
-            self.scales = c.get("scales")
         return eta is not None
 
     def _largest_eta(self) -> float:
@@ -372,21 +365,16 @@ class _Trainer:
 
     # ----------------------------------------------------------------- loop
     def _tail_controls(self) -> dict:
-        """The tail step's ``first`` (the robustness-first phase), ``lr_scale`` (the
-        candidate's factor, times the warm-up of a planned candidate's first
-        ``plan_warmup`` steps, times the schedule after the multi-start) and ``scales``
-        (a planned candidate's own units, else None: the problem's)."""
+        """The tail step's ``first`` (the robustness-first phase) and
+        ``lr_scale`` (the candidate's factor times the schedule after the multi-start)."""
         o = self.prob.opts
         scale = self.lr_base
-        if self.planned and o.plan_warmup:
-            scale *= min(1.0, self.t / o.plan_warmup)
         start = self.rounds * o.restarts * o.restart_iters if o.restarts > 1 else 0
         total = self.total_iters()
         if o.lr_schedule == "cosine" and self.it >= start and total > start:
             frac = (self.it - start) / (total - start)
             scale *= o.lr_final + (1 - o.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
-        return {"first": not self.perf_on, "lr_scale": scale,
-                "scales": None if self.scales is None else tuple(self.scales)}
+        return {"first": not self.perf_on, "lr_scale": scale}
 
     def _validate_small(self) -> dict:
         prob = self.prob

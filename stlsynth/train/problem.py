@@ -322,39 +322,33 @@ class Problem:
                 hi[i] = max(max(ts), float(start_hi[i]))
         return lo.to(x0.device), hi.to(x0.device)
 
-    def scales(self, theta: Tensor | None = None, phi: Tensor | None = None) -> Scales:
+    def scales(self) -> Scales:
         """The units in which the ``tail`` method weighs reward against the constraint, from
-        ``batch`` seeded scenarios at the initial parameters (:class:`Scales`; at flat
-        ``theta [P]``, ``phi [Q]`` where given: a candidate fitted to a plan is measured at
-        its own start): the gradient norms of mean performance and mean J with respect to
-        the parameters (so that at weight 1 each pulls the parameters equally hard,
-        whatever the problem's units and however small its initial set), and the spread of
-        J (the unit of the constraint's violation in the dual step). Each is floored so
-        none is 0."""
-        if theta is not None and phi is not None:
-            return self._measure_scales(theta, phi)
+        ``batch`` seeded scenarios at the initial parameters (:class:`Scales`): the gradient
+        norms of mean performance and mean J with respect to the parameters (so that at
+        weight 1 each pulls the parameters equally hard, whatever the problem's units and
+        however small its initial set), and the spread of J (the unit of the constraint's
+        violation in the dual step). Each is floored so none is 0."""
         if self._scales is None:
-            self._scales = self._measure_scales(*self.initial_flat(0))
+            n = max(self.opts.batch, 100)
+            x0, p = sample_scenarios(self.spec, self.dynamics, 0, n,
+                                     seed=self.opts.seed + _SCALE_SEED_OFFSET,
+                                     dtype=self.dtype, device=self.device)
+            theta, phi = self.initial_flat(0)
+            with torch.enable_grad():
+                th = theta.clone().requires_grad_(True)
+                ph = phi.clone().requires_grad_(True)
+                perf, J, _ = self.evaluate(self.plain(th), ph, x0, p)
+                norms = []
+                for v in (perf, J):
+                    g = torch.autograd.grad(v.mean(), (th, ph), allow_unused=True,
+                                            retain_graph=True, materialize_grads=True)
+                    norms.append(float(torch.cat(g).double().norm()))
+            sd, mag = float(J.detach().double().std()), float(J.detach().double().abs().mean())
+            spread = sd if sd > 1e-3 * (mag + 1e-12) and sd > 1e-12 else max(mag, 1.0)
+            fin = [g if math.isfinite(g) and g > 1e-12 else 1.0 for g in norms]
+            self._scales = Scales(fin[0], fin[1], spread)
         return self._scales
-
-    def _measure_scales(self, theta: Tensor, phi: Tensor) -> Scales:
-        n = max(self.opts.batch, 100)
-        x0, p = sample_scenarios(self.spec, self.dynamics, 0, n,
-                                 seed=self.opts.seed + _SCALE_SEED_OFFSET,
-                                 dtype=self.dtype, device=self.device)
-        with torch.enable_grad():
-            th = theta.clone().requires_grad_(True)
-            ph = phi.clone().requires_grad_(True)
-            perf, J, _ = self.evaluate(self.plain(th), ph, x0, p)
-            norms = []
-            for v in (perf, J):
-                g = torch.autograd.grad(v.mean(), (th, ph), allow_unused=True,
-                                        retain_graph=True, materialize_grads=True)
-                norms.append(float(torch.cat(g).double().norm()))
-        sd, mag = float(J.detach().double().std()), float(J.detach().double().abs().mean())
-        spread = sd if sd > 1e-3 * (mag + 1e-12) and sd > 1e-12 else max(mag, 1.0)
-        fin = [g if math.isfinite(g) and g > 1e-12 else 1.0 for g in norms]
-        return Scales(fin[0], fin[1], spread)
 
     def draw(self, n: int) -> tuple[Tensor, dict[str, Tensor]]:
         return sample_batch(self.spec, self.dynamics, n, self.gen, dtype=self.dtype,

@@ -36,10 +36,10 @@ at full acceleration), where the bound's gradient vanishes and training stalls.
 
 One scalar, one plain backward pass over the whole batch (no per-sample gradients), then
 one Adam step on ``(theta, phi)``. ``s_perf`` and ``s_J`` are the norms of the gradients of
-mean performance and mean J at the initial parameters (a candidate fitted to a plan: at
-its own start, ``scales``), ``v_J`` the spread (standard deviation) of J over the same
-seeded batch (:meth:`~stlsynth.train.problem.Problem.scales`), so the reward and J pull
-on comparable scales whatever the problem's units. (Spreads as weights, the earlier choice, made J
+mean performance and mean J at the initial parameters, ``v_J`` the spread (standard
+deviation) of J over the same seeded batch
+(:meth:`~stlsynth.train.problem.Problem.scales`), so the reward and J pull on comparable
+scales whatever the problem's units. (Spreads as weights, the earlier choice, made J
 dominate thousands-fold on problems with a small initial set, where J barely varies
 across scenarios.)
 """
@@ -82,12 +82,11 @@ def build(prob: Problem) -> Callable[..., StepOut]:
     o = prob.opts
     P = prob.theta_layout.size
     k = tail_count(o.batch, o.beta)
-    default = prob.scales()
+    s_perf, s_J, v_J = prob.scales()
     rho, b1, b2 = o.rho, o.betas[0], o.betas[1]
 
-    def step(theta, phi, m1, v1, m2, v2, w, t, x0, p, xd, pd, first=False, lr_scale=1.0,
-             scales=None) -> StepOut:
-        s_perf, s_J, v_J = default if scales is None else scales
+    def step(theta, phi, m1, v1, m2, v2, w, t, x0, p, xd, pd, first=False, lr_scale=1.0
+             ) -> StepOut:
         with torch.enable_grad():
             th = theta.detach().requires_grad_(True)
             ph = phi.detach().requires_grad_(True)
