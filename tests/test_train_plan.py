@@ -130,7 +130,9 @@ def test_a_planned_candidate_trains_at_the_smaller_step(warm, rho, factor):
     assert tr._tail_controls()["lr_scale"] == 1.0  # candidate 0: a random start
     tr.it = 5
     tr._multistart()  # candidate 1 begins
+    tr.t = o.plan_warmup  # past a planned candidate's warm-up
     assert tr.lr_base == factor and tr._tail_controls()["lr_scale"] == factor
+    tr.t = 0
     assert tr.use_plans is (factor != 1.0)
     assert (tr.prob._plans is None) is (factor == 1.0)  # searched only when used
     assert tr.snapshot()["lr_base"] == factor  # checkpointed with the rest of the state
@@ -160,7 +162,8 @@ def test_options_recorded_before_the_warm_start_reproduce_their_run():
     old = {"rho": 0.3, "restarts": 4, "betas": [0.95, 0.95]}  # a file from before the option
     assert training_options(old) == {"rho": 0.3, "restarts": 4, "betas": (0.95, 0.95),
                                      "warm_start": "random", "plan_milp": "off",
-                                     "normalize_cap": 0.0, "escalate": False}
+                                     "normalize_cap": 0.0, "escalate": False,
+                                     "plan_warmup": 0, "plan_first_perf_weight": 0.1}
     assert training_options({**old, "warm_start": "plan"})["warm_start"] == "plan"
 
 

@@ -242,6 +242,27 @@ def test_escalation_needs_no_feasible_candidate_and_an_eta_below_the_scale():
     assert tr._escalation_eta() is None
 
 
+def test_a_planned_candidate_warms_up_and_drops_the_performance_term(spec):
+    """A candidate fitted to a plan: its step size rises linearly over ``plan_warmup``
+    steps, and its robustness-first phase weighs the performance by
+    ``plan_first_perf_weight``; a random candidate has neither."""
+    prob = Problem(spec, make_options(spec, **{**FAST, "plan_warmup": 40,
+                                               "plan_first_perf_weight": 0.02}))
+    tr = _Trainer(prob, None)
+    tr.planned, tr.lr_base, tr.t = True, 0.2, 10
+    c = tr._tail_controls()
+    assert c["lr_scale"] == pytest.approx(0.2 * 10 / 40) and c["first_weight"] == 0.02
+    tr.t = 41
+    assert tr._tail_controls()["lr_scale"] == pytest.approx(0.2)
+    tr.planned, tr.lr_base = False, 1.0
+    assert tr._tail_controls() == {"first": not tr.perf_on, "lr_scale": 1.0,
+                                   "first_weight": prob.opts.first_perf_weight}
+    with pytest.raises(UsageError, match="plan_warmup"):
+        make_options(spec, plan_warmup=-1)
+    with pytest.raises(UsageError, match="plan_first_perf_weight"):
+        make_options(spec, plan_first_perf_weight=-0.1)
+
+
 # --------------------------------------------------------------------------- certification
 
 

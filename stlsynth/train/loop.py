@@ -365,16 +365,22 @@ class _Trainer:
 
     # ----------------------------------------------------------------- loop
     def _tail_controls(self) -> dict:
-        """The tail step's ``first`` (the robustness-first phase) and
-        ``lr_scale`` (the candidate's factor times the schedule after the multi-start)."""
+        """The tail step's ``first`` (the robustness-first phase), ``lr_scale`` (the
+        candidate's factor, times the warm-up over a planned candidate's first
+        ``plan_warmup`` steps, times the schedule after the multi-start) and
+        ``first_weight`` (``plan_first_perf_weight`` for a planned candidate)."""
         o = self.prob.opts
         scale = self.lr_base
+        if self.planned and o.plan_warmup:
+            scale *= min(1.0, self.t / o.plan_warmup)
         start = self.rounds * o.restarts * o.restart_iters if o.restarts > 1 else 0
         total = self.total_iters()
         if o.lr_schedule == "cosine" and self.it >= start and total > start:
             frac = (self.it - start) / (total - start)
             scale *= o.lr_final + (1 - o.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
-        return {"first": not self.perf_on, "lr_scale": scale}
+        return {"first": not self.perf_on, "lr_scale": scale,
+                "first_weight": o.plan_first_perf_weight if self.planned
+                else o.first_perf_weight}
 
     def _validate_small(self) -> dict:
         prob = self.prob

@@ -77,6 +77,13 @@ class TrainOptions:
             enough plans reach rho and the best stops rising).
         plan_lr_scale: a candidate that begins from a plan trains at this times the step
             size (and keeps it, times the schedule, if it continues).
+        plan_warmup: a candidate that begins from a plan raises its step size linearly
+            over its first so many iterations (0: none): Adam's first bias-corrected
+            steps move every coordinate by the full step size, which throws a fit off its
+            plan.
+        plan_first_perf_weight: ``first_perf_weight`` of a candidate that begins from a
+            plan (its robustness-first phase; the fit does not start saturated, which is
+            what the small performance term guards a random start against).
         plan_milp: the mixed-integer planner (:mod:`stlsynth.train.milp`; linear dynamics
             and piecewise-affine predicates only), asked where it applies when plans are
             used: ``best`` puts its plan first when it is more robust than the best
@@ -172,6 +179,8 @@ class TrainOptions:
     plan_population: int | None = None
     plan_iters: int = 800
     plan_lr_scale: float = 0.2
+    plan_warmup: int = 50
+    plan_first_perf_weight: float = 0.0
     plan_milp: str = "best"
     cbf_every_step: bool = True
     val_every: int = 100
@@ -299,6 +308,13 @@ def check_options(o: TrainOptions) -> None:
     _choice("tail_set", o.tail_set, TAIL_SETS)
     _choice("warm_start", o.warm_start, WARM_STARTS)
     _choice("plan_milp", o.plan_milp, PLAN_MILP)
+    need(isinstance(o.plan_warmup, int) and not isinstance(o.plan_warmup, bool)
+         and o.plan_warmup >= 0, f"{arg('plan_warmup')} must be a whole number >= 0 (0: "
+         f"no warm-up), got {o.plan_warmup!r}.")
+    need(isinstance(o.plan_first_perf_weight, int | float)
+         and math.isfinite(o.plan_first_perf_weight) and o.plan_first_perf_weight >= 0,
+         f"{arg('plan_first_perf_weight')} must be a non-negative number, got "
+         f"{o.plan_first_perf_weight!r}.")
     need(isinstance(o.normalize_cap, int | float) and not isinstance(o.normalize_cap, bool)
          and math.isfinite(o.normalize_cap) and o.normalize_cap >= 0,
          f"{arg('normalize_cap')} must be a number >= 0 (0: no cap), got "
@@ -444,6 +460,10 @@ OPTION_HELP: dict[str, str] = {
                  "off.",
     "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
                      "--lr.",
+    "plan_warmup": "warm-start plan: a planned candidate's step size rises linearly over "
+                   "its first N iterations (0: none).",
+    "plan_first_perf_weight": "warm-start plan: a planned candidate's performance weight "
+                              "in its robustness-first phase.",
     "plan_iters": "warm-start plan: gradient steps of the plan search, at most (it stops "
                   "early once enough plans reach --rho).",
     "cbf_every_step": "paper: update lambda and the betas in every iteration, or only in "

@@ -27,7 +27,8 @@ beyond the requirement, in the same normalised units as the performance.)
 
 During the robustness-first phase (``first`` true, see :mod:`~stlsynth.train.loop`) the
 ascent direction is ``grad(A(J) / s_J + eps * mean(perf) / s_perf)`` with
-``eps = first_perf_weight`` (default 0.1) and the multiplier is held, so it does not grow
+``eps = first_perf_weight`` (default 0.1; ``plan_first_perf_weight``, default 0, for a
+candidate fitted to a plan, ``first_weight``) and the multiplier is held, so it does not grow
 while the performance plays a minor part and the balance starts from ``multiplier`` when
 the phase ends. The small performance term keeps the controller where its bounded outputs
 still respond: with J alone (``eps = 0``) the ascent on several suite problems drove the
@@ -85,8 +86,8 @@ def build(prob: Problem) -> Callable[..., StepOut]:
     s_perf, s_J, v_J = prob.scales()
     rho, b1, b2 = o.rho, o.betas[0], o.betas[1]
 
-    def step(theta, phi, m1, v1, m2, v2, w, t, x0, p, xd, pd, first=False, lr_scale=1.0
-             ) -> StepOut:
+    def step(theta, phi, m1, v1, m2, v2, w, t, x0, p, xd, pd, first=False, lr_scale=1.0,
+             first_weight=o.first_perf_weight) -> StepOut:
         with torch.enable_grad():
             th = theta.detach().requires_grad_(True)
             ph = phi.detach().requires_grad_(True)
@@ -99,7 +100,7 @@ def build(prob: Problem) -> Callable[..., StepOut]:
                 objective = (perf.mean() / s_perf + w * push / s_J
                              + o.robustness_weight * J.mean() / s_J)
             else:
-                objective = push / s_J + o.first_perf_weight * perf.mean() / s_perf
+                objective = push / s_J + first_weight * perf.mean() / s_perf
             gt, gp = torch.autograd.grad(objective, (th, ph), allow_unused=True,
                                          materialize_grads=True)
         d = torch.cat([gt, gp])
