@@ -116,13 +116,21 @@ _STEP_CACHE: dict[tuple, Callable] = {}
 _COMPILE_FAILURES: list[str] = []
 
 
+def step_key(prob: Problem) -> tuple:
+    """What :func:`compiled_step`'s cache tells problems apart by: the spec text, the
+    options that shape the step (the seed included: it decides the controller's input
+    normalisation and the ``tail`` step's scales, which the compiled closure holds) and an
+    escalated eta. Two problems with equal keys build equal steps."""
+    o = prob.opts
+    return (prob.spec.source, replace(o, iters=0, validation_samples=0, validation_seed=0,
+                                      val_every=1, keep_best=False), prob.escalated_eta)
+
+
 def compiled_step(prob: Problem) -> tuple[Callable, bool]:
-    """``torch.compile`` of :func:`make_step`, cached per spec text and options (the
+    """``torch.compile`` of :func:`make_step`, cached per :func:`step_key` (the
     compiler's own on-disk cache makes a new process fast too); eager on failure."""
     o = prob.opts
-    key = (prob.spec.source, replace(o, seed=0, iters=0, validation_samples=0,
-                                     validation_seed=0, val_every=1, keep_best=False),
-           prob.escalated_eta)
+    key = step_key(prob)
     eager = make_step(prob)
     if not o.compile:
         return eager, False
