@@ -278,7 +278,7 @@ class _Trainer:
         if self.cand is None or score > self.cand["score"]:
             self.cand = {"score": score, "start": (self.it // R - 1) % K,
                          "round": self.rounds, "planned": self.planned,
-                         "eta": self._largest_eta(),
+                         "eta": max(self.prob.etas(self.phi), default=math.inf),
                          "theta": self.theta.clone(),
                          "phi": self.phi.clone(), "m1": self.m1.clone(), "v1": self.v1.clone(),
                          "m2": self.m2.clone(), "v2": self.v2.clone(), "w": self.w.clone(),
@@ -316,13 +316,6 @@ class _Trainer:
             self.lr_base = float(c["lr_base"])
             self.planned = bool(c.get("planned", False))
         return eta is not None
-
-    def _largest_eta(self) -> float:
-        """The largest eta (lam^2 + 1) of the current CBF parameters (inf without any)."""
-        lams = [v for k, v in self.prob.phi_layout.views(self.phi).items()
-                if k.startswith("lam")]
-        return max((float(x) ** 2 + 1 for v in lams for x in v.flatten().tolist()),
-                   default=math.inf)
 
     def _escalation_eta(self) -> float | None:
         """The eta a second multi-start round starts at, or None for no second round.
@@ -474,8 +467,6 @@ class _Trainer:
                         raise _NonFinite(self.it)
                     self._track(last_val)
                 if due_log or due_prog:
-                    eta = prob.phi_layout.views(self.phi)
-                    lam = [v for k, v in eta.items() if k.startswith("lam")]
                     rec = {"iteration": self.it, "time_s": round(self.runtime_before +
                                                                  time.perf_counter() - t_start, 4),
                            "batch_performance": so.perf_mean.item(),
@@ -483,8 +474,7 @@ class _Trainer:
                            "batch_below_rho": so.below_rho.item(), "branch": b,
                            "multiplier": self.w.item(),
                            "branches": dict(since),
-                           "eta": [float(x) ** 2 + 1 for x in torch.stack(lam).tolist()]
-                           if lam else [], **last_val}
+                           "eta": prob.etas(self.phi), **last_val}
                     if due_log:
                         rec["params"] = self._params_record()
                         self.history.append(rec)
@@ -524,7 +514,8 @@ class _Trainer:
         metrics = validate(prob, theta, phi, o.validation_samples, o.validation_seed)
         if o.certify_samples != 0:
             metrics["certificate"] = certify(prob, theta, phi, feasible_found=(
-                self.best is not None or not o.keep_best), returned=best_it)
+                self.best is not None or not o.keep_best), returned=best_it,
+                iterations=self.total_iters())
         metrics["multistart"] = self._multistart_record()
         metrics.update({"multiplier": self.w.item(), "runtime_s": runtime,
                         "iterations": self.it, "best_iteration": best_it,

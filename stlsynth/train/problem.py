@@ -207,6 +207,12 @@ class Problem:
                 view.fill_(lam)
         return phi
 
+    def etas(self, phi: Tensor) -> list[float]:
+        """Every eta (``lam^2 + 1``) of flat CBF parameters ``phi [Q]``, in layout order
+        (one per lambda: one, or one per conjunctive operator)."""
+        return [float(x) ** 2 + 1 for k, v in self.phi_layout.views(phi).items()
+                if k.startswith("lam") for x in v.flatten().tolist()]
+
     def has_plan(self, start: int) -> bool:
         """Whether the plan search found a plan for multi-start candidate ``start``."""
         return 1 <= start <= len(self.plans())
@@ -450,7 +456,8 @@ def certification_samples(o: TrainOptions) -> int:
 
 
 def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = True,
-            chunk: int = CHUNK, returned: int | None = None) -> dict:
+            chunk: int = CHUNK, returned: int | None = None, iterations: int | None = None
+            ) -> dict:
     """Whether ``P(robustness >= rho) >= beta`` holds, at ``confidence``, on fresh scenarios
     (seed ``certify_seed``, distinct from training and validation).
 
@@ -458,7 +465,8 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
     (:func:`~stlsynth.risk.var_upper_rank`), the m-th smallest exact robustness ``r`` is,
     with probability >= confidence, a value that robustness reaches with probability >= beta;
     the requirement is certified when ``r >= rho``. ``returned``: the iteration of the
-    iterate being certified, named in the statement when none was feasible.
+    iterate being certified, named in the statement when none was feasible;
+    ``iterations``: the training's budget, named there (None: ``iters``).
 
     Returns plain data: ``holds`` (bool), ``bound`` (r), ``rank`` (m), ``samples``, ``seed``,
     ``rho``, ``beta``, ``confidence``, ``below_rho`` (how many of the n samples have
@@ -488,11 +496,10 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
         plans = prob._plans
         planned = ("" if not plans else f" ({len(plans)} from open-loop plans, the best with "
                    f"robustness {plans[0].rob:.4f} from the initial set's centre)")
-        iters, again = o.iters, ""
-        if prob.escalated_eta is not None:
-            iters += o.restarts * o.restart_iters
-            again = (f", then {o.restarts} more with every eta started at "
-                     f"{prob.escalated_eta:.3g} (A / ceiling; none of the first met it)")
+        iters = o.iters if iterations is None else iterations
+        again = ("" if prob.escalated_eta is None else
+                 f", then {o.restarts} more with every eta started at "
+                 f"{prob.escalated_eta:.3g} (A / ceiling; none of the first met it)")
         tried = (f"{o.restarts} start(s){planned}{again}, {iters} iterations, method "
                  f"{o.method}, batch {o.batch}")
         found = ("" if feasible_found else " No iterate met it on the validation set "
@@ -501,8 +508,7 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
                  f"{returned}: the best performance among the iterates satisfying the spec "
                  f"at {o.beta:g} without the margin, else the one closest to it)."))
         gap = float((rob - torch.cat(Js).double()).mean())
-        etas = [float(v) ** 2 + 1 for k, v in prob.phi_layout.views(phi).items()
-                if k.startswith("lam") and v.numel() == 1]
+        etas = prob.etas(phi)
         loose = ("" if not (gap > o.rho and etas) else
                  f" The smooth bound J that training raises averages {gap:.3g} below the "
                  f"exact robustness here, more than rho (eta = {min(etas):.3g}): a larger "
