@@ -164,8 +164,9 @@ def test_error_expected_number():
 def test_error_negative_bound_shows_only_the_number():
     # the catch-all dynamics-name token used to swallow "-1,10]" into the message
     assert syntax_error("horizon 3\nspec F[-1,10] x > 0") == (
-        't.stl:2:8: syntax error: unexpected "-1"; expected a number. Step counts (horizon, '
-        "interval bounds) are whole numbers, never negative.\n"
+        't.stl:2:8: syntax error: unexpected "-1"; expected a whole number of steps or a '
+        "constant's name. Step counts (horizon, interval bounds) are whole numbers, never "
+        "negative.\n"
         "    spec F[-1,10] x > 0\n"
         "           ^^")
 
@@ -230,7 +231,7 @@ def test_kind_errors_are_collected():
                         " (a region's barrier is >= 0 inside): write e.g. \"x - 1\" instead of "
                         "a comparison.")
     assert lines[6] == ('t.stl:3:8: An interval bound must be a whole number of steps (an '
-                        'integer literal such as 10), not "1.5".')
+                        'integer literal such as 10 or a constant holding one), not "1.5".')
     assert lines[9].startswith('t.stl:3:21: An operand of "+" must be an arithmetic expression,'
                                ' but "a | b" is a formula.')
     assert len(lines) == 12

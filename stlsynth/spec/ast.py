@@ -11,7 +11,9 @@ Three layers:
   ``->``, named sub-formula references, ``!`` anywhere);
 * declarations (:data:`Decl`) making up a :class:`SpecFile`.
 
-Time intervals are discrete and inclusive: ``F[a,b]`` looks at steps ``t+a .. t+b``.
+Time intervals are discrete and inclusive: ``F[a,b]`` looks at steps ``t+a .. t+b``. A bound
+is an int, or, as parsed, the name of a constant (:data:`Bound`); the checker replaces the
+names by their whole-number values, so a checked spec's windows hold ints only.
 """
 
 from __future__ import annotations
@@ -122,6 +124,9 @@ def never_infinite(expr: Expr) -> bool:
 
 # --------------------------------------------------------------------------- formulas
 
+#: An interval bound: a whole number of steps, or (before checking) a constant's name.
+Bound = int | str
+
 
 @dataclass(frozen=True, slots=True)
 class BoolConst:
@@ -194,8 +199,8 @@ class Implies:
 class Eventually:
     """``F[a,b] arg``."""
 
-    a: int
-    b: int
+    a: Bound
+    b: Bound
     arg: Formula
     pos: SourcePos | None = field(**_POS)
 
@@ -204,8 +209,8 @@ class Eventually:
 class Always:
     """``G[a,b] arg``."""
 
-    a: int
-    b: int
+    a: Bound
+    b: Bound
     arg: Formula
     pos: SourcePos | None = field(**_POS)
 
@@ -214,8 +219,8 @@ class Always:
 class Until:
     """``left U[a,b] right``: right holds at some t' in t+[a,b], left at every step of [t, t')."""
 
-    a: int
-    b: int
+    a: Bound
+    b: Bound
     left: Formula
     right: Formula
     pos: SourcePos | None = field(**_POS)
@@ -317,7 +322,7 @@ class RewardDecl:
 
     expr: Expr
     discount: Expr | None = None
-    window: tuple[int, int] | None = None
+    window: tuple[Bound, Bound] | None = None
     pos: SourcePos | None = field(**_POS)
 
 

@@ -343,18 +343,47 @@ class _Checker:
                 return dataclasses.replace(phi, left=self.formula(left),
                                            right=self.formula(right))
             case ast.Eventually(a=a, b=b, arg=arg) | ast.Always(a=a, b=b, arg=arg):
-                self._window(phi, a, b)
-                return dataclasses.replace(phi, arg=self.formula(arg))
+                a, b = self._window(phi, a, b)
+                return dataclasses.replace(phi, a=a, b=b, arg=self.formula(arg))
             case ast.Until(a=a, b=b, left=left, right=right):
-                self._window(phi, a, b)
-                return dataclasses.replace(phi, left=self.formula(left),
+                a, b = self._window(phi, a, b)
+                return dataclasses.replace(phi, a=a, b=b, left=self.formula(left),
                                            right=self.formula(right))
         raise TypeError(f"not a formula: {phi!r}")
 
-    def _window(self, phi, a: int, b: int) -> None:
-        if a > b:
+    def _window(self, phi, a: ast.Bound, b: ast.Bound) -> tuple[int, int]:
+        """``phi``'s interval with constant names resolved (a fault reported, 0 instead)."""
+        before = len(self.diags)
+        a, b = self.bound(a, phi.pos), self.bound(b, phi.pos)
+        if a > b and len(self.diags) == before:
             self.err(phi.pos, f"Empty interval [{a}, {b}]: the first bound must not exceed the "
                               f"second. Write [{b}, {a}]?")
+        return a, b
+
+    def bound(self, bound: ast.Bound, pos: SourcePos | None) -> int:
+        """An interval bound as a whole number of steps: an int as parsed, or the value of
+        a constant declared above (which must be a whole number >= 0)."""
+        if isinstance(bound, int):
+            return bound
+        rule = ("Interval bounds are whole numbers of steps: an integer literal or a "
+                "constant declared above that holds one")
+        if bound in self.consts:
+            value = self.consts[bound]
+            if float(value).is_integer() and value >= 0:
+                return int(value)
+            self.err(pos, f'The constant "{bound}" is {value!r}, not a whole number of steps >= 0. '
+                          f"{rule}.")
+        elif (later := self._declared_later(bound, "constant", pos)) is not None:
+            self.err(pos, later)
+        elif bound in self.states:
+            self.err(pos, f'"{bound}" is a state; {rule[0].lower()}{rule[1:]} (fixed when the '
+                          "spec is checked).")
+        else:
+            consts = [c for c in self.consts if c not in ast.BUILTIN_CONSTANTS]
+            self.err(pos, f'Unknown constant "{bound}" in an interval bound.'
+                          f"{did_you_mean(bound, consts)} {rule} (declared constants: "
+                          f"{_listing(consts)}).")
+        return 0
 
     def _ref(self, ref: ast.Ref) -> ast.Formula:
         name = ref.name
@@ -684,8 +713,12 @@ class _Checker:
                 self.err(d.discount.pos or d.pos, f"The discount must lie in (0, 1], got "
                                                   f"{value!r}.")
             discount = value if value is not None else 1.0
-        start, end = d.window if d.window is not None else (0, horizon)
-        if start > end:
+        before = len(self.diags)
+        start, end = ((self.bound(d.window[0], d.pos), self.bound(d.window[1], d.pos))
+                      if d.window is not None else (0, horizon))
+        if len(self.diags) > before:
+            pass
+        elif start > end:
             self.err(d.pos, f"Empty reward window [{start}, {end}]: the first step must not "
                             "exceed the last.")
         elif horizon >= 1 and end > horizon:

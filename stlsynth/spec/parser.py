@@ -108,8 +108,9 @@ class _ToAst(Transformer):
 
     def _int(self, tok: Token, what: str) -> int:
         if not _INT.fullmatch(str(tok)):
+            named = " or a constant holding one" if what == "An interval bound" else ""
             self._err(_tok_pos(tok), f'{what} must be a whole number of steps (an integer '
-                                     f'literal such as 10), not "{tok}".')
+                                     f'literal such as 10{named}), not "{tok}".')
             return 0
         return int(str(tok))
 
@@ -197,8 +198,10 @@ class _ToAst(Transformer):
         return ast.SpecDecl(self.formula(children[0], "The spec"), pos=_meta_pos(meta))
 
     def window(self, meta, children):
-        a, b = children
-        return (self._int(a, "An interval bound"), self._int(b, "An interval bound"))
+        """``[a, b]``: each bound an int, or the name of a constant (a str) that the checker
+        resolves to a whole number of steps."""
+        return tuple(str(t) if t.type == "NAME" else self._int(t, "An interval bound")
+                     for t in children)
 
     # ----------------------------------------------------------------- formulas
     def implies(self, meta, children):
@@ -296,8 +299,20 @@ class _ToAst(Transformer):
 
 # --------------------------------------------------------------------------- syntax errors
 
-_DECL_KEYWORDS = {"DYNAMICS", "SIGNALS", "HORIZON", "CONST", "INIT", "PARAM", "REGION",
-                  "REWARD", "WEIGHTS", "FORMULA", "SPEC"}
+@lru_cache(maxsize=1)
+def decl_keywords() -> tuple[str, ...]:
+    """The words that start a declaration, in grammar order (read from grammar.lark)."""
+    lark = _lark()
+    decls = {r.expansion[0].name for r in lark.rules if r.origin.name == "_decl"}
+    words = {t.name: t.pattern.value for t in lark.terminals}
+    firsts = [r.expansion[0].name for r in lark.rules if r.origin.name in decls]
+    return tuple(dict.fromkeys(words[f] for f in firsts))
+
+
+def _decl_terminals() -> set[str]:
+    return {w.upper() for w in decl_keywords()}
+
+
 _ARITH_OPS = {"PLUS", "MINUS", "STAR", "SLASH", "CIRCUMFLEX"}
 _WORDS = {"NAME": "a name", "NUMBER": "a number", "DYN_TARGET": "a dynamics name",
           "ESCAPED_STRING": "a quoted string", "CMP": "a comparison (< <= > >=)",
@@ -326,18 +341,19 @@ def _expected_words(expected: set[str]) -> list[str]:
     if _ARITH_OPS <= names:  # after a complete operand: LALR merges every continuation
         return ["an operator (+ - * / ^, < <= > >=, & | -> U), a closing bracket or "
                 "a new declaration"]
+    if names == {"NAME", "NUMBER"}:  # an interval bound
+        return ["a whole number of steps or a constant's name"]
     if {"NAME", "NUMBER", "LPAR"} <= names:
         return ["an operand (a name, a number, \"(\", \"-\", \"!\", F, G, in(...), true "
                 "or false)"]
     words = []
-    decl = _DECL_KEYWORDS <= names
-    names -= _DECL_KEYWORDS
+    decl = _decl_terminals() <= names
+    names -= _decl_terminals()
     end = "$END" in names
     names.discard("$END")
     words.extend(sorted(_terminal_word(n) for n in names))
     if decl:
-        words.append("a new declaration (dynamics, signals, horizon, const, init, param, "
-                     "region, reward, weights, formula, spec)")
+        words.append(f"a new declaration ({', '.join(decl_keywords())})")
     if end:
         words.append(_WORDS["$END"])
     return words
@@ -419,12 +435,78 @@ def _too_deep(text: str, filename: str | None) -> SpecSyntaxError:
                            text, filename)
 
 
+#: At most this many grammar faults are reported for one file.
+MAX_SYNTAX_ERRORS = 20
+
+
+def _fault_offset(exc: UnexpectedInput) -> int | None:
+    """Where in the text a grammar fault was found (None: at the end of the text)."""
+    if isinstance(exc, UnexpectedToken):
+        return None if exc.token.type == "$END" else exc.token.start_pos
+    if isinstance(exc, UnexpectedCharacters):
+        return exc.pos_in_stream
+    return None
+
+
+def _grammar_faults(text: str, exc: UnexpectedInput, start: str) -> list[Diagnostic]:
+    """The first grammar fault and, for a whole spec file, those after it: parsing resumes
+    at the next line that starts with a declaration keyword at or after each fault, with
+    the text before it blanked (so positions stay), until the rest parses. At most one
+    fault per declaration; nothing in a skipped stretch is reported twice."""
+    if start != "start":
+        return [Diagnostic(*_syntax_message(exc, text))]
+    starts = re.compile(r"^[ \t]*(" + "|".join(decl_keywords()) + r")\b", re.MULTILINE)
+    diags: list[Diagnostic] = []
+    resumed, seen = -1, text
+    while True:
+        offset = _fault_offset(exc)
+        swallowed = _swallowed_keyword(exc, seen, starts)
+        if swallowed is not None:  # an unfinished declaration read the next line's keyword
+            diags.append(swallowed[1])
+            offset = swallowed[0]
+        else:
+            diags.append(Diagnostic(*_syntax_message(exc, seen)))
+        if len(diags) >= MAX_SYNTAX_ERRORS or offset is None:
+            break
+        at = next((m.start(1) for m in starts.finditer(text, offset)
+                   if m.start(1) > resumed), None)
+        if at is None:
+            break
+        resumed = at
+        seen = re.sub(r"[^\n]", " ", text[:at]) + text[at:]
+        try:
+            _lark().parse(seen, start=start)
+            break
+        except UnexpectedInput as again:
+            exc = again
+        except RecursionError:
+            break
+    return diags
+
+
+def _swallowed_keyword(exc: UnexpectedInput, text: str, starts: re.Pattern
+                       ) -> tuple[int, Diagnostic] | None:
+    """``(where, diagnostic)`` when the fault comes right after a declaration keyword that
+    starts a line but was read as a name (``region A = 1 -`` then ``spec ...``: the
+    unfinished region took "spec" for a name), pointing at that keyword; else None."""
+    last = (getattr(exc, "token_history", None) or [None])[-1]
+    if (last is None or last.type != "NAME" or last.start_pos is None
+            or (m := starts.match(text, text.rfind("\n", 0, last.start_pos) + 1)) is None
+            or m.start(1) != last.start_pos):
+        return None
+    word, line, column = str(last), last.line, last.column
+    return last.start_pos, Diagnostic(
+        SourcePos(line, column, column + len(word)),
+        f'syntax error: the declaration above line {line} is unfinished, so "{word}" here was '
+        "read as a name inside it. Complete the declaration above (or join the lines if this "
+        "one continues it).")
+
+
 def _parse(text: str, filename: str | None, start: str, finish=None):
     try:
         tree = _lark().parse(text, start=start)
     except UnexpectedInput as exc:
-        pos, message = _syntax_message(exc, text)
-        raise SpecSyntaxError([Diagnostic(pos, message)], text, filename) from None
+        raise SpecSyntaxError(_grammar_faults(text, exc, start), text, filename) from None
     except RecursionError:
         raise _too_deep(text, filename) from None
     builder = _ToAst()
@@ -449,8 +531,9 @@ def parse_spec(text: str, filename: str | None = None) -> ast.SpecFile:
     """Parse spec source text into a :class:`~stlsynth.spec.ast.SpecFile`.
 
     Raises:
-        SpecSyntaxError: the text does not follow the grammar (all kind faults together;
-            a grammar fault stops at the first).
+        SpecSyntaxError: the text does not follow the grammar: every grammar fault (at
+            most one per declaration), or, when there is none, every kind fault (a formula
+            where arithmetic belongs, a fractional step count, ...).
     """
     return _parse(text, filename, "start")
 
