@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 import stlsynth.cli  # noqa: F401  (registers the commands)
 from stlsynth.cli.app import app
 from stlsynth.errors import UsageError
+from stlsynth.spec import ceiling as ceil_mod
 from stlsynth.spec import load_spec, nnf
 from stlsynth.spec.ceiling import ceiling_and_source, robustness_ceiling
 from stlsynth.spec.parser import parse_formula
@@ -147,3 +148,49 @@ def test_the_one_state_shortcut_agrees_with_the_linear_program(leaves, box):
     c = _Ceiling(nnf.Problem(nnf.TRUE, ("x", "y", "z"), {}), lo, hi, True)
     fast, lp = c._separable(conj), c._lp_solve(list(conj))
     assert fast == pytest.approx(lp, rel=1e-6, abs=1e-6) or fast == lp == math.inf
+
+
+# ------------------------------------------------- bounded functions (issue 34, item 5)
+
+def test_a_periodic_barrier_gets_its_true_maximum():
+    # the pendulum's "up" region: the ceiling was 2.0 (cos(0.3) taken as anywhere in [-1, 1])
+    assert ceiling("cos(x) - cos(0.3) >= 0") == pytest.approx(1 - math.cos(0.3), abs=1e-12)
+    assert ceiling("cos(x) - cos(0.3) >= 0") >= 1 - math.cos(0.3)
+    assert ceiling("G[0,3] sin(x) + 0.5*tanh(y) - 1 >= 0") == pytest.approx(0.5, abs=1e-12)
+    assert ceiling("abs(sin(x)) <= 2") == pytest.approx(2.0)      # 2 - |sin x| at x = 0
+
+
+@pytest.mark.parametrize("func, lo, hi, want_lo, want_hi", [
+    ("cos", 0.0, 1.0, math.cos(1.0), 1.0),                 # the peak at 0 is inside
+    ("cos", 0.5, 1.0, math.cos(1.0), math.cos(0.5)),       # no peak: the ends
+    ("cos", 3.0, 3.5, -1.0, max(math.cos(3.0), math.cos(3.5))),   # the trough at pi
+    ("sin", 0.0, 1.0, 0.0, math.sin(1.0)),
+    ("sin", 1.0, 2.0, min(math.sin(1.0), math.sin(2.0)), 1.0),    # pi/2 inside
+    ("sin", -100.0, 100.0, -1.0, 1.0),
+    ("tan", -1.0, 1.0, math.tan(-1.0), math.tan(1.0)),      # between the poles
+    ("tan", 1.0, 2.0, -math.inf, math.inf),                 # across the pole at pi/2
+])
+def test_function_ranges_are_exact(func, lo, hi, want_lo, want_hi):
+    got = ceil_mod._call(func, [(lo, hi)])
+    assert got[0] <= want_lo and got[1] >= want_hi                   # sound
+    assert got == pytest.approx((want_lo, want_hi), abs=1e-12)       # and tight
+
+
+@settings(max_examples=300, deadline=None)
+@given(func=st.sampled_from(["sin", "cos", "tan"]), lo=st.floats(-20, 20),
+       width=st.floats(0, 8))
+def test_function_ranges_hold_and_are_reached_on_a_grid(func, lo, width):
+    hi = lo + width
+    got = ceil_mod._call(func, [(lo, hi)])
+    xs = np.linspace(lo, hi, 20001)
+    ys = getattr(np, func)(xs)
+    assert got[0] <= ys.min() and ys.max() <= got[1]
+    if math.isfinite(got[1]):                 # no pole inside: the grid comes near both ends
+        slack = 1e-6 * (1 + abs(got[1]))
+        assert ys.max() >= got[1] - max(slack, 1e-3 * width * (1 + abs(got[1])))
+
+
+def test_constant_parts_fold_and_a_fault_leaves_them_unbounded():
+    assert ceiling("x <= 2^0.5 & x >= 0") == pytest.approx(2**0.5 / 2, abs=1e-9)
+    assert ceiling("1 - x^2 - log(0 - 1) >= 0") == math.inf      # log of a negative: no bound
+    assert ceiling("x^2 <= 1 - 1/(1 - 1)") == math.inf           # division by zero

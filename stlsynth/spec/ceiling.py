@@ -10,8 +10,12 @@ How it is bounded (states free, or inside ``[box_lo, box_hi]`` where given):
 
 * a predicate: its largest value over the states. Piecewise-affine ones
   (:func:`~stlsynth.spec.affine.piecewise`) exactly, over the box, per affine leaf;
-  others by interval arithmetic over the expression tree (``c - (x-a)^2 - (y-b)^2`` is at
-  most ``c``: a disc's margin written with squared distances never exceeds ``r^2``);
+  others by interval arithmetic over the expression tree, with the exact range of every
+  function over an interval (``sin``/``cos`` peak at +-1 only where the interval holds a
+  peak, ``tan`` between its poles, constant parts folded), so it is exact where each state
+  occurs once (``cos(theta) - cos(0.3)`` is at most ``1 - cos(0.3)``; ``c - (x-a)^2 -
+  (y-b)^2`` at most ``c``: a disc's margin written with squared distances never exceeds
+  ``r^2``) and an upper bound where one occurs twice (``x - x`` gets the box's width);
 * with ``lp``, a conjunction at one step of piecewise-affine predicates (a box written as
   ``x >= 0 & x <= 1``, and ``|`` inside it, as a union of such) jointly: the largest
   ``min_i (a_i . x + c_i)`` is a linear program (the box's half width, 0.5);
@@ -281,9 +285,17 @@ class _Ceiling:
             lo, hi = self.interval(e.arg)
             return (-hi, -lo)
         if isinstance(e, ast.BinOp):
-            return _binop(e, self.interval(e.left), self.interval(e.right))
+            left, right = self.interval(e.left), self.interval(e.right)
+            out = _binop(e, left, right)
+            if not _point(out) and _point(left) and _point(right):  # 2^0.5, 1/0
+                out = _folded(lambda: ast.BINARY_OPS[e.op](left[0], right[0]))
+            return out
         if isinstance(e, ast.Call):
-            return _call(e.func, [self.interval(a) for a in e.args])
+            args = [self.interval(a) for a in e.args]
+            out = _call(e.func, args)
+            if not _point(out) and all(map(_point, args)):            # cos(0.3)
+                out = _folded(lambda: ast.FUNCTION_TABLE[e.func][1](*(a[0] for a in args)))
+            return out
         return _FULL
 
 
@@ -304,6 +316,52 @@ def _alternatives(pw: Affine | MinMax) -> list[list[Affine]] | None:
         if len(out) > MAX_ALTERNATIVES:
             return None
     return out
+
+
+def _point(iv: Interval) -> bool:
+    return iv[0] == iv[1] and math.isfinite(iv[0])
+
+
+def _outward(lo: float, hi: float) -> Interval:
+    """``[lo, hi]`` widened by one float step each way: a libm result is within an ulp of
+    the real value, so the widened interval holds it."""
+    return (math.nextafter(lo, -math.inf), math.nextafter(hi, math.inf))
+
+
+def _folded(value) -> Interval:
+    """The interval of a constant sub-expression: ``value()`` widened by an ulp, or every
+    value where it has none (a division by zero, ``log(-1)``, an overflow)."""
+    try:
+        v = float(value())
+    except (ArithmeticError, ValueError, TypeError):
+        return _FULL
+    return _outward(v, v) if math.isfinite(v) else _FULL
+
+
+def _hits(lo: float, hi: float, first: float, period: float) -> bool:
+    """Whether ``[lo, hi]`` holds a point ``first + k * period`` (k an integer)."""
+    return math.ceil((lo - first) / period) <= math.floor((hi - first) / period)
+
+
+def _periodic(func: str, lo: float, hi: float) -> Interval:
+    """The exact range of ``sin`` / ``cos`` / ``tan`` over ``[lo, hi]`` (an ulp wider):
+    the ends' values, and +-1 where a peak or trough lies inside (``tan``: increasing
+    between its poles, unbounded across one)."""
+    tau = 2 * math.pi
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return _FULL if func == "tan" else (-1.0, 1.0)
+    if func == "tan":
+        if hi - lo >= math.pi or _hits(lo, hi, math.pi / 2, math.pi):
+            return _FULL
+        return _outward(math.tan(lo), math.tan(hi))
+    if hi - lo >= tau:
+        return (-1.0, 1.0)
+    f = math.sin if func == "sin" else math.cos
+    peak = math.pi / 2 if func == "sin" else 0.0
+    ends = (f(lo), f(hi))
+    low, high = _outward(min(ends), max(ends))
+    return (-1.0 if _hits(lo, hi, peak + math.pi, tau) else max(low, -1.0),
+            1.0 if _hits(lo, hi, peak, tau) else min(high, 1.0))
 
 
 def _safe(v: float) -> float:
@@ -369,6 +427,6 @@ def _call(func: str, args: list[Interval]) -> Interval:
     if func == "log":
         return (_safe(math.log(lo)) if lo > 0 else -math.inf,
                 math.log(hi) if hi > 0 else -math.inf)
-    if func in ("sin", "cos"):
-        return (-1.0, 1.0)
+    if func in ("sin", "cos", "tan"):
+        return _periodic(func, lo, hi)
     return _FULL
