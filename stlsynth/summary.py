@@ -44,8 +44,8 @@ def spec_summary(spec: Spec) -> dict:
     ceiling_set_by (the sub-formula that sets it), regions, init
     ([{text, short, kind, names, lo/hi or center/radius}]),
     params, fixed_params, default_params (plugin parameters the spec leaves at their
-    nominal value), reward, weights, cbf_layout ([{name, size, description}]), n_beta,
-    n_cbf_params.
+    nominal value), reward, weights, required_rho (the spec's ``require rho``, or None),
+    cbf_layout ([{name, size, description}]), n_beta, n_cbf_params.
     """
     from stlsynth.semantics.layout import cbf_layout
     from stlsynth.spec import nnf
@@ -89,6 +89,7 @@ def spec_summary(spec: Spec) -> dict:
         "default_params": defaults,
         "reward": reward,
         "weights": spec.weights,
+        "required_rho": spec.rho,
         "cbf_layout": layout,
         "n_beta": sum(e["size"] for e in layout if e["name"].startswith("beta")),
         "n_cbf_params": sum(e["size"] for e in layout),

@@ -77,7 +77,7 @@ def test_train_refuses_its_spec_as_an_output_before_any_work(tmp_path, flag):
     spec_path = tmp_path / ("u.jsonl" if flag == "--log" else "u.stl")
     spec_path.write_text(UNI.read_text())
     before = spec_path.read_bytes()
-    res = run("train", spec_path, "--iters", 1, "--no-compile", flag, spec_path)
+    res = run("train", spec_path, "--rho", 0.3, "--iters", 1, "--no-compile", flag, spec_path)
     assert res.exit_code == 2, res.output
     assert "input of this command" in res.output
     assert spec_path.read_bytes() == before

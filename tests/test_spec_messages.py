@@ -92,8 +92,8 @@ reward x ≥ 1
 def test_every_grammar_fault_is_reported_once_in_order():
     assert syntax_errors(BROKEN) == (
         't.stl:3:18: syntax error: unexpected "y"; expected "," or a new declaration '
-        "(dynamics, signals, horizon, const, init, param, region, reward, weights, formula, "
-        "spec).\n"
+        "(dynamics, signals, horizon, const, init, param, region, reward, weights, require, "
+        "formula, spec).\n"
         "    init x in [0, 1] y in [0, 1], theta = 0\n"
         "                     ^\n"
         't.stl:5:1: syntax error: the declaration above line 5 is unfinished, so "spec" here '

@@ -411,7 +411,7 @@ runner = CliRunner()
     (["--log", "x.txt"], ".jsonl or .csv"),
 ])
 def test_cli_errors_exit_2(args, match, tmp_path):
-    res = runner.invoke(app, ["train", SPEC, "--iters", "2", "--no-compile",
+    res = runner.invoke(app, ["train", SPEC, "--rho", "0.3", "--iters", "2", "--no-compile",
                               "--out", str(tmp_path / "m.pt"), *args])
     assert res.exit_code == 2, res.output
     assert match in res.output
@@ -431,7 +431,7 @@ def test_unwritable_output_paths_are_refused_before_training(flag, what, tmp_pat
 
     monkeypatch.setattr(train_mod._Trainer, "run", no_training)
     name = "l.jsonl" if flag == "--log" else "m.pt"
-    res = runner.invoke(app, ["train", SPEC, "--iters", "2", "--no-compile",
+    res = runner.invoke(app, ["train", SPEC, "--rho", "0.3", "--iters", "2", "--no-compile",
                               flag, str(tmp_path / "missing" / name)])
     assert res.exit_code == 2, res.output
     assert f"Cannot write {what}" in res.output and "does not exist" in res.output
@@ -444,7 +444,8 @@ def test_cli_missing_spec_exits_2(tmp_path):
 
 def test_cli_json_summary(tmp_path):
     out = tmp_path / "m.pt"
-    res = runner.invoke(app, ["train", SPEC, "--iters", "5", "--batch", "8", "--beta", "0.8",
+    res = runner.invoke(app, ["train", SPEC, "--rho", "0.3", "--iters", "5", "--batch", "8",
+                              "--beta", "0.8",
                               "--validation-samples", "50", "--certify-samples", "100",
                               "--out", str(out), "--json",
                               "--plot", str(tmp_path / "figs")])
@@ -459,7 +460,8 @@ def test_cli_json_summary(tmp_path):
 
 def test_cli_accepts_primal_dual(tmp_path):
     out = tmp_path / "m.pt"
-    res = runner.invoke(app, ["train", SPEC, "--iters", "4", "--batch", "8", "--no-compile",
+    res = runner.invoke(app, ["train", SPEC, "--rho", "0.3", "--iters", "4", "--batch", "8",
+                              "--no-compile",
                               "--validation-samples", "50", "--out", str(out), "--json",
                               "--method", "primal-dual", "--multiplier", "4",
                               "--dual-lr", "0.5", "--multiplier-max", "50"])

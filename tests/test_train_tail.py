@@ -459,7 +459,7 @@ def test_a_spec_the_controller_cannot_influence_is_refused(spec, formula):
 def test_bad_training_inputs_exit_2_before_anything_is_written(tmp_path, args, match):
     out = tmp_path / "m.pt"
     out.write_bytes(b"keep me")
-    res = runner.invoke(app, ["train", SPEC, "--out", str(out), "--log",
+    res = runner.invoke(app, ["train", SPEC, "--rho", "0.3", "--out", str(out), "--log",
                               str(tmp_path / "l.jsonl"), *args])
     assert res.exit_code == 2, res.output
     assert match in " ".join(res.output.split()), res.output

@@ -96,6 +96,10 @@ def _check_table(s: dict) -> Table:
     table.add_row("robustness", "unbounded above" if top is None else
                   f"at most {top:.4g} on any trajectory (set by {s['ceiling_set_by']}); "
                   "a --rho above it can never be met")
+    if (rho := s.get("required_rho")) is not None:
+        table.add_row("requirement", f"P(robustness >= {rho:g}) >= beta (require rho; --rho "
+                                     "overrides)" + ("; above the ceiling: can never be met"
+                                                     if top is not None and rho > top else ""))
     table.add_row("weights", f"{s['weights']}: {WEIGHT_FORMS[s['weights']].formula}")
     table.add_row("CBF parameters", f"{s['n_cbf_params']} ({s['n_beta']} beta weights)")
     return table

@@ -95,9 +95,11 @@ def _train(
             opts[name] = value
         spec = load_spec(spec_path)
         if resume is None:  # bad options are refused before the progress bar appears
+            from stlsynth.spec.requirement import required_rho
             from stlsynth.train import make_options
 
             make_options(spec, preset, **opts)
+            opts["rho"] = required_rho(spec, opts.get("rho"))  # --rho, else "require rho"
         if out is None:
             tag = f"_rho{opts.get('rho', TrainOptions.rho):g}" if resume is None else "_resumed"
             out = Path(f"{spec_path.stem}{tag}.pt")

@@ -336,6 +336,16 @@ class WeightsDecl:
 
 
 @dataclass(frozen=True, slots=True)
+class RequireDecl:
+    """``require rho R``: the requirement's margin, ``P(robustness >= R) >= beta`` (``what``
+    is checked by the checker: ``rho`` is the one quantity a spec may require)."""
+
+    what: str
+    value: Expr
+    pos: SourcePos | None = field(**_POS)
+
+
+@dataclass(frozen=True, slots=True)
 class FormulaDecl:
     """``formula NAME = phi``: a named sub-formula that later lines may reuse."""
 
@@ -353,7 +363,7 @@ class SpecDecl:
 
 
 Decl = (DynamicsDecl | SignalsDecl | HorizonDecl | ConstDecl | InitBox | InitBall | ParamDecl
-        | RegionDecl | RewardDecl | WeightsDecl | FormulaDecl | SpecDecl)
+        | RegionDecl | RewardDecl | WeightsDecl | RequireDecl | FormulaDecl | SpecDecl)
 
 
 @dataclass(frozen=True, slots=True)

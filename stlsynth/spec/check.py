@@ -34,7 +34,8 @@ from stlsynth.spec.parser import MAX_DEPTH, TOO_DEEP
 RESERVED = frozenset({"F", "G", "U", "in", "true", "false"})
 
 _SINGLE = {ast.DynamicsDecl: "dynamics", ast.SignalsDecl: "signals", ast.HorizonDecl: "horizon",
-           ast.RewardDecl: "reward", ast.WeightsDecl: "weights", ast.SpecDecl: "spec"}
+           ast.RewardDecl: "reward", ast.WeightsDecl: "weights", ast.SpecDecl: "spec",
+           ast.RequireDecl: "require"}
 
 
 def needed_steps(formula: ast.Formula) -> int:
@@ -437,6 +438,7 @@ class _Checker:
         param_seen: dict[str, SourcePos | None] = {}
         reward = None
         weights = DEFAULT_WEIGHTS
+        rho = None
         formula = None
         first_init_pos = None
         for d in decls:
@@ -468,6 +470,8 @@ class _Checker:
                         self.err(d.pos, fault)
                     else:
                         weights = d.form
+                case ast.RequireDecl() if d is first.get(ast.RequireDecl):
+                    rho = self._require(d)
                 case ast.FormulaDecl():
                     if self.check_name_free(d.name, d.pos, "formula"):
                         self.current_formula = d.name
@@ -509,7 +513,7 @@ class _Checker:
             consts=MappingProxyType(dict(self.consts)),
             regions=MappingProxyType(dict(self.regions)), init=tuple(init),
             params=tuple(params), fixed_params=MappingProxyType(fixed), reward=reward,
-            weights=weights, formulas=MappingProxyType(dict(self.formulas)))
+            weights=weights, formulas=MappingProxyType(dict(self.formulas)), rho=rho)
 
     def _shallow(self, decl: ast.Decl, formula: ast.Formula | None) -> ast.Formula | None:
         """``formula`` (named formulas inlined) if it nests at most MAX_DEPTH levels and
@@ -703,6 +707,15 @@ class _Checker:
             self.check_expr(d.outside)
         self.regions[d.name] = Region(d.name, d.inside, d.outside)
         self.region_pos[d.name] = d.pos
+
+    def _require(self, d: ast.RequireDecl) -> float | None:
+        """The margin of ``require rho R`` (a constant expression), or None if faulty."""
+        if d.what != "rho":
+            self.err(d.pos, f'A spec may require "rho" only, not "{d.what}": write "require '
+                            'rho R" for P(robustness >= R) >= beta (beta is an option of '
+                            '"train", e.g. --beta 0.99).')
+            return None
+        return self.value(d.value)
 
     def _reward(self, d: ast.RewardDecl, horizon: int):
         self.check_expr(d.expr)

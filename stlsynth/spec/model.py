@@ -129,6 +129,9 @@ class Spec:
         weights: the smooth semantics' weight form, a name of :data:`WEIGHT_FORMS`.
         formulas: the named formulas (``formula NAME = ...``), by name, references inlined
             (``formula`` contains their bodies; plots use the names as labels).
+        rho: the margin the spec requires (``require rho R``), or None: the requirement
+            ``P(robustness >= rho) >= beta`` is then the caller's to state
+            (:func:`stlsynth.spec.requirement.required_rho`).
     """
 
     source: str
@@ -146,6 +149,7 @@ class Spec:
     reward: Reward | None = None
     weights: WeightForm = DEFAULT_WEIGHTS
     formulas: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
+    rho: float | None = None
 
     @property
     def state_index(self) -> dict[str, int]:

@@ -189,6 +189,11 @@ class _ToAst(Transformer):
     def weights(self, meta, children):
         return ast.WeightsDecl(str(children[0]), pos=_meta_pos(meta))
 
+    def require(self, meta, children):
+        what, value = children
+        return ast.RequireDecl(str(what), self.expr(value, "A required value"),
+                               pos=_meta_pos(meta))
+
     def formula_decl(self, meta, children):
         name, body = children
         return ast.FormulaDecl(str(name), self.formula(body, "A named formula"),

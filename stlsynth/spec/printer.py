@@ -134,6 +134,8 @@ def format_decl(decl: ast.Decl) -> str:
             return text
         case ast.WeightsDecl(form=form):
             return f"weights {form}"
+        case ast.RequireDecl(what=what, value=value):
+            return f"require {what} {format_expr(value)}"
         case ast.FormulaDecl(name=name, formula=formula):
             return f"formula {name} = {format_formula(formula)}"
         case ast.SpecDecl(formula=formula):
