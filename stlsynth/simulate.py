@@ -35,6 +35,7 @@ class SimulationResult:
     """Closed-loop trajectories and their scores.
 
     Attributes:
+        spec, dynamics: what was simulated: the checked spec and the plugin instance.
         trajectories: ``[N, H+1, n]`` float array, columns ``spec.states``.
         robustness: ``[N]`` exact robustness at step 0.
         performance: ``[N]`` discounted reward over the spec's window (None without reward).
