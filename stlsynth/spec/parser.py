@@ -478,7 +478,7 @@ def _grammar_faults(text: str, exc: UnexpectedInput, start: str) -> list[Diagnos
         if at is None:
             break
         resumed = at
-        seen = re.sub(r"[^\n]", " ", text[:at]) + text[at:]
+        seen = re.sub(r"[^\n]+", lambda m: " " * len(m.group()), text[:at]) + text[at:]
         try:
             _lark().parse(seen, start=start)
             break
