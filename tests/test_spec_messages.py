@@ -151,3 +151,11 @@ def test_a_bad_reward_window_bound_is_reported_alone():
         't.stl:5:1: Unknown constant "T" in an interval bound. Interval bounds are whole '
         "numbers of steps: an integer literal or a constant declared above that holds one "
         "(declared constants: none)."]
+
+
+def test_lowering_a_parsed_formula_with_a_named_bound_asks_for_a_checked_spec():
+    from stlsynth.errors import UsageError
+    from stlsynth.spec import nnf
+
+    with pytest.raises(UsageError, match='The interval bound "H" names a constant'):
+        nnf.resolve(parse_formula("x > 0 U[0, H] x > 1"), states=["x"], consts={"H": 3})

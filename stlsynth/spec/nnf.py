@@ -230,6 +230,13 @@ class _Normaliser:
             if neg:  # !(l -> r) = l & !r
                 return make_and((self.run(f.left, False), self.run(f.right, True)), label)
             return make_or((self.run(f.left, True), self.run(f.right, False)), label)
+        if isinstance(f, ast.Eventually | ast.Always | ast.Until):
+            for bound in (f.a, f.b):
+                if isinstance(bound, str):  # a constant's name, as parsed
+                    raise UsageError(
+                        f'The interval bound "{bound}" names a constant. Lower a checked '
+                        "spec (stlsynth.spec.load_spec / check_spec put in its value), or "
+                        "write the number.")
         if isinstance(f, ast.Eventually | ast.Always):
             arg = self.run(f.arg, neg)
             if isinstance(f, ast.Always) != neg:
