@@ -18,7 +18,8 @@ from stlsynth.cli.app import app
 from stlsynth.errors import UsageError
 from stlsynth.spec import ceiling as ceil_mod
 from stlsynth.spec import load_spec, nnf
-from stlsynth.spec.ceiling import ceiling_and_source, robustness_ceiling
+from stlsynth.spec import spec_from_text as load_spec_text
+from stlsynth.spec.ceiling import ceiling_and_source, check_reachable, robustness_ceiling
 from stlsynth.spec.parser import parse_formula
 from stlsynth.train.options import make_options
 from stlsynth.train.problem import Problem
@@ -188,6 +189,20 @@ def test_function_ranges_hold_and_are_reached_on_a_grid(func, lo, width):
     if math.isfinite(got[1]):                 # no pole inside: the grid comes near both ends
         slack = 1e-6 * (1 + abs(got[1]))
         assert ys.max() >= got[1] - max(slack, 1e-3 * width * (1 + abs(got[1])))
+
+
+def test_an_unreachable_periodic_rho_gets_no_squared_units_hint():
+    spec = load_spec_text("""dynamics pendulum
+horizon 20
+init theta in [-0.1, 0.1], omega = 0
+region up = cos(theta) - cos(0.3)
+reward -omega^2
+spec G[0,20] in(up)
+""")
+    with pytest.raises(UsageError) as info:
+        check_reachable(spec, 1.0)
+    msg = str(info.value)
+    assert "never be met" in msg and "0.04466" in msg and "squared" not in msg
 
 
 def test_constant_parts_fold_and_a_fault_leaves_them_unbounded():

@@ -130,7 +130,9 @@ def test_kind_faults_wait_for_the_grammar_faults():
     # "F[1.5, 2]" is a kind fault; the grammar fault on line 2 is reported alone
     errs = syntax_errors("spec F[1.5, 2] x > 0\nhorizon x\n").splitlines()
     assert [e for e in errs if e.startswith("t.stl:")] == [
-        't.stl:2:9: syntax error: unexpected "x"; expected a number.']
+        't.stl:2:9: syntax error: unexpected "x"; expected a number. Write the number '
+        "itself: a constant cannot stand here (interval bounds may name constants; the "
+        "horizon may not)."]
 
 
 def test_at_most_max_syntax_errors_are_reported():
@@ -138,6 +140,12 @@ def test_at_most_max_syntax_errors_are_reported():
     errs = [e for e in syntax_errors(text).splitlines() if e.startswith("t.stl:")]
     assert len(errs) == MAX_SYNTAX_ERRORS
     assert errs[-1].startswith(f"t.stl:{MAX_SYNTAX_ERRORS}:9: ")
+
+
+def test_a_name_as_the_horizon_says_only_bounds_take_constants():
+    assert syntax_errors("const H = 3\nhorizon H\n").splitlines()[0].endswith(
+        "a constant cannot stand here (interval bounds may name constants; the horizon may "
+        "not).")
 
 
 def test_a_lone_formula_reports_its_first_fault():

@@ -156,7 +156,9 @@ def test_positions_on_nodes():
 
 def test_error_expected_number():
     assert syntax_error("horizon x") == (
-        't.stl:1:9: syntax error: unexpected "x"; expected a number.\n'
+        't.stl:1:9: syntax error: unexpected "x"; expected a number. Write the number '
+        "itself: a constant cannot stand here (interval bounds may name constants; the "
+        "horizon may not).\n"
         "    horizon x\n"
         "            ^")
 

@@ -87,7 +87,7 @@ def check_reachable(spec: Spec, rho: float) -> None:
     # in real arithmetic; a float evaluation may exceed it by rounding, hence the slack
     if rho <= top + 1e-9 * (1.0 + abs(top)) or top == -math.inf:  # -inf: `false`, refused
         return                                                   # as such by training
-    units = ("" if not isinstance(where, nnf.Atom) or piecewise(
+    units = ("" if not isinstance(where, nnf.Atom) or not _has_power(where.expr) or piecewise(
         where.expr, problem.states, problem.consts) is not None else
              " A margin is in the predicate's own units: a squared distance `d^2 <= r^2` "
              "reaches at most r^2, while `sqrt(d^2) <= r` measures it in the states' units.")
@@ -95,6 +95,17 @@ def check_reachable(spec: Spec, rho: float) -> None:
         f"{arg('rho')} {rho:g} can never be met: no trajectory has robustness above "
         f"{top:.4g} for this formula, whatever the controller and the dynamics (the bound "
         f"is set by `{where.label}`). Choose {arg('rho')} at most {top:.4g}.{units}")
+
+
+def _has_power(e: ast.Expr) -> bool:
+    """Whether ``e`` raises something to a power (where a squared-units hint applies)."""
+    if isinstance(e, ast.BinOp):
+        return e.op == "^" or _has_power(e.left) or _has_power(e.right)
+    if isinstance(e, ast.Neg):
+        return _has_power(e.arg)
+    if isinstance(e, ast.Call):
+        return any(map(_has_power, e.args))
+    return False
 
 
 class _Ceiling:

@@ -411,6 +411,10 @@ def _syntax_message(exc: UnexpectedInput, text: str) -> tuple[SourcePos, str]:
     start = getattr(getattr(exc, "token", None), "start_pos", None)
     if value in ("&", "|") and isinstance(start, int) and start > 0 and text[start - 1] == value:
         hint = f'Write a single "{value}".'
+    if (hint is None and set(getattr(exc, "expected", ())) == {"NUMBER"}
+            and re.fullmatch(r"[A-Za-z_]\w*", value)):
+        hint = ("Write the number itself: a constant cannot stand here (interval bounds "
+                "may name constants; the horizon may not).")
     if hint is None and value.startswith("-") and "NUMBER" in getattr(exc, "expected", ()):
         hint = "Step counts (horizon, interval bounds) are whole numbers, never negative."
     if hint is None and value and not value.isascii():
