@@ -420,8 +420,8 @@ def test_cli_interrupt_exits_130_with_the_model_written(tmp_path, monkeypatch):
 
     monkeypatch.setattr(L._Trainer, "_validate_small", interrupting)
     out = tmp_path / "m.pt"
-    res = runner.invoke(app, ["train", SPEC, "--iters", "100", "--batch", "20", "--beta",
-                              "0.8", "--val-every", "2", "--restarts", "1",
+    res = runner.invoke(app, ["train", SPEC, "--rho", "0.3", "--iters", "100", "--batch",
+                              "20", "--beta", "0.8", "--val-every", "2", "--restarts", "1",
                               "--validation-samples", "50", "--certify-samples", "300",
                               "--out", str(out), "--json"])
     assert res.exit_code == 130, res.output
@@ -434,7 +434,7 @@ def test_a_failed_run_leaves_an_existing_log_alone(tmp_path):
     bad = tmp_path / "const.stl"
     bad.write_text(open(SPEC).read().replace(
         "spec (F[1,10] in(E1) | F[1,10] in(E2)) & G[1,20] !in(E3)", "spec x > 0"))
-    res = runner.invoke(app, ["train", str(bad), "--log", str(log), "--out",
+    res = runner.invoke(app, ["train", str(bad), "--rho", "0.3", "--log", str(log), "--out",
                               str(tmp_path / "m.pt")])
     assert res.exit_code == 2
     assert log.read_text() == "precious\n"
