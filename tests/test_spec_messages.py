@@ -7,7 +7,7 @@ import pytest
 
 from stlsynth.errors import SpecError, SpecSyntaxError
 from stlsynth.spec import ast, format_spec, parse_formula, parse_spec, spec_from_text
-from stlsynth.spec.parser import MAX_SYNTAX_ERRORS
+from stlsynth.spec.parser import MAX_SYNTAX_ERRORS, decl_keywords
 
 HEAD = ("dynamics unicycle\nhorizon 30\ninit x in [0, 1], y in [0, 1], theta = 0\n"
         "region goal = 1 - (x-5)^2 - (y-5)^2\n")
@@ -92,8 +92,7 @@ reward x ≥ 1
 def test_every_grammar_fault_is_reported_once_in_order():
     assert syntax_errors(BROKEN) == (
         't.stl:3:18: syntax error: unexpected "y"; expected "," or a new declaration '
-        "(dynamics, signals, horizon, const, init, param, region, reward, weights, require, "
-        "formula, spec).\n"
+        f"({', '.join(decl_keywords())}).\n"
         "    init x in [0, 1] y in [0, 1], theta = 0\n"
         "                     ^\n"
         't.stl:5:1: syntax error: the declaration above line 5 is unfinished, so "spec" here '
@@ -133,6 +132,13 @@ def test_kind_faults_wait_for_the_grammar_faults():
         't.stl:2:9: syntax error: unexpected "x"; expected a number. Write the number '
         "itself: a constant cannot stand here (interval bounds may name constants; the "
         "horizon may not)."]
+
+
+def test_the_declaration_keywords_come_from_the_grammar():
+    words = decl_keywords()
+    assert words[:3] == ("dynamics", "signals", "horizon") and "require" in words
+    assert {"spec", "formula", "weights", "reward", "region", "param", "init", "const"} <= set(
+        words)
 
 
 def test_at_most_max_syntax_errors_are_reported():
