@@ -10,7 +10,7 @@
    validation set (the statistic keep-best uses).
 2. The previous default's step (``primal-dual`` on per-sample gradients: parameters expanded
    to ``[2N, P]``, batch 60, then averaged), rebuilt from the same pieces
-   (:func:`stlsynth.train.step.per_sample_grads`, the same Adam), timed eagerly (and with
+   (:func:`stlsynth.train.method.per_sample_grads`, the same Adam), timed eagerly (and with
    ``torch.compile`` under ``--compile-baseline``, compile time reported apart).
 
 Ratios are per iteration and per scenario-gradient (one scenario's gradient costs the
@@ -28,7 +28,7 @@ import torch
 
 from stlsynth.spec import load_spec
 from stlsynth.train import Problem, _Trainer, make_options, train
-from stlsynth.train.step import adam, per_sample_grads, statistic
+from stlsynth.train.method import adam, per_sample_grads, statistic
 
 
 def previous_default_step(prob: Problem):

@@ -109,11 +109,15 @@ def _record(result) -> dict:
 
 
 def run_one(name: str, resume_at: int | None = None) -> dict:
+    from dataclasses import fields
+
     from stlsynth.spec import load_spec
-    from stlsynth.train import train
+    from stlsynth.train import TrainOptions, train
 
     path, opts = RUNS[name]
     opts = dict(_SMALL, **opts)
+    if "early_stop" in {f.name for f in fields(TrainOptions)}:
+        opts["early_stop"] = 0  # the replay is of the runs before the early stop existed
     spec = load_spec(path)
     t0 = time.perf_counter()
     if resume_at is None:

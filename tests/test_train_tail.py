@@ -266,7 +266,7 @@ def test_a_planned_candidate_warms_up_and_drops_the_performance_term(spec):
 def test_the_compiled_step_cache_tells_seeds_apart(spec):
     """A compiled step holds its problem (input normalisation, the tail step's scales),
     which depend on the seed: another seed in the same process must not reuse it."""
-    from stlsynth.train.step import step_key
+    from stlsynth.train.method import step_key
 
     a, b, a2 = (Problem(spec, make_options(spec, **{**FAST, "seed": s})) for s in (0, 1, 0))
     assert not torch.equal(a.in_shift, b.in_shift) or a.scales() != b.scales()

@@ -22,14 +22,16 @@ from typing import Any
 # (which the CLI reads to build its flags) must not pull in torch.
 _NAMES: dict[str, str] = {
     **dict.fromkeys(("TrainLog",), "log"),
-    **dict.fromkeys(("TrainResult", "_Trainer", "train"), "loop"),
+    **dict.fromkeys(("TrainResult", "train"), "loop"),
     **dict.fromkeys(("BRANCHES", "DECIDE", "DEFAULT_MULTIPLIER", "FINAL_VALIDATION_SEED",
                      "GRADS", "METHODS", "PAPER_PRESETS", "PRESETS", "TrainOptions",
                      "check_options", "initial_multiplier", "make_options", "plain_options"),
                     "options"),
     **dict.fromkeys(("reduce_grads", "switching_rule"), "paper"),
-    **dict.fromkeys(("FlatLayout", "Problem", "validate", "certify"), "problem"),
-    **dict.fromkeys(("StepOut", "compiled_step", "make_step"), "step"),
+    **dict.fromkeys(("Problem",), "problem"),
+    **dict.fromkeys(("FlatLayout",), "layout"),
+    **dict.fromkeys(("validate", "quick_validate", "certify_result"), "certify"),
+    **dict.fromkeys(("REGISTRY", "StepOut", "compiled_step", "make_step"), "method"),
 }
 
 __all__ = sorted(_NAMES)

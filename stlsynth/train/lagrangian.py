@@ -7,8 +7,8 @@ from collections.abc import Callable
 
 import torch
 
+from stlsynth.train.method import StepOut, adam, all_finite
 from stlsynth.train.problem import Problem
-from stlsynth.train.step import StepOut, adam, all_finite
 
 
 def lagrangian_update(prob: Problem, theta, phi, m2, v2, w, t, x0, p):
@@ -31,7 +31,7 @@ def lagrangian_update(prob: Problem, theta, phi, m2, v2, w, t, x0, p):
 
 
 def build(prob: Problem) -> Callable[..., StepOut]:
-    """The Lagrangian step (see :mod:`stlsynth.train.step` for the signature)."""
+    """The Lagrangian step (see :mod:`stlsynth.train.method` for the signature)."""
     rho = prob.opts.rho
 
     def step(theta, phi, m1, v1, m2, v2, w, t, x0, p, xd, pd) -> StepOut:

@@ -184,6 +184,8 @@ class TrainOptions:
     plan_milp: str = "best"
     cbf_every_step: bool = True
     val_every: int = 100
+    early_stop: int = 5
+    early_stop_tol: float = 1e-3
     val_samples: int = 2000
     normalize: bool = True
     normalize_cap: float = 2.0

@@ -8,9 +8,9 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from stlsynth.train.method import J_at, StepOut, adam, all_finite, per_sample_grads, statistic
 from stlsynth.train.options import BRANCHES  # noqa: F401  (the branch names, in order)
 from stlsynth.train.problem import Problem
-from stlsynth.train.step import J_at, StepOut, adam, all_finite, per_sample_grads, statistic
 
 
 def reduce_grads(G: Tensor, how: str, mask: Tensor) -> Tensor:
@@ -35,7 +35,7 @@ def switching_rule(j_now: Tensor, j_after_perf: Tensor, rho: float) -> Tensor:
 
 
 def build(prob: Problem) -> Callable[..., StepOut]:
-    """The paper's step (see :mod:`stlsynth.train.step` for the signature)."""
+    """The paper's step (see :mod:`stlsynth.train.method` for the signature)."""
     o = prob.opts
     P = prob.theta_layout.size
     b1, b2 = o.betas

@@ -9,12 +9,12 @@ from collections.abc import Callable
 import torch
 
 from stlsynth.train.lagrangian import lagrangian_update
+from stlsynth.train.method import J_at, StepOut, statistic
 from stlsynth.train.problem import Problem
-from stlsynth.train.step import J_at, StepOut, statistic
 
 
 def build(prob: Problem) -> Callable[..., StepOut]:
-    """The primal-dual step (see :mod:`stlsynth.train.step` for the signature)."""
+    """The primal-dual step (see :mod:`stlsynth.train.method` for the signature)."""
     o = prob.opts
     rho = o.rho
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
@@ -15,49 +14,19 @@ from torch import Tensor
 from stlsynth.controller import Controller
 from stlsynth.dynamics.registry import make as make_dynamics
 from stlsynth.errors import UsageError, arg
-from stlsynth.rollout import CHUNK, resolve_device, rollout
+from stlsynth.rollout import resolve_device, rollout
 from stlsynth.sampling import sample_batch, sample_scenarios
-from stlsynth.semantics import satisfied
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.semantics.reward import performance
 from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.spec import nnf
-from stlsynth.spec.ceiling import check_reachable, robustness_ceiling
+from stlsynth.spec.ceiling import check_reachable
 from stlsynth.spec.model import Spec
+from stlsynth.train.layout import FlatLayout
 from stlsynth.train.options import TrainOptions
 
 #: Seed offset of the scenarios that set the tail method's scales.
 _SCALE_SEED_OFFSET = 3_571
-
-
-@dataclass(frozen=True)
-class FlatLayout:
-    """Names, shapes and offsets of parameters packed into one flat vector."""
-
-    names: tuple[str, ...]
-    shapes: tuple[tuple[int, ...], ...]
-    offsets: tuple[int, ...]
-    size: int
-
-    @classmethod
-    def of(cls, named: Mapping[str, Tensor]) -> FlatLayout:
-        names, shapes, offsets, off = [], [], [], 0
-        for name, p in named.items():
-            names.append(name)
-            shapes.append(tuple(p.shape))
-            offsets.append(off)
-            off += p.numel()
-        return cls(tuple(names), tuple(shapes), tuple(offsets), off)
-
-    def flatten(self, named: Mapping[str, Tensor]) -> Tensor:
-        """``{name: tensor}`` -> ``[size]``."""
-        return torch.cat([named[n].detach().reshape(-1) for n in self.names])
-
-    def views(self, flat: Tensor) -> dict[str, Tensor]:
-        """``[*lead, size]`` -> ``{name: [*lead, *shape]}`` (views)."""
-        lead = flat.shape[:-1]
-        return {n: flat[..., o:o + math.prod(s)].reshape((*lead, *s))
-                for n, s, o in zip(self.names, self.shapes, self.offsets, strict=True)}
 
 
 # --------------------------------------------------------------------------- the problem
@@ -94,6 +63,11 @@ class _Explorer:
         return (4.0 * raw - 2.0).to(x)
 
 
+def _no_reward(traj: Tensor) -> Tensor:
+    """The performance of a spec without a reward: 0 for each trajectory ``[..., T+1, n]``."""
+    return traj.new_zeros(traj.shape[:-2])
+
+
 def _k_init(o: TrainOptions) -> dict:
     """``{"k_init": ...}`` when the options set it (else the semantics' default applies)."""
     return {} if o.k_init is None else {"k_init": float(o.k_init)}
@@ -106,10 +80,6 @@ class Problem:
         if spec.dynamics is None:
             raise UsageError("The spec has no dynamics line (it is a monitoring spec), so "
                              "there is nothing to train. Add e.g. `dynamics unicycle`.")
-        if spec.reward is None:
-            raise UsageError("The spec declares no reward, so training has no performance "
-                             "objective. Add e.g. `reward 10*exp(-(x^2+y^2)) discount 0.9 "
-                             "over [1, 20]`.")
         check_reachable(spec, opts.rho)
         base_dir = Path(spec.filename).parent if spec.filename else None
         self.spec, self.opts = spec, opts
@@ -133,7 +103,8 @@ class Problem:
         self.cbf = SmoothCBF(spec, lam_init=opts.lam_init, beta_init=opts.beta_init,
                              **_k_init(opts),
                              generator=gen, **self.cbf_config).to(self.device, self.dtype)
-        self.perf_fn = performance(spec)
+        # No reward line: pure satisfaction, the performance is 0 (the constraint alone).
+        self.perf_fn = performance(spec) if spec.reward is not None else _no_reward
         self.rob_fn = exact_robustness(spec)
         self.theta_layout = FlatLayout.of(dict(self.controller.named_parameters()))
         self.phi_layout = FlatLayout.of(dict(self.cbf.named_parameters()))
@@ -159,10 +130,14 @@ class Problem:
         theta, phi = self.initial_flat(0)
         with torch.enable_grad():
             th = theta.clone().requires_grad_(True)
-            J = self.evaluate(self.plain(th), phi, x0, p)[1]
+            perf, J, _ = self.evaluate(self.plain(th), phi, x0, p)
             g = (torch.autograd.grad(J.sum(), th, allow_unused=True)[0] if J.requires_grad
                  else None)
             used = g is not None and bool((g != 0).any())
+        #: the reward does not depend on the trajectory (``reward 0``, or none): the early
+        #: stop ends training at the first feasible validation (:mod:`~stlsynth.train.
+        #: early_stop`)
+        self.constant_reward = not perf.requires_grad
         if not used:
             raise UsageError("The spec does not depend on the controller: its robustness is "
                              "the same whatever the controller does (e.g. `spec true`, "
@@ -316,7 +291,6 @@ class Problem:
         """Per state, the hull ``lo, hi [n]`` (float64) of the spec's thresholds along it
         (:func:`stlsynth.spec.affine.thresholds`: ``x >= 4`` gives 4) and of the initial
         states ``x0 [N, n]``; NaN for a state no predicate thresholds alone."""
-        from stlsynth.spec import nnf
         from stlsynth.spec.affine import thresholds
 
         lo = torch.full((x0.shape[-1],), math.nan, dtype=torch.float64)
@@ -347,6 +321,9 @@ class Problem:
                 perf, J, _ = self.evaluate(self.plain(th), ph, x0, p)
                 norms = []
                 for v in (perf, J):
+                    if not v.requires_grad:  # a constant reward: no gradient, the floor
+                        norms.append(0.0)
+                        continue
                     g = torch.autograd.grad(v.mean(), (th, ph), allow_unused=True,
                                             retain_graph=True, materialize_grads=True)
                     norms.append(float(torch.cat(g).double().norm()))
@@ -370,62 +347,6 @@ class Problem:
 
 
 
-def validate(prob: Problem, theta: Tensor, phi: Tensor, n: int, seed: int,
-             chunk: int = CHUNK) -> dict[str, float]:
-    """The columns of the paper's Table I on ``n`` seeded scenarios: E[performance]
-    (the spec's reward window), E[J], E[robustness], satisfied fraction, plus low quantiles."""
-    perfs, js, robs = [], [], []
-    with torch.no_grad():
-        for a in range(0, n, chunk):
-            b = min(n, a + chunk)
-            x0, p = sample_scenarios(prob.spec, prob.dynamics, a, b, seed=seed,
-                                     dtype=prob.dtype, device=prob.device)
-            perf, J, traj = prob.evaluate(theta, phi, x0, p)
-            perfs.append(perf)
-            js.append(J)
-            robs.append(prob.rob_fn(traj))
-    if not perfs:
-        return {}
-    perf, J, rob = torch.cat(perfs).double(), torch.cat(js).double(), torch.cat(robs).double()
-    q = prob.opts.quantile
-    return {"samples": n, "seed": seed, "E_performance": perf.mean().item(),
-            "E_J": J.mean().item(), "E_robustness": rob.mean().item(),
-            "satisfied": satisfied(rob).double().mean().item(),
-            f"J_q{q:g}": torch.quantile(J, q).item(),
-            "robustness_q0.05": torch.quantile(rob, 0.05).item(),
-            "robustness_min": rob.min().item()}
-
-
-def feasible_stat(prob: Problem, J: Tensor, rob: Tensor) -> float:
-    """The statistic keep-best and the multi-start compare with ``rho`` on the validation
-    set (``J``, exact ``rob`` ``[n]``): for ``tail`` the robustness that the certification
-    would state on these samples (:func:`certified_bound`), else the decision statistic of
-    J."""
-    o = prob.opts
-    if o.method == "tail":
-        return certified_bound(rob, o.beta, o.confidence)[0]
-    if o.decide == "quantile":
-        return torch.quantile(J.double(), o.quantile).item()
-    return J.double().mean().item()
-
-
-
-
-def certified_bound(rob: Tensor, beta: float, confidence: float) -> tuple[float, int, int]:
-    """``(r, m, n)``: with probability >= ``confidence`` over the draw of the ``n`` samples
-    ``rob [n]``, P(robustness >= r) >= ``beta``, where ``r`` is the m-th smallest robustness
-    and m the risk module's distribution-free rank (:func:`~stlsynth.risk.var_upper_rank`,
-    the VaR upper bound of the losses ``-rob``). ``r = -inf`` (m = 0) when ``n`` is below
-    :func:`~stlsynth.risk.samples_needed`."""
-    from stlsynth.risk import var_upper_rank
-
-    n = int(rob.numel())
-    m = var_upper_rank(n, beta, confidence) or 0
-    if m == 0:
-        return -math.inf, 0, n
-    return float(torch.kthvalue(rob.double().reshape(-1).cpu(), m).values), m, n
-
-
 def check_training_memory(n_states: int, n_controls: int, hidden, horizon: int,
                           o: TrainOptions, device, item_bytes: int) -> None:
     """:class:`UsageError` before anything is allocated when training would need more
@@ -442,87 +363,3 @@ def check_training_memory(n_states: int, n_controls: int, hidden, horizon: int,
     check_memory(need, f"Training a controller with hidden sizes {list(hidden)} on batches "
                  f"of {o.batch}", f"Choose smaller {arg('hidden')} layer sizes (e.g. two layers "
                  f"of 16) or a smaller {arg('batch')}.", device)
-
-
-def certification_samples(o: TrainOptions) -> int:
-    """The certification run's size: ``certify_samples``, or (None) ten times the
-    order-statistic sample size of ``(beta, confidence)`` (:func:`~stlsynth.risk.
-    samples_needed`, the smallest n whose largest loss bounds VaR_beta), at least 10000."""
-    from stlsynth.risk import samples_needed
-
-    if o.certify_samples is not None:
-        return int(o.certify_samples)
-    return max(10_000, 10 * samples_needed(o.beta, o.confidence))
-
-
-def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = True,
-            chunk: int = CHUNK, returned: int | None = None, iterations: int | None = None
-            ) -> dict:
-    """Whether ``P(robustness >= rho) >= beta`` holds, at ``confidence``, on fresh scenarios
-    (seed ``certify_seed``, distinct from training and validation).
-
-    The statement is distribution-free: with n samples and m the risk module's rank
-    (:func:`~stlsynth.risk.var_upper_rank`), the m-th smallest exact robustness ``r`` is,
-    with probability >= confidence, a value that robustness reaches with probability >= beta;
-    the requirement is certified when ``r >= rho``. ``returned``: the iteration of the
-    iterate being certified, named in the statement when none was feasible;
-    ``iterations``: the training's budget, named there (None: ``iters``).
-
-    Returns plain data: ``holds`` (bool), ``bound`` (r), ``rank`` (m), ``samples``, ``seed``,
-    ``rho``, ``beta``, ``confidence``, ``below_rho`` (how many of the n samples have
-    robustness < rho), ``statement`` (one sentence).
-    """
-    o = prob.opts
-    n = certification_samples(o)
-    robs, Js = [], []
-    with torch.no_grad():
-        for a in range(0, n, chunk):
-            b = min(n, a + chunk)
-            x0, p = sample_scenarios(prob.spec, prob.dynamics, a, b, seed=o.certify_seed,
-                                     dtype=prob.dtype, device=prob.device)
-            _, J, traj = prob.evaluate(theta, phi, x0, p)
-            robs.append(prob.rob_fn(traj))
-            Js.append(J)
-    rob = torch.cat(robs).double()
-    r, m, _ = certified_bound(rob, o.beta, o.confidence)
-    holds = bool(math.isfinite(r) and r >= o.rho)
-    req = f"P(robustness >= {o.rho:g}) >= {o.beta:g}"
-    below = int((rob < o.rho).sum())
-    if holds:
-        text = (f"Certified: {req} holds with confidence {o.confidence:g} ({n} fresh "
-                f"scenarios, seed {o.certify_seed}: the smallest robustness but {m - 1} is "
-                f"{r:.4f} >= {o.rho:g}).")
-    else:
-        plans = prob._plans
-        planned = ("" if not plans else f" ({len(plans)} from open-loop plans, the best with "
-                   f"robustness {plans[0].rob:.4f} from the initial set's centre)")
-        iters = o.iters if iterations is None else iterations
-        again = ("" if prob.escalated_eta is None else
-                 f", then {o.restarts} more with every eta started at "
-                 f"{prob.escalated_eta:.3g} (A / ceiling; none of the first met it)")
-        tried = (f"{o.restarts} start(s){planned}{again}, {iters} iterations, method "
-                 f"{o.method}, batch {o.batch}")
-        found = ("" if feasible_found else " No iterate met it on the validation set "
-                 "during training either" + ("." if returned is None else
-                 f"; the controller returned is the best effort there (iteration "
-                 f"{returned}: the best performance among the iterates satisfying the spec "
-                 f"at {o.beta:g} without the margin, else the one closest to it)."))
-        gap = float((rob - torch.cat(Js).double()).mean())
-        etas = prob.etas(phi)
-        loose = ("" if not (gap > o.rho and etas) else
-                 f" The smooth bound J that training raises averages {gap:.3g} below the "
-                 f"exact robustness here, more than rho (eta = {min(etas):.3g}): a larger "
-                 "initial eta tightens it (--lam-init L, or lam_init, gives eta = L^2 + 1; "
-                 "docs/training.md).")
-        top = robustness_ceiling(nnf.resolve(prob.spec))
-        ceiling = ("" if not math.isfinite(top) else f" (No trajectory of this formula can "
-                   f"have robustness above {top:.4g}, whatever the controller.)")
-        text = (f"NOT certified: {req} at confidence {o.confidence:g} needs the robustness "
-                f"of all but {max(m - 1, 0)} of {n} fresh scenarios (seed {o.certify_seed}) to "
-                f"be >= {o.rho:g}; the smallest such value is {r:.4f} ({below} of {n} below "
-                f"{o.rho:g}).{found} Tried: "
-                f"{tried}. A smaller rho or beta, more iterations, a larger batch or larger "
-                f"hidden layers may reach it.{loose}{ceiling}")
-    return {"holds": holds, "bound": r, "rank": m, "samples": n, "seed": o.certify_seed,
-            "rho": o.rho, "beta": o.beta, "confidence": o.confidence, "below_rho": below,
-            "feasible_found": feasible_found, "statement": text}

@@ -52,8 +52,8 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from stlsynth.train.method import StepOut, adam, all_finite
 from stlsynth.train.problem import Problem
-from stlsynth.train.step import StepOut, adam, all_finite
 
 
 def tail_count(n: int, beta: float) -> int:
@@ -79,7 +79,7 @@ def active_mean(J: Tensor, k: int, rho: float) -> Tensor:
 
 
 def build(prob: Problem) -> Callable[..., StepOut]:
-    """The tail-constrained step (see :mod:`stlsynth.train.step` for the signature)."""
+    """The tail-constrained step (see :mod:`stlsynth.train.method` for the signature)."""
     o = prob.opts
     P = prob.theta_layout.size
     k = tail_count(o.batch, o.beta)

@@ -1,5 +1,10 @@
-"""One training iteration: the shared pieces (Adam moments, per-sample gradients, the decision
-statistic), the :class:`StepOut` every method returns, and the ``torch.compile`` wrapper.
+"""What a training method is: the one module the methods import from and the loop looks
+them up in (:data:`REGISTRY`), the :class:`StepOut` every method's step returns, the
+shared pieces of one iteration (Adam moments, per-sample gradients, the decision
+statistic) and the ``torch.compile`` wrapper.
+
+A method is a builder ``build(prob) -> step`` (:class:`Method`), registered by name as
+``"module:function"`` and imported when first used, so this module imports no method.
 
 A step is a pure function of tensors (compilable)::
 
@@ -13,14 +18,16 @@ decision scenarios of ``decide="sample"``.
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from dataclasses import replace
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import torch
 from torch import Tensor
 
-from stlsynth.train.problem import Problem
+if TYPE_CHECKING:
+    from stlsynth.train.problem import Problem
 
 
 class StepOut(NamedTuple):
@@ -102,13 +109,32 @@ def all_finite(*ts: Tensor) -> Tensor:
     return ok
 
 
+class Method(Protocol):
+    """A training method: builds the pure step function of a problem (the signature in
+    this module's docstring), once per problem (and again after an escalation)."""
+
+    def __call__(self, prob: Problem) -> Callable[..., StepOut]: ...
+
+
+#: Method name -> ``"module:builder"`` (:class:`Method`); the names are
+#: :data:`~stlsynth.train.options.METHODS` (which must not import torch).
+REGISTRY: dict[str, str] = {
+    "tail": "stlsynth.train.tail:build",
+    "paper": "stlsynth.train.paper:build",
+    "lagrangian": "stlsynth.train.lagrangian:build",
+    "primal-dual": "stlsynth.train.primal_dual:build",
+}
+
+
+def method(name: str) -> Method:
+    """The builder registered as ``name``."""
+    module, fn = REGISTRY[name].split(":")
+    return getattr(importlib.import_module(module), fn)
+
+
 def make_step(prob: Problem) -> Callable[..., StepOut]:
     """The iteration function of ``prob.opts.method`` (pure: tensors in, tensors out)."""
-    from stlsynth.train import lagrangian, paper, primal_dual, tail
-
-    builders = {"tail": tail.build, "paper": paper.build, "lagrangian": lagrangian.build,
-                "primal-dual": primal_dual.build}
-    return builders[prob.opts.method](prob)
+    return method(prob.opts.method)(prob)
 
 
 _STEP_CACHE: dict[tuple, Callable] = {}
