@@ -34,9 +34,9 @@ import torch
 
 from stlsynth.modelfile import load_model
 from stlsynth.spec import load_spec
+from stlsynth.train.method import make_step
 from stlsynth.train.options import make_options
 from stlsynth.train.problem import Problem
-from stlsynth.train.step import make_step
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The last revision before the operands-first and/or reductions.

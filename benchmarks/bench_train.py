@@ -27,7 +27,8 @@ import time
 import torch
 
 from stlsynth.spec import load_spec
-from stlsynth.train import Problem, _Trainer, make_options, train
+from stlsynth.train import Problem, make_options, train
+from stlsynth.train.ascent import initial_iterate
 from stlsynth.train.method import adam, per_sample_grads, statistic
 
 
@@ -52,7 +53,7 @@ def previous_default_step(prob: Problem):
 def time_baseline(spec, iters: int, compiled: bool) -> tuple[float, float]:
     """``(seconds per iteration, compile seconds)`` of the previous default step."""
     prob = Problem(spec, make_options(spec, method="primal-dual", batch=60, compile=False))
-    tr = _Trainer(prob, None)
+    tr = initial_iterate(prob)
     step = previous_default_step(prob)
     if compiled:
         step = torch.compile(step, dynamic=False)

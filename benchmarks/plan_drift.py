@@ -33,36 +33,42 @@ def drift(problem: str, seed: int, steps: int, every: int, weight: float, warmup
     """``[(step, validated statistic, mean J)]`` of candidate 1 trained from its fit."""
     import torch
 
+    from stlsynth.sampling import sample_scenarios
     from stlsynth.spec import load_spec
     from stlsynth.train import Problem, make_options
-    from stlsynth.train.loop import _Trainer
-    from stlsynth.train.step import compiled_step
+    from stlsynth.train.ascent import Clock, initial_iterate, tail_controls
+    from stlsynth.train.certify import quick_validate
+    from stlsynth.train.method import compiled_step
+    from stlsynth.train.options import _VAL_SEED_OFFSET
 
     path, rho, _ = ALL_PROBLEMS[problem]
     spec = load_spec(path)
     opts = make_options(spec, rho=rho, seed=seed, plan_first_perf_weight=weight,
                         plan_warmup=warmup)
     prob = Problem(spec, opts)
-    tr = _Trainer(prob, None)
+    tr, clock = initial_iterate(prob), Clock()
+    clock.set_budget(opts, 1)
+    val = sample_scenarios(spec, prob.dynamics, 0, opts.val_samples,
+                           seed=opts.seed + _VAL_SEED_OFFSET, dtype=prob.dtype)
     prob._plans = _PLANS.get((problem, seed))
     _PLANS[(problem, seed)] = prob.plans()
     tr.theta, tr.phi = prob.initial_flat(1, plan=True)
     tr.planned, tr.lr_base, tr.t = True, opts.plan_lr_scale, 0
     step, _ = compiled_step(prob)
     out = []
-    v = tr._validate_small()
+    v = quick_validate(prob, val, tr.theta, tr.phi)
     out.append((0, v["val_stat"], v["val_J"]))
     for i in range(1, steps + 1):
         x0, p = prob.draw(opts.batch)
         tr.t += 1
         so = step(tr.theta, tr.phi, tr.m1, tr.v1, tr.m2, tr.v2, tr.w,
                   torch.tensor(float(tr.t), dtype=prob.dtype), x0, p, x0[:1],
-                  {k: q[:1] for k, q in p.items()}, **tr._tail_controls())
+                  {k: q[:1] for k, q in p.items()}, **tail_controls(opts, tr, clock))
         tr.theta, tr.phi, tr.m2, tr.v2, tr.w = so.theta, so.phi, so.m2, so.v2, so.w
         if not tr.perf_on and float(so.stat) >= rho:
             tr.perf_on = True
         if i % every == 0:
-            v = tr._validate_small()
+            v = quick_validate(prob, val, tr.theta, tr.phi)
             out.append((i, v["val_stat"], v["val_J"]))
     return out
 

@@ -19,12 +19,12 @@ from stlsynth.spec import load_spec
 from stlsynth.train import (
     FlatLayout,
     Problem,
-    _Trainer,
     make_options,
     make_step,
     switching_rule,
     train,
 )
+from stlsynth.train.ascent import initial_iterate
 
 SPEC = "specs/unicycle.stl"
 FAST = dict(compile=False, batch=12, beta=0.9, val_samples=64, validation_samples=200,
@@ -53,7 +53,7 @@ def test_switching_rule_branches(j_now, j_after, rho, branch):
 
 def _setup(spec, **kw):
     prob = Problem(spec, make_options(spec, **{**FAST, "method": "paper", **kw}))
-    tr = _Trainer(prob, None)
+    tr = initial_iterate(prob)
     x0, p = prob.draw(prob.opts.batch)
     xd, pd = prob.draw(1)
     return prob, tr, x0, p, xd, pd
@@ -248,19 +248,17 @@ def test_multistart_continues_the_best_candidate(spec, monkeypatch):
     import stlsynth.train.loop as T
 
     seen = []
-    real = T._Trainer._multistart
+    real = T.select
 
-    def spy(self):
-        before = self.cand
-        real(self)
-        if self.it == 10:  # after the last candidate: the best one's parameters
-            seen.append((self.cand, torch.equal(self.theta, self.cand["theta"])))
-        del before
+    def spy(search):
+        it = real(search)  # after the last candidate: the best one's parameters
+        seen.append((search.kept, torch.equal(it.theta, search.kept.iterate.theta)))
+        return it
 
-    monkeypatch.setattr(T._Trainer, "_multistart", spy)
+    monkeypatch.setattr(T, "select", spy)
     r = train(spec, iters=12, restarts=2, restart_iters=5, **FAST)
     (cand, same), = seen
-    assert same and cand["start"] in (0, 1) and r.iterations == 12
+    assert same and cand.start in (0, 1) and r.iterations == 12
 
 
 def test_lagrangian_runs(spec):
@@ -424,12 +422,12 @@ def test_cli_errors_exit_2(args, match, tmp_path):
 def test_unwritable_output_paths_are_refused_before_training(flag, what, tmp_path,
                                                              monkeypatch):
     # --log /proc/l.jsonl was an internal error (FileNotFoundError), after the compile
-    import stlsynth.train as train_mod
+    import stlsynth.train.loop as L
 
     def no_training(*a, **k):
         raise AssertionError("training started before the output paths were checked")
 
-    monkeypatch.setattr(train_mod._Trainer, "run", no_training)
+    monkeypatch.setattr(L, "_pipeline", no_training)
     name = "l.jsonl" if flag == "--log" else "m.pt"
     res = runner.invoke(app, ["train", SPEC, "--iters", "2", "--no-compile",
                               flag, str(tmp_path / "missing" / name)])

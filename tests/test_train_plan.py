@@ -121,39 +121,57 @@ def test_tighten_raises_the_bound_and_keeps_it_below_the_robustness(prob):
     ("random", 0.05, 1.0),
 ])
 def test_a_planned_candidate_trains_at_the_smaller_step(warm, rho, factor):
-    from stlsynth.train.loop import _Trainer
+    from stlsynth.sampling import sample_scenarios
+    from stlsynth.train.ascent import Clock, Run, initial_iterate, tail_controls
+    from stlsynth.train.explore import _end_candidate, start_candidate
+    from stlsynth.train.log import TrainLog
+    from stlsynth.train.method import compiled_step
+    from stlsynth.train.observer import KeepBest, Observer
+    from stlsynth.train.select import SearchState, multistart_record, select
 
     spec = spec_from_text(TWO_WAYS)
     o = make_options(spec, None, rho=rho, seed=3, **{**FAST, "restarts": 2,
                                                      "restart_iters": 5, "warm_start": warm})
-    tr = _Trainer(Problem(spec, o), None)
-    assert tr._tail_controls()["lr_scale"] == 1.0  # candidate 0: a random start
-    tr.it = 5
-    tr._multistart()  # candidate 1 begins
-    tr.t = o.plan_warmup  # past a planned candidate's warm-up
-    assert tr.lr_base == factor and tr._tail_controls()["lr_scale"] == factor
-    tr.t = 0
-    assert tr.use_plans is (factor != 1.0)
-    assert (tr.prob._plans is None) is (factor == 1.0)  # searched only when used
-    assert tr.snapshot()["lr_base"] == factor  # checkpointed with the rest of the state
-    random = torch.equal(tr.theta, tr.prob._random_flat(1)[0])
-    assert random is (factor == 1.0)
-    kept = tr.best if tr.best is not None else tr.effort  # a fit is validated at its start
-    if factor != 1.0:
-        assert kept[1] == 5 and torch.equal(kept[2], tr.theta)
-    else:
-        assert kept is None
-    tr.it = 10
-    tr._multistart()  # candidate 1 ends; the better of the two continues
-    rec = tr._multistart_record()  # what the model file and JSON say of it
+    prob, keep, clock = Problem(spec, o), KeepBest(), Clock()
+    clock.set_budget(o, 1)
+    val = sample_scenarios(spec, prob.dynamics, 0, o.val_samples, seed=9, dtype=prob.dtype)
+    obs = Observer(o, keep, TrainLog(None, {}, append=False), log_every=100, progress=None,
+                   progress_every=100, checkpoint=None, checkpoint_every=0,
+                   save=lambda path, it: None)
+    it = initial_iterate(prob)
+    run = Run(prob, compiled_step(prob)[0], val, clock, obs, it)
+    try:
+        assert tail_controls(o, it, clock)["lr_scale"] == 1.0  # candidate 0: a random start
+        clock.iteration = 5
+        search = _end_candidate(run, SearchState(), it)
+        tr = start_candidate(run, search, 1)  # candidate 1 begins
+        tr.t = o.plan_warmup  # past a planned candidate's warm-up
+        assert tr.lr_base == factor and tail_controls(o, tr, clock)["lr_scale"] == factor
+        tr.t = 0
+        assert search.use_plans is (factor != 1.0)
+        assert (prob._plans is None) is (factor == 1.0)  # searched only when used
+        assert tr.to_dict()["lr_base"] == factor  # checkpointed with the rest of the state
+        random = torch.equal(tr.theta, prob._random_flat(1)[0])
+        assert random is (factor == 1.0)
+        kept = keep.best if keep.best is not None else keep.effort  # a fit is validated
+        if factor != 1.0:
+            assert kept.iteration == 5 and torch.equal(kept.theta, tr.theta)
+        else:
+            assert kept is None
+        clock.iteration = 10
+        search = _end_candidate(run, search, tr)  # candidate 1 ends; the better continues
+        cont = select(search)
+        rec = multistart_record(prob, search)  # what the model file and JSON say of it
+    finally:
+        obs.close()
     assert rec["warm_start"] == warm and rec["plans_used"] is (factor != 1.0)
     assert (rec["plan_robustness"] is None) is (factor == 1.0)
     if rec["plan_robustness"]:
-        assert rec["plan_robustness"] == [pl.rob for pl in tr.prob.plans()]
-        assert rec["plan_sources"] == [pl.source for pl in tr.prob.plans()]
+        assert rec["plan_robustness"] == [pl.rob for pl in prob.plans()]
+        assert rec["plan_sources"] == [pl.source for pl in prob.plans()]
     assert rec["continued"] in (0, 1)
     assert rec["continued_from_plan"] is (factor != 1.0 and rec["continued"] == 1)
-    assert tr.lr_base == (factor if rec["continued"] == 1 else 1.0)
+    assert cont.lr_base == (factor if rec["continued"] == 1 else 1.0)
 
 
 def test_options_recorded_before_the_warm_start_reproduce_their_run():
@@ -213,7 +231,7 @@ def test_the_tracking_expert_holds_an_unstable_plan_and_the_fit_learns_its_feedb
 
 
 def test_an_unmet_requirement_says_that_plans_were_tried(prob):
-    from stlsynth.train.problem import certify
+    from stlsynth.train.certify import certify
 
     p = Problem(prob.spec, make_options(prob.spec, None, **{**FAST, "certify_samples": 300},
                                         rho=1.0, seed=3))

@@ -20,8 +20,9 @@ from stlsynth.cli import app
 from stlsynth.errors import UsageError
 from stlsynth.modelfile import load_model
 from stlsynth.spec import load_spec, spec_from_text
-from stlsynth.train import Problem, _Trainer, make_options, make_step, train
-from stlsynth.train.problem import certified_bound, certify
+from stlsynth.train import Problem, make_options, make_step, train
+from stlsynth.train.ascent import Clock, initial_iterate, tail_controls
+from stlsynth.train.certify import certified_bound, certify
 from stlsynth.train.tail import tail_count, tail_mean
 
 SPEC = "specs/unicycle.stl"
@@ -65,7 +66,7 @@ def test_tail_step_matches_a_brute_force_oracle(spec, rho, w0, kappa, tail_set):
     o = make_options(spec, **FAST, rho=rho, multiplier=w0, dual_lr=0.7, dtype="float64",
                      seed=4, robustness_weight=kappa, tail_set=tail_set)
     prob = Problem(spec, o)
-    tr = _Trainer(prob, None)
+    tr = initial_iterate(prob)
     x0, p = prob.draw(o.batch)
     out = make_step(prob)(tr.theta, tr.phi, tr.m1, tr.v1, tr.m2, tr.v2, tr.w,
                           torch.tensor(1.0, dtype=torch.float64), x0, p, x0[:1],
@@ -231,15 +232,19 @@ def test_escalation_needs_no_feasible_candidate_and_an_eta_below_the_scale():
 
     spec = spec_from_text(_SMALL_BOX, "box.stl")
     opts = dict(FAST, restarts=2, restart_iters=4, rho=0.01, warm_start="random")
-    tr = _Trainer(Problem(spec, make_options(spec, **opts)), None)
+    from stlsynth.train.explore import escalation_eta
+    from stlsynth.train.select import Candidate, SearchState
+
+    prob = Problem(spec, make_options(spec, **opts))
+    it = initial_iterate(prob)
     eta = scale_eta(nnf.resolve(spec))
     for score, kept, want in (([0.0, -1.0], eta - 1, eta), ([0.0, -1.0], eta + 1, None),
                               ([1.0, -0.5], 2.0, None)):
-        tr.cand = {"score": score, "eta": kept}
-        assert tr._escalation_eta() == want
-    tr = _Trainer(Problem(spec, make_options(spec, **opts, escalate=False)), None)
-    tr.cand = {"score": [0.0, -1.0], "eta": 2.0}
-    assert tr._escalation_eta() is None
+        search = SearchState(kept=Candidate(score, 0, 1, False, kept, it))
+        assert escalation_eta(prob, search) == want
+    prob = Problem(spec, make_options(spec, **opts, escalate=False))
+    assert escalation_eta(prob, SearchState(kept=Candidate([0.0, -1.0], 0, 1, False, 2.0,
+                                                           it))) is None
 
 
 def test_a_planned_candidate_warms_up_and_drops_the_performance_term(spec):
@@ -248,15 +253,16 @@ def test_a_planned_candidate_warms_up_and_drops_the_performance_term(spec):
     ``plan_first_perf_weight``; a random candidate has neither."""
     prob = Problem(spec, make_options(spec, **{**FAST, "plan_warmup": 40,
                                                "plan_first_perf_weight": 0.02}))
-    tr = _Trainer(prob, None)
+    tr, clock = initial_iterate(prob), Clock()
+    clock.set_budget(prob.opts, 1)
     tr.planned, tr.lr_base, tr.t = True, 0.2, 10
-    c = tr._tail_controls()
+    c = tail_controls(prob.opts, tr, clock)
     assert c["lr_scale"] == pytest.approx(0.2 * 10 / 40) and c["first_weight"] == 0.02
     tr.t = 41
-    assert tr._tail_controls()["lr_scale"] == pytest.approx(0.2)
+    assert tail_controls(prob.opts, tr, clock)["lr_scale"] == pytest.approx(0.2)
     tr.planned, tr.lr_base = False, 1.0
-    assert tr._tail_controls() == {"first": not tr.perf_on, "lr_scale": 1.0,
-                                   "first_weight": prob.opts.first_perf_weight}
+    assert tail_controls(prob.opts, tr, clock) == {
+        "first": not tr.perf_on, "lr_scale": 1.0, "first_weight": prob.opts.first_perf_weight}
     with pytest.raises(UsageError, match="plan_warmup"):
         make_options(spec, plan_warmup=-1)
     with pytest.raises(UsageError, match="plan_first_perf_weight"):
@@ -340,7 +346,7 @@ def test_normalisation_is_folded_into_the_saved_controller(spec, tmp_path):
 
 def test_default_certification_size_comes_from_the_order_statistic(spec):
     from stlsynth.risk import samples_needed
-    from stlsynth.train.problem import certification_samples
+    from stlsynth.train.certify import certification_samples
 
     o = make_options(spec, beta=0.999)
     assert certification_samples(o) == max(10_000, 10 * samples_needed(0.999, 0.95))
@@ -409,16 +415,18 @@ def test_a_signal_during_the_first_step_stops_cleanly_after_it(spec, tmp_path, m
 
 
 def test_cli_interrupt_exits_130_with_the_model_written(tmp_path, monkeypatch):
-    import stlsynth.train.loop as L
+    import stlsynth.train.observer as O
 
-    real = L._Trainer._validate_small
+    real = O.quick_validate
 
-    def interrupting(self):
-        if self.it >= 4:
+    def interrupting(prob, val, theta, phi):
+        interrupting.calls += 1
+        if interrupting.calls >= 2:
             signal.raise_signal(signal.SIGINT)
-        return real(self)
+        return real(prob, val, theta, phi)
 
-    monkeypatch.setattr(L._Trainer, "_validate_small", interrupting)
+    interrupting.calls = 0
+    monkeypatch.setattr(O, "quick_validate", interrupting)
     out = tmp_path / "m.pt"
     res = runner.invoke(app, ["train", SPEC, "--iters", "100", "--batch", "20", "--beta",
                               "0.8", "--val-every", "2", "--restarts", "1",
@@ -500,13 +508,13 @@ def test_training_runs_on_one_thread_and_restores_the_count(spec, monkeypatch):
     import stlsynth.train.loop as L
 
     seen = []
-    real = L._Trainer.run
+    real = L._pipeline
 
-    def spy(self, **kw):
+    def spy(*a, **kw):
         seen.append(torch.get_num_threads())
-        return real(self, **kw)
+        return real(*a, **kw)
 
-    monkeypatch.setattr(L._Trainer, "run", spy)
+    monkeypatch.setattr(L, "_pipeline", spy)
     before = torch.get_num_threads()
     train(spec, iters=2, **FAST)
     assert seen == [1] and torch.get_num_threads() == before

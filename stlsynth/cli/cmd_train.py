@@ -20,7 +20,7 @@ import typer
 from stlsynth.cli.app import app
 from stlsynth.cli.common import console, emit_json, err_console, handle_errors
 from stlsynth.errors import UsageError
-from stlsynth.train.options import BOOL_FLAGS, OPTION_HELP, TrainOptions
+from stlsynth.train.options import BOOL_FLAGS, GROUPS, METHOD_DEFAULTS, OPTION_HELP, TrainOptions
 
 #: Options that take a comma-separated list on the command line.
 _LISTS = {"betas": "pair", "betas_stl": "pair", "hidden": "hidden"}
@@ -35,11 +35,31 @@ def _pair(text: str, name: str) -> tuple[float, float]:
     return (a, b)
 
 
+#: The first help panel: the requirement and the outputs (the command's own options join it).
+_FIRST = "Requirement and outputs"
+_PANEL = {name: (_FIRST if group == "Requirement" else group)
+          for group, names in GROUPS.items() for name in names}
+
+
+def _shown_default(name: str, default: Any) -> str:
+    """The default as ``--help`` shows it (with the per-sample methods' own, if any)."""
+    text = ("none" if default is None else ",".join(map(str, default))
+            if isinstance(default, tuple) else str(default).lower()
+            if isinstance(default, bool) else str(default))
+    other = METHOD_DEFAULTS["paper"].get(name)
+    if other is not None and other != default:
+        shown = str(other).lower() if isinstance(other, bool) else str(other)
+        text += f"; paper, lagrangian, primal-dual: {shown}"
+    return text
+
+
 def _option_params() -> list[inspect.Parameter]:
-    """One keyword parameter per :class:`TrainOptions` field, default None (= not given)."""
+    """One keyword parameter per :class:`TrainOptions` field, default None (= not given),
+    in the help panel of its group (``GROUPS``), with the option's default shown."""
     hints = typing.get_type_hints(TrainOptions)
     out = []
-    for f in fields(TrainOptions):
+    order = {n: i for i, n in enumerate(n for names in GROUPS.values() for n in names)}
+    for f in sorted(fields(TrainOptions), key=lambda f: order[f.name]):
         hint = hints[f.name]
         args = [a for a in typing.get_args(hint) if a is not type(None)] or [hint]
         base = args[0]
@@ -48,33 +68,47 @@ def _option_params() -> list[inspect.Parameter]:
         elif typing.get_origin(base) is not None:
             raise TypeError(f"no CLI type for option {f.name}: {hint}")
         decl = (BOOL_FLAGS[f.name],) if base is bool else (f"--{f.name.replace('_', '-')}",)
-        opt = typer.Option(*decl, help=OPTION_HELP[f.name])
+        default = "max(1000, 10 / (1 - beta))" if f.name == "batch" else f.default
+        opt = typer.Option(*decl, help=OPTION_HELP[f.name], rich_help_panel=_PANEL[f.name],
+                           show_default=_shown_default(f.name, default))
         out.append(inspect.Parameter(f"opt_{f.name}", inspect.Parameter.KEYWORD_ONLY,
                                      default=None, annotation=Annotated[base | None, opt]))
     return out
 
 
+_LOGS = "Logs, plots, checkpoints"
+_LOG_NAMES = ("log", "log_every", "plot", "checkpoint_every", "checkpoint", "resume")
+
+
 def _train(
     spec_path: Annotated[Path, typer.Argument(metavar="SPEC", help="The spec file (.stl).")],
     *,
-    preset: Annotated[str | None, typer.Option(help="default | paper (Algorithm 2 as printed, "
-                                               "the authors' settings).")] = None,
-    out: Annotated[Path | None, typer.Option(help="Model file to write (default: "
-                                             "<spec>_rho<rho>.pt).")] = None,
-    log: Annotated[Path | None, typer.Option(help="Training log (.jsonl or .csv).")] = None,
-    log_every: Annotated[int, typer.Option(help="Iterations between log records.")] = 100,
-    plot: Annotated[Path | None, typer.Option(help="Folder for the training figures.")] = None,
-    checkpoint_every: Annotated[int, typer.Option(help="Write a resumable checkpoint every N "
-                                                  "iterations (0: never).")] = 0,
-    checkpoint: Annotated[Path | None, typer.Option(help="Checkpoint file (default: "
-                                                    "<out>.ckpt.pt).")] = None,
-    resume: Annotated[Path | None, typer.Option(help="Continue from a checkpoint.")] = None,
-    strict: Annotated[bool, typer.Option(help="Exit with status 1 when the requirement "
-                                         "P(robustness >= rho) >= beta is not certified.")]
-    = False,
-    json_out: Annotated[bool, typer.Option("--json", help="Print the final summary as JSON.")]
-    = False,
-    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    preset: Annotated[str | None, typer.Option(
+        rich_help_panel=_FIRST, help="default | paper (Algorithm 2 as printed, the authors' "
+        "settings).")] = None,
+    out: Annotated[Path | None, typer.Option(
+        rich_help_panel=_FIRST, help="Model file to write (default: <spec>_rho<rho>.pt).")
+    ] = None,
+    log: Annotated[Path | None, typer.Option(
+        rich_help_panel=_LOGS, help="Training log (.jsonl or .csv).")] = None,
+    log_every: Annotated[int, typer.Option(
+        rich_help_panel=_LOGS, help="Iterations between log records.")] = 100,
+    plot: Annotated[Path | None, typer.Option(
+        rich_help_panel=_LOGS, help="Folder for the training figures.")] = None,
+    checkpoint_every: Annotated[int, typer.Option(
+        rich_help_panel=_LOGS, help="Write a resumable checkpoint every N iterations (0: "
+        "never).")] = 0,
+    checkpoint: Annotated[Path | None, typer.Option(
+        rich_help_panel=_LOGS, help="Checkpoint file (default: <out>.ckpt.pt).")] = None,
+    resume: Annotated[Path | None, typer.Option(
+        rich_help_panel=_LOGS, help="Continue from a checkpoint.")] = None,
+    strict: Annotated[bool, typer.Option(
+        "--strict", rich_help_panel=_FIRST, help="Exit with status 1 when the requirement "
+        "P(robustness >= rho) >= beta is not certified.")] = False,
+    json_out: Annotated[bool, typer.Option(
+        "--json", rich_help_panel=_FIRST, help="Print the final summary as JSON.")] = False,
+    quiet: Annotated[bool, typer.Option(
+        "--quiet", rich_help_panel=_FIRST, help="No progress bar.")] = False,
     **given: Any,
 ) -> None:
     """Train a controller for SPEC so that P(robustness >= rho) >= beta, and certify it."""
@@ -133,8 +167,12 @@ def _train(
 
 
 _SIG = inspect.signature(_train, eval_str=True)
-_train.__signature__ = _SIG.replace(parameters=[  # type: ignore[attr-defined]
-    p for p in _SIG.parameters.values() if p.kind != p.VAR_KEYWORD] + _option_params())
+_OWN = [p for p in _SIG.parameters.values() if p.kind != p.VAR_KEYWORD]
+_OPTS = _option_params()
+_EARLY = sum(len(GROUPS[g]) for g in ("Requirement", "Budget"))  # their panels first
+_train.__signature__ = _SIG.replace(parameters=(  # type: ignore[attr-defined]
+    [p for p in _OWN if p.name not in _LOG_NAMES] + _OPTS[:_EARLY]
+    + [p for p in _OWN if p.name in _LOG_NAMES] + _OPTS[_EARLY:]))
 train = app.command("train")(_train)
 
 

@@ -163,3 +163,10 @@ def ascend(run: Run, it: Iterate, until: int) -> Iterate:
 
 def _first(p: Mapping[str, Tensor]) -> dict[str, Tensor]:
     return {k: v[:1] for k, v in p.items()}
+
+
+def initial_iterate(prob: Problem) -> Iterate:
+    """The first iterate: the problem's modules' own parameters, a fresh optimiser."""
+    return Iterate.start(prob.opts,
+                         prob.theta_layout.flatten(dict(prob.controller.named_parameters())),
+                         prob.phi_layout.flatten(dict(prob.cbf.named_parameters())))

@@ -28,8 +28,9 @@ from stlsynth.outputs import check_output_path
 from stlsynth.sampling import sample_scenarios
 from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.spec.model import Spec
-from stlsynth.train.ascent import Clock, Iterate, NonFinite, Run
+from stlsynth.train.ascent import Clock, Iterate, NonFinite, Run, initial_iterate
 from stlsynth.train.certify import certify_result
+from stlsynth.train.checkpoint import clock_dict, load_checkpoint, restore
 from stlsynth.train.early_stop import EarlyStop
 from stlsynth.train.explore import escalate, escalation_eta, explore
 from stlsynth.train.log import TrainLog
@@ -114,7 +115,7 @@ def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = Non
                          "the checkpoints to.")
     state = None
     if resume is not None:
-        state, saved = _load_checkpoint(resume, spec)
+        state, saved = load_checkpoint(resume, spec)
         options = {**saved, **{k: v for k, v in options.items() if k == "iters"}}
         preset = None
     opts = make_options(spec, preset, **options)
@@ -142,14 +143,13 @@ def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = Non
 def _pipeline(prob: Problem, state: dict | None, *, out: Path | None, log: Path | None,
               checkpoint: Path | None, **callbacks: Any) -> TrainResult:
     o, dev = prob.opts, prob.device
-    it = Iterate.start(o, prob.theta_layout.flatten(dict(prob.controller.named_parameters())),
-                       prob.phi_layout.flatten(dict(prob.cbf.named_parameters())))
+    it = initial_iterate(prob)
     clock, search, keep = Clock(), SearchState(), KeepBest()
     if not o.fresh_batch:
         clock.fixed = prob.draw(o.batch)
     stop = EarlyStop.of(o, prob.constant_reward)
     if state is not None:
-        it, clock, search, keep = _restore(prob, state, clock)
+        it, clock, search, keep = restore(prob, state, clock)
         stop.restore(state.get("early_stop"))
     clock.set_budget(o, search.rounds)
     val = sample_scenarios(prob.spec, prob.dynamics, 0, o.val_samples,
@@ -161,7 +161,7 @@ def _pipeline(prob: Problem, state: dict | None, *, out: Path | None, log: Path 
                  "branches": dict(clock.branches)}
         if with_state:
             extra["train_state"] = {**it.to_dict(), **search.to_dict(), **keep.to_dict(),
-                                    **_clock_dict(prob, clock, obs),
+                                    **clock_dict(prob, clock, obs.runtime_before),
                                     "early_stop": stop.to_dict()}
         _save(prob, path, theta, phi, metrics, extra)
 
@@ -215,31 +215,6 @@ def _pipeline(prob: Problem, state: dict | None, *, out: Path | None, log: Path 
                        history=obs.history)
 
 
-def _clock_dict(prob: Problem, clock: Clock, obs: Observer) -> dict:
-    d = {"iteration": clock.iteration, "branches": dict(clock.branches),
-         "rng": prob.gen.get_state(), "runtime_s": obs.runtime_before}
-    if clock.fixed is not None:
-        d["fixed_x0"] = clock.fixed[0].cpu()
-        d["fixed_params"] = {k: v.cpu() for k, v in clock.fixed[1].items()}
-    return d
-
-
-def _restore(prob: Problem, s: dict, clock: Clock
-             ) -> tuple[Iterate, Clock, SearchState, KeepBest]:
-    """Every stage's state from a checkpoint's ``train_state`` (the generator included)."""
-    dev = prob.device
-    search = SearchState.from_dict(s, dev)
-    if search.escalation is not None:
-        prob.escalate(search.escalation["eta"])
-    prob.gen.set_state(s["rng"])
-    fixed = clock.fixed
-    if "fixed_x0" in s:
-        fixed = (s["fixed_x0"].to(dev), {k: v.to(dev) for k, v in s["fixed_params"].items()})
-    clock = Clock(int(s["iteration"]), {k: int(v) for k, v in s["branches"].items()},
-                  float(s["runtime_s"]), fixed)
-    return Iterate.from_dict(s, dev), clock, search, KeepBest.from_dict(s, dev)
-
-
 def _save(prob: Problem, path: Path, theta, phi, metrics: dict, extra: dict) -> None:
     from stlsynth.modelfile import save_model
 
@@ -247,21 +222,3 @@ def _save(prob: Problem, path: Path, theta, phi, metrics: dict, extra: dict) -> 
     save_model(path, spec=prob.spec, controller=prob.controller, cbf=prob.cbf,
                cbf_config=prob.cbf_config, options=plain_options(prob.opts),
                seed=prob.opts.seed, metrics=metrics, extra=extra)
-
-
-def _load_checkpoint(path: str | Path, spec: Spec) -> tuple[dict, dict]:
-    from stlsynth.errors import ModelFileError
-    from stlsynth.modelfile import load_model
-
-    model = load_model(path)
-    state = (model.extra or {}).get("train_state")
-    if state is None:
-        raise ModelFileError(f'"{path}" is a model file without training state, so it cannot '
-                             "be resumed. Give a checkpoint written with "
-                             f"{arg('checkpoint_every')} (or one written on Ctrl-C).")
-    if model.spec.source != spec.source:
-        raise UsageError(f'Checkpoint "{path}" was trained on a different spec. Resume with '
-                         "the same spec file, or start a new run.")
-    from stlsynth.evaluate import training_options
-
-    return state, training_options(model.options)

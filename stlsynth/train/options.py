@@ -7,28 +7,26 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-from stlsynth.errors import UsageError, arg, did_you_mean
+from stlsynth.errors import UsageError, did_you_mean
 from stlsynth.spec.model import Spec
-
-METHODS = ("tail", "paper", "lagrangian", "primal-dual")
-GRADS = ("max", "mean", "violators")
-DECIDE = ("sample", "quantile", "mean")
-SCHEDULES = ("constant", "cosine")
-TAIL_SETS = ("hinge", "cvar")
-WARM_STARTS = ("plan", "random")
-#: When the warm start's mixed-integer planner (:mod:`stlsynth.train.milp`) is asked.
-PLAN_MILP = ("best", "fallback", "first", "off")
-BRANCHES = ("perf", "stl", "slow")  # the paper's lines 12 (both improved), 14 (STL), 16 (slow)
-
-#: Seed offset of the fixed validation set used during training (keep-best, progress).
-_VAL_SEED_OFFSET = 7_919
-#: Default seed of the final validation samples (independent of the training seed).
-FINAL_VALIDATION_SEED = 2_147_483_647
-#: Default seed of the certification run (distinct from training, validation seeds).
-CERTIFY_SEED = 1_000_000_007
-#: Seeds used by a run are ``seed + offset`` (offsets below 2**40), so ``seed`` stays below
-#: this to keep every one a valid generator seed.
-MAX_TRAIN_SEED = 2**63 - 1 - 2**40
+from stlsynth.train.flags import BOOL_FLAGS, GROUPS, OPTION_HELP  # noqa: F401  (re-exported)
+from stlsynth.train.option_checks import (  # noqa: F401  (re-exported)
+    _VAL_SEED_OFFSET,
+    BRANCHES,
+    CERTIFY_SEED,
+    DECIDE,
+    DEFAULT_MULTIPLIER,
+    FINAL_VALIDATION_SEED,
+    GRADS,
+    MAX_TRAIN_SEED,
+    METHODS,
+    PLAN_MILP,
+    SCHEDULES,
+    TAIL_SETS,
+    WARM_STARTS,
+    check_options,
+    initial_multiplier,
+)
 
 
 @dataclass(frozen=True)
@@ -245,8 +243,7 @@ PAPER_PRESETS: dict[str, dict[str, Any]] = {
 }
 _PAPER_GENERIC = dict(PAPER_PRESETS["unicycle"])
 PRESETS = ("default", "paper")
-#: ``multiplier=None``: the (initial) multiplier per method.
-DEFAULT_MULTIPLIER = {"tail": 1.0, "paper": 0.0, "lagrangian": 1.0, "primal-dual": 10.0}
+
 #: Defaults that differ per method (the dataclass defaults are the ``tail`` method's): the
 #: per-sample methods keep the budget they were tuned on (docs/training.md).
 METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
@@ -255,10 +252,6 @@ METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
          escalate=False)
     for m in ("paper", "lagrangian", "primal-dual")}
 
-
-def initial_multiplier(o: TrainOptions) -> float:
-    """The multiplier ``w`` at iteration 0 (the Lagrangian's fixed one)."""
-    return DEFAULT_MULTIPLIER[o.method] if o.multiplier is None else float(o.multiplier)
 
 
 def make_options(spec: Spec | None = None, preset: str | None = None, **overrides: Any
@@ -287,126 +280,6 @@ def make_options(spec: Spec | None = None, preset: str | None = None, **override
     return opts
 
 
-def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
-    if value not in allowed:
-        raise UsageError(f'Invalid {arg(name)} "{value}".{did_you_mean(str(value), allowed)} '
-                         f"Must be one of: {', '.join(allowed)}.")
-
-
-def check_options(o: TrainOptions) -> None:
-    """:class:`UsageError` naming the first bad option value."""
-    from stlsynth.checks import check_count, check_seed
-
-    def need(ok: bool, msg: str) -> None:
-        if not ok:
-            raise UsageError(msg)
-
-    _choice("method", o.method, METHODS)
-    _choice("grad_perf", o.grad_perf, GRADS)
-    _choice("grad_stl", o.grad_stl, GRADS)
-    _choice("decide", o.decide, DECIDE)
-    _choice("dtype", o.dtype, ("float32", "float64"))
-    _choice("lr_schedule", o.lr_schedule, SCHEDULES)
-    _choice("tail_set", o.tail_set, TAIL_SETS)
-    _choice("warm_start", o.warm_start, WARM_STARTS)
-    _choice("plan_milp", o.plan_milp, PLAN_MILP)
-    need(isinstance(o.plan_warmup, int) and not isinstance(o.plan_warmup, bool)
-         and o.plan_warmup >= 0, f"{arg('plan_warmup')} must be a whole number >= 0 (0: "
-         f"no warm-up), got {o.plan_warmup!r}.")
-    need(isinstance(o.plan_first_perf_weight, int | float)
-         and math.isfinite(o.plan_first_perf_weight) and o.plan_first_perf_weight >= 0,
-         f"{arg('plan_first_perf_weight')} must be a non-negative number, got "
-         f"{o.plan_first_perf_weight!r}.")
-    need(isinstance(o.normalize_cap, int | float) and not isinstance(o.normalize_cap, bool)
-         and math.isfinite(o.normalize_cap) and o.normalize_cap >= 0,
-         f"{arg('normalize_cap')} must be a number >= 0 (0: no cap), got "
-         f"{o.normalize_cap!r}.")
-    for name in ("plan_population", "plan_iters"):
-        v = getattr(o, name)
-        need((v is None and name == "plan_population")
-             or (isinstance(v, int) and not isinstance(v, bool) and v >= 1),
-             f"{arg(name)} must be a whole number >= 1, got {v!r}.")
-    need(isinstance(o.plan_lr_scale, int | float) and math.isfinite(o.plan_lr_scale)
-         and 0 < o.plan_lr_scale <= 1, f"{arg('plan_lr_scale')} must be in (0, 1] (a "
-         f"fraction of {arg('lr')}), got {o.plan_lr_scale!r}.")
-    need(o.warm_start == "random" or o.method == "tail",
-         f"{arg('warm_start', o.warm_start)} is available with {arg('method', 'tail')} only; "
-         f"use {arg('warm_start', 'random')} with {arg('method', o.method)}.")
-    need(isinstance(o.threads, int) and not isinstance(o.threads, bool) and 0 <= o.threads
-         <= 1024, f"{arg('threads')} must be a whole number from 0 (torch's default) to 1024, got "
-         f"{o.threads!r}.")
-    need(o.k_init is None or (isinstance(o.k_init, int | float) and math.isfinite(o.k_init)
-                              and o.k_init > 0),
-         f"{arg('k_init')} must be a finite number > 0, got {o.k_init!r}.")
-    need(isinstance(o.init_out_scale, int | float) and math.isfinite(o.init_out_scale)
-         and o.init_out_scale > 0, f"{arg('init_out_scale')} must be a finite number > 0, got "
-         f"{o.init_out_scale!r}.")
-    need(math.isfinite(o.first_perf_weight) and o.first_perf_weight >= 0,
-         f"{arg('first_perf_weight')} must be a non-negative number, got "
-         f"{o.first_perf_weight}.")
-    need(math.isfinite(o.robustness_weight) and o.robustness_weight >= 0,
-         f"{arg('robustness_weight')} must be a non-negative number, got {o.robustness_weight}.")
-    need(math.isfinite(o.lr_final) and 0 < o.lr_final <= 1,
-         f"{arg('lr_final')} must be in (0, 1] (a fraction of {arg('lr')}), got {o.lr_final}.")
-    need(math.isfinite(o.rho), f"{arg('rho')} must be a finite number, got {o.rho}.")
-    from stlsynth.risk import check_beta, check_confidence
-
-    check_beta(o.beta)
-    check_confidence(o.confidence)
-    need(o.method != "tail" or o.batch * (1 - o.beta) >= 1,
-         f"{arg('batch', o.batch)} is too small for {arg('beta', o.beta)}: the tail of the "
-         "batch that the constraint averages needs at least one sample, batch * (1 - beta) "
-         f">= 1. Use {arg('batch', math.ceil(1 / (1 - o.beta)))} or more.")
-    need(math.isfinite(o.tau) and o.tau >= 1, f"{arg('tau')} must be >= 1 (the slow step is the "
-         f"performance step divided by tau), got {o.tau}.")
-    need(o.iters >= 0, f"{arg('iters')} must be >= 0, got {o.iters}.")
-    need(isinstance(o.batch, int) and o.batch >= 1, f"{arg('batch')} must be a whole number >= 1, "
-         f"got {o.batch!r}.")
-    for name in ("lr", "lr_stl"):
-        v = getattr(o, name)
-        need(v is None or (math.isfinite(v) and v > 0), f"{arg(name)} must be a "
-             f"positive number, got {v}.")
-    for name in ("betas", "betas_stl"):
-        v = getattr(o, name)
-        need(v is None or (len(v) == 2 and all(0 <= b < 1 for b in v)),
-             f"{arg(name)} must be two decay rates in [0, 1), got {v}.")
-    need(o.eps > 0, f"{arg('eps')} must be positive, got {o.eps}.")
-    need(o.reset_every >= 0, f"{arg('reset_every')} must be >= 0 (0: never), got {o.reset_every}.")
-    need(0 < o.quantile < 1, f"{arg('quantile')} must be in (0, 1), got {o.quantile}.")
-    need(o.decide_samples >= 1, f"{arg('decide_samples')} must be >= 1, got {o.decide_samples}.")
-    need(o.restarts >= 1 and o.restart_iters >= 1, f"{arg('restarts')} and {arg('restart_iters')} "
-         f"must be >= 1 ({arg('restarts', 1)}: a single start).")
-    need(o.val_every >= 1 and o.val_samples >= 1, f"{arg('val_every')} and {arg('val_samples')} "
-         "must be >= 1.")
-    check_count(o.validation_samples, arg("validation_samples"))  # >= 1: Table I's columns
-    need(o.init_scale > 0, f"{arg('init_scale')} must be positive, got {o.init_scale}.")
-    need(o.time_scale is None or (math.isfinite(o.time_scale) and o.time_scale > 0),
-         f"{arg('time_scale')} must be positive, got {o.time_scale}.")
-    for name in ("seed", "validation_seed", "certify_seed"):
-        v = check_seed(getattr(o, name), arg(name))
-        need(v <= MAX_TRAIN_SEED, f"{arg(name)} must be a whole number from 0 "
-             f"to {MAX_TRAIN_SEED} (2^63 - 1 - 2^40: the trainer derives its other seeds by "
-             f"adding offsets below 2^40), got {v}.")
-    need(o.certify_seed not in (o.seed, o.seed + 1, o.validation_seed),
-         f"{arg('certify_seed', o.certify_seed)} must differ from the training seed, its draw seed "
-         f"and {arg('validation_seed')}, so the certification runs on fresh scenarios.")
-    need(o.certify_samples is None or (isinstance(o.certify_samples, int)
-                                       and o.certify_samples >= 0),
-         f"{arg('certify_samples')} must be a whole number >= 0 (0: no certification), got "
-         f"{o.certify_samples!r}.")
-    need(o.multiplier is None or (math.isfinite(o.multiplier) and o.multiplier >= 0),
-         f"{arg('multiplier')} must be a non-negative number, got {o.multiplier}.")
-    need(math.isfinite(o.dual_lr) and o.dual_lr >= 0,
-         f"{arg('dual_lr')} must be a non-negative number, got {o.dual_lr}.")
-    need(math.isfinite(o.multiplier_max) and o.multiplier_max >= initial_multiplier(o),
-         f"{arg('multiplier_max')} must be a number >= the initial multiplier "
-         f"{initial_multiplier(o)}, got {o.multiplier_max}.")
-    if o.hidden is not None:
-        need(len(o.hidden) >= 1 and all(int(h) == h and h >= 1 for h in o.hidden),
-             f"{arg('hidden')} must be one or more positive whole layer sizes (e.g. two "
-             f"layers of 16), got {o.hidden}.")
-
-
 
 def plain_options(o: TrainOptions) -> dict:
     """The options as plain data (tuples as lists), for model files and logs."""
@@ -415,114 +288,3 @@ def plain_options(o: TrainOptions) -> dict:
         if isinstance(v, tuple):
             d[k] = list(v)
     return d
-
-
-#: One line of help per option, shown by ``stlsynth train --help`` (the CLI's flags are
-#: generated from the fields of :class:`TrainOptions` and these texts; a test checks that
-#: every field has one).
-OPTION_HELP: dict[str, str] = {
-    "rho": "The requirement's margin: P(robustness >= rho) >= beta (other methods: the margin "
-           "on the smooth J).",
-    "beta": "The requirement's probability (tail method: the constrained tail of the batch).",
-    "confidence": "Confidence of the final certification statement.",
-    "tau": "paper: slow-down of the performance step while the margin holds (>= 1).",
-    "iters": "Training iterations.",
-    "batch": "Sampled scenarios per iteration.",
-    "fresh_batch": "Draw the batch afresh each iteration, or once.",
-    "lr": "Step size (paper: of the performance update).",
-    "lr_stl": "paper: step size of the STL update (default: --lr).",
-    "betas": 'Adam decay rates, e.g. "0.95,0.95".',
-    "betas_stl": "paper: decay rates of the STL moments (default: --betas).",
-    "eps": "Added to Adam's second moment under the square root.",
-    "bias_correction": "Adam's bias correction.",
-    "reset_every": "Zero the moment buffers every N iterations (0: never).",
-    "grad_perf": "paper: per-sample performance gradients to one: max | mean | violators.",
-    "grad_stl": "paper: per-sample STL gradients to one: max | mean | violators.",
-    "decide": "paper, primal-dual: what the margin is judged on: sample | quantile | mean.",
-    "decide_samples": "Fresh initial states judged by --decide sample (worst of them).",
-    "quantile": "Quantile of J for --decide quantile.",
-    "keep_best": "Return the best validated feasible iterate (none feasible: the one "
-                 "closest to the requirement), or the last one.",
-    "restarts": "Multi-start: initialisations tried, the best on validation continues "
-                "(1: a single start).",
-    "restart_iters": "Iterations per multi-start candidate.",
-    "warm_start": "Multi-start candidates after the first: plan (when the first misses the "
-                  "requirement, fitted to the best open-loop plans of a population search) | "
-                  "random.",
-    "escalate": "When no multi-start candidate meets the requirement and the kept one's "
-                "eta is below A / ceiling (J looser than the formula's robustness ceiling "
-                "allows), run the multi-start once more with eta started there (without "
-                "--lam-init).",
-    "plan_population": "warm-start plan: open-loop sequences searched at once (default: "
-                       "12800 / horizon, in [64, 512]).",
-    "plan_milp": "warm-start plan: the mixed-integer planner, for linear dynamics and "
-                 "piecewise-affine predicates: best (it seeks only plans more robust than "
-                 "the best searched one, and such a plan leads) | fallback (asked only "
-                 "when no searched plan reaches --rho) | first (its plan always leads) | "
-                 "off.",
-    "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
-                     "--lr.",
-    "plan_warmup": "warm-start plan: a planned candidate's step size rises linearly over "
-                   "its first N iterations (0: none).",
-    "plan_first_perf_weight": "warm-start plan: a planned candidate's performance weight "
-                              "in its robustness-first phase.",
-    "plan_iters": "warm-start plan: gradient steps of the plan search, at most (it stops "
-                  "early once enough plans reach --rho).",
-    "cbf_every_step": "paper: update lambda and the betas in every iteration, or only in "
-                      "the STL branch (the paper).",
-    "val_every": "Validate (keep-best) every N iterations.",
-    "val_samples": "Validation samples during training.",
-    "normalize_cap": "A state's input scale is at most this times the width of the spec's "
-                     "thresholds and initial set along it (0: no cap).",
-    "normalize": "Feed the controller states normalised by the mean and spread they have "
-                 "in rollouts of the initial controller (folded into the first layer).",
-    "robustness_first": "tail: ignore the performance until the batch meets the tail "
-                        "constraint (per multi-start candidate).",
-    "robustness_weight": "tail: weight of mean(J) in the objective, in the performance's "
-                         "normalised units (0: only the requirement counts).",
-    "first_perf_weight": "tail: the performance's weight (relative to the constraint) during "
-                         "the robustness-first phase; 0: J alone.",
-    "tail_set": "tail: the samples the constraint pushes: hinge (the k worst and every one "
-                "below rho) | cvar (the k worst).",
-    "lr_schedule": "Step-size schedule after the multi-start: constant | cosine (tail).",
-    "lr_final": "cosine: the final step size as a fraction of --lr.",
-    "hidden": "Hidden sizes, e.g. 5 or 16,16 (default: the plugin's).",
-    "activation": "Hidden activation.",
-    "init_scale": "Initial weights U[-s, s].",
-    "time_scale": "The controller's time input is k * this (default 1/horizon; the "
-                  "authors: 1).",
-    "weights": "Weighted-average form of the smooth semantics (default: the spec's).",
-    "per_operator_lambda": "One smoothing lambda per conjunctive operator.",
-    "beta_init": "Initial value of every beta of the smooth semantics.",
-    "init_out_scale": "Factor on the initial output layer (small: raw outputs start near 0).",
-    "k_init": "Initial sharpness k of the boltzmann / lse weight forms (trained from there).",
-    "lam_init": "Initial lambda (default: U[-1, 1]).",
-    "method": "tail (P(robustness >= rho) >= beta via the batch's tail, the default) | paper "
-              "(Algorithm 2) | lagrangian (eq. 9, fixed multiplier) | primal-dual.",
-    "multiplier": "Initial multiplier (lagrangian: the fixed one).",
-    "dual_lr": "tail, primal-dual: step of the multiplier's dual ascent.",
-    "multiplier_max": "tail, primal-dual: cap of the multiplier.",
-    "seed": "Seed of initialisation and every draw.",
-    "device": "cpu | cuda | cuda:N.",
-    "compile": "Use torch.compile for the iteration (default: on for the per-sample methods).",
-    "dtype": "float32 | float64.",
-    "threads": "torch threads while training (0: torch's default, all cores).",
-    "validation_samples": "Fresh samples of the final validation.",
-    "validation_seed": "Seed of the final validation.",
-    "certify_samples": "Fresh scenarios of the certification (default: 10x the order-"
-                       "statistic size for beta, confidence; 0: none).",
-    "certify_seed": "Seed of the certification (distinct from the others).",
-}
-
-#: Flag names of the boolean options (``--on/--off``).
-BOOL_FLAGS: dict[str, str] = {
-    "fresh_batch": "--fresh-batch/--fixed-batch",
-    "bias_correction": "--bias-correction/--no-bias-correction",
-    "keep_best": "--keep-best/--keep-last",
-    "escalate": "--escalate/--no-escalate",
-    "cbf_every_step": "--cbf-every-step/--cbf-stl-branch-only",
-    "per_operator_lambda": "--per-operator-lambda/--one-lambda",
-    "normalize": "--normalize/--no-normalize",
-    "robustness_first": "--robustness-first/--no-robustness-first",
-    "compile": "--compile/--no-compile",
-}

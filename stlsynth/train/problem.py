@@ -13,7 +13,7 @@ from torch import Tensor
 
 from stlsynth.controller import Controller
 from stlsynth.dynamics.registry import make as make_dynamics
-from stlsynth.errors import UsageError, arg
+from stlsynth.errors import UsageError
 from stlsynth.rollout import resolve_device, rollout
 from stlsynth.sampling import sample_batch, sample_scenarios
 from stlsynth.semantics.exact import exact_robustness
@@ -23,6 +23,7 @@ from stlsynth.spec import nnf
 from stlsynth.spec.ceiling import check_reachable
 from stlsynth.spec.model import Spec
 from stlsynth.train.layout import FlatLayout
+from stlsynth.train.option_checks import check_training_memory
 from stlsynth.train.options import TrainOptions
 
 #: Seed offset of the scenarios that set the tail method's scales.
@@ -344,22 +345,3 @@ class Problem:
                 self.controller.get_parameter(name).copy_(v)
             for name, v in self.phi_layout.views(phi).items():
                 self.cbf.get_parameter(name).copy_(v)
-
-
-
-def check_training_memory(n_states: int, n_controls: int, hidden, horizon: int,
-                          o: TrainOptions, device, item_bytes: int) -> None:
-    """:class:`UsageError` before anything is allocated when training would need more
-    memory than ``device`` has available (the shared :func:`stlsynth.checks.check_memory`):
-    the controller with gradients and Adam's moments applied to the larger of the batch and
-    the validation set over every step of the rollout, and the per-sample parameter copies
-    ``[2N, P]`` of ``method="paper"``."""
-    from stlsynth.checks import check_memory, controller_bytes
-
-    rows = max(o.batch, o.val_samples) * (horizon + 1)
-    need = controller_bytes(n_states, n_controls, hidden, rows, item_bytes, grad=True)
-    if o.method == "paper":
-        need += 8 * o.batch * controller_bytes(n_states, n_controls, hidden, 0, item_bytes)
-    check_memory(need, f"Training a controller with hidden sizes {list(hidden)} on batches "
-                 f"of {o.batch}", f"Choose smaller {arg('hidden')} layer sizes (e.g. two layers "
-                 f"of 16) or a smaller {arg('batch')}.", device)
