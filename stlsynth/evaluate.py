@@ -127,7 +127,8 @@ def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = No
 #: Options added after model files were first written, with the value that reproduces
 #: what a file recorded before the option existed was trained with.
 LEGACY_OPTIONS = {"warm_start": "random", "plan_milp": "off", "normalize_cap": 0.0,
-                  "escalate": False, "plan_warmup": 0, "plan_first_perf_weight": 0.1}
+                  "escalate": False, "plan_warmup": 0, "plan_first_perf_weight": 0.1,
+                  "early_stop": 0}
 
 
 def training_options(options: dict) -> dict:

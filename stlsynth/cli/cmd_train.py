@@ -148,6 +148,8 @@ def _train(
                    "best_iteration": result.best_iteration, "interrupted": result.interrupted,
                    "branches": result.branches, "runtime_s": result.runtime_s,
                    "requirement_met": None if cert is None else cert["holds"],
+                   "first_feasible": result.metrics.get("first_feasible"),
+                   "early_stop": result.metrics.get("early_stop"),
                    "certificate": cert, "metrics": result.metrics, "options": result.options}
         if plot is not None:
             from stlsynth.plots.training import plot_training, read_log
@@ -237,6 +239,15 @@ def _print_summary(s: dict) -> None:
     t.add_row("iterations", f"{s['iterations']} (returned iterate: {s['best_iteration']})")
     t.add_row("runtime", f"{s['runtime_s']:.1f} s ({m.get('compile', 'eager')})")
     t.add_row("branches", ", ".join(f"{k} {v}" for k, v in s["branches"].items() if v))
+    first = s.get("first_feasible") or {}
+    t.add_row("first feasible", "none (no validated iterate met the requirement)"
+              if first.get("iteration") is None else
+              f"iteration {first['iteration']} at {first['time_s']:.1f} s")
+    es = s.get("early_stop")
+    if es:
+        t.add_row("early stop", escape(
+            f"stopped at iteration {es['stopped_at']}: {es['rule']}" if es["stopped"]
+            else f"did not stop ({es['rule']})" if es["patience"] else "off"))
     if "samples" in m:
         t.add_row("validation samples", f"{m['samples']} (seed {m['seed']})")
         t.add_row("E\\[performance]", f"{m['E_performance']:.4f}")

@@ -1,14 +1,14 @@
 """The iterations every stage runs: :class:`Iterate` (the optimiser's state, what the
 method's step maps to its next value), :class:`Clock` (the run's iteration counter and
 budget), :class:`Run` (what the stages share) and :func:`ascend`, the loop that steps an
-iterate and calls the run's :class:`~stlsynth.train.observer.Observer` after each step."""
+iterate and calls the run's callbacks (:class:`Callbacks`) after each step."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import torch
 from torch import Tensor
@@ -16,7 +16,6 @@ from torch import Tensor
 from stlsynth.train.options import BRANCHES, TrainOptions, initial_multiplier
 
 if TYPE_CHECKING:
-    from stlsynth.train.observer import Observer
     from stlsynth.train.problem import Problem
 
 _TENSORS = ("theta", "phi", "m1", "v1", "m2", "v2", "w")
@@ -90,6 +89,18 @@ class Clock:
         self.refine_start = rounds * K * R if K > 1 else 0
 
 
+class Callbacks(Protocol):
+    """What the ascent calls (:class:`~stlsynth.train.observer.Observer` is the one)."""
+
+    stopped: bool  #: the early stop's verdict: end the ascent
+
+    def stop_requested(self) -> bool: ...  # Ctrl-C / SIGTERM arrived
+
+    def after_step(self, run: Run, it: Iterate, so: Any, branch: str) -> None: ...
+
+    def track(self, run: Run, it: Iterate) -> dict: ...  # validate, feed keep-best
+
+
 @dataclass
 class Run:
     """What the stages share: the problem, its compiled step, the fixed validation set
@@ -99,7 +110,7 @@ class Run:
     step: Callable
     val: tuple
     clock: Clock
-    observer: Observer
+    observer: Callbacks
     current: Iterate  #: the iterate being stepped (what Ctrl-C and NaN handling keep)
 
 

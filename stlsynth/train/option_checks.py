@@ -1,15 +1,13 @@
 """The checks of the training options (:func:`check_options`) and the value sets they
-check against; :mod:`stlsynth.train.options` re-exports them."""
+check against; :mod:`stlsynth.train.options` re-exports them. (``o`` below is a
+:class:`~stlsynth.train.options.TrainOptions`; this module does not import it, so the two
+import no cycle.)"""
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 from stlsynth.errors import UsageError, arg, did_you_mean
-
-if TYPE_CHECKING:
-    from stlsynth.train.options import TrainOptions
 
 METHODS = ("tail", "paper", "lagrangian", "primal-dual")
 GRADS = ("max", "mean", "violators")
@@ -33,7 +31,7 @@ MAX_TRAIN_SEED = 2**63 - 1 - 2**40
 #: ``multiplier=None``: the (initial) multiplier per method.
 DEFAULT_MULTIPLIER = {"tail": 1.0, "paper": 0.0, "lagrangian": 1.0, "primal-dual": 10.0}
 
-def initial_multiplier(o: TrainOptions) -> float:
+def initial_multiplier(o) -> float:
     """The multiplier ``w`` at iteration 0 (the Lagrangian's fixed one)."""
     return DEFAULT_MULTIPLIER[o.method] if o.multiplier is None else float(o.multiplier)
 
@@ -45,7 +43,7 @@ def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
                          f"Must be one of: {', '.join(allowed)}.")
 
 
-def check_options(o: TrainOptions) -> None:
+def check_options(o) -> None:
     """:class:`UsageError` naming the first bad option value."""
     from stlsynth.checks import check_count, check_seed
 
@@ -160,7 +158,7 @@ def check_options(o: TrainOptions) -> None:
 
 
 def check_training_memory(n_states: int, n_controls: int, hidden, horizon: int,
-                          o: TrainOptions, device, item_bytes: int) -> None:
+                          o, device, item_bytes: int) -> None:
     """:class:`UsageError` before anything is allocated when training would need more
     memory than ``device`` has available (the shared :func:`stlsynth.checks.check_memory`):
     the controller with gradients and Adam's moments applied to the larger of the batch and
