@@ -181,7 +181,8 @@ def test_options_recorded_before_the_warm_start_reproduce_their_run():
     assert training_options(old) == {"rho": 0.3, "restarts": 4, "betas": (0.95, 0.95),
                                      "warm_start": "random", "plan_milp": "off",
                                      "normalize_cap": 0.0, "escalate": False,
-                                     "plan_warmup": 0, "plan_first_perf_weight": 0.1}
+                                     "plan_warmup": 0, "plan_first_perf_weight": 0.1,
+                                     "early_stop": 0}
     assert training_options({**old, "warm_start": "plan"})["warm_start"] == "plan"
 
 

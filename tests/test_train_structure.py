@@ -56,6 +56,9 @@ def test_every_option_has_one_group_and_a_help_line():
     names = [f.name for f in fields(TrainOptions)]
     grouped = [n for g in GROUPS.values() for n in g]
     assert sorted(grouped) == sorted(names) and set(OPTION_HELP) == set(names)
+    o = TrainOptions(iters=7)
+    flat = {k: v for g in o.grouped().values() for k, v in g.items()}
+    assert flat == {n: getattr(o, n) for n in names} and o.grouped()["Budget"]["iters"] == 7
 
 
 def test_train_help_shows_the_groups_as_panels_with_their_defaults():

@@ -1,16 +1,24 @@
-"""Training a neural controller for an STL spec (the paper's Algorithm 2 and its successors).
+"""Training a neural controller for an STL spec (the paper's Algorithm 2 and its successors),
+as a pipeline of four stages (docs/training.md):
 
-Modules, one job each:
+* :mod:`~stlsynth.train.explore` -- the multi-start's candidates (random starts, plans),
+  the escalated second round;
+* :mod:`~stlsynth.train.select` -- scoring the candidates and keeping one;
+* :mod:`~stlsynth.train.refine` -- the method's constrained ascent to the budget's end;
+* :mod:`~stlsynth.train.certify` -- validation and the certificate;
+* :mod:`~stlsynth.train.loop` -- :func:`train`, the four calls, checkpoints and resume
+  (:mod:`~stlsynth.train.checkpoint`), Ctrl-C and NaN handling.
 
-* :mod:`~stlsynth.train.options` -- :class:`TrainOptions`, presets, checks;
-* :mod:`~stlsynth.train.problem` -- rollout + smooth J + reward over flat parameters,
-  validation;
-* :mod:`~stlsynth.train.step` -- the shared pieces of one iteration and :class:`StepOut`;
-* one module per method: :mod:`~stlsynth.train.paper` (Algorithm 2),
-  :mod:`~stlsynth.train.lagrangian` (eq. 9, fixed multiplier),
-  :mod:`~stlsynth.train.primal_dual` (eq. 9, multiplier by dual ascent);
-* :mod:`~stlsynth.train.loop` -- restarts, keep-best, checkpoints, resume, :func:`train`;
-* :mod:`~stlsynth.train.log` -- the JSONL / CSV log.
+Around them: :mod:`~stlsynth.train.ascent` (the iterate, the clock, the iteration loop),
+:mod:`~stlsynth.train.observer` (the callbacks: validation, keep-best, log, progress,
+checkpoints) and :mod:`~stlsynth.train.early_stop`; :mod:`~stlsynth.train.options`
+(:class:`TrainOptions`, presets; :mod:`~stlsynth.train.flags` its groups and help,
+:mod:`~stlsynth.train.option_checks` its checks); :mod:`~stlsynth.train.problem` (rollout +
+smooth J + reward over flat parameters, :mod:`~stlsynth.train.layout`);
+:mod:`~stlsynth.train.method` (what a method is: the registry, :class:`StepOut`, the shared
+pieces of a step) and one module per method (:mod:`~stlsynth.train.tail`,
+:mod:`~stlsynth.train.paper`, :mod:`~stlsynth.train.lagrangian`,
+:mod:`~stlsynth.train.primal_dual`); :mod:`~stlsynth.train.log` (the JSONL / CSV log).
 """
 
 from __future__ import annotations

@@ -218,6 +218,12 @@ class TrainOptions:
     certify_seed: int = CERTIFY_SEED
 
 
+    def grouped(self) -> dict[str, dict[str, Any]]:
+        """The options by concern (:data:`~stlsynth.train.flags.GROUPS`: requirement,
+        budget, optimiser, warm start, controller, CBF, runtime), ``{group: {name:
+        value}}``; the fields stay flat, so a model file records each value once."""
+        return {g: {n: getattr(self, n) for n in names} for g, names in GROUPS.items()}
+
     def __post_init__(self) -> None:
         if self.batch is None and isinstance(self.beta, float | int) and 0 < self.beta < 1:
             object.__setattr__(self, "batch", default_batch(self.beta))
