@@ -74,3 +74,27 @@ def test_a_constant_reward_and_no_reward_train(spec, reward):
         assert es["stopped"] and r.iterations == first["iteration"] == r.best_iteration
     off = train(s, iters=200, early_stop=0, **FAST)  # the same controller either way
     assert off.iterations == 200 and _same(off, r) == (first["iteration"] is not None)
+
+
+def test_the_summary_reports_the_first_feasible_time_and_the_stop(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from stlsynth.cli import app
+
+    path = tmp_path / "nor.stl"
+    path.write_text(_NO_REWARD.format(reward=""))
+    res = CliRunner().invoke(app, [
+        "train", str(path), "--rho", "0.05", "--beta", "0.95", "--batch", "200",
+        "--restarts", "1", "--val-every", "20", "--iters", "200", "--val-samples", "200",
+        "--validation-samples", "300", "--certify-samples", "500", "--json",
+        "--out", str(tmp_path / "m.pt")])
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.output)
+    assert set(s["first_feasible"]) == {"iteration", "time_s"}
+    assert s["early_stop"]["constant_reward"] and "rule" in s["early_stop"]
+    from stlsynth.modelfile import load_model
+
+    m = load_model(tmp_path / "m.pt")
+    assert m.options["early_stop"] == 5 and m.metrics["early_stop"] == s["early_stop"]

@@ -142,6 +142,8 @@ def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = Non
 
 def _pipeline(prob: Problem, state: dict | None, *, out: Path | None, log: Path | None,
               checkpoint: Path | None, **callbacks: Any) -> TrainResult:
+    """The stages' states (fresh, or restored from ``state``), the observer, then
+    explore, select, refine and certify; the model file written at the end."""
     o, dev = prob.opts, prob.device
     it = initial_iterate(prob)
     clock, search, keep = Clock(), SearchState(), KeepBest()
@@ -172,8 +174,10 @@ def _pipeline(prob: Problem, state: dict | None, *, out: Path | None, log: Path 
                    checkpoint=checkpoint, save=lambda p, cur: save(p, {}, True, cur),
                    early_stop=stop if stop.active else None, runtime_before=clock.runtime_s,
                    **callbacks)
+    obs.stopped = stop.stopped_at is not None  # a checkpoint written as the run stopped
     run = Run(prob, compiled_step(prob)[0], val, clock, obs, it)
     interrupted = False
+    obs.start()
     try:
         search, it, ended = explore(run, search, it)
         if ended and (eta := escalation_eta(prob, search)) is not None:

@@ -127,6 +127,10 @@ class Observer:
         self.signals = StopRequest()
         self.stopped = False  # the early stop's verdict
 
+    def start(self) -> None:
+        """Start the clock of :meth:`runtime` (as the first stage begins)."""
+        self.t_start = time.perf_counter()
+
     def runtime(self) -> float:
         """Wall time of the training loop, earlier processes of a resumed run included."""
         return self.runtime_before + time.perf_counter() - self.t_start
