@@ -86,7 +86,8 @@ def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = Non
     certify.
 
     Args:
-        spec: a checked control spec (dynamics declared; no reward: maximise the margin).
+        spec: a checked control spec (dynamics declared; without a reward line: pure
+            satisfaction, the performance is 0 and the requirement is the objective).
         preset: ``default`` or ``paper`` (Algorithm 2 as printed with the authors' settings
             for the unicycle / quadrotor); explicit ``options`` override it.
         out: model file to write at the end (also on Ctrl-C; the last good model on NaN).
