@@ -24,18 +24,16 @@ from suite import ALL_PROBLEMS, PROBLEMS  # noqa: E402
 def probe(problem: str, seed: int) -> dict:
     """The first candidate's validation at its boundary, for one suite run."""
     from stlsynth.spec import load_spec
-    from stlsynth.train import Problem, make_options
-    from stlsynth.train.loop import _Trainer
+    from stlsynth.train import make_options, train
 
     path, rho, _ = ALL_PROBLEMS[problem]
     spec = load_spec(path)
     o = make_options(spec, None, rho=rho, seed=seed)
-    prob = Problem(spec, make_options(spec, None, rho=rho, seed=seed, iters=o.restart_iters,
-                                      validation_samples=1, certify_samples=0))
-    tr = _Trainer(prob, None)
-    tr.run(out=None, log=None, log_every=10**9, checkpoint=None, checkpoint_every=0,
-           progress=None, progress_every=10**9)
-    v = tr._validate_small()
+    seen: list[dict] = []  # the last progress record: the candidate's final validation
+    train(spec, rho=rho, seed=seed, iters=o.restart_iters, validation_samples=1,
+          certify_samples=0, early_stop=0, progress=seen.append,
+          progress_every=o.restart_iters)
+    v = seen[-1]
     feasible = v["val_stat"] >= rho
     return {"problem": problem, "seed": seed, "feasible": feasible,
             "val_satisfied": v["val_satisfied"], "val_stat": v["val_stat"],
