@@ -10,7 +10,7 @@
    validation set (the statistic keep-best uses).
 2. The previous default's step (``primal-dual`` on per-sample gradients: parameters expanded
    to ``[2N, P]``, batch 60, then averaged), rebuilt from the same pieces
-   (:func:`stlsynth.train.step.per_sample_grads`, the same Adam), timed eagerly (and with
+   (:func:`stlsynth.train.method.per_sample_grads`, the same Adam), timed eagerly (and with
    ``torch.compile`` under ``--compile-baseline``, compile time reported apart).
 
 Ratios are per iteration and per scenario-gradient (one scenario's gradient costs the
@@ -27,8 +27,9 @@ import time
 import torch
 
 from stlsynth.spec import load_spec
-from stlsynth.train import Problem, _Trainer, make_options, train
-from stlsynth.train.step import adam, per_sample_grads, statistic
+from stlsynth.train import Problem, make_options, train
+from stlsynth.train.ascent import initial_iterate
+from stlsynth.train.method import adam, per_sample_grads, statistic
 
 
 def previous_default_step(prob: Problem):
@@ -52,7 +53,7 @@ def previous_default_step(prob: Problem):
 def time_baseline(spec, iters: int, compiled: bool) -> tuple[float, float]:
     """``(seconds per iteration, compile seconds)`` of the previous default step."""
     prob = Problem(spec, make_options(spec, method="primal-dual", batch=60, compile=False))
-    tr = _Trainer(prob, None)
+    tr = initial_iterate(prob)
     step = previous_default_step(prob)
     if compiled:
         step = torch.compile(step, dynamic=False)
