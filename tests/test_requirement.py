@@ -84,3 +84,17 @@ def test_check_reports_the_stated_requirement(tmp_path):
     assert res.exit_code == 0 and json.loads(res.stdout)["required_rho"] == 0.2
     res = CliRunner().invoke(app, ["check", str(spec)], env={"COLUMNS": "200"})
     assert "P(robustness >= 0.2) >= beta (require rho" in res.output
+
+
+def test_library_train_takes_the_spec_s_rho_when_none_is_given():
+    from stlsynth.train import train
+
+    base = (Path(__file__).resolve().parents[1] / "benchmarks" / "suite"
+            / "di_reach_avoid.stl").read_text()
+    spec = spec_from_text(base + "\nrequire rho 0.07\n")
+    r = train(spec, iters=2, restarts=1, batch=100, val_every=1, val_samples=8,
+              validation_samples=8, certify_samples=0, threads=1)
+    assert r.options["rho"] == 0.07
+    r = train(spec, rho=0.02, iters=2, restarts=1, batch=100, val_every=1, val_samples=8,
+              validation_samples=8, certify_samples=0, threads=1)
+    assert r.options["rho"] == 0.02

@@ -119,6 +119,8 @@ def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = Non
         state, saved = load_checkpoint(resume, spec)
         options = {**saved, **{k: v for k, v in options.items() if k == "iters"}}
         preset = None
+    elif options.get("rho") is None and spec.rho is not None:
+        options = {**options, "rho": spec.rho}  # the spec's "require rho R" line
     opts = make_options(spec, preset, **options)
     if opts.method == "lagrangian" and opts.keep_best is True and "keep_best" not in options:
         opts = replace(opts, keep_best=False)
