@@ -106,6 +106,12 @@ class EpisodeBatch:
         self.dtype, self.device = dtype, torch.device(device)
         self._robustness = exact_robustness(self.spec)
         has_reward = self.spec.reward is not None
+        if has_reward and self.spec.reward.controls:
+            raise UsageError("This spec's reward names the controls "
+                             f"({', '.join(self.spec.reward.controls)}); the gym environment "
+                             "rewards each state as it is reached and does not price controls "
+                             "yet. Train it with stlsynth train, or write the reward over the "
+                             "states only.")
         self._reward = step_reward(self.spec) if has_reward else None
         self._performance = performance(self.spec) if has_reward else None
         self.k = 0

@@ -61,8 +61,11 @@ def resolve_device(device: torch.device | str | None) -> torch.device:
 
 
 def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapping[str, Tensor],
-            horizon: int, controller_params: Mapping[str, Tensor] | None = None) -> Tensor:
-    """Closed-loop trajectories ``[N, H+1, n]`` from ``x0 [N, n]`` with ``params {name: [N]}``.
+            horizon: int, controller_params: Mapping[str, Tensor] | None = None,
+            with_controls: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+    """Closed-loop trajectories ``[N, H+1, n]`` from ``x0 [N, n]`` with ``params {name: [N]}``;
+    with ``with_controls``, also the bounded controls applied at steps ``0..H-1``,
+    ``[N, H, m]`` (what a reward naming controls prices).
 
     ``controller_params`` is passed to the controller's functional form (unbatched or
     batched per sample), so gradients flow to it; otherwise to the module's parameters.
@@ -82,20 +85,30 @@ def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapp
                          f"{controller.n_controls} controls but dynamics \"{dynamics.name}\" has "
                          f"{dynamics.n_states} states and {dynamics.n_controls} controls. "
                          "Use a controller built for this dynamics.")
+    us: list[Tensor] = []  # [N, m] each, with_controls only
     if not torch.is_grad_enabled():
         buf = x0.new_empty((horizon + 1, x0.shape[1], x0.shape[0]))  # [H+1, n, N]
         buf[0].copy_(x0.t())
         for k in range(horizon):
             x = buf[k].t()
-            raw = controller(x, k, controller_params)
-            buf[k + 1].copy_(dynamics.step(x, dynamics.bound(raw), params, k).t())
-        return buf.permute(2, 0, 1)
-    xs = [x0.t().contiguous()]  # [n, N] each
-    for k in range(horizon):
-        x = xs[-1].t()
-        raw = controller(x, k, controller_params)
-        xs.append(dynamics.step(x, dynamics.bound(raw), params, k).t().contiguous())
-    return torch.stack(xs).permute(2, 0, 1)
+            u = dynamics.bound(controller(x, k, controller_params))
+            if with_controls:
+                us.append(u)
+            buf[k + 1].copy_(dynamics.step(x, u, params, k).t())
+        traj = buf.permute(2, 0, 1)
+    else:
+        xs = [x0.t().contiguous()]  # [n, N] each
+        for k in range(horizon):
+            x = xs[-1].t()
+            u = dynamics.bound(controller(x, k, controller_params))
+            if with_controls:
+                us.append(u)
+            xs.append(dynamics.step(x, u, params, k).t().contiguous())
+        traj = torch.stack(xs).permute(2, 0, 1)
+    if not with_controls:
+        return traj
+    U = torch.stack(us, dim=1) if us else x0.new_zeros((x0.shape[0], 0, dynamics.n_controls))
+    return traj, U
 
 
 def _plugin_call(dynamics: Dynamics, what: str, fn, *args):
@@ -176,7 +189,9 @@ class ChunkRunner:
         seed: scenario seed.
         chunk_size: scenarios per batch in :meth:`chunks`, rounded up to
             :func:`padded_rows` (a smaller batch is padded to that many rows anyway).
-        scores: named per-trajectory functions, e.g. ``{"robustness": exact_robustness(spec)}``.
+        scores: named per-trajectory functions, e.g. ``{"robustness": exact_robustness(spec)}``;
+            one with a true ``needs_controls`` attribute (:func:`~stlsynth.semantics.reward.
+            performance` of a reward naming controls) is called as ``f(traj, controls)``.
     """
 
     def __init__(self, spec: Spec, dynamics: Dynamics, controller: Controller, *, seed: int = 0,
@@ -193,6 +208,8 @@ class ChunkRunner:
         self.spec, self.dynamics, self.controller = spec, dynamics, controller
         self.seed, self.chunk_size = seed, padded_rows(chunk_size)
         self.scores = dict(scores or {})
+        self.need_controls = any(getattr(f, "needs_controls", False)
+                                 for f in self.scores.values())
         check_dynamics(spec, dynamics, controller, self.device, self.dtype)
 
     def chunk(self, start: int, stop: int) -> Chunk:
@@ -211,21 +228,29 @@ class ChunkRunner:
             torch.set_num_threads(1)
         try:
             with torch.no_grad():
-                traj = _plugin_call(self.dynamics, "a rollout", rollout, self.dynamics,
-                                    self.controller, xp, pp, self.spec.horizon)
-                scores = {k: self._score(f, traj)[:m] for k, f in self.scores.items()}
+                out = _plugin_call(self.dynamics, "a rollout", rollout, self.dynamics,
+                                   self.controller, xp, pp, self.spec.horizon, None,
+                                   self.need_controls)
+                traj, U = out if self.need_controls else (out, None)
+                scores = {k: self._score(f, traj, U)[:m] for k, f in self.scores.items()}
         finally:
             if one:
                 torch.set_num_threads(threads)
         return Chunk(start, stop, x0, params, traj[:m], scores)
 
-    def _score(self, f: Callable[[Tensor], Tensor], traj: Tensor) -> Tensor:
-        """``f(traj) [B]``; on the CPU from row slices of ``traj [B, H+1, n]`` (each a
-        multiple of :data:`ALIGN` rows, as ``B`` is)."""
+    def _score(self, f: Callable[..., Tensor], traj: Tensor, U: Tensor | None) -> Tensor:
+        """``f(traj) [B]`` (``f(traj, U)`` for a score with ``needs_controls``, ``U [B, H, m]``);
+        on the CPU from row slices of ``traj [B, H+1, n]`` (each a multiple of
+        :data:`ALIGN` rows, as ``B`` is)."""
         rows = max(ALIGN, SCORE_STEPS // traj.shape[1] // ALIGN * ALIGN)
+        if not getattr(f, "needs_controls", False):
+            U = None
+
+        def g(a: int, b: int) -> Tensor:
+            return f(traj[a:b]) if U is None else f(traj[a:b], U[a:b])
         if self.device.type != "cpu" or traj.shape[0] <= rows:
-            return f(traj)
-        return torch.cat([f(traj[a:a + rows]) for a in range(0, traj.shape[0], rows)])
+            return g(0, traj.shape[0])
+        return torch.cat([g(a, a + rows) for a in range(0, traj.shape[0], rows)])
 
     def chunks(self, start: int, stop: int) -> Iterator[Chunk]:
         """Scenarios ``start .. stop-1``, ``chunk_size`` at a time."""

@@ -93,6 +93,9 @@ class _Checker:
         self.dynamics_override = dynamics
         self.diags: list[Diagnostic] = []
         self.states: tuple[str, ...] = ()
+        self.controls: tuple[str, ...] = ()  # those a spec can name (not shadowed)
+        self.plugin_controls: tuple[str, ...] = ()
+        self.in_reward = False  # checking the reward, where controls are names too
         self.states_known = True
         self.plugin_params: Mapping | None = None
         self.dynamics_name: str | None = None
@@ -119,7 +122,9 @@ class _Checker:
     # ------------------------------------------------------------------ names
     def _state_list(self) -> str:
         consts = [c for c in self.consts if c not in ast.BUILTIN_CONSTANTS]
-        return (f"States: {_listing(self.states)}; constants: "
+        controls = (f"; controls: {_listing(self.controls)}"
+                    if self.controls and self.in_reward else "")
+        return (f"States: {_listing(self.states)}{controls}; constants: "
                 f"{_listing(list(ast.BUILTIN_CONSTANTS) + consts)}.")
 
     def _declared_later(self, name: str, kind: str, use: SourcePos | None) -> str | None:
@@ -151,7 +156,8 @@ class _Checker:
         if later:
             self.err(node.pos, later)
             return
-        known = list(self.states) + list(self.consts)
+        known = list(self.states) + list(self.controls if self.in_reward else ()) \
+            + list(self.consts)
         self.err(node.pos, f'Unknown name "{name}".{did_you_mean(name, known)} '
                            f"{self._state_list()}")
 
@@ -177,11 +183,13 @@ class _Checker:
         return True
 
     # ------------------------------------------------------------------ expressions
-    def check_expr(self, expr: ast.Expr, allow_states: bool = True) -> None:
+    def check_expr(self, expr: ast.Expr, allow_states: bool = True,
+                   allow_controls: bool = False) -> None:
         """Report unknown names and functions, wrong arities, and constant parts that
-        cannot be evaluated (``log(-1)``, ``1/0``) in ``expr``."""
+        cannot be evaluated (``log(-1)``, ``1/0``) in ``expr``; the plugin's controls may
+        appear only where ``allow_controls`` (the reward)."""
         before = len(self.diags)
-        self._names(expr, allow_states)
+        self._names(expr, allow_states, allow_controls)
         if len(self.diags) == before and allow_states:
             self._constant_parts(expr)
 
@@ -228,7 +236,7 @@ class _Checker:
                 return any(self._mentions_states(a) for a in args)
         return False
 
-    def _names(self, expr: ast.Expr, allow_states: bool) -> None:
+    def _names(self, expr: ast.Expr, allow_states: bool, allow_controls: bool = False) -> None:
         match expr:
             case ast.Num():
                 pass
@@ -240,12 +248,16 @@ class _Checker:
                         self.err(expr.pos, f'A constant value cannot depend on the state '
                                            f'"{name}"; use numbers and constants here.')
                     return
+                if name in self.controls:
+                    if not (allow_states and allow_controls):
+                        self.err(expr.pos, self._control_here(name))
+                    return
                 self._unknown_name(expr)
             case ast.Neg(arg=arg):
-                self._names(arg, allow_states)
+                self._names(arg, allow_states, allow_controls)
             case ast.BinOp(left=left, right=right):
-                self._names(left, allow_states)
-                self._names(right, allow_states)
+                self._names(left, allow_states, allow_controls)
+                self._names(right, allow_states, allow_controls)
             case ast.Call(func=func, args=args):
                 if func not in ast.FUNCTIONS:
                     self.err(expr.pos, f'Unknown function "{func}".'
@@ -259,7 +271,15 @@ class _Checker:
                     elif arity is None and not args:
                         self.err(expr.pos, f'"{func}" needs at least one argument.')
                 for a in args:
-                    self._names(a, allow_states)
+                    self._names(a, allow_states, allow_controls)
+
+    def _control_here(self, name: str) -> str:
+        """The message for a control named outside the reward."""
+        return (f'"{name}" is a control of dynamics "{self.dynamics_name}"; controls may '
+                "appear only in the reward (e.g. \"reward -(x^2 + y^2) - 0.1*"
+                f'{name}^2"), which prices the control applied at each step. Formulas, '
+                "regions and constants are over the states, what a trajectory records: "
+                "bound a control in the plugin, or price it in the reward.")
 
     def _eval(self, expr: ast.Expr) -> float:
         match expr:
@@ -369,6 +389,8 @@ class _Checker:
             kind = "state" if name in self.states else "constant"
             self.err(ref.pos, f'"{name}" is a {kind}, not a formula. Compare it with a '
                               f'number, e.g. "{name} > 0".')
+        elif name in self.controls:
+            self.err(ref.pos, self._control_here(name))
         elif name in self.regions:
             self.err(ref.pos, f'"{name}" is a region; write "in({name})" for "the state is '
                               f'in {name}".')
@@ -533,6 +555,9 @@ class _Checker:
                 return
             self.dynamics_name = name
             self.states = tuple(cls.state_names)
+            self.plugin_controls = tuple(cls.control_names)
+            # a state of the same name shadows a control
+            self.controls = tuple(c for c in cls.control_names if c not in self.states)
             self.plugin_params = dict(cls.params)
             bad = [s for s in self.states if s in RESERVED or s in ast.BUILTIN_CONSTANTS]
             if bad:
@@ -676,7 +701,15 @@ class _Checker:
         self.region_pos[d.name] = d.pos
 
     def _reward(self, d: ast.RewardDecl, horizon: int):
-        self.check_expr(d.expr)
+        self.in_reward = True
+        self.check_expr(d.expr, allow_controls=True)
+        self.in_reward = False
+        named = _names_in(d.expr)
+        for name in sorted(named & set(self.controls) & set(self.const_pos)):
+            self.err(d.pos, f'"{name}" is both a constant of this spec and a control of '
+                            f'dynamics "{self.dynamics_name}", so the reward is ambiguous. '
+                            "Rename the constant.")
+        uses_controls = bool(named & (set(self.controls) - set(self.consts)))
         discount = 1.0
         if d.discount is not None:
             value = self.value(d.discount)
@@ -691,7 +724,8 @@ class _Checker:
         elif horizon >= 1 and end > horizon:
             self.err(d.pos, f"The reward window [{start}, {end}] lies outside the horizon "
                             f"[0, {horizon}]; use steps between 0 and {horizon}.")
-        return Reward(d.expr, discount, start, end)
+        return Reward(d.expr, discount, start, end,
+                      controls=self.plugin_controls if uses_controls else ())
 
     def _fits(self, d: ast.SpecDecl, formula: ast.Formula, horizon: int) -> None:
         try:
@@ -737,6 +771,20 @@ def ast_extent(node: object) -> tuple[int, int]:
             stack.append((item, True))
             stack.extend((c, False) for c in children if id(c) not in memo)
     return memo[id(node)]
+
+
+def _names_in(expr: ast.Expr) -> set[str]:
+    """Every name an expression mentions."""
+    match expr:
+        case ast.Name(id=name):
+            return {name}
+        case ast.Neg(arg=arg):
+            return _names_in(arg)
+        case ast.BinOp(left=left, right=right):
+            return _names_in(left) | _names_in(right)
+        case ast.Call(args=args):
+            return set().union(*(_names_in(a) for a in args))
+    return set()
 
 
 def ast_depth(node: object) -> int:

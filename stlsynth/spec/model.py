@@ -101,12 +101,18 @@ class ParamRange:
 
 @dataclass(frozen=True)
 class Reward:
-    """``sum_{k=start..end} discount**k * expr(x_k)`` (the paper's eq. 2 over a window)."""
+    """``sum_{k=start..end} discount**k * expr(x_k, u_k)`` (the paper's eq. 2 over a window).
+
+    ``controls``: the plugin's control names, in order, when ``expr`` names any of them
+    (empty otherwise). ``u_k`` is the bounded control applied at step ``k`` (moving
+    ``x_k`` to ``x_{k+1}``); none is applied at the last step, where controls read 0.
+    """
 
     expr: Expr
     discount: float
     start: int
     end: int
+    controls: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -256,9 +256,16 @@ class Problem:
         with flat controller parameters ``theta`` (plain: the controller's own, as in a model
         file) and CBF parameters ``phi``, shared (``[P]``, ``[Q]``) or per sample
         (``[N, P]``, ``[N, Q]``)."""
-        traj = rollout(self.dynamics, self.controller, x0, p, self.spec.horizon,
-                       controller_params=self.theta_layout.views(theta))
-        return self.perf_fn(traj), self.cbf(traj, params=self.phi_layout.views(phi)), traj
+        views = self.theta_layout.views(theta)
+        if self.perf_fn.needs_controls:  # a reward naming controls prices them too
+            traj, U = rollout(self.dynamics, self.controller, x0, p, self.spec.horizon,
+                              controller_params=views, with_controls=True)
+            perf = self.perf_fn(traj, U)
+        else:
+            traj = rollout(self.dynamics, self.controller, x0, p, self.spec.horizon,
+                           controller_params=views)
+            perf = self.perf_fn(traj)
+        return perf, self.cbf(traj, params=self.phi_layout.views(phi)), traj
 
     def plain(self, theta: Tensor) -> Tensor:
         """The controller's own flat parameters ``[*lead, P]`` from the trainer's.
