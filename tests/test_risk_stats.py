@@ -213,8 +213,9 @@ def test_var_upper_rank_maximal_for_random_settings(n, beta, conf):
         assert stats.binom.cdf(0, n, p) > delta
     else:
         assert n >= samples_needed(beta, conf)
-        assert stats.binom.cdf(m - 1, n, p) <= delta
-        assert m == n or stats.binom.cdf(m, n, p) > delta
+        # a tie (beta = conf = 0.5, n odd: the cdf is exactly 1/2) may fall either way
+        assert stats.binom.cdf(m - 1, n, p) <= delta + 1e-12
+        assert m == n or stats.binom.cdf(m, n, p) > delta - 1e-12
 
 
 def test_samples_needed_is_where_the_bound_starts():

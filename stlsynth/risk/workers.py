@@ -74,9 +74,25 @@ def model_file_for_workers(trained: Any, tmp: str | Path) -> tuple[str, dict]:
     return str(path), {"trust_plugins": True}
 
 
+def start_method(device: str) -> str:
+    """How worker processes start: forked on Linux for the CPU (a child inherits the
+    imported torch and stlsynth, so it starts in milliseconds, not the seconds a fresh
+    interpreter spends importing them), spawned elsewhere (CUDA cannot be forked; macOS
+    and Windows do not fork safely). Each worker sets one torch thread, so no OpenMP pool
+    of the parent is used in a child; the results are the same either way."""
+    import multiprocessing
+    import sys
+
+    if (sys.platform == "linux" and str(device).startswith("cpu")
+            and "fork" in multiprocessing.get_all_start_methods()):
+        return "fork"
+    return "spawn"
+
+
 def _run_workers(trained: Any, n: int, seed: int, chunk: int, workers: int, device: str,
                  dtype: str, capacity: int, progress: ProgressFn | None) -> RiskAccumulator:
-    """Scenarios [0, n) over ``workers`` spawned processes, merged as they finish."""
+    """Scenarios [0, n) over ``workers`` processes (:func:`start_method`), merged as they
+    finish."""
     import multiprocessing
     import tempfile
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -84,7 +100,7 @@ def _run_workers(trained: Any, n: int, seed: int, chunk: int, workers: int, devi
     tasks = split_ranges(n, chunk, workers)
     with tempfile.TemporaryDirectory(prefix="stlsynth-risk-") as tmp:
         path, load_options = model_file_for_workers(trained, tmp)
-        ctx = multiprocessing.get_context("spawn")
+        ctx = multiprocessing.get_context(start_method(device))
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                                  initargs=(path, load_options, seed, chunk, device, dtype,
                                            capacity)) as pool:
