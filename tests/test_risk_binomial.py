@@ -88,3 +88,10 @@ def test_the_risk_bounds_import_no_scipy():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_local_workers_fork_on_the_linux_cpu_and_spawn_for_cuda():
+    from stlsynth.risk.workers import start_method
+
+    assert start_method("cuda:0") == "spawn"
+    assert start_method("cpu") == ("fork" if sys.platform == "linux" else "spawn")

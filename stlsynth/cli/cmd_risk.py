@@ -11,6 +11,7 @@ from typer.core import TyperCommand
 from stlsynth.cli.app import app
 from stlsynth.cli.common import (
     DynamicsOpt,
+    QuietOpt,
     TrustPluginsOpt,
     console,
     emit_json,
@@ -62,6 +63,7 @@ def risk(
                                               "VaR/CVaR lines (.png/.pdf/.svg).")] = None,
     dynamics_opt: DynamicsOpt = None,
     trust_plugins: TrustPluginsOpt = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Risk of a trained controller: VaR and CVaR of -robustness, exactly, in bounded memory."""
     with handle_errors():
@@ -74,7 +76,7 @@ def risk(
             from stlsynth.modelfile import load_model
 
             model = load_model(model, dynamics=dynamics_opt, trust_plugins=trust_plugins)
-        with _ProgressBar(enabled=err_console.is_terminal) as progress:
+        with _ProgressBar(enabled=err_console.is_terminal and not quiet) as progress:
             report = estimate_risk(model, n=n, betas=tuple(beta) if beta else DEFAULT_BETAS,
                                    seed=seed, confidence=confidence, chunk=chunk,
                                    workers=workers, device=device, dtype=dtype,

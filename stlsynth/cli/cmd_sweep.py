@@ -10,7 +10,7 @@ import typer
 
 from stlsynth.cli.app import app
 from stlsynth.cli.cmd_risk import RayFlagCommand, _ProgressBar
-from stlsynth.cli.common import console, emit_json, err_console, handle_errors
+from stlsynth.cli.common import QuietOpt, console, emit_json, err_console, handle_errors
 
 
 @app.command(cls=RayFlagCommand)
@@ -23,9 +23,12 @@ def sweep(
     seed: Annotated[str, typer.Option(help="Training seeds: a range 0-2 or a list 0,3.")]
     = "0-2",
     beta: Annotated[str | None, typer.Option(help="Training risk levels to sweep, e.g. "
-                                                  "0.9,0.95 (the trainer's --beta).")] = None,
-    iters: Annotated[int | None, typer.Option(help="Training iterations per run.")] = None,
-    preset: Annotated[str | None, typer.Option(help="Training preset (default or paper).")]
+                                                  "0.9,0.95 (the trainer's --beta; default: "
+                                                  "its default).")] = None,
+    iters: Annotated[int | None, typer.Option(help="Training iterations per run "
+                                                   "(default: the preset's).")] = None,
+    preset: Annotated[str | None, typer.Option(help="Training preset, default or "
+                                                     "paper (default: default).")]
     = None,
     option: Annotated[list[str] | None, typer.Option(
         "--option", help="Any other training option as NAME=VALUE (repeat), e.g. "
@@ -41,6 +44,7 @@ def sweep(
     risk_seed: Annotated[int, typer.Option(help="Scenario seed of the risk runs.")] = 0,
     json_out: Annotated[bool, typer.Option("--json", help="Print sweep.json's content.")]
     = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Train every (rho, seed[, beta]), run risk on each model, and draw the trade-off."""
     with handle_errors(own=_OWN):
@@ -49,7 +53,7 @@ def sweep(
         opts = check_train_options(option or [])
         if iters is not None:
             opts["iters"] = iters
-        with _ProgressBar(err_console.is_terminal, "sweep runs", "runs") as bar:
+        with _ProgressBar(err_console.is_terminal and not quiet, "sweep runs", "runs") as bar:
             result = run_sweep(spec_path, rho, seed, out, beta=beta, preset=preset,
                                train_options=opts, jobs=jobs, ray=ray, risk_n=risk_n,
                                var_beta=var_beta, risk_seed=risk_seed,
@@ -65,7 +69,7 @@ def sweep(
 
 #: The sweep's own option names; any other training option is passed as --option NAME=VALUE.
 _OWN = frozenset({"out", "rho", "seed", "beta", "iters", "preset", "jobs", "ray", "risk_n",
-                  "var_beta", "risk_seed"})
+                  "var_beta", "risk_seed", "quiet"})
 
 
 def _print(result) -> None:

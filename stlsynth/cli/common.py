@@ -25,6 +25,29 @@ console = Console()
 err_console = Console(stderr=True)
 
 
+def _flags_take_no_value() -> None:
+    """Help shows a boolean flag as ``--json``, not ``--json <bool>``: a flag takes no
+    value (typer's rich help gives every option its type, flags included)."""
+    from typer.core import TyperOption
+
+    shown = TyperOption.display_type_rich
+    if getattr(shown, "_stlsynth", False):
+        return
+
+    def display_type_rich(self, ctx):
+        return None if self.is_flag else shown(self, ctx)
+
+    display_type_rich._stlsynth = True
+    TyperOption.display_type_rich = display_type_rich
+
+
+_flags_take_no_value()
+
+#: ``--quiet`` of every long-running command (train, risk, sweep).
+QuietOpt = Annotated[bool, typer.Option("--quiet", help="No progress bar (the result is "
+                                                         "printed as usual).")]
+
+
 @dataclass
 class _State:
     debug: bool = False
