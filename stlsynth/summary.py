@@ -39,7 +39,9 @@ def _init_data(item: BoxSet | BallSet) -> dict:
 def spec_summary(spec: Spec) -> dict:
     """Everything ``stlsynth check`` reports, as JSON-ready data.
 
-    Keys: file, dynamics, states, controls, horizon, needed_steps, formula,
+    Keys: file, dynamics, states, controls, horizon, needed_steps, formula (named formulas
+    written out), formula_named (with their names), formulas (name -> body, with the names
+    of the formulas it uses),
     robustness_ceiling (no trajectory's robustness exceeds it; None: unbounded),
     ceiling_set_by (the sub-formula that sets it), regions, init
     ([{text, short, kind, names, lo/hi or center/radius}]),
@@ -63,7 +65,8 @@ def spec_summary(spec: Spec) -> dict:
         controls = list(cls.control_names)
         named = {p.name for p in spec.params} | set(spec.fixed_params)
         defaults = {k: v.default for k, v in cls.params.items() if k not in named}
-    layout = [{"name": n, "size": s, "description": d} for n, s, d in cbf_layout(spec)]
+    layout = [{"name": n, "size": s, "description": d}
+              for n, s, d in cbf_layout(spec, with_names=True)]
     reward = None
     if spec.reward is not None:
         r = spec.reward
@@ -78,6 +81,9 @@ def spec_summary(spec: Spec) -> dict:
         "horizon": spec.horizon,
         "needed_steps": spec.needed_steps,
         "formula": format_formula(spec.formula),
+        "formula_named": format_formula(spec.formula, spec.formulas),
+        "formulas": {name: format_formula(body, spec.formulas)
+                     for name, body in spec.formulas.items()},
         "robustness_ceiling": float(f"{top:.12g}") if math.isfinite(top) else None,
         "ceiling_set_by": source.label if math.isfinite(top) else None,
         "regions": [{"name": r.name, "inside": format_expr(r.inside),

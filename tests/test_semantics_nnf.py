@@ -109,7 +109,7 @@ def test_layout_counts_betas_per_disjunctive_node():
         ("lam", ()), ("beta0_or", (3,)), ("beta1_F", (10,)), ("beta2_U", (3,)),
         ("beta3_R", (4,))]
     assert slots[3].entries[0] == "x >= 1 U[2, 4] in(B): in(B) at step 2"
-    assert slots[4].entries[1].endswith(": !x >= 1 at step 0")
+    assert slots[4].entries[1].endswith(": !(x >= 1) at step 0")
     per_op = [s.name for s in param_layout(node, per_operator_lambda=True, weights="squared")]
     assert per_op == ["lam0_and", "beta0_or", "beta1_F", "lam1_U", "beta2_U", "lam2_R",
                       "beta3_R"]

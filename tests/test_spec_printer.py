@@ -39,7 +39,9 @@ NAMES = ("a", "k1", "E_2", "theta", "horizon")
     ("(F[0,1] a) U[0,2] (b U[1,1] c)", "F[0, 1] a U[0, 2] b U[1, 1] c"),
     ("(a U[0,1] b) U[0,2] c", "(a U[0, 1] b) U[0, 2] c"),
     ("F[0,2] (a U[0,1] b)", "F[0, 2] (a U[0, 1] b)"),
-    ("!((x)) > (0)", "!x > 0"),
+    ("!((x)) > (0)", "!(x > 0)"),
+    ("G[0, 30] !(vx^2 + vy^2 < vmax^2)", "G[0, 30] !(vx^2 + vy^2 < vmax^2)"),
+    ("!!(x < 1)", "!!(x < 1)"),
     ("true & !false", "true & !false"),
 ])
 def test_canonical_formula_text(text, canonical):
@@ -146,3 +148,59 @@ def test_shipped_specs_round_trip(name):
 def test_nan_has_no_literal():
     with pytest.raises(ValueError):
         format_expr(ast.Num(math.nan))
+
+
+_NAMED = """signals x, y, vx, vy
+horizon 40
+const vmax = 0.4
+formula slow = G[0, 30] !(vx^2 + vy^2 > vmax^2)
+formula near = x < 1 & y < 1
+formula reach = F[1, 20] near | F[1, 20] !near
+formula both = reach & slow
+formula same = both
+spec (both U[0, 3] near) & !slow & same
+"""
+
+
+def _strip(node):
+    """``node`` without source positions (they differ between two texts)."""
+    if dataclasses.is_dataclass(node):
+        return type(node)(**{f.name: _strip(getattr(node, f.name))
+                             for f in dataclasses.fields(node) if f.name != "pos"})
+    if isinstance(node, tuple):
+        return tuple(_strip(v) for v in node)
+    return node
+
+
+def test_formulas_print_with_their_names_each_once():
+    spec = spec_from_text(_NAMED)
+    body = format_formula(spec.formula, spec.formulas)
+    assert body == "both U[0, 3] near & !slow & both"  # "same" is "both": the first name
+    texts = {n: format_formula(f, spec.formulas) for n, f in spec.formulas.items()}
+    assert texts["both"] == "reach & slow"
+    assert texts["reach"] == "F[1, 20] near | F[1, 20] !near"
+    assert texts["slow"] == "G[0, 30] !(vx^2 + vy^2 > vmax^2)"
+    # written out, "near" appears five times; with names, once in its own definition
+    assert format_formula(spec.formula).count("x < 1") == 5
+    assert sum(t.count("x < 1") for t in [body, *texts.values()]) == 1
+    # the printed definitions read back as the same spec
+    head = _NAMED.split("formula slow")[0]
+    again = spec_from_text(head + "".join(f"formula {n} = {t}\n" for n, t in texts.items())
+                           + f"spec {body}\n")
+    assert _strip(again.formula) == _strip(spec.formula)
+
+
+def test_check_prints_names_in_the_formula_and_the_cbf_table():
+    from stlsynth.summary import spec_summary
+
+    s = spec_summary(spec_from_text(_NAMED))
+    assert s["formula_named"] == "both U[0, 3] near & !slow & both"
+    assert s["formulas"]["reach"] == "F[1, 20] near | F[1, 20] !near"
+    weights = [e["description"] for e in s["cbf_layout"] if e["name"].startswith("beta")]
+    assert any("weights of `reach`: one per disjunct (F[1, 20] near; F[1, 20] !near)" in d
+               for d in weights), weights
+    from stlsynth.semantics.layout import cbf_layout
+
+    inlined = cbf_layout(spec_from_text(_NAMED))
+    assert sum(len(e["description"]) for e in s["cbf_layout"]) < sum(len(d) for *_, d in inlined)
+    assert parse_formula(s["formula"]) is not None  # the written-out text still parses

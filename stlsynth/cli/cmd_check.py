@@ -91,7 +91,9 @@ def _check_table(s: dict) -> Table:
                                 f"{r['discount']!r}^k * ({r['expr']})")
     elif s["dynamics"] is not None:
         table.add_row("reward", "none (simulate and risk work; stlsynth train needs one)")
-    table.add_row("formula", s["formula"])
+    for name, text in s["formulas"].items():  # each named formula once
+        table.add_row(f"formula {name}", text)
+    table.add_row("spec" if s["formulas"] else "formula", s["formula_named"])
     top = s["robustness_ceiling"]
     table.add_row("robustness", "unbounded above" if top is None else
                   f"at most {top:.4g} on any trajectory (set by {s['ceiling_set_by']}); "

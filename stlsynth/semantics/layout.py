@@ -161,18 +161,19 @@ def _summary(n: nnf.Node, timed: bool) -> str:
 
 
 def cbf_layout(spec_or_formula, *, states=None, consts=None, regions=None,
-               per_operator_lambda: bool = False, weights: WeightForm | None = None
-               ) -> list[tuple[str, int, str]]:
+               per_operator_lambda: bool = False, weights: WeightForm | None = None,
+               with_names: bool = False) -> list[tuple[str, int, str]]:
     """``[(name, size, description)]`` of the smooth CBF's trainable parameters.
 
     Accepts what :func:`~stlsynth.semantics.nnf.resolve` accepts (a checked Spec, or an AST
     formula with ``regions``); ``weights`` None: the spec's (the default form for a bare
-    formula). Torch is not imported.
+    formula); ``with_names``: descriptions name a spec's named formulas instead of writing
+    them out. Torch is not imported.
     """
     if weights is None:
         weights = getattr(spec_or_formula, "weights", DEFAULT_WEIGHTS)
     if not isinstance(spec_or_formula, nnf.NODE_TYPES) and states is None:
         states = ()  # names are not resolved here, only the formula's structure matters
-    problem = nnf.resolve(spec_or_formula, states, consts, regions)
+    problem = nnf.resolve(spec_or_formula, states, consts, regions, with_names=with_names)
     return [(s.name, s.size, s.description)
             for s in param_layout(problem.node, per_operator_lambda, weights)]

@@ -179,34 +179,44 @@ def child_ranges(node: Node, lo: int, hi: int) -> tuple[tuple[int, int], ...]:
 # --------------------------------------------------------------------------- labels
 
 
-def _format(formula: ast.Formula) -> str:
+def _format(formula: ast.Formula, names: Mapping[str, ast.Formula] | None = None) -> str:
     from stlsynth.spec.printer import format_formula  # the canonical printer (parse-able)
 
-    return format_formula(formula)
+    return format_formula(formula, names)
 
 
 # --------------------------------------------------------------------------- normalisation
 
 
-def to_nnf(formula: ast.Formula, regions: Mapping[str, Region] | None = None) -> Node:
+def to_nnf(formula: ast.Formula, regions: Mapping[str, Region] | None = None,
+           names: Mapping[str, ast.Formula] | None = None) -> Node:
     """Normalise an AST formula (references already inlined) to negation normal form.
 
     Args:
         formula: a spec formula (``Spec.formula``).
         regions: region name -> :class:`~stlsynth.spec.model.Region`, for ``in(R)``.
+        names: named formulas (``Spec.formulas``): labels then use their names (a named
+            sub-formula's node is labelled with its name), as ``stlsynth check`` prints them.
 
     Raises:
         UsageError: an unknown region, or an un-inlined named sub-formula reference.
     """
-    return _Normaliser(regions or {}).run(formula, False)
+    return _Normaliser(regions or {}, names).run(formula, False)
 
 
 class _Normaliser:
-    def __init__(self, regions: Mapping[str, Region]):
-        self.regions = regions
+    def __init__(self, regions: Mapping[str, Region],
+                 names: Mapping[str, ast.Formula] | None = None):
+        self.regions, self.names = regions, names
+        self.by_id: dict[int, str] = {}
+        for name, body in (names or {}).items():
+            self.by_id.setdefault(id(body), name)
 
     def run(self, f: ast.Formula, neg: bool) -> Node:
-        label = _format(ast.Not(f) if neg else f)
+        if id(f) in self.by_id:
+            label = ("!" if neg else "") + self.by_id[id(f)]
+        else:
+            label = _format(ast.Not(f) if neg else f, self.names)
         if isinstance(f, ast.BoolConst):
             return TRUE if f.value != neg else FALSE
         if isinstance(f, ast.Compare):
@@ -344,16 +354,19 @@ class Problem:
 def resolve(spec_or_formula: Spec | ast.Formula | Node,
             states: tuple[str, ...] | list[str] | None = None,
             consts: Mapping[str, float] | None = None,
-            regions: Mapping[str, Region] | None = None) -> Problem:
+            regions: Mapping[str, Region] | None = None, *,
+            with_names: bool = False) -> Problem:
     """Accept a checked :class:`Spec`, an AST formula or a core node, and normalise it.
 
     For a formula or node, ``states`` (trajectory column names) is required; ``consts``
-    adds named constants to the built-ins (``pi``, ``e``).
+    adds named constants to the built-ins (``pi``, ``e``). ``with_names``: a spec's node
+    labels use its formula names (:func:`to_nnf`).
     """
     builtins = dict(ast.BUILTIN_CONSTANTS)
     if isinstance(spec_or_formula, Spec):
         spec = spec_or_formula
-        return Problem(to_nnf(spec.formula, spec.regions), tuple(spec.states),
+        names = spec.formulas if with_names else None
+        return Problem(to_nnf(spec.formula, spec.regions, names), tuple(spec.states),
                        {**builtins, **dict(spec.consts)})
     if states is None:
         raise UsageError("Lowering a bare formula needs the state names (states=...), in "

@@ -7,9 +7,11 @@ parentheses, and numbers print with ``repr`` so they read back exactly.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
+from collections.abc import Mapping
 
 from stlsynth.spec import ast
 
@@ -68,6 +70,8 @@ def _fmt(node) -> tuple[str, int]:
             return f"in({region})", ATOM
         case ast.Ref(name=name):
             return name, ATOM
+        case ast.Not(arg=ast.Compare() as arg):  # "!a + b < c" would read as "(!a) + b"
+            return f"!({_fmt(arg)[0]})", PREFIX
         case ast.Not(arg=arg):
             return "!" + _wrap(_fmt(arg), PREFIX), PREFIX
         case ast.Eventually(a=a, b=b, arg=arg):
@@ -91,9 +95,35 @@ def format_expr(expr: ast.Expr) -> str:
     return _fmt(expr)[0]
 
 
-def format_formula(formula: ast.Formula) -> str:
-    """Canonical text of a formula, e.g. ``(F[1, 10] in(E1) | F[1, 10] in(E2)) & ...``."""
+def format_formula(formula: ast.Formula, names: Mapping[str, ast.Formula] | None = None
+                   ) -> str:
+    """Canonical text of a formula, e.g. ``(F[1, 10] in(E1) | F[1, 10] in(E2)) & ...``.
+
+    ``names``: named formulas (``Spec.formulas``, name -> inlined body); a sub-formula that
+    is one of those bodies (the same object, as the checker inlines them) prints as its
+    name, so each named formula is written once (``formula`` itself is written out).
+    """
+    if names:
+        by_id: dict[int, str] = {}
+        for name, body in names.items():
+            by_id.setdefault(id(body), name)
+        formula = _with_names(formula, by_id, True)
     return _fmt(formula)[0]
+
+
+def _with_names(node: ast.Formula, by_id: Mapping[int, str], top: bool = False) -> ast.Formula:
+    """``node`` with every named body below it (by identity) replaced by its reference."""
+    if not top and id(node) in by_id:
+        return ast.Ref(by_id[id(node)], pos=getattr(node, "pos", None))
+    match node:
+        case ast.Not(arg=arg) | ast.Eventually(arg=arg) | ast.Always(arg=arg):
+            return dataclasses.replace(node, arg=_with_names(arg, by_id))
+        case ast.And(args=args) | ast.Or(args=args):
+            return dataclasses.replace(node, args=tuple(_with_names(a, by_id) for a in args))
+        case ast.Implies(left=left, right=right) | ast.Until(left=left, right=right):
+            return dataclasses.replace(node, left=_with_names(left, by_id),
+                                       right=_with_names(right, by_id))
+    return node
 
 
 def _interval(item: ast.Interval) -> str:
