@@ -63,6 +63,10 @@ class Dynamics:
         params: uncertain parameters with defaults and default ranges.
         position_states: states that are positions (plotting hint; 2 or 3 of them; the
             first two or three states when empty).
+        position_groups: several bodies, one tuple of position states each, all of the
+            same length 2 or 3 (two robots: ``(("x1", "y1"), ("x2", "y2"))``; a cart and its
+            pole tip); drawn in one panel, each body in its own colour. Empty: one body,
+            ``position_states``.
         default_hidden: hidden layer sizes of the default controller (the paper's nets).
         doc: one line for ``stlsynth dynamics`` (the class docstring's first line if empty).
     """
@@ -72,6 +76,7 @@ class Dynamics:
     control_names: ClassVar[tuple[str, ...]] = ()
     params: ClassVar[Mapping[str, ParamInfo]] = {}
     position_states: ClassVar[tuple[str, ...]] = ()
+    position_groups: ClassVar[tuple[tuple[str, ...], ...]] = ()
     default_hidden: ClassVar[tuple[int, ...]] = (16,)
     doc: ClassVar[str] = ""
 
@@ -86,6 +91,7 @@ class Dynamics:
             "params": {k: {"default": v.default, "lo": v.lo, "hi": v.hi, "doc": v.doc}
                        for k, v in cls.params.items()},
             "position_states": list(cls.plot_states()),
+            "position_groups": [list(g) for g in cls.plot_groups()],
             "default_hidden": list(cls.default_hidden),
         }
 
@@ -95,6 +101,14 @@ class Dynamics:
         if cls.position_states:
             return tuple(cls.position_states)
         return tuple(cls.state_names[: min(2, len(cls.state_names))])
+
+    @classmethod
+    def plot_groups(cls) -> tuple[tuple[str, ...], ...]:
+        """The bodies drawn, one tuple of 2 or 3 position states each (``position_groups``,
+        else the single body :meth:`plot_states`)."""
+        if cls.position_groups:
+            return tuple(tuple(g) for g in cls.position_groups)
+        return (cls.plot_states(),)
 
     @property
     def n_states(self) -> int:

@@ -200,6 +200,20 @@ def _class_fault(cls: type[Dynamics]) -> str | None:
         return (f"position_states names {', '.join(map(str, unknown))}, which "
                 f"{'is' if len(unknown) == 1 else 'are'} not in state_names "
                 f"({', '.join(cls.state_names)})")
+    groups = cls.position_groups
+    if groups:
+        if not isinstance(groups, tuple | list) or not all(
+                isinstance(g, tuple | list) for g in groups):
+            return (f"position_groups must be a tuple of tuples of position states, e.g. "
+                    f'(("x1", "y1"), ("x2", "y2")), not {groups!r}')
+        sizes = {len(g) for g in groups}
+        if len(sizes) != 1 or sizes.pop() not in (2, 3):
+            return ("position_groups must all have the same length, 2 or 3 (one position "
+                    f"per drawn axis); got {[list(g) for g in groups]}")
+        unknown = [s for g in groups for s in g if s not in cls.state_names]
+        if unknown:
+            return (f"position_groups names {', '.join(map(str, unknown))}, not in "
+                    f"state_names ({', '.join(cls.state_names)})")
     hidden = cls.default_hidden
     if not isinstance(hidden, tuple | list) or not all(
             isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden):

@@ -44,6 +44,9 @@ from stlsynth.spec.model import BallSet, BoxSet
 OBSTACLE = "#4d4d4d"
 #: Colour of the dots marking the sampled steps of a trajectory.
 STEP_MARK = "#111111"
+#: Colour maps of the satisfying trajectories of the second, third... body (the first
+#: body's is SATISFIED_CMAP).
+BODY_CMAPS = ("Blues", "Purples", "Oranges", "Greys")
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -59,12 +62,18 @@ class _Scene:
 
         spec = result.spec
         self.spec = spec
-        self.pos_names = result.dynamics.plot_states()
-        self.idx = [spec.state_index[s] for s in self.pos_names]
+        groups = getattr(result.dynamics, "plot_groups", None)
+        self.groups = groups() if groups is not None else (result.dynamics.plot_states(),)
+        self.pos_names = self.groups[0]
+        self.body_idx = [[spec.state_index[s] for s in g] for g in self.groups]
+        self.idx = self.body_idx[0]
         keep = drawn_subset(result.satisfied, max_traj)
-        self.traj = result.trajectories[keep][..., self.idx].astype(np.float64)
+        self.full = result.trajectories[keep].astype(np.float64)  # [N, T+1, n]
+        self.bodies = [self.full[..., i] for i in self.body_idx]  # [N, T+1, d] each
+        self.traj = self.bodies[0]
         self.sat = result.satisfied[keep]
-        self.x0 = result.x0[keep][..., self.idx]
+        self.x0s = [result.x0[keep][..., i] for i in self.body_idx]
+        self.x0 = self.x0s[0]
         self.dot = float(np.clip(600 / len(keep), 0.5, 3.0))  # initial-state marker size
         self.ref = init_centre(spec)
         base = matplotlib.colormaps[SATISFIED_CMAP]
@@ -79,7 +88,15 @@ class _Scene:
             shade = np.full(len(keep), 0.55)
         self.cmap = cmap
         self.colors = [cmap(s) if ok else VIOLATED for s, ok in zip(shade, self.sat, strict=True)]
+        # each further body in its own colour map (satisfying ones; violating stay red)
+        self.body_cmaps = [cmap] + [matplotlib.colors.ListedColormap(
+            matplotlib.colormaps[c](np.linspace(0.35, 1.0, 256))) for c in BODY_CMAPS]
+        self.body_colors = [[cm(s) if ok else VIOLATED for s, ok in
+                             zip(shade, self.sat, strict=True)]
+                            for cm in self.body_cmaps[:len(self.groups)]]
         roles = shape_roles(spec.formula, spec.formulas)
+        self.group_of: dict[str, int] = {}  # shape -> the body whose positions it reads
+        self.between: list[tuple[str, object]] = []  # shapes relating several bodies
         self.regions = self._lower_regions(roles)
         self.avoid = {label for (kind, label), role in roles.items()
                       if role == "obstacle"}
@@ -89,7 +106,8 @@ class _Scene:
                         for name, _, _ in self.regions}
         # labels shrink as shapes crowd the panel (10 pt up to 6 shapes, 7 pt from 12)
         self.fontsize = float(np.clip(10 - 0.5 * (len(self.regions) - 6), 7, 10))
-        hidden = [n for n in spec.states if n not in self.pos_names]
+        drawn = {n for g in self.groups for n in g}
+        hidden = [n for n in spec.states if n not in drawn]
         self.caption = ("other states at the initial set's centre: " + ", ".join(
             f"{n} = {self.ref[spec.state_index[n]]:.3g}" for n in hidden)) if hidden else ""
         self.grids: tuple | None = None
@@ -113,35 +131,54 @@ class _Scene:
         spec = self.spec
         consts = dict(spec.consts)
         out = []
+        nodes = _shape_nodes(spec.formula, spec.formulas)
         for name, reg in spec.regions.items():
             inside = lower_expr(reg.inside, spec.states, consts)
             outside = (lower_expr(reg.outside, spec.states, consts)
                        if reg.outside is not None else None)
+            bodies = self._bodies_of(_states_of(ast.InRegion(name), spec))
+            if len(bodies) > 1:
+                if ("region", name) in nodes:
+                    self.between.append((name, inside))
+                continue
+            self.group_of[name] = bodies[0] if bodies else 0
             out.append((name, inside, outside))
-        nodes = _shape_nodes(spec.formula, spec.formulas)
         for (kind, label) in roles:
             if kind == "region":
                 continue
             node = nodes[(kind, label)]
-            if not _states_of(node, spec) & set(self.pos_names):
+            bodies = self._bodies_of(_states_of(node, spec))
+            if not bodies:
                 continue      # says nothing about the drawn plane
             rob = exact_robustness(node, states=spec.states, consts=consts,
                                    regions=dict(spec.regions))
-            out.append((label, lambda X, rob=rob: rob(X.unsqueeze(-2)), None))
+            def fn(X, rob=rob):  # states [..., n] -> the shape's value [...]
+                return rob(X.unsqueeze(-2))
+
+            if len(bodies) > 1:  # a relation between bodies (a distance): not a shape
+                self.between.append((label, fn))
+                continue
+            self.group_of[label] = bodies[0]
+            out.append((label, fn, None))
         return out
 
-    def eval(self, fn, pts: np.ndarray) -> np.ndarray:
-        """Barrier ``fn`` at position points ``pts [..., d]`` (other states at ``ref``)."""
+    def _bodies_of(self, states: set[str]) -> list[int]:
+        """The bodies whose position states ``states`` include."""
+        return [b for b, g in enumerate(self.groups) if states & set(g)]
+
+    def eval(self, fn, pts: np.ndarray, body: int = 0) -> np.ndarray:
+        """Barrier ``fn`` at position points ``pts [..., d]`` of body ``body`` (other states
+        at ``ref``)."""
         import torch
 
         full = np.broadcast_to(self.ref, (*pts.shape[:-1], self.ref.shape[0])).copy()
-        full[..., self.idx] = pts
+        full[..., self.body_idx[body]] = pts
         with torch.no_grad():
             return fn(torch.from_numpy(full)).numpy()
 
     def _extent(self) -> tuple[np.ndarray, np.ndarray]:
         """The plotting box: trajectories, initial states and every region found nearby."""
-        pts = np.concatenate((self.traj.reshape(-1, len(self.idx)), self.x0))
+        pts = np.concatenate([b.reshape(-1, len(self.idx)) for b in self.bodies] + self.x0s)
         pts = pts[np.isfinite(pts).all(1)]
         if not len(pts):
             raise UsageError("Every trajectory point is NaN or infinite, so there is nothing "
@@ -153,21 +190,22 @@ class _Scene:
         d = len(self.idx)
         dirs = np.concatenate((np.eye(d), -np.eye(d), _sphere_dirs(d, 64)))
         for name, inside, _ in self.regions:
-            c = self._deepest(inside, mid, span)
+            body = self.group_of[name]
+            c = self._deepest(inside, mid, span, body)
             if c is None:
                 continue
-            edge = _ray_boundary(self, inside, c, dirs * (8 * span))
+            edge = _ray_boundary(self, inside, c, dirs * (8 * span), body)
             if not np.isfinite(edge).all():
                 # unbounded (a band, a half-plane): its "deepest" point runs off with the
                 # ascent. Anchor it where it meets the line from the trajectories' middle
                 # (the middle itself if inside), and let it stretch the box only within
                 # twice the trajectories' span of there; its label moves there too
-                q = _ray_boundary(self, inside, c, (mid - c)[None])[0]
+                q = _ray_boundary(self, inside, c, (mid - c)[None], body)[0]
                 anchor = mid if not np.isfinite(q).all() else q
                 near = np.clip(c, anchor - span, anchor + span)
-                if self.eval(inside, near[None])[0] >= 0:
+                if self.eval(inside, near[None], body)[0] >= 0:
                     c = near
-                edge = _ray_boundary(self, inside, c, dirs * (8 * span))
+                edge = _ray_boundary(self, inside, c, dirs * (8 * span), body)
                 edge = np.clip(edge[np.isfinite(edge).all(1)], anchor - 2 * span,
                                anchor + 2 * span)
             box = np.concatenate((edge, c[None]))
@@ -176,7 +214,8 @@ class _Scene:
         pad = 0.08 * np.maximum(hi - lo, 1e-9)
         return lo - pad, hi + pad
 
-    def _deepest(self, fn, mid: np.ndarray, span: np.ndarray) -> np.ndarray | None:
+    def _deepest(self, fn, mid: np.ndarray, span: np.ndarray, body: int = 0
+                 ) -> np.ndarray | None:
         """The point maximising barrier ``fn`` near the trajectories (grid search, then
         gradient ascent in box-normalised coordinates), or None if ``fn < 0`` there."""
         import torch
@@ -185,7 +224,7 @@ class _Scene:
         g = 41 if d <= 2 else 17
         axes = [np.linspace(m - 4 * s, m + 4 * s, g) for m, s in zip(mid, span, strict=True)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d)
-        vals = self.eval(fn, grid)
+        vals = self.eval(fn, grid, body)
         # the 8 best grid points; among equal values (a band, a half-plane) the nearest
         dist = np.abs((grid - mid) / span).max(1)
         start = grid[np.lexsort((-dist, np.nan_to_num(vals, nan=-np.inf)))[-8:]]
@@ -198,7 +237,7 @@ class _Scene:
         b1, b2, lr = 0.9, 0.999, 0.02
         for t in range(1, 301):
             full = ref.expand(len(start), -1).clone()
-            full[:, self.idx] = m0 + sc * u
+            full[:, self.body_idx[body]] = m0 + sc * u
             val = fn(full)
             (g,) = torch.autograd.grad(val[torch.isfinite(val)].sum(), u, allow_unused=True)
             if g is None:
@@ -209,7 +248,7 @@ class _Scene:
                 step = lr * (m / (1 - b1**t)) / ((v / (1 - b2**t)).sqrt() + 1e-8)
                 u += torch.nan_to_num(step)
         best = (m0 + sc * u).detach().numpy()
-        v = self.eval(fn, best)
+        v = self.eval(fn, best, body)
         if not np.isfinite(v).any() or np.nanmax(v) < 0:
             return None
         return best[np.nanargmax(v)]
@@ -383,18 +422,20 @@ def _sphere_dirs(d: int, n: int) -> np.ndarray:
     return z / np.linalg.norm(z, axis=1, keepdims=True)
 
 
-def _ray_boundary(scene: _Scene, fn, c: np.ndarray, rays: np.ndarray) -> np.ndarray:
+def _ray_boundary(scene: _Scene, fn, c: np.ndarray, rays: np.ndarray, body: int = 0
+                  ) -> np.ndarray:
     """Where ``fn`` first drops below 0 along ``c + r * rays[..., :]`` for r in [0, 1]
-    (``rays [..., d]``): points ``[..., d]``, NaN where it never does."""
+    (``rays [..., d]``, positions of body ``body``): points ``[..., d]``, NaN where it
+    never does."""
     r = np.linspace(0, 1, 161)
-    vals = scene.eval(fn, c + r.reshape(-1, *[1] * (rays.ndim - 1), 1) * rays)  # [R, ...]
+    vals = scene.eval(fn, c + r.reshape(-1, *[1] * (rays.ndim - 1), 1) * rays, body)
     below = ~(vals >= 0)
     first = np.where(below.any(0), below.argmax(0), -1)
     lo_r = np.where(first > 0, r[np.maximum(first - 1, 0)], np.nan)
     hi_r = np.where(first > 0, r[np.maximum(first, 0)], np.nan)
     for _ in range(30):
         mid = (lo_r + hi_r) / 2
-        inside = scene.eval(fn, c + np.nan_to_num(mid)[..., None] * rays) >= 0
+        inside = scene.eval(fn, c + np.nan_to_num(mid)[..., None] * rays, body) >= 0
         lo_r, hi_r = np.where(inside, mid, lo_r), np.where(inside, hi_r, mid)
     return c + ((lo_r + hi_r) / 2)[..., None] * rays
 
@@ -425,10 +466,14 @@ def _violated_zorder(scene: _Scene) -> float:
     return Z_VIOLATED if (~scene.sat).sum() <= _EMPHASISE_MAX else Z_VIOLATED_MANY
 
 
-def _add_lines(ax, scene: _Scene, segs: list[np.ndarray], three_d: bool = False) -> None:
+def _add_lines(ax, scene: _Scene, segs: list[np.ndarray], three_d: bool = False,
+               colors: list | None = None, body: int = 0) -> None:
     """Trajectory polylines ``segs[i] [T+1, d]`` (one per drawn trajectory) as two
     collections: satisfying ones, then violating ones on top of them and of the region
-    outlines (emphasised when few: :data:`_EMPHASISE_MAX`)."""
+    outlines (emphasised when few: :data:`_EMPHASISE_MAX`). ``colors``: one per
+    trajectory (default: the first body's); the violating ones of a second or later
+    ``body`` are dashed (all violating lines are red)."""
+    colors = scene.colors if colors is None else colors
     if three_d:
         from mpl_toolkits.mplot3d.art3d import Line3DCollection as Lines
     else:
@@ -440,10 +485,11 @@ def _add_lines(ax, scene: _Scene, segs: list[np.ndarray], three_d: bool = False)
     for ok, style in ((True, {"linewidths": width, "alpha": 0.85, "zorder": Z_SATISFIED}),
                       (False, {"linewidths": bad["linewidth"], "alpha": bad["alpha"],
                                "path_effects": bad["path_effects"],
+                               "linestyles": "dashed" if body else "solid",
                                "zorder": _violated_zorder(scene)})):
         pick = np.flatnonzero(scene.sat == ok)
         if pick.size:
-            lines = Lines([segs[i] for i in pick], colors=[scene.colors[i] for i in pick],
+            lines = Lines([segs[i] for i in pick], colors=[colors[i] for i in pick],
                           label="satisfies" if ok else "violates", **style)
             add(lines)
 
@@ -455,9 +501,10 @@ def _region_grids(scene: _Scene) -> tuple[list[np.ndarray], list[tuple]]:
         g = 240 if d <= 2 else 96
         axes = [np.linspace(scene.lo[i], scene.hi[i], g) for i in range(d)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
-        vals = [(scene.eval(inside, grid),
-                 scene.eval(outside, grid) if outside is not None else None)
-                for _, inside, outside in scene.regions]
+        vals = [(scene.eval(inside, grid, scene.group_of[name]),
+                 scene.eval(outside, grid, scene.group_of[name])
+                 if outside is not None else None)
+                for name, inside, outside in scene.regions]
         scene.grids = (axes, vals)
     return scene.grids
 
@@ -507,10 +554,10 @@ def _label_point(a: np.ndarray, b: np.ndarray, v: np.ndarray) -> tuple[int, int]
     return int(ti[k]), int(tj[k])
 
 
-def _init_outline_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
+def _init_outline_2d(ax, scene: _Scene, dims: tuple[int, int], body: int = 0) -> None:
     from matplotlib.patches import Circle, Rectangle
 
-    names = [scene.pos_names[i] for i in dims]
+    names = [scene.groups[body][i] for i in dims]
     for s in scene.spec.init:
         if isinstance(s, BoxSet) and all(n in s.names for n in names):
             i, j = (s.names.index(n) for n in names)
@@ -520,27 +567,43 @@ def _init_outline_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
             i, j = (s.names.index(n) for n in names)
             ax.add_patch(Circle((s.center[i], s.center[j]), s.radius, fill=False,
                                 edgecolor=INIT, linewidth=1.2, zorder=Z_OUTLINE))
-    ax.scatter(scene.x0[:, dims[0]], scene.x0[:, dims[1]], s=scene.dot, color=INIT,
+    x0 = scene.x0s[body]
+    ax.scatter(x0[:, dims[0]], x0[:, dims[1]], s=scene.dot, color=INIT,
                zorder=Z_INIT, linewidths=0)
 
 
-def _step_marks_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
-    """A small dark dot at every sampled step after the first: the spec is judged at the
-    steps only, so a segment may cross a region's corner that no step enters."""
-    pts = scene.traj[:, 1:][..., list(dims)].reshape(-1, 2)
+#: Step dots are drawn on at most this many trajectories and this many steps of each
+#: (evenly thinned past that): 1000 trajectories of 100 steps would paint the band black.
+DOT_TRAJ, DOT_STEPS = 30, 40
+
+
+def dot_subset(satisfied: np.ndarray, steps: int) -> tuple[np.ndarray, int]:
+    """Which drawn trajectories get step dots (indices into ``satisfied [N]``, at most
+    :data:`DOT_TRAJ`, violating ones first) and the stride between dotted steps (at most
+    :data:`DOT_STEPS` dotted steps of ``steps``)."""
+    return drawn_subset(satisfied, DOT_TRAJ), max(1, -(-steps // DOT_STEPS))
+
+
+def _step_marks_2d(ax, scene: _Scene, dims: tuple[int, int], body: int = 0) -> None:
+    """A small dark dot at the sampled steps after the first (thinned:
+    :func:`dot_subset`): the spec is judged at the steps only, so a segment may cross a
+    region's corner that no step enters."""
+    rows, stride = dot_subset(scene.sat, scene.traj.shape[1] - 1)
+    pts = scene.bodies[body][rows, 1::stride][..., list(dims)].reshape(-1, 2)
     ax.scatter(pts[:, 0], pts[:, 1], s=3, color=STEP_MARK, alpha=0.6, linewidths=0,
                zorder=Z_OUTLINE, label="steps")
 
 
 def _panel_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
     _contours_2d(ax, scene, dims)
-    _add_lines(ax, scene, list(scene.traj[..., list(dims)]))
-    _step_marks_2d(ax, scene, dims)
-    _init_outline_2d(ax, scene, dims)
+    for b, body in enumerate(scene.bodies):  # every body in the same panel
+        _add_lines(ax, scene, list(body[..., list(dims)]), colors=scene.body_colors[b], body=b)
+        _step_marks_2d(ax, scene, dims, b)
+        _init_outline_2d(ax, scene, dims, b)
     ax.set_xlim(scene.lo[dims[0]], scene.hi[dims[0]])
     ax.set_ylim(scene.lo[dims[1]], scene.hi[dims[1]])
-    ax.set_xlabel(scene.pos_names[dims[0]])
-    ax.set_ylabel(scene.pos_names[dims[1]])
+    ax.set_xlabel(", ".join(g[dims[0]] for g in scene.groups))
+    ax.set_ylabel(", ".join(g[dims[1]] for g in scene.groups))
     ratio = (scene.hi[dims[1]] - scene.lo[dims[1]]) / (scene.hi[dims[0]] - scene.lo[dims[0]])
     if 0.25 <= ratio <= 4:  # true shapes unless that would squash the panel to a sliver
         ax.set_aspect("equal", adjustable="box")
@@ -555,7 +618,7 @@ def _level_surface(scene: _Scene, name: str, fn, n_theta: int = 18, n_phi: int =
     th, ph = np.meshgrid(np.linspace(0, np.pi, n_theta), np.linspace(0, 2 * np.pi, n_phi),
                          indexing="ij")
     dirs = np.stack((np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)), -1)
-    pts = _ray_boundary(scene, fn, c, 1.5 * dirs * (scene.hi - scene.lo))
+    pts = _ray_boundary(scene, fn, c, 1.5 * dirs * (scene.hi - scene.lo), scene.group_of[name])
     # mplot3d does not clip to the axes: an unbounded region (a wall, a slab) is cut at the
     # panel's box instead of spilling over the neighbouring panels
     return None if pts is None else np.clip(pts, scene.lo, scene.hi)
@@ -576,15 +639,16 @@ def _panel_3d(ax, scene: _Scene) -> None:
             ax.text(p[0], p[1], p[2], scene.label(name), color=color, fontweight="bold",
                     fontsize=scene.fontsize,
                     zorder=Z_LABEL, path_effects=_HALO)
-    _add_lines(ax, scene, list(scene.traj), three_d=True)
-    ax.scatter(scene.x0[:, 0], scene.x0[:, 1], scene.x0[:, 2], s=scene.dot, color=INIT,
-               zorder=Z_INIT)
+    for b, body in enumerate(scene.bodies):
+        _add_lines(ax, scene, list(body), three_d=True, colors=scene.body_colors[b], body=b)
+        x0 = scene.x0s[b]
+        ax.scatter(x0[:, 0], x0[:, 1], x0[:, 2], s=scene.dot, color=INIT, zorder=Z_INIT)
     ax.set_xlim(scene.lo[0], scene.hi[0])
     ax.set_ylim(scene.lo[1], scene.hi[1])
     ax.set_zlim(scene.lo[2], scene.hi[2])
-    ax.set_xlabel(scene.pos_names[0])
-    ax.set_ylabel(scene.pos_names[1])
-    ax.set_zlabel(scene.pos_names[2])
+    ax.set_xlabel(", ".join(g[0] for g in scene.groups))
+    ax.set_ylabel(", ".join(g[1] for g in scene.groups))
+    ax.set_zlabel(", ".join(g[2] for g in scene.groups))
 
 
 def _panel_1d(ax, scene: _Scene) -> None:
@@ -611,19 +675,53 @@ def _panel_1d(ax, scene: _Scene) -> None:
     ax.set_ylabel(scene.pos_names[0])
 
 
+def _panel_between(ax, scene: _Scene, label: str, fn) -> None:
+    """A relation between bodies (a distance) drawn as what it is: its value at every step
+    of the drawn trajectories (>= 0 where it holds), the side that breaks it hatched."""
+    import torch
+
+    with torch.no_grad():
+        v = fn(torch.from_numpy(scene.full)).numpy()  # [N, T+1]
+    steps = np.arange(v.shape[1])
+    _add_lines(ax, scene, [np.column_stack((steps, row)) for row in v])
+    avoid = label in scene.avoid
+    lo, hi = float(np.nanmin(v)), float(np.nanmax(v))
+    pad = 0.08 * max(hi - lo, 1e-9)
+    lo, hi = min(lo, 0.0) - pad, max(hi, 0.0) + pad
+    bad = (0.0, hi) if avoid else (lo, 0.0)
+    ax.axhspan(*bad, facecolor=OBSTACLE, alpha=0.12, hatch="///", edgecolor=OBSTACLE,
+               linewidth=0, zorder=Z_REGION)
+    ax.axhline(0.0, color=OBSTACLE, linewidth=1.2, zorder=Z_OUTLINE)
+    ax.set_xlim(steps[0], steps[-1])
+    ax.set_ylim(lo, hi)
+    ax.set_xlabel("step")
+    ax.set_ylabel(f"value of {label}")
+    where = "above 0 breaks it" if avoid else "below 0 breaks it"
+    ax.set_title(f"{scene.label(label)} (between bodies): {where}", fontsize=9)
+
+
 def _legend(fig, scene: _Scene, axes) -> None:
     import matplotlib
     from matplotlib.lines import Line2D
 
-    handles = [Line2D([], [], color=scene.cmap(0.8), label="satisfies"),
-               Line2D([], [], color=VIOLATED, label="violates",
-                      **_violated_style(scene, 1.5)),
-               Line2D([], [], color=INIT, marker="o", linestyle="", markersize=3,
-                      label="initial states")]
+    if len(scene.groups) > 1:
+        handles = [Line2D([], [], color=scene.body_cmaps[b](0.8),
+                          label=f"{', '.join(g)} satisfies") for b, g in enumerate(scene.groups)]
+    else:
+        handles = [Line2D([], [], color=scene.cmap(0.8), label="satisfies")]
+    handles += [Line2D([], [], color=VIOLATED, label="violates",
+                       **_violated_style(scene, 1.5)),
+                Line2D([], [], color=INIT, marker="o", linestyle="", markersize=3,
+                       label="initial states")]
     if len(scene.idx) >= 2:
+        rows, stride = dot_subset(scene.sat, scene.traj.shape[1] - 1)
+        what = "state at each step" if stride == 1 else f"state every {stride} steps"
+        if len(rows) < len(scene.sat):
+            what += f" ({len(rows)} trajectories)"
         handles.append(Line2D([], [], color=STEP_MARK, marker="o", linestyle="",
-                              markersize=1.5, alpha=0.6, label="state at each step"))
-    fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
+                              markersize=1.5, alpha=0.6, label=what))
+    fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 4),
+               frameon=False)
     if scene.norm is not None:
         sm = matplotlib.cm.ScalarMappable(norm=scene.norm, cmap=scene.cmap)
         fig.colorbar(sm, ax=axes, shrink=0.6, label="performance (satisfying trajectories)")
@@ -678,10 +776,17 @@ def trajectory_figure(result: SimulationResult, *, max_traj: int | None = 1000,
             axes.append(ax)
     elif d == 2:
         ratio = float((scene.hi[1] - scene.lo[1]) / (scene.hi[0] - scene.lo[0]))
-        fig = new_figure(8, 1.3 + 6.7 * min(max(ratio, 0.4), 1.25))
-        ax = fig.add_subplot(1, 1, 1)
+        height = 1.3 + 6.7 * min(max(ratio, 0.4), 1.25)
+        k = len(scene.between)
+        fig = new_figure(8 + 4 * (k > 0), max(height, 3.2 * k))
+        grid = fig.add_gridspec(max(k, 1), 2 if k else 1, width_ratios=[2, 1] if k else [1])
+        ax = fig.add_subplot(grid[:, 0])
         _panel_2d(ax, scene, (0, 1))
         axes = [ax]
+        for i, (label, fn) in enumerate(scene.between):
+            side = fig.add_subplot(grid[i, 1])
+            _panel_between(side, scene, label, fn)
+            axes.append(side)
     else:
         fig = new_figure(8, 5)
         ax = fig.add_subplot(1, 1, 1)
