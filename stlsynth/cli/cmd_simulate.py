@@ -28,6 +28,12 @@ def simulate(
     plot: Annotated[Path | None, typer.Option(help="Write a figure (.png/.pdf/.svg).")] = None,
     save: Annotated[Path | None, typer.Option(help="Write trajectories (.npy [N, H+1, n] or "
                                               ".csv), readable by stlsynth eval.")] = None,
+    animate: Annotated[Path | None, typer.Option(
+        help="Write an animation of a few trajectories played step by step (.gif, or .mp4 "
+        "where ffmpeg is installed).")] = None,
+    fps: Annotated[int, typer.Option(help="Frames (steps) per second of --animate.")] = 8,
+    animate_n: Annotated[int, typer.Option(help="Trajectories in the --animate animation "
+                                           "(violating ones first).")] = 8,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
     hidden: Annotated[str | None, typer.Option(help="Hidden sizes of the fresh controller "
@@ -53,6 +59,10 @@ def simulate(
             check_plot_path(plot, inputs=(target,))
         if save is not None:
             check_save_path(save, inputs=(target, plot))
+        if animate is not None:
+            from stlsynth.plots.animation import check_animation_path
+
+            check_animation_path(animate, inputs=(target, plot, save))
         res = run(target, n=n, seed=seed, device=device,
                   hidden=parse_hidden(hidden) if hidden else None, activation=activation,
                   dynamics=dynamics_opt, trust_plugins=trust_plugins)
@@ -63,6 +73,10 @@ def simulate(
             from stlsynth.plots.trajectories import plot_trajectories
 
             s["plot"] = str(plot_trajectories(res, plot))
+        if animate is not None:
+            from stlsynth.plots.animation import animate_trajectories
+
+            s["animation"] = str(animate_trajectories(res, animate, fps=fps, count=animate_n))
         if json_out:
             emit_json(s)
             return
@@ -86,7 +100,7 @@ def _print_summary(s: dict) -> None:
     if s["performance_mean"] is not None:
         a, b = s["reward_window"]
         t.add_row("performance mean", f"{s['performance_mean']:.4f} (reward over steps {a}..{b})")
-    for key in ("saved", "plot"):
+    for key in ("saved", "plot", "animation"):
         if key in s:
             t.add_row(key, escape(printable(s[key])))
     console.print(t)
