@@ -67,7 +67,9 @@ def test_formula_shapes_are_drawn_with_their_roles_and_the_caption(tmp_path):
     fig = trajectory_figure(res)
     assert fig._suptitle.get_text().endswith(scene.caption)
     texts = {t.get_text() for ax in fig.axes for t in ax.texts}
-    assert {"goal", "obstacle (avoid)", "(x - 1)^2 + (y - 6)^2 >= 1"} <= texts
+    # the disc the last predicate keeps out is a hole in what it allows: drawn as the
+    # obstacle it is (issue 31 item 7)
+    assert {"goal", "obstacle (avoid)", "!((x - 1)^2 + (y - 6)^2 >= 1) (avoid)"} <= texts
 
 
 def test_every_suite_problem_draws_its_shapes():

@@ -177,7 +177,11 @@ class _Scene:
             return fn(torch.from_numpy(full)).numpy()
 
     def _extent(self) -> tuple[np.ndarray, np.ndarray]:
-        """The plotting box: trajectories, initial states and every region found nearby."""
+        """The plotting box: framed on the trajectories and initial states, grown to take
+        in each bounded region found near them (within four trajectory spans: a goal not
+        yet reached); of an unbounded region (a half-plane, a periodic band such as
+        ``cos(theta) - cos(0.3)``, unbounded in omega) only a strip half a span deep where
+        it is nearest: the rest is drawn only inside the frame."""
         pts = np.concatenate([b.reshape(-1, len(self.idx)) for b in self.bodies] + self.x0s)
         pts = pts[np.isfinite(pts).all(1)]
         if not len(pts):
@@ -189,28 +193,30 @@ class _Scene:
         self.centres: dict[str, np.ndarray] = {}
         d = len(self.idx)
         dirs = np.concatenate((np.eye(d), -np.eye(d), _sphere_dirs(d, 64)))
+        grown_lo, grown_hi = lo.copy(), hi.copy()
         for name, inside, _ in self.regions:
             body = self.group_of[name]
             c = self._deepest(inside, mid, span, body)
             if c is None:
                 continue
+            self.centres[name] = c
             edge = _ray_boundary(self, inside, c, dirs * (8 * span), body)
             if not np.isfinite(edge).all():
-                # unbounded (a band, a half-plane): its "deepest" point runs off with the
-                # ascent. Anchor it where it meets the line from the trajectories' middle
-                # (the middle itself if inside), and let it stretch the box only within
-                # twice the trajectories' span of there; its label moves there too
+                # unbounded: only a strip of it where it meets the line from the
+                # trajectories' middle joins the frame (half a span deep), not its extent
+                for i in range(d):  # along an axis it is unbounded on: the frame's range
+                    near = c.copy()
+                    near[i] = np.clip(c[i], lo[i], hi[i])
+                    if self.eval(inside, near[None], body)[0] >= 0:
+                        c = near
                 q = _ray_boundary(self, inside, c, (mid - c)[None], body)[0]
                 anchor = mid if not np.isfinite(q).all() else q
-                near = np.clip(c, anchor - span, anchor + span)
-                if self.eval(inside, near[None], body)[0] >= 0:
-                    c = near
-                edge = _ray_boundary(self, inside, c, dirs * (8 * span), body)
-                edge = np.clip(edge[np.isfinite(edge).all(1)], anchor - 2 * span,
-                               anchor + 2 * span)
-            box = np.concatenate((edge, c[None]))
-            self.centres[name] = c
-            lo, hi = np.minimum(lo, box.min(0)), np.maximum(hi, box.max(0))
+                box = np.stack((anchor, anchor + np.clip(c - anchor, -span / 2, span / 2)))
+            else:
+                box = np.concatenate((edge, c[None]))
+            grown_lo = np.minimum(grown_lo, box.min(0))
+            grown_hi = np.maximum(grown_hi, box.max(0))
+        lo, hi = grown_lo, grown_hi
         pad = 0.08 * np.maximum(hi - lo, 1e-9)
         return lo - pad, hi + pad
 
@@ -519,7 +525,19 @@ def _contours_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
         vin = vin.max(axis=hidden) if hidden else vin
         if dims[0] > dims[1]:
             vin = vin.T
-        if (vin >= 0).any():
+        if is_hole(vin) and name not in scene.avoid:
+            # allowed everywhere but a bounded hole (an obstacle written as a disjunction,
+            # abs(x - a) > r | abs(y - b) > r): the hole is what the formula avoids
+            ax.contourf(a, b, vin.T, levels=[-np.inf, 0], colors=[OBSTACLE], alpha=0.15,
+                        zorder=Z_REGION, hatches=["///"])
+            ax.contour(a, b, vin.T, levels=[0], colors=[OBSTACLE], linewidths=1.5,
+                       zorder=Z_OUTLINE)
+            j = _label_point(a, b, -vin)
+            text = name if name in scene.spec.formulas else f"({name})"
+            ax.text(a[j[0]], b[j[1]], f"!{text} (avoid)", color=OBSTACLE, ha="center",
+                    va="center", fontsize=scene.fontsize, fontweight="bold", zorder=Z_LABEL,
+                    path_effects=_HALO)
+        elif (vin >= 0).any():
             avoid = name in scene.avoid
             ax.contourf(a, b, vin.T, levels=[0, np.inf], colors=[color], alpha=0.15,
                         zorder=Z_REGION, **({"hatches": ["///"]} if avoid else {}))
@@ -536,6 +554,15 @@ def _contours_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
             if (vout < 0).any() and (vout >= 0).any():
                 ax.contour(a, b, vout.T, levels=[0], colors=[color], linewidths=1.0,
                            linestyles="dashed", zorder=Z_OUTLINE)
+
+
+def is_hole(v: np.ndarray) -> bool:
+    """Whether a shape with values ``v [I, J]`` on a panel's grid (>= 0 inside) holds
+    everywhere but a bounded hole: it holds all along the panel's edge and fails somewhere
+    inside (the allowed side of an obstacle, such as ``abs(x - 2.5) > 1.5 |
+    abs(y - 3.5) > 1.5``)."""
+    edge = np.concatenate((v[0], v[-1], v[:, 0], v[:, -1]))
+    return bool((edge >= 0).all() and (v < 0).any())
 
 
 def _label_point(a: np.ndarray, b: np.ndarray, v: np.ndarray) -> tuple[int, int]:
