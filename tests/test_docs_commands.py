@@ -189,3 +189,19 @@ def test_a_wrong_flag_and_a_machine_path_are_caught(tmp_path):
     text = "\n".join(_faults([doc]))
     assert "risk has no --nope" in text and "only on the writer's machine" in text
     assert "simulate" not in text
+
+
+def test_the_readme_says_what_reproduces_where_and_shows_several_bodies():
+    text = (ROOT / "README.md").read_text()
+    para = text[text.index("**What reproduces where.**"):].split("\n\n")[0]
+    assert "same host" in para and "torch build" in para and "statistically" in para
+    first = "\n".join(text.splitlines()[:45])  # the first screen
+    (image,) = re.findall(r"!\[[^\]]*\]\(([^)]+\.(?:png|gif))\)", first)
+    assert (ROOT / image).is_file()
+    spec = re.search(r"\((specs/[\w.]+\.stl)\)", first).group(1)
+    from stlsynth.spec import load_spec
+
+    dyn = load_spec(ROOT / spec)
+    from stlsynth.dynamics.registry import lookup
+
+    assert len(lookup(dyn.dynamics, (ROOT / spec).parent).plot_groups()) >= 2
