@@ -257,7 +257,7 @@ class Problem:
         file) and CBF parameters ``phi``, shared (``[P]``, ``[Q]``) or per sample
         (``[N, P]``, ``[N, Q]``)."""
         views = self.theta_layout.views(theta)
-        if self.perf_fn.needs_controls:  # a reward naming controls prices them too
+        if getattr(self.perf_fn, "needs_controls", False):  # a reward naming controls
             traj, U = rollout(self.dynamics, self.controller, x0, p, self.spec.horizon,
                               controller_params=views, with_controls=True)
             perf = self.perf_fn(traj, U)
