@@ -235,6 +235,9 @@ def check_input_file(path: str | Path, what: str, max_bytes: int | None = None,
     pipe: stlsynth would read it forever), is larger than ``max_bytes``, or would need more
     memory than is available when read (``expansion`` bytes of memory per byte of file).
     A missing file or a folder is left to the caller's own message."""
+    from stlsynth.outputs import check_path_name
+
+    check_path_name(path, f"a {what[0].lower()}{what[1:]}")
     p = Path(path)
     try:
         st = p.stat()

@@ -35,11 +35,19 @@ def _check_config(n_states: int, n_controls: int, hidden: Sequence[int], activat
     if activation not in ACTIVATIONS:
         raise UsageError(f'Unknown activation "{activation}". Choose one of: '
                          f"{', '.join(ACTIVATIONS)}.")
-    if n_states < 1 or n_controls < 1:
-        raise UsageError("A controller needs at least one state and one control.")
-    if any(int(h) != h or h < 1 for h in hidden):
-        raise UsageError(f"Hidden layer sizes must be positive integers, got {list(hidden)}. "
+    if not all(_whole(v) for v in (n_states, n_controls)) or n_states < 1 or n_controls < 1:
+        raise UsageError("A controller needs at least one state and one control, as whole "
+                         f"numbers; got {n_states!r} and {n_controls!r}.")
+    if isinstance(hidden, str | bytes) or not all(_whole(h) and h >= 1 for h in hidden):
+        raise UsageError(f"Hidden layer sizes must be positive integers, got {hidden!r}. "
                          "Give sizes such as 5 or 16,16.")
+
+
+def _whole(v: object) -> bool:
+    """``v`` is a whole number (an int, or an integral finite float; not a bool)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return False
+    return isinstance(v, int) or (math.isfinite(v) and v.is_integer())
 
 
 def parse_hidden(text: str) -> tuple[int, ...]:
@@ -74,8 +82,14 @@ class Controller(nn.Module):
                  generator: torch.Generator | None = None, init_scale: float | None = None,
                  dtype: torch.dtype = torch.float32):
         super().__init__()
-        hidden = tuple(int(h) for h in hidden)
+        try:
+            hidden = tuple(hidden)
+        except TypeError:
+            raise UsageError(f"Hidden layer sizes must be a sequence of positive integers such "
+                             f"as (16, 16); got {hidden!r}.") from None
         _check_config(n_states, n_controls, hidden, activation)
+        hidden = tuple(int(h) for h in hidden)
+        n_states, n_controls = int(n_states), int(n_controls)
         self.n_states, self.n_controls = n_states, n_controls
         if not math.isfinite(float(time_scale)):
             raise UsageError(f"time_scale must be a finite number, got {time_scale!r}: every "

@@ -132,6 +132,11 @@ def metadata(model: TrainedModel) -> dict[str, str]:
     }
 
 
+#: The file names each export writes.
+ONNX_SUFFIXES = (".onnx",)
+TORCHSCRIPT_SUFFIXES = (".pt", ".pth", ".ts", ".torchscript")
+
+
 def _load(model: TrainedModel | str | Path) -> TrainedModel:
     if isinstance(model, TrainedModel):
         return model
@@ -204,7 +209,7 @@ def export_onnx(model: TrainedModel | str | Path, path: str | Path, *,
                          f"default {OPSET} runs on ONNX Runtime 1.17 and later), got {opset!r}.")
     t0 = time.perf_counter()
     model = _load(model)
-    out = _check_target(path, (".onnx",), "an ONNX controller", model)
+    out = _check_target(path, ONNX_SUFFIXES, "an ONNX controller", model)
     import onnx
     import onnxruntime as ort
 
@@ -250,7 +255,7 @@ def export_torchscript(model: TrainedModel | str | Path, path: str | Path) -> Ex
     """
     t0 = time.perf_counter()
     model = _load(model)
-    out = _check_target(path, (".pt", ".pth", ".ts", ".torchscript"), "a TorchScript controller",
+    out = _check_target(path, TORCHSCRIPT_SUFFIXES, "a TorchScript controller",
                         model)
     net = DeployedController(model)
     n = model.dynamics.n_states

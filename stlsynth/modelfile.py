@@ -16,9 +16,13 @@ anything in it runs. Keys (format version 1):
                        ``cbf_state``: its state_dict (both None without a CBF)
 ``options``            training options; ``seed``; ``metrics``; ``extra`` (free-form)
 ``versions``           stlsynth, torch, python, numpy; ``created``: ISO time (UTC)
-``digest``             SHA-256 of ``spec_text`` (``spec``) and of the stored weights
-                       (``weights``), checked on load (absent in files written before
-                       digests were recorded)
+``digest``             SHA-256 of ``spec_text`` (``spec``), of the stored weights
+                       (``weights``) and (digest ``version`` 2) of every other field
+                       (``record``: controller and CBF config, options, metrics, seed,
+                       extra, ...), checked on load. Files written before the ``record``
+                       digest (no ``version``) load with their controller config checked
+                       strictly and against their recorded options; files written before
+                       digests were recorded have none
 =====================  =============================================================
 
 What loading runs: nothing from the file. Tensors load with ``weights_only=True``, and the
@@ -31,6 +35,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import math
 import pickle
 import platform
 import re
@@ -117,6 +122,51 @@ def weights_digest(controller_state: Mapping, cbf_state: Mapping | None) -> str:
     return h.hexdigest()
 
 
+#: Digest version 2 adds ``record`` (every field other than the spec text and weights).
+DIGEST_VERSION = 2
+#: The fields the spec and weights digests cover (the record digest covers the rest).
+_OWN_DIGESTS = ("digest", "spec_text", "controller_state", "cbf_state")
+
+
+def _feed(h: Any, obj: Any) -> None:
+    """Add plain data or tensors to hash ``h`` in an unambiguous, type-tagged encoding
+    (lists and tuples alike: a tuple may come back from a file as either)."""
+    if obj is None or isinstance(obj, bool):
+        h.update(b"N" if obj is None else b"T" if obj else b"F")
+    elif isinstance(obj, int):
+        h.update(b"i%d;" % obj)
+    elif isinstance(obj, float):
+        h.update(b"f" + obj.hex().encode() + b";")
+    elif isinstance(obj, str):
+        b = obj.encode("utf-8", "surrogatepass")
+        h.update(b"s%d:" % len(b) + b)
+    elif isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous().reshape(-1)
+        h.update(f"t{t.dtype}{tuple(obj.shape)}:".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    elif isinstance(obj, list | tuple):
+        h.update(b"l%d:" % len(obj))
+        for v in obj:
+            _feed(h, v)
+    elif isinstance(obj, Mapping):
+        items = sorted(obj.items(), key=lambda kv: (type(kv[0]).__name__, str(kv[0])))
+        h.update(b"d%d:" % len(items))
+        for k, v in items:
+            _feed(h, k)
+            _feed(h, v)
+    else:
+        raise TypeError(f"cannot digest a {type(obj).__name__}")
+
+
+def record_digest(data: Mapping) -> str:
+    """SHA-256 (hex) of every field of a model file's dict but the spec text and weights
+    (which have their own digests) and the digest itself: what the model does (controller
+    and CBF config) and what it reports (metrics, options, seed, extra, versions)."""
+    h = hashlib.sha256()
+    _feed(h, {k: v for k, v in data.items() if k not in _OWN_DIGESTS})
+    return h.hexdigest()
+
+
 def save_model(path: str | Path, *, spec: Spec, controller: Controller, cbf: Any | None = None,
                cbf_config: Mapping | None = None, options: Mapping | None = None,
                seed: int | None = None, metrics: Mapping | None = None,
@@ -144,9 +194,10 @@ def save_model(path: str | Path, *, spec: Spec, controller: Controller, cbf: Any
         "extra": dict(extra or {}), "versions": package_versions(),
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
-    data["digest"] = {"spec": spec_digest(data["spec_text"]),
-                      "weights": weights_digest(data["controller_state"], data["cbf_state"])}
     _check_plain(data, "model")
+    data["digest"] = {"version": DIGEST_VERSION, "spec": spec_digest(data["spec_text"]),
+                      "weights": weights_digest(data["controller_state"], data["cbf_state"]),
+                      "record": record_digest(data)}
     with atomic_write(path, "a model file") as fh:
         torch.save(data, fh)
     return path
@@ -264,6 +315,78 @@ def _check_digests(path: Path, data: dict) -> None:
         raise ModelFileError(f'Model file "{path}": its weights were changed after training '
                              "(the SHA-256 recorded at save time differs), so the stored "
                              "metrics do not describe them. Restore the file, or retrain.")
+    version = digest.get("version")
+    if version is None:
+        return  # digest version 1 (no record digest): see _check_old_record
+    if type(version) is not int or version != DIGEST_VERSION or \
+            digest.get("record") != _safe_record_digest(data):
+        raise ModelFileError(f'Model file "{path}": its controller configuration, options, '
+                             "metrics or other recorded fields were changed after training "
+                             "(the SHA-256 recorded at save time differs), so the model would "
+                             "not act or report as trained. Restore the file, or retrain.")
+
+
+def _safe_record_digest(data: Mapping) -> str | None:
+    try:
+        return record_digest(data)
+    except (TypeError, ValueError, RuntimeError):
+        return None
+
+
+def _check_controller_config(path: Path, cfg: Mapping) -> None:
+    """The stored controller config holds exactly the fields ``Controller.config()`` writes,
+    each of its type: whole numbers >= 1 (not 5.5, not inf), a known activation, a finite
+    positive time scale; :class:`ModelFileError` naming the field otherwise."""
+    from stlsynth.controller import ACTIVATIONS
+
+    def whole(v: Any) -> bool:
+        return type(v) is int and v >= 1
+
+    hidden = cfg.get("hidden")
+    scale = cfg.get("time_scale", 1.0)
+    faults = [f"unknown field {k!r}" for k in cfg if k not in _CONTROLLER_FIELDS]
+    faults += [f"{k} is {cfg.get(k)!r}, not a whole number >= 1" for k in ("n_states",
+                                                                          "n_controls")
+               if not whole(cfg.get(k))]
+    if not isinstance(hidden, list | tuple) or not hidden or not all(map(whole, hidden)):
+        faults.append(f"hidden is {hidden!r}, not a list of whole numbers >= 1")
+    if not isinstance(cfg.get("activation"), str) or cfg["activation"] not in ACTIVATIONS:
+        faults.append(f"activation is {cfg.get('activation')!r}, not one of "
+                      f"{', '.join(ACTIVATIONS)}")
+    if isinstance(scale, bool) or not isinstance(scale, int | float) or \
+            not (math.isfinite(scale) and scale > 0):
+        faults.append(f"time_scale is {scale!r}, not a finite number > 0")
+    if faults:
+        raise ModelFileError(f'Model file "{path}": its controller config is damaged '
+                             f"({'; '.join(faults)}). Retrain.")
+
+
+#: The fields of ``Controller.config()``.
+_CONTROLLER_FIELDS = ("n_states", "n_controls", "hidden", "activation", "time_scale")
+
+
+def _check_old_record(path: Path, data: Mapping, spec: Spec) -> None:
+    """A file without a record digest (digest version 1): its controller config must agree
+    with the training options it records (activation, hidden sizes, time scale, which is
+    ``1 / horizon`` when the options leave it unset)."""
+    if (data.get("digest") or {}).get("version") is not None:
+        return
+    cfg, opts = data["controller_config"], data["options"]
+    faults = []
+    if "activation" in opts and opts["activation"] != cfg["activation"]:
+        faults.append(f"activation {cfg['activation']!r}, trained with "
+                      f"{opts['activation']!r}")
+    if opts.get("hidden") is not None and list(opts["hidden"]) != list(cfg["hidden"]):
+        faults.append(f"hidden {list(cfg['hidden'])}, trained with {list(opts['hidden'])}")
+    if "time_scale" in opts:
+        want = opts["time_scale"] if opts["time_scale"] is not None else \
+            1.0 / max(spec.horizon, 1)
+        if cfg.get("time_scale", 1.0) != want:
+            faults.append(f"time_scale {cfg.get('time_scale', 1.0)!r}, trained with {want!r}")
+    if faults:
+        raise ModelFileError(f'Model file "{path}": its controller config was changed after '
+                             f"training ({'; '.join(faults)}), so the model would not act as "
+                             "trained. Restore the file, or retrain.")
 
 
 def _declared_dynamics(specfile: Any) -> str | None:
@@ -329,6 +452,9 @@ def load_model(path: str | Path, map_location: Any = "cpu", *, dynamics: str | N
             a stored spec naming code that was not allowed, or one whose stored spec /
             weights no longer fit together.
     """
+    if not isinstance(path, str | Path):
+        raise UsageError(f"A model file path must be a str or pathlib.Path; got "
+                         f"{type(path).__name__}.")
     path = Path(path)
     data = _read(path, map_location)
     base_dir = None
@@ -350,13 +476,16 @@ def load_model(path: str | Path, map_location: Any = "cpu", *, dynamics: str | N
     state = data["controller_state"]
     try:
         cfg = data["controller_config"]
+        _check_controller_config(path, cfg)
         shapes = {k: tuple(v.shape) for k, v in state.items()}
         if shapes != Controller.param_shapes(cfg):  # before allocating what cfg asks for
             raise ValueError(f"config {dict(cfg)} does not match the stored shapes {shapes}")
         dtype = next(iter(state.values())).dtype if state else torch.float32
         controller = Controller.from_config(cfg, dtype=dtype)
         controller.load_state_dict(state)
-    except (KeyError, TypeError, ValueError, RuntimeError, StlsynthError) as exc:
+    except ModelFileError:
+        raise
+    except (KeyError, TypeError, ValueError, RuntimeError, OverflowError, StlsynthError) as exc:
         raise ModelFileError(f'Model file "{path}": the controller weights do not fit its '
                              f"config ({type(exc).__name__}: {exc}). The file is damaged; "
                              "retrain.") from None
@@ -374,6 +503,7 @@ def load_model(path: str | Path, map_location: Any = "cpu", *, dynamics: str | N
             raise ModelFileError(f'Model file "{path}": the stored CBF parameters do not fit '
                                  f"its spec ({type(exc).__name__}: {exc}). Retrain.") from None
     _check_digests(path, data)  # last: a damaged file gets the more specific message above
+    _check_old_record(path, data, spec)
     return TrainedModel(spec=spec, dynamics=plugin, controller=controller.eval(), cbf=cbf,
                         options=data["options"], seed=data["seed"], metrics=data["metrics"],
                         versions=data["versions"], created=data["created"],
@@ -404,6 +534,9 @@ def load_model_or_spec(target: TrainedModel | Spec | str | Path, *, dynamics: st
     checked spec from a path, or the object itself."""
     if isinstance(target, TrainedModel | Spec):
         return target
+    if not isinstance(target, str | Path):
+        raise UsageError(f"Give a model file or spec file path (str or pathlib.Path), a "
+                         f"TrainedModel or a Spec; got {type(target).__name__}.")
     p = Path(target)
     if not p.exists():
         raise UsageError(f'"{p}" not found. Give a model file (.pt) or a spec file (.stl).')

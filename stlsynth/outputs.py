@@ -2,8 +2,12 @@
 computation so a bad path never costs the work, and written atomically so a failed write
 never destroys what was there.
 
+* :func:`check_outputs`: every file one command will write (named by a flag or derived
+  inside a folder, :class:`Output`), each by :func:`check_output_path`, none an input and
+  no two the same file: called once, before any work.
 * :func:`check_output_path`: suffix, folder, writability, never one of the command's inputs,
   never a device, pipe or other non-regular file.
+* :func:`check_path_name`: a name the file system can hold (no component over its limit).
 * :func:`atomic_write`: a temporary file beside the target, renamed over it only once it is
   complete; a symlink is written through (its target is replaced, the link kept).
 """
@@ -11,10 +15,12 @@ never destroys what was there.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import stat
 import tempfile
 from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
@@ -31,6 +37,46 @@ def _same_file(a: Path, b: Path) -> bool:
         return os.path.samefile(a, b)
     except OSError:
         return _real(a) == _real(b)
+
+
+def _name_max(folder: Path) -> int:
+    """The longest file name (bytes) the file system at ``folder`` (or its nearest existing
+    parent) holds; 255 where it cannot be asked."""
+    for d in (folder, *folder.parents):
+        try:
+            return os.pathconf(d, "PC_NAME_MAX")
+        except (OSError, ValueError):
+            continue
+    return 255
+
+
+def check_path_name(path: str | Path, what: str) -> None:
+    """:class:`UsageError` if ``path`` (a ``what``) has a component longer than its file
+    system allows (``ENAMETOOLONG`` otherwise, from wherever the path is first used)."""
+    text = os.fsencode(str(path))
+    longest = max(text.split(b"/"), key=len)
+    if len(longest) > 14:  # the least NAME_MAX any POSIX file system has
+        limit = _name_max(Path(os.path.abspath(path)).parent)
+        if len(longest) > limit:
+            raise UsageError(f'Cannot use "{path}" as {what}: its name "'
+                             f'{os.fsdecode(longest[:40])}..." is {len(longest)} bytes long, '
+                             f"more than the {limit} the file system allows for one name. "
+                             "Choose a shorter name.")
+    if len(text) >= 4096:
+        raise UsageError(f'Cannot use "{os.fsdecode(text[:60])}..." as {what}: the path is '
+                         f"{len(text)} bytes long, more than the file system allows (4095). "
+                         "Choose a shorter path.")
+
+
+def path_error(exc: OSError) -> UsageError | None:
+    """The :class:`UsageError` for an ``OSError`` that a path given by the user caused (a name
+    too long, a loop of links, a file where a folder is needed), else None."""
+    if exc.errno in (errno.ENAMETOOLONG, errno.ELOOP, errno.ENOTDIR, errno.EISDIR) \
+            and exc.filename is not None:
+        name = exc.filename if isinstance(exc.filename, str) else os.fsdecode(exc.filename)
+        return UsageError(f'Cannot use "{name}": '
+                          f"{exc.strerror or exc}. Check the path.")
+    return None
 
 
 def check_not_input(path: str | Path, inputs: Iterable[str | Path | None], what: str) -> None:
@@ -51,6 +97,10 @@ def check_output_path(path: str | Path, suffixes: Sequence[str] | None, what: st
     folder, device, pipe or socket of that name, a missing folder, or a folder that refuses
     new files (probed by creating and removing a temporary file). A symlink is checked
     where it points (it is written through)."""
+    check_path_name(path, what)
+    if str(path).endswith(("/", os.sep)):
+        raise UsageError(f'Cannot write {what} to "{path}": a name ending in "/" is a folder. '
+                         "Give a file name.")
     p = Path(path)
     if suffixes is not None and p.suffix.lower() not in suffixes:
         names = ", ".join(suffixes[:-1]) + " or " + suffixes[-1] if len(suffixes) > 1 \
@@ -80,6 +130,83 @@ def check_output_path(path: str | Path, suffixes: Sequence[str] | None, what: st
         raise UsageError(f'Cannot write {what} to "{p}": folder "{parent}" does not accept new '
                          f"files ({exc.strerror or exc}). Choose a writable folder.") from None
     return p
+
+
+@dataclass(frozen=True)
+class Output:
+    """One file a command will write: ``path`` (None: not written this time), ``what`` it is
+    (``"a plot"``), the ``suffixes`` it may have (None: any) and ``made_folder``: True when
+    the command creates the file's folder itself (``train --plot DIR``: ``DIR/betas.png``),
+    so the folder need only be creatable now."""
+
+    path: str | Path | None
+    what: str
+    suffixes: Sequence[str] | None = None
+    made_folder: bool = False
+
+
+def in_folder(folder: str | Path | None, names: Sequence[str], what: str,
+              suffixes: Sequence[str] | None = None) -> list[Output]:
+    """The :class:`Output` of each file ``names`` a command writes into ``folder`` (which it
+    creates); none when ``folder`` is None."""
+    if folder is None:
+        return []
+    return [Output(Path(folder) / name, what, suffixes, made_folder=True) for name in names]
+
+
+def check_folder(folder: str | Path, what: str) -> Path:
+    """``folder`` if it is a folder or can be created as one (its nearest existing parent is
+    a folder that accepts new files), else :class:`UsageError`; nothing is created."""
+    check_path_name(folder, what)
+    d = Path(folder)
+    if d.exists() and not d.is_dir():
+        raise UsageError(f'Cannot use "{d}" as {what}: it is a file, not a folder. Give a '
+                         "folder (it is created when missing).")
+    probe_in = next((q for q in (d, *d.parents) if q.exists() or q == Path(q.anchor)),
+                    Path("."))
+    if not probe_in.is_dir():
+        raise UsageError(f'Cannot create {what} "{d}": "{probe_in}" is a file, not a '
+                         "folder. Choose another path.")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".stlsynth.", suffix=".probe", dir=probe_in)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise UsageError(f'Cannot create {what} "{d}": folder "{probe_in}" does not accept '
+                         f"new files ({exc.strerror or exc}). Choose a writable folder."
+                         ) from None
+    return d
+
+
+def check_outputs(outputs: Iterable[Output], inputs: Iterable[str | Path | None] = ()
+                  ) -> list[Path]:
+    """Check every file one run of a command will write, before any work: each as in
+    :func:`check_output_path` (or, for a ``made_folder`` output, its folder as in
+    :func:`check_folder` and the file as neither folder nor input), and no two of them the
+    same file (after resolving links), so no output overwrites an input or another output.
+    Returns the paths of the outputs given (those with a path), in order."""
+    inputs = [i for i in inputs if i is not None]
+    seen: list[tuple[Path, Output]] = []
+    for o in outputs:
+        if o.path is None:
+            continue
+        p = Path(o.path)
+        check_path_name(p, o.what)
+        for q, other in seen:
+            if _same_file(p, q):
+                raise UsageError(f'{o.what[0].upper()}{o.what[1:]} and {other.what} would both '
+                                 f'be written to "{p}"' + ("" if str(p) == str(q) else
+                                                           f' (also named "{q}")') +
+                                 ", and one would overwrite the other. Give them different "
+                                 "names.")
+        seen.append((p, o))
+    for p, o in seen:
+        if o.made_folder and not p.parent.is_dir():
+            check_folder(p.parent, f"the folder of {o.what}")
+            check_not_input(p, inputs, o.what)
+        else:
+            check_output_path(o.path, o.suffixes, o.what, inputs)
+    return [p for p, _ in seen]
 
 
 def write_error(path: str | Path, what: str, exc: OSError) -> UsageError:

@@ -198,10 +198,14 @@ def _check_finite(spec: Spec, trajs: list[torch.Tensor], rob: np.ndarray) -> Non
     check_finite_scores(rob, "robustness", infinite_ok=constant_value(spec) is not None)
 
 
+#: The trajectory files :func:`save_trajectories` writes.
+SAVE_SUFFIXES = (".npy", ".csv")
+
+
 def check_save_path(path: str | Path, inputs: Iterable[str | Path | None] = ()) -> Path:
     """The path if trajectories can be saved there (``.npy``/``.csv``, writable folder,
     none of ``inputs``)."""
-    return check_output_path(path, (".npy", ".csv"), "trajectories", inputs)
+    return check_output_path(path, SAVE_SUFFIXES, "trajectories", inputs)
 
 
 def save_trajectories(result: SimulationResult, path: str | Path) -> Path:

@@ -81,6 +81,12 @@ def parse_seeds(text: Any) -> tuple[int, ...]:
     return tuple(seeds)
 
 
+def _tag(x: float) -> str:
+    """``x`` as short as ``:g`` writes it when that is exact, else in full (``repr``)."""
+    short = f"{x:g}"
+    return short if float(short) == x else repr(float(x))
+
+
 @dataclass(frozen=True)
 class SweepRun:
     """One grid point: ``rho``, ``seed`` and (when swept) the training ``beta``."""
@@ -91,8 +97,10 @@ class SweepRun:
 
     @property
     def name(self) -> str:
-        b = "" if self.beta is None else f"_beta{self.beta:g}"
-        return f"rho{self.rho:g}_seed{self.seed}{b}"
+        """``rho0.3_seed0[_beta0.95]``: distinct for distinct runs (every value written in
+        full where ``:g`` would round it, so 0.1 and 0.1000001 get two names)."""
+        b = "" if self.beta is None else f"_beta{_tag(self.beta)}"
+        return f"rho{_tag(self.rho)}_seed{self.seed}{b}"
 
     def overrides(self) -> dict[str, Any]:
         out: dict[str, Any] = {"rho": self.rho, "seed": self.seed}
@@ -168,6 +176,9 @@ def _finished_row(out: Path, run: SweepRun, options: dict) -> dict | None:
         data = json.loads(row.read_text())
     except (StlsynthError, OSError, ValueError):
         return None
+    if not isinstance(data, dict) or not isinstance(data.get("row"), dict) or \
+            not set(CSV_COLUMNS) <= data["row"].keys():
+        return None  # a damaged or foreign record: the run is redone
     if _plain(recorded) != options or data.get("model_sha256") != _digest(model):
         return None
     return data["row"]
@@ -243,9 +254,11 @@ def run_sweep(spec_path: str | Path, rho: Any, seed: Any, out: str | Path, *,
     Raises:
         UsageError: a bad grid, option or path (before any training starts).
     """
+    from stlsynth.outputs import check_outputs
     from stlsynth.risk import DEFAULT_BETAS, check_beta, parse_count
     from stlsynth.spec import load_spec
     from stlsynth.spec.ceiling import check_reachable
+    from stlsynth.train.guard import spec_files
 
     rhos = parse_values(rho, "rho")
     seeds = parse_seeds(seed)
@@ -266,7 +279,10 @@ def run_sweep(spec_path: str | Path, rho: Any, seed: Any, out: str | Path, *,
                                                    for b in parse_values(beta, "beta"))
     else:
         beta_list = (None,)
-    var_beta = check_beta(var_beta)
+    var_beta = check_beta(var_beta, "var_beta")
+    from stlsynth.checks import check_seed
+
+    risk_seed = check_seed(risk_seed, arg("risk_seed"))
     risk_n = parse_count(risk_n, "risk_n")
     risk_betas = tuple(dict.fromkeys((*DEFAULT_BETAS, var_beta)))
     from stlsynth.risk import tail_size
@@ -287,6 +303,7 @@ def run_sweep(spec_path: str | Path, rho: Any, seed: Any, out: str | Path, *,
     outdir = Path(out)
     if outdir.exists() and not outdir.is_dir():
         raise UsageError(f'{arg("out")} "{outdir}" is a file; give a folder.')
+    check_outputs(sweep_outputs(outdir, grid, plot), inputs=(spec_path, *spec_files(spec)))
     try:
         (outdir / "models").mkdir(parents=True, exist_ok=True)
         (outdir / "runs").mkdir(exist_ok=True)
@@ -328,6 +345,17 @@ def run_sweep(spec_path: str | Path, rho: Any, seed: Any, out: str | Path, *,
         "train_options": _plain(train_options), "risk_n": risk_n, "risk_seed": risk_seed,
         "var_beta": var_beta})
     return result
+
+
+def sweep_outputs(outdir: Path, grid: Sequence[SweepRun], plot: bool) -> list:
+    """Every file a sweep of ``grid`` writes into ``outdir``
+    (:class:`stlsynth.outputs.Output`, for :func:`stlsynth.outputs.check_outputs`)."""
+    from stlsynth.outputs import in_folder
+
+    tables = ["sweep.json", "sweep.csv"] + (["sweep.png"] if plot else [])
+    return [*in_folder(outdir, tables, "a sweep table"),
+            *in_folder(outdir / "models", [f"{r.name}.pt" for r in grid], "a model file"),
+            *in_folder(outdir / "runs", [f"{r.name}.json" for r in grid], "a run record")]
 
 
 def _run_local(args: Sequence[tuple], jobs: int, finished: Callable[[int, dict], None]) -> None:

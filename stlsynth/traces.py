@@ -133,7 +133,7 @@ def _read_csv(p: Path, spec: Spec) -> Traces:
         raise UsageError(f'Trace file "{p}" is not UTF-8 text; give a .csv text file.') from None
     except OSError as exc:
         raise UsageError(f'Cannot read trace file "{p}" as CSV: {exc}.') from None
-    lines = [ln for ln in lines if ln.strip().strip(",")]
+    lines = _data_lines(p, lines)
     if not lines:
         raise UsageError(f'Trace file "{p}" is empty; it needs a header row naming the states '
                          f"({', '.join(spec.states)}) and one row per step.")
@@ -164,23 +164,46 @@ def _read_csv(p: Path, spec: Spec) -> Traces:
     id_idx = cols[id_cols[0]] if id_cols else None
     step_idx = cols.get(STEP_COLUMN)
     try:  # all-numeric files (the common case): numpy's C parser, ~20x faster than csv
-        table = np.loadtxt(lines[1:], delimiter=",", dtype=np.float64, ndmin=2)
+        table = np.loadtxt(lines[1:], delimiter=",", dtype=np.float64, ndmin=2,
+                           comments=None)  # a "#" line is a fault, located by the csv path
         if table.shape[1] != len(header):
             raise ValueError("column count")
         values = table[:, state_idx]
         if id_idx is None:
             group, names = np.zeros(len(table), dtype=np.int64), ["0"]
-        else:
-            uniq, first, inverse = np.unique(table[:, id_idx], return_index=True,
-                                             return_inverse=True)
+        else:  # ids are text: "01" and "1" are two traces
+            ids = np.char.strip(np.loadtxt(lines[1:], delimiter=",", dtype=str, ndmin=1,
+                                           usecols=[id_idx], comments=None))
+            uniq, first, inverse = np.unique(ids, return_index=True, return_inverse=True)
             appearance = np.argsort(first, kind="stable")
             group = np.argsort(appearance)[inverse]  # groups numbered in order of appearance
-            names = [_number_text(v) for v in uniq[appearance]]
+            names = [str(v) for v in uniq[appearance]]
         steps = None if step_idx is None else table[:, step_idx]
     except ValueError:  # text ids, quoting, or a fault: the csv module, faults located
         values, group, names, steps = _parse_rows(p, spec, header, lines, state_idx, id_idx,
                                                   step_idx)
     return _group(p, spec, values, group, names, steps)
+
+
+def _data_lines(p: Path, lines: list[str]) -> list[str]:
+    """The header and data rows of a CSV file: blank lines before the header and after the
+    last row are dropped; an empty row among the data (blank, or only commas) is a
+    :class:`UsageError` naming its line, since dropping it would shift every later step."""
+    filled = [i for i, ln in enumerate(lines) if ln.strip().strip(",").strip()]
+    if not filled:
+        return []
+    first, last = filled[0], filled[-1]
+    body = lines[first:last + 1]
+    if len(filled) != len(body):
+        gap = next(i for i in range(first, last + 1) if not lines[i].strip().strip(",").strip())
+        raise UsageError(f'Trace file "{p}", line {gap + 1}: an empty row among the data. '
+                         "Every row is one step of a trace, so skipping it would shift the "
+                         "later steps: remove the line, or fill in the step's values.")
+    if lines[last + 1:] and any(ln.strip(", \t") == "" and "," in ln for ln in lines[last + 1:]):
+        gap = next(i for i in range(last + 1, len(lines)) if "," in lines[i])
+        raise UsageError(f'Trace file "{p}", line {gap + 1}: a row of empty fields. Remove the '
+                         "line, or fill in the step's values.")
+    return body
 
 
 def _parse_rows(p: Path, spec: Spec, header: list[str], lines: list[str], state_idx: list[int],
@@ -246,11 +269,6 @@ def _step_value(cell: str) -> float:
         return float(cell)
     except ValueError:
         return float("nan")
-
-
-def _number_text(value: float) -> str:
-    """A numeric id or step as text: whole numbers without a decimal point."""
-    return str(int(value)) if float(value).is_integer() else repr(float(value))
 
 
 def _is_number(text: str) -> bool:

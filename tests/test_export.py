@@ -177,7 +177,7 @@ def test_bad_inputs_exit_2_with_a_clear_message(tmp_path):
     assert "does not accept new files" in _fails([UNI, "--onnx", "/proc/c.onnx"])
     assert "ending in .onnx" in _fails([UNI, "--onnx", tmp_path / "c.txt"])
     assert "from 13 to 20" in _fails([UNI, "--onnx", tmp_path / "c.onnx", "--opset", "9"])
-    assert "same file" in _fails([UNI, "--onnx", tmp_path / "c.onnx", "--torchscript",
+    assert "would both be written" in _fails([UNI, "--onnx", tmp_path / "c.onnx", "--torchscript",
                                   tmp_path / "c.onnx"])
     assert not list(tmp_path.glob("c.*")) and not list(tmp_path.glob(".c.*"))
 

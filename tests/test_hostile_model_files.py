@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from stlsynth.cli import app
 from stlsynth.dynamics import registry
 from stlsynth.errors import ModelFileError, UntrustedCodeError
-from stlsynth.modelfile import load_model, save_model, spec_digest
+from stlsynth.modelfile import load_model, record_digest, save_model, spec_digest
 from stlsynth.simulate import fresh_controller, simulate
 from stlsynth.spec import load_spec
 
@@ -84,8 +84,10 @@ def test_model_plugin_file_loads_when_trusted_or_named(tmp_path, monkeypatch):
 def _tamper(path: Path, **fields) -> None:
     data = torch.load(path, weights_only=True)
     data.update(fields)
-    if "spec_text" in fields:  # a careful attacker recomputes the digest
+    if "spec_text" in fields:  # a careful attacker recomputes the digests
         data["digest"] = {**data["digest"], "spec": spec_digest(fields["spec_text"])}
+    if "record" in (data.get("digest") or {}):
+        data["digest"]["record"] = record_digest(data)
     torch.save(data, path)
 
 

@@ -8,17 +8,19 @@ from typing import Annotated
 import typer
 
 from stlsynth.cli.app import app
-from stlsynth.cli.common import console, emit_json, handle_errors
+from stlsynth.cli.common import console, emit_json, handle_errors, output_file
 
 
 @app.command()
 def export(
     model: Annotated[Path, typer.Argument(help="A model file written by stlsynth train.")],
     onnx: Annotated[Path | None, typer.Option("--onnx", help="Write an ONNX graph (.onnx) "
-                                              "for ONNX Runtime (needs the onnx extra).")]
+                                              "for ONNX Runtime (needs the onnx extra).",
+                                              parser=output_file)]
     = None,
     torchscript: Annotated[Path | None, typer.Option(
-        "--torchscript", help="Write a TorchScript module (.pt) for libtorch.")] = None,
+        "--torchscript", help="Write a TorchScript module (.pt) for libtorch.",
+        parser=output_file)] = None,
     opset: Annotated[int, typer.Option(help="ONNX operator set version.")] = 17,
     json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
@@ -27,16 +29,22 @@ def export(
     horizon and spec as metadata. Each export is checked against the torch controller."""
     with handle_errors():
         from stlsynth.errors import UsageError
-        from stlsynth.export import export_onnx, export_torchscript, require_onnx
+        from stlsynth.export import (
+            ONNX_SUFFIXES,
+            TORCHSCRIPT_SUFFIXES,
+            export_onnx,
+            export_torchscript,
+            require_onnx,
+        )
         from stlsynth.modelfile import load_model
+        from stlsynth.outputs import Output, check_outputs
 
         if onnx is None and torchscript is None:
             raise UsageError("Nothing to export: give --onnx controller.onnx and/or "
                              "--torchscript controller.pt.")
-        if onnx is not None and torchscript is not None and onnx.resolve() == \
-                torchscript.resolve():
-            raise UsageError(f'--onnx and --torchscript name the same file "{onnx}"; give two '
-                             "different files.")
+        check_outputs([Output(onnx, "the ONNX controller", ONNX_SUFFIXES),
+                       Output(torchscript, "the TorchScript controller", TORCHSCRIPT_SUFFIXES)],
+                      inputs=(model,))
         if onnx is not None:
             require_onnx()
         trained = load_model(model)

@@ -16,6 +16,7 @@ from stlsynth.cli.common import (
     emit_json,
     err_console,
     handle_errors,
+    output_file,
 )
 
 
@@ -59,17 +60,18 @@ def risk(
     dtype: Annotated[str, typer.Option(help="float32 or float64 simulation.")] = "float32",
     json_out: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
     plot: Annotated[Path | None, typer.Option(help="Write a robustness histogram with the "
-                                              "VaR/CVaR lines (.png/.pdf/.svg).")] = None,
+                                              "VaR/CVaR lines (.png/.pdf/.svg).",
+                                              parser=output_file)] = None,
     dynamics_opt: DynamicsOpt = None,
     trust_plugins: TrustPluginsOpt = False,
 ) -> None:
     """Risk of a trained controller: VaR and CVaR of -robustness, exactly, in bounded memory."""
     with handle_errors():
-        from stlsynth.plots.common import check_plot_path
+        from stlsynth.outputs import Output, check_outputs
+        from stlsynth.plots.common import SUFFIXES
         from stlsynth.risk import DEFAULT_BETAS, estimate_risk
 
-        if plot is not None:
-            check_plot_path(plot, inputs=(model,))
+        check_outputs([Output(plot, "the plot", SUFFIXES)], inputs=(model,))
         if dynamics_opt is not None or trust_plugins:
             from stlsynth.modelfile import load_model
 

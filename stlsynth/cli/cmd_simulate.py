@@ -14,6 +14,7 @@ from stlsynth.cli.common import (
     console,
     emit_json,
     handle_errors,
+    output_file,
     refuse_inapplicable,
 )
 
@@ -25,9 +26,11 @@ def simulate(
     n: Annotated[int, typer.Option("--n", help="Number of trajectories.")] = 500,
     seed: Annotated[int, typer.Option(help="Scenario seed (and controller seed for a spec).")]
     = 0,
-    plot: Annotated[Path | None, typer.Option(help="Write a figure (.png/.pdf/.svg).")] = None,
+    plot: Annotated[Path | None, typer.Option(help="Write a figure (.png/.pdf/.svg).",
+                                              parser=output_file)] = None,
     save: Annotated[Path | None, typer.Option(help="Write trajectories (.npy [N, H+1, n] or "
-                                              ".csv), readable by stlsynth eval.")] = None,
+                                              ".csv), readable by stlsynth eval.",
+                                              parser=output_file)] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
     device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
     hidden: Annotated[str | None, typer.Option(help="Hidden sizes of the fresh controller "
@@ -41,18 +44,17 @@ def simulate(
     with handle_errors():
         from stlsynth.controller import parse_hidden
         from stlsynth.modelfile import is_model_file
-        from stlsynth.plots.common import check_plot_path
-        from stlsynth.simulate import check_save_path, save_trajectories
+        from stlsynth.outputs import Output, check_outputs
+        from stlsynth.plots.common import SUFFIXES
+        from stlsynth.simulate import SAVE_SUFFIXES, save_trajectories
         from stlsynth.simulate import simulate as run
 
         model_only = {"--dynamics": dynamics_opt, "--trust-plugins": trust_plugins or None}
         spec_only = {"--hidden": hidden, "--activation": activation}
         refuse_inapplicable(spec_only if is_model_file(target) else model_only,
                             "a model file" if is_model_file(target) else "a spec file")
-        if plot is not None:
-            check_plot_path(plot, inputs=(target,))
-        if save is not None:
-            check_save_path(save, inputs=(target, plot))
+        check_outputs([Output(plot, "the plot", SUFFIXES),
+                       Output(save, "the trajectories", SAVE_SUFFIXES)], inputs=(target,))
         res = run(target, n=n, seed=seed, device=device,
                   hidden=parse_hidden(hidden) if hidden else None, activation=activation,
                   dynamics=dynamics_opt, trust_plugins=trust_plugins)

@@ -18,7 +18,7 @@ from typing import Annotated, Any
 import typer
 
 from stlsynth.cli.app import app
-from stlsynth.cli.common import console, emit_json, err_console, handle_errors
+from stlsynth.cli.common import console, emit_json, err_console, handle_errors, output_file
 from stlsynth.errors import UsageError
 from stlsynth.train.options import BOOL_FLAGS, OPTION_HELP, TrainOptions
 
@@ -60,14 +60,15 @@ def _train(
     preset: Annotated[str | None, typer.Option(help="default | paper (Algorithm 2 as printed, "
                                                "the authors' settings).")] = None,
     out: Annotated[Path | None, typer.Option(help="Model file to write (default: "
-                                             "<spec>_rho<rho>.pt).")] = None,
-    log: Annotated[Path | None, typer.Option(help="Training log (.jsonl or .csv).")] = None,
+                                             "<spec>_rho<rho>.pt).", parser=output_file)] = None,
+    log: Annotated[Path | None, typer.Option(help="Training log (.jsonl or .csv).",
+                                             parser=output_file)] = None,
     log_every: Annotated[int, typer.Option(help="Iterations between log records.")] = 100,
     plot: Annotated[Path | None, typer.Option(help="Folder for the training figures.")] = None,
     checkpoint_every: Annotated[int, typer.Option(help="Write a resumable checkpoint every N "
                                                   "iterations (0: never).")] = 0,
     checkpoint: Annotated[Path | None, typer.Option(help="Checkpoint file (default: "
-                                                    "<out>.ckpt.pt).")] = None,
+                                                    "<out>.ckpt.pt).", parser=output_file)] = None,
     resume: Annotated[Path | None, typer.Option(help="Continue from a checkpoint.")] = None,
     strict: Annotated[bool, typer.Option(help="Exit with status 1 when the requirement "
                                          "P(robustness >= rho) >= beta is not certified.")]
@@ -80,8 +81,11 @@ def _train(
     """Train a controller for SPEC so that P(robustness >= rho) >= beta, and certify it."""
     with handle_errors():
         from stlsynth.controller import parse_hidden
+        from stlsynth.outputs import check_outputs, in_folder
+        from stlsynth.plots.training import FIGURES
         from stlsynth.spec import load_spec
         from stlsynth.train import train as run
+        from stlsynth.train.guard import spec_files, train_outputs
 
         opts: dict[str, Any] = {}
         for key, value in given.items():
@@ -103,8 +107,9 @@ def _train(
             out = Path(f"{spec_path.stem}{tag}.pt")
         if checkpoint is None and checkpoint_every:
             checkpoint = out.with_name(out.stem + ".ckpt.pt")
-        if plot is not None and plot.exists() and not plot.is_dir():
-            raise UsageError(f'--plot needs a folder; "{plot}" is a file.')
+        check_outputs([*train_outputs(out, checkpoint, log),
+                       *in_folder(plot, FIGURES, "a training plot", (".png",))],
+                      inputs=(spec_path, *spec_files(spec), resume))
         result = _run_with_progress(run, spec, opts, preset=preset, out=out, log=log,
                                     log_every=log_every, checkpoint=checkpoint,
                                     checkpoint_every=checkpoint_every, resume=resume,

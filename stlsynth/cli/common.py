@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 from collections.abc import Collection, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Annotated, Any
 
 import typer
@@ -20,6 +22,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from stlsynth.errors import StlsynthError, UsageError, printable
+from stlsynth.outputs import path_error
 
 console = Console()
 err_console = Console(stderr=True)
@@ -57,11 +60,25 @@ def handle_errors(own: Collection[str] | None = None) -> Iterator[None]:
     except Exception as exc:  # noqa: BLE001 - last line of defence: never a raw traceback
         if STATE.debug:
             raise
+        fault = path_error(exc) if isinstance(exc, OSError) else None
+        if fault is not None:  # a path the user gave that the system refuses (name too long)
+            err_console.print(f"[bold red]error:[/] {escape(printable(fault.message))}",
+                              highlight=False, markup=True, soft_wrap=True)
+            raise typer.Exit(fault.exit_code) from None
         err_console.print(f"[bold red]internal error:[/] {escape(type(exc).__name__)}: "
                           f"{escape(printable(str(exc)))}. This is a bug in stlsynth; rerun "
                           "with --debug for the traceback and report it.", highlight=False,
                           markup=True, soft_wrap=True)
         raise typer.Exit(1) from None
+
+
+def output_file(value: str | Path) -> Path:
+    """The ``parser`` of every option naming a file to write: a name ending in ``/`` names a
+    folder (pathlib would drop the slash and write a file of the folder's name)."""
+    if isinstance(value, str) and value.endswith(("/", os.sep)):
+        raise typer.BadParameter(f'"{printable(value)}" ends in "/", which names a folder; '
+                                 "give a file name.")
+    return Path(value)
 
 
 #: ``--dynamics`` and ``--trust-plugins`` of every command that loads a model file.

@@ -106,6 +106,10 @@ def plot_betas(records: Sequence[dict], path: str | Path, header: dict | None = 
     return save_figure(fig, path)
 
 
+#: The files :func:`plot_training` may write into its folder.
+FIGURES = ("tradeoff.png", "betas.png")
+
+
 def plot_training(records: Sequence[dict], folder: str | Path, header: dict | None = None
                   ) -> list[Path]:
     """Both figures into ``folder`` (created if missing): ``tradeoff.png``, ``betas.png``
@@ -115,7 +119,8 @@ def plot_training(records: Sequence[dict], folder: str | Path, header: dict | No
         d.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f'Cannot create plot folder "{d}": {exc.strerror or exc}.') from None
-    out = [plot_tradeoff(records, d / "tradeoff.png")]
+    tradeoff, betas = FIGURES
+    out = [plot_tradeoff(records, d / tradeoff)]
     if records and any(not k.startswith("lam") for k in records[0].get("params", {})):
-        out.append(plot_betas(records, d / "betas.png", header))
+        out.append(plot_betas(records, d / betas, header))
     return out

@@ -25,9 +25,9 @@ def _open_unit(value: float, what: str, example: str) -> float:
     return x
 
 
-def check_beta(beta: float) -> float:
-    """``beta`` as a float in (0, 1), else :class:`UsageError`."""
-    return _open_unit(beta, arg("beta"), "0.99")
+def check_beta(beta: float, what: str = "beta") -> float:
+    """``beta`` as a float in (0, 1), else :class:`UsageError` naming keyword ``what``."""
+    return _open_unit(beta, arg(what), "0.99")
 
 
 def check_confidence(confidence: float) -> float:
@@ -84,6 +84,8 @@ def samples_needed(beta: float, confidence: float) -> int:
     def exists(n: int) -> bool:
         return binom.cdf(0, n, p) <= delta
 
+    if p >= 1.0:  # beta below 2**-53 (1e-17): 1 - beta rounds to 1, one sample suffices
+        return 1
     n = max(1, math.ceil(math.log(delta) / math.log1p(-p)))
     while n > 1 and exists(n - 1):
         n -= 1

@@ -7,7 +7,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from stlsynth.errors import UsageError
+from stlsynth.errors import UsageError, arg
 from stlsynth.risk import memory
 from stlsynth.risk.bounds import check_beta, check_confidence, tail_capacity, tail_size
 from stlsynth.risk.measures import DEFAULT_BETAS, var_cvar, violation
@@ -24,7 +24,7 @@ def _load(model: Any) -> Any:
         return model
     if isinstance(model, str | Path):
         return load_model(model)
-    raise UsageError(f"estimate_risk needs a model file path or a TrainedModel; got "
+    raise UsageError(f"{arg('model')} must be a model file path or a TrainedModel; got "
                      f"{type(model).__name__}.")
 
 
@@ -78,6 +78,9 @@ def estimate_risk(model: Any, n: Any = 1_000_000, betas: Iterable[float] = DEFAU
 
     t0 = time.perf_counter()
     n = parse_count(n)
+    if isinstance(betas, str | bytes) or not isinstance(betas, Iterable):
+        raise UsageError(f"{arg('betas')} must be a sequence of levels in (0, 1) such as "
+                         f"(0.95, 0.99); got {betas!r}. For one level, give ({betas!r},).")
     betas = tuple(check_beta(b) for b in betas)
     if not betas:
         raise UsageError("Give at least one beta (a level in (0, 1), e.g. 0.99).")

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import shutil
 from pathlib import Path
 
-from stlsynth.outputs import check_output_path, write_error
+from stlsynth.outputs import atomic_write, check_output_path, write_error
 
 
 class TrainLog:
@@ -22,18 +24,39 @@ class TrainLog:
         self.csv = path.suffix.lower() == ".csv"
 
     def _open(self) -> None:
+        """Start the new log as a temporary file beside ``path`` (a copy of the old log when
+        appending): ``path`` itself changes only at :meth:`close`, all at once
+        (:func:`~stlsynth.outputs.atomic_write`), so a failed write or a killed run leaves
+        the old log as it was."""
         path = self.path
         exists = self.append and path.exists()
-        try:
-            self.fh = path.open("a" if exists else "w", encoding="utf-8")
-        except OSError as exc:
-            raise write_error(path, "a training log", exc) from None
+        self._stack = contextlib.ExitStack()
+        self.fh = self._stack.enter_context(atomic_write(path, "a training log"))
+        if exists:
+            try:
+                with path.open("rb") as old:
+                    shutil.copyfileobj(old, self.fh)
+            except OSError as exc:
+                self._fail(exc)
         if not exists and not self.csv:
             self.write_raw({"type": "header", **self.header})
 
+    def _fail(self, exc: OSError) -> None:
+        """Drop the temporary file (the old log stays) and raise the write error."""
+        fh, self.fh = self.fh, None
+        if fh is not None:
+            self._stack.__exit__(type(exc), exc, exc.__traceback__)
+        raise write_error(self.path, "a training log", exc) from None
+
+    def _put(self, text: str) -> None:
+        try:
+            self.fh.write(text.encode("utf-8"))
+            self.fh.flush()
+        except OSError as exc:
+            self._fail(exc)
+
     def write_raw(self, rec: dict) -> None:
-        self.fh.write(json.dumps(rec) + "\n")
-        self.fh.flush()
+        self._put(json.dumps(rec) + "\n")
 
     def write(self, rec: dict) -> None:
         if self.path is None:
@@ -53,13 +76,14 @@ class TrainLog:
         if self.csv_cols is None:
             self.csv_cols = list(flat)
             if self.fh.tell() == 0:
-                self.fh.write(",".join(self.csv_cols) + "\n")
-        self.fh.write(",".join("" if flat.get(c) is None else str(flat.get(c))
-                               for c in self.csv_cols) + "\n")
-        self.fh.flush()
+                self._put(",".join(self.csv_cols) + "\n")
+        self._put(",".join("" if flat.get(c) is None else str(flat.get(c))
+                           for c in self.csv_cols) + "\n")
 
     def close(self) -> None:
-        if self.fh is not None:
-            self.fh.close()
+        """Put the log in place (renamed over ``path``); a second call does nothing."""
+        fh, self.fh = self.fh, None
+        if fh is not None:
+            self._stack.close()
 
 

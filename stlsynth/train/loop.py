@@ -17,11 +17,12 @@ from torch import Tensor
 
 from stlsynth.controller import Controller
 from stlsynth.errors import TrainingError, UsageError, arg
-from stlsynth.outputs import check_output_path
+from stlsynth.outputs import check_outputs
 from stlsynth.sampling import sample_scenarios
 from stlsynth.semantics import satisfied
 from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.spec.model import Spec
+from stlsynth.train.guard import check_call, resume_options, spec_files, train_outputs
 from stlsynth.train.log import TrainLog
 from stlsynth.train.options import (
     _VAL_SEED_OFFSET,
@@ -98,6 +99,7 @@ def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = Non
     Raises:
         UsageError: bad options or paths. TrainingError: NaN/inf (last good model kept).
     """
+    check_call(spec, dict(out=out, log=log, checkpoint=checkpoint, resume=resume), options)
     for name, v in (("log_every", log_every), ("progress_every", progress_every)):
         if not isinstance(v, int) or v < 1:
             raise UsageError(f"{arg(name)} must be a positive integer, got {v!r}.")
@@ -110,17 +112,13 @@ def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = Non
     state = None
     if resume is not None:
         state, saved = _load_checkpoint(resume, spec)
-        options = {**saved, **{k: v for k, v in options.items() if k == "iters"}}
+        options = resume_options(resume, saved, options, int(state["iteration"]), preset)
         preset = None
     opts = make_options(spec, preset, **options)
     if opts.method == "lagrangian" and opts.keep_best is True and "keep_best" not in options:
         opts = replace(opts, keep_best=False)
     # Every output path is checked before any work, so a typo never costs a training run.
-    for p, suffixes, what in ((out, None, "a model file"),
-                              (checkpoint, None, "a checkpoint"),
-                              (log, (".jsonl", ".csv"), "a training log")):
-        if p is not None:
-            check_output_path(p, suffixes, what, inputs=(spec.filename, resume))
+    check_outputs(train_outputs(out, checkpoint, log), inputs=(*spec_files(spec), resume))
     threads = torch.get_num_threads()
     if opts.threads:
         torch.set_num_threads(opts.threads)
