@@ -93,6 +93,36 @@ def _signals_kept():
                 signal.signal(sig, handler)
 
 
+#: Seconds :func:`_probe` waits for a Ray address to accept a connection.
+CONNECT_TIMEOUT = 10.0
+
+
+def _probe(address: str, timeout: float = CONNECT_TIMEOUT) -> None:
+    """:class:`UsageError` unless ``address`` (``host:port`` or ``ray://host:port``) is a
+    host that resolves and accepts a TCP connection within ``timeout`` seconds: ``ray.init``
+    retries an unreachable address for ever (and ignores SIGTERM while it does)."""
+    import socket
+
+    where = address.removeprefix("ray://")
+    host, sep, port_text = where.rpartition(":")
+    host = host.strip("[]")
+    try:
+        port = int(port_text)
+        if not sep or not host or not 0 < port < 65536:
+            raise ValueError
+    except ValueError:
+        raise UsageError(f"{arg('ray')} must be auto, local or a Ray address as host:port or "
+                         f'ray://host:port (such as ray://head:10001); got "{address}".'
+                         ) from None
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except OSError as exc:
+        reason = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
+        raise UsageError(f'Cannot reach a Ray cluster at "{address}": connecting to {host} '
+                         f"port {port} failed ({reason}). Start one (ray start --head), check "
+                         "the address, or use auto or local.") from None
+
+
 def _init(ray, address: str, num_cpus: int | None) -> bool:
     """``ray.init`` for :func:`connect`'s ``address``; whether it started a local instance."""
     started = False
@@ -108,6 +138,7 @@ def _init(ray, address: str, num_cpus: int | None) -> bool:
             ray.init(num_cpus=num_cpus, **opts)  # none running: start one here
             started = True
     else:
+        _probe(address)
         try:
             ray.init(address=address, **opts)
         except Exception as exc:  # noqa: BLE001 - any failure to reach it is the address

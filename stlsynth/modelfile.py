@@ -540,6 +540,8 @@ def load_model_or_spec(target: TrainedModel | Spec | str | Path, *, dynamics: st
     p = Path(target)
     if not p.exists():
         raise UsageError(f'"{p}" not found. Give a model file (.pt) or a spec file (.stl).')
+    if p.is_dir():
+        raise UsageError(f'"{p}" is a folder. Give a model file (.pt) or a spec file (.stl).')
     if is_model_file(p):
         return load_model(p, dynamics=dynamics, trust_plugins=trust_plugins)
     from stlsynth.spec import load_spec

@@ -98,6 +98,15 @@ def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapp
     return torch.stack(xs).permute(2, 0, 1)
 
 
+def is_out_of_memory(exc: BaseException) -> bool:
+    """Whether ``exc`` is an allocation failure (``MemoryError``, torch's "out of memory" /
+    "can't allocate"), as opposed to a fault of the code that raised it."""
+    if isinstance(exc, MemoryError):
+        return True
+    text = str(exc).lower()
+    return isinstance(exc, RuntimeError) and ("out of memory" in text or "alloc" in text)
+
+
 def _plugin_call(dynamics: Dynamics, what: str, fn, *args):
     """``fn(*args)``, a plugin method; its own exceptions become a :class:`UsageError`
     that names the plugin and the method (``--debug`` shows the original traceback)."""
@@ -106,6 +115,13 @@ def _plugin_call(dynamics: Dynamics, what: str, fn, *args):
     except StlsynthError:
         raise
     except Exception as exc:  # noqa: BLE001 - user code: any failure is the plugin's
+        if is_out_of_memory(exc):  # the size of the run, not the plugin
+            first = (str(exc).splitlines() or [""])[0][:160]
+            raise UsageError(f"Out of memory in {what} of dynamics \"{dynamics.name}\" "
+                             f"({type(exc).__name__}: {first}): the "
+                             "batch of trajectories is too large for this machine. Simulate "
+                             "fewer scenarios at once (a smaller n or chunk) or a shorter "
+                             "horizon.") from None
         raise UsageError(f'Dynamics plugin "{dynamics.name}" failed in {what}: '
                          f"{type(exc).__name__}: {exc}. Fix the plugin (stlsynth --debug shows "
                          "the traceback); for a built-in plugin, report a bug.") from exc

@@ -162,16 +162,24 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
 def _check_memory(spec: Spec, n: int, chunk_size: int, dtype: torch.dtype) -> None:
     """Refuse ``n`` whose kept trajectories (every one is returned) would not fit in RAM."""
     from stlsynth.checks import bytes_per_scenario, memory_available
+    from stlsynth.rollout import ALIGN, padded_rows
 
     item = torch.empty((), dtype=dtype).element_size()
     # trajectories twice (chunks + their concatenation), x0 and parameters, scores (float64)
     per_traj = 2 * item * (spec.horizon + 2) * len(spec.states) + 8 * (len(spec.params) + 4)
-    need = n * per_traj + min(n, chunk_size) * bytes_per_scenario(spec, item)
+    batch = padded_rows(min(n, chunk_size)) * bytes_per_scenario(spec, item)  # padded rows
+    need = n * per_traj + batch
     available = memory_available("cpu")
     if available is None or need <= 0.8 * available:
         return
-    fit = max(int((0.8 * available - chunk_size * bytes_per_scenario(spec, item)) // per_traj), 1)
     gib = 2.0**30
+    if ALIGN * bytes_per_scenario(spec, item) + per_traj > 0.8 * available:
+        raise UsageError(f"A horizon of {spec.horizon:,} steps needs about "
+                         f"{(ALIGN * bytes_per_scenario(spec, item) + per_traj) / gib:.1f} GiB "
+                         f"even for one trajectory (every batch is simulated as {ALIGN} rows), "
+                         f"but only {available / gib:.1f} GiB are available. Shorten the "
+                         "spec's horizon.")
+    fit = max(int((0.8 * available - batch) // per_traj), 1)
     raise UsageError(f"{arg('n', n)} keeps every trajectory in memory, about "
                      f"{need / gib:.1f} GiB, but only {available / gib:.1f} GiB are available. "
                      f"Use {arg('n', fit)} or fewer; for "

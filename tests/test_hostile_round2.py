@@ -445,3 +445,106 @@ def test_blank_lines_after_the_data_are_fine(tmp_path):
     rows = [",".join(["1.0"] * len(spec.states)) for _ in range(spec.needed_steps + 1)]
     p = _monitor_csv(tmp_path, [*rows, "", ""], header=",".join(spec.states))
     assert run("eval", MONITOR, p).exit_code == 0
+
+
+# ------------------------------------------------------------ hangs and memory
+
+
+@pytest.mark.parametrize("address", ["bogus:1", "127.0.0.1:1", "ray://bogus:1", "nope",
+                                     "host:99999"])
+def test_an_unreachable_ray_address_is_refused_at_once(address):
+    pytest.importorskip("ray")
+    import time
+
+    t0 = time.perf_counter()
+    res = run("risk", ROOT / "models" / "unicycle_rho0.3.pt", "--n", 1000, "--ray", address)
+    assert res.exit_code == 2 and "ray" in res.stderr.lower(), res.output
+    assert time.perf_counter() - t0 < 60
+
+
+def test_simulate_counts_the_padding_and_refuses_a_huge_horizon_at_once(tmp_path):
+    import time
+
+    spec = tmp_path / "q.stl"
+    text = (ROOT / "specs" / "quadrotor.stl").read_text()
+    spec.write_text("\n".join("horizon 999999" if ln.startswith("horizon") else ln
+                              for ln in text.splitlines()) + "\n")
+    t0 = time.perf_counter()
+    res = run("simulate", spec, "--n", 1)
+    assert res.exit_code == 2 and "horizon" in res.stderr, res.output
+    assert "report a bug" not in res.stderr
+    assert time.perf_counter() - t0 < 60
+
+
+def test_out_of_memory_in_a_built_in_plugin_is_not_blamed_on_it():
+    import torch
+
+    from stlsynth.rollout import _plugin_call
+
+    plugin = registry.make("unicycle")
+
+    def alloc(*a):
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:114] DefaultCPUAllocator: can't "
+                           "allocate memory: you tried to allocate 7400000000 bytes.")
+
+    with pytest.raises(UsageError) as info:
+        _plugin_call(plugin, "a rollout", alloc)
+    assert "Out of memory" in str(info.value) and "report a bug" not in str(info.value)
+    with pytest.raises(UsageError, match="Out of memory"):
+        _plugin_call(plugin, "a rollout", lambda: (_ for _ in ()).throw(MemoryError()))
+    assert torch.is_tensor(_plugin_call(plugin, "x", torch.zeros, 2))
+
+
+# ------------------------------------------------------------ plugins
+
+
+FAULTY_PLUGIN = '''
+from stlsynth.dynamics.unicycle import Unicycle
+
+
+class Faulty(Unicycle):
+    mode = "{mode}"
+
+    def step(self, x, u, p, k):
+        out = super().step(x, u, p, k)
+        if k == 3:
+            if self.mode == "raise":
+                raise ValueError("bad step")
+            return out[:, :2]
+        return out
+'''
+
+
+def _faulty_spec(tmp_path: Path, mode: str) -> Path:
+    (tmp_path / "faulty.py").write_text(FAULTY_PLUGIN.replace("{mode}", mode))
+    spec = tmp_path / "f.stl"
+    spec.write_text(UNI.read_text().replace("dynamics unicycle", "dynamics faulty.py:Faulty"))
+    return spec
+
+
+@pytest.mark.parametrize("mode, message", [("raise", "ValueError: bad step"),
+                                           ("shape", "shape [2, 2]")])
+def test_train_names_a_faulty_plugin_as_simulate_does(tmp_path, mode, message):
+    spec = _faulty_spec(tmp_path, mode)
+    for cmd in (["simulate", spec, "--n", 2], ["train", spec, "--iters", 1, "--no-compile",
+                                               "--out", tmp_path / "m.pt"]):
+        res = run(*cmd)
+        assert res.exit_code == 2 and message in res.stderr and "step 3" in res.stderr, \
+            res.output
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_a_plugin_raising_system_exit_on_import_is_a_usage_error(tmp_path):
+    (tmp_path / "quits.py").write_text("raise SystemExit(0)\n")
+    spec = tmp_path / "q.stl"
+    spec.write_text(UNI.read_text().replace("dynamics unicycle", "dynamics quits.py:X"))
+    for cmd in (["check", spec], ["simulate", spec, "--n", 2],
+                ["train", spec, "--iters", 1, "--no-compile", "--out", tmp_path / "m.pt"]):
+        res = run(*cmd)
+        assert res.exit_code == 2 and "SystemExit" in res.stderr, res.output
+
+
+def test_simulate_of_a_folder_is_a_usage_error(tmp_path):
+    (tmp_path / "dir").mkdir()
+    res = run("simulate", tmp_path / "dir", "--n", 1)
+    assert res.exit_code == 2 and "folder" in res.stderr, res.output

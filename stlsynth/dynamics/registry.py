@@ -99,7 +99,7 @@ def _load_file(path: Path, attr: str, spec_text: str) -> object:
         sys.modules[mod_name] = module
         try:
             spec.loader.exec_module(module)
-        except Exception as exc:
+        except (Exception, SystemExit) as exc:  # SystemExit too: a plugin cannot end stlsynth
             del sys.modules[mod_name]
             raise UsageError(f'Importing dynamics file "{path}" failed: '
                              f"{type(exc).__name__}: {exc}. Fix the file and try again.") from exc
@@ -134,6 +134,9 @@ def _load_target(target: str, spec_text: str, base_dir: Path | None) -> object:
     except ImportError as exc:
         raise UsageError(f'Cannot import module "{where}" for dynamics "{spec_text}": {exc}. '
                          "Check the module is installed or on PYTHONPATH.") from None
+    except (Exception, SystemExit) as exc:  # the module's own code failed on import
+        raise UsageError(f'Importing module "{where}" for dynamics "{spec_text}" failed: '
+                         f"{type(exc).__name__}: {exc}. Fix the module and try again.") from exc
     return _get_attr(module, attr, spec_text)
 
 

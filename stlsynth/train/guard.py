@@ -172,3 +172,17 @@ def _describe(hint: Any) -> str:
         return f"a sequence of {len(args)} numbers such as (0.95, 0.95)"
     return {bool: "True or False", int: "a whole number (int)", float: "a number",
             str: "text (str)"}.get(hint, str(hint))
+
+
+def check_plugin(spec: Any) -> None:
+    """Run the spec's dynamics plugin over two scenarios with a fresh controller
+    (:func:`stlsynth.rollout.check_dynamics`), so a plugin that raises or returns the wrong
+    shape is named (by method and step) before training builds anything, as simulate does."""
+    if spec.dynamics is None:
+        return  # training refuses a signals-only spec with its own message
+    from stlsynth.dynamics.registry import make
+    from stlsynth.rollout import check_dynamics
+    from stlsynth.simulate import fresh_controller
+
+    plugin = make(spec.dynamics, Path(spec.filename).parent if spec.filename else None)
+    check_dynamics(spec, plugin, fresh_controller(plugin))

@@ -22,7 +22,13 @@ from stlsynth.sampling import sample_scenarios
 from stlsynth.semantics import satisfied
 from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.spec.model import Spec
-from stlsynth.train.guard import check_call, resume_options, spec_files, train_outputs
+from stlsynth.train.guard import (
+    check_call,
+    check_plugin,
+    resume_options,
+    spec_files,
+    train_outputs,
+)
 from stlsynth.train.log import TrainLog
 from stlsynth.train.options import (
     _VAL_SEED_OFFSET,
@@ -119,6 +125,7 @@ def train(spec: Spec, *, preset: str | None = None, out: str | Path | None = Non
         opts = replace(opts, keep_best=False)
     # Every output path is checked before any work, so a typo never costs a training run.
     check_outputs(train_outputs(out, checkpoint, log), inputs=(*spec_files(spec), resume))
+    check_plugin(spec)
     threads = torch.get_num_threads()
     if opts.threads:
         torch.set_num_threads(opts.threads)
