@@ -79,7 +79,31 @@ def _model_cbf(spec: Spec, model_path: str | Path, load_options: dict | None = N
                          f'"{format_formula(model.spec.formula)}", not this spec\'s '
                          f'"{format_formula(spec.formula)}". Give the spec the model was trained '
                          "on.")
+    differ = spec_differences(model.spec, spec)
+    if differ:
+        raise UsageError(f'Model file "{model_path}" was trained on a spec whose '
+                         f"{' and '.join(differ)} differ from this spec's (the formula text is "
+                         "the same), so its CBF parameters belong to another problem. Give the "
+                         "spec the model was trained on.")
     return model.cbf
+
+
+def spec_differences(a: Spec, b: Spec) -> list[str]:
+    """What of the formula's meaning differs between specs ``a`` and ``b`` (the smooth CBF
+    depends on all of it): ``"regions E1, E3"``, ``"weights"``, ``"horizon"``, ...; empty when
+    they agree."""
+    out = []
+    names = sorted(n for n in set(a.regions) | set(b.regions)
+                   if a.regions.get(n) != b.regions.get(n))
+    if names:
+        out.append(f"region{'s' if len(names) > 1 else ''} {', '.join(names)}")
+    if a.weights != b.weights:
+        out.append(f"weights ({a.weights} vs {b.weights})")
+    if a.horizon != b.horizon:
+        out.append(f"horizon ({a.horizon} vs {b.horizon})")
+    if a.states != b.states:
+        out.append("states")
+    return out
 
 
 def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = None,

@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from stlsynth.checks import check_finite_scores
 from stlsynth.errors import UsageError
 from stlsynth.spec.model import Spec
 
@@ -98,6 +99,8 @@ class EpisodeBatch:
                  dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"):
         from stlsynth.semantics.exact import exact_robustness
         from stlsynth.semantics.reward import performance, step_reward
+        from stlsynth.spec import format_formula
+        from stlsynth.spec.nnf import constant_value
 
         self.spec, self.dynamics = _load(spec)
         self.robustness_weight = _check_weight(robustness_weight)
@@ -105,6 +108,13 @@ class EpisodeBatch:
         self.n_states, self.n_controls = self.dynamics.n_states, self.dynamics.n_controls
         self.dtype, self.device = dtype, torch.device(device)
         self._robustness = exact_robustness(self.spec)
+        # the rule of simulate and eval: +-inf robustness only for a constant spec
+        self._constant = constant_value(self.spec) is not None
+        if self._constant and self.robustness_weight > 0:
+            raise UsageError(f"The spec's formula is constant ({format_formula(self.spec.formula)}"
+                             "), so its robustness is infinite on every trajectory and the "
+                             "last step's reward (robustness_weight times it) would be too. "
+                             "Use robustness_weight=0, or a formula over the states.")
         has_reward = self.spec.reward is not None
         self._reward = step_reward(self.spec) if has_reward else None
         self._performance = performance(self.spec) if has_reward else None
@@ -160,13 +170,27 @@ class EpisodeBatch:
         reward = self._term(self.x, self.k)
         if self.k == 1:
             reward = reward + self._k0_reward
+        if not bool(torch.isfinite(self.x).all()):
+            raise UsageError(f"The dynamics reached a NaN or infinite state at step {self.k}; "
+                             "the episode cannot go on. Reset, and check the actions and the "
+                             "plugin.")
+        if not bool(torch.isfinite(reward).all()):
+            check_finite_scores(reward.detach().cpu().double().numpy(), "performance",
+                                "episode")
         if self.k == self.horizon:
-            reward = reward + self.robustness_weight * self.robustness()
+            rob = self.robustness()
+            if self.robustness_weight:
+                reward = reward + self.robustness_weight * rob
         return self.observation(), reward
 
     def robustness(self) -> Tensor:
-        """Exact robustness ``[N]`` of the finished trajectories."""
-        return self._robustness(self.traj)
+        """Exact robustness ``[N]`` of the finished trajectories; :class:`UsageError` where
+        it is NaN, or infinite for a formula that is not constant (the rule of simulate and
+        eval, :func:`stlsynth.checks.check_finite_scores`)."""
+        rob = self._robustness(self.traj)
+        check_finite_scores(rob.detach().cpu().double().numpy(), "robustness", "episode",
+                            infinite_ok=self._constant)
+        return rob
 
     def performance(self) -> Tensor | None:
         """Discounted reward over the spec's window ``[N]`` (None without a reward)."""

@@ -548,3 +548,88 @@ def test_simulate_of_a_folder_is_a_usage_error(tmp_path):
     (tmp_path / "dir").mkdir()
     res = run("simulate", tmp_path / "dir", "--n", 1)
     assert res.exit_code == 2 and "folder" in res.stderr, res.output
+
+
+# ------------------------------------------------------------ one rule for NaN / inf
+
+
+def _variant(tmp_path: Path, name: str, **lines: str) -> Path:
+    text = UNI.read_text().splitlines()
+    out = []
+    for ln in text:
+        key = ln.split(" ", 1)[0]
+        if key in lines:
+            if lines[key] is not None:
+                out.append(lines.pop(key))
+            continue
+        if ln.startswith("    outside"):
+            continue  # the E3 line's continuation
+        out.append(ln)
+    out += [v for v in lines.values() if v]
+    p = tmp_path / name
+    p.write_text("\n".join(out) + "\n")
+    return p
+
+
+def _episode(env, steps: int):
+    import numpy as np
+
+    env.reset(seed=0)
+    info = {}
+    for _ in range(steps):
+        _, reward, term, _, info = env.step(np.zeros(2))
+        assert np.isfinite(reward)
+        if term:
+            break
+    return info
+
+
+def test_gym_refuses_what_simulate_and_eval_refuse(tmp_path):
+    pytest.importorskip("gymnasium")
+    from stlsynth.gym import SpecEnv
+
+    inf_region = _variant(tmp_path, "inf.stl", spec="spec G[1,20] in(Z)",
+                          region="region Z = 1/(x-x)")
+    assert run("simulate", inf_region, "--n", 2).exit_code == 2
+    env = SpecEnv(inf_region)
+    with pytest.raises(UsageError, match="robustness .* infinite"):
+        _episode(env, 30)
+    nan_reward = _variant(tmp_path, "nan.stl",
+                          reward="reward log(-1 - x^2) discount 0.9 over [1, 20]")
+    assert run("simulate", nan_reward, "--n", 2).exit_code == 2
+    with pytest.raises(UsageError, match="performance .* NaN"):
+        _episode(SpecEnv(nan_reward), 30)
+
+
+def test_gym_on_a_constant_spec(tmp_path):
+    pytest.importorskip("gymnasium")
+    from stlsynth.gym import SpecEnv
+
+    true = _variant(tmp_path, "true.stl", spec="spec true")
+    with pytest.raises(UsageError, match="robustness_weight=0"):
+        SpecEnv(true)
+    info = _episode(SpecEnv(true, robustness_weight=0.0), 30)  # was NaN from 0 * inf
+    assert info["satisfied"] is True
+
+
+@pytest.mark.parametrize("edit, named", [
+    (dict(region="region E1 = 1 - ((x-2)^2 + (y-8)^2)"), "region E1"),
+    (dict(weights="weights softmax"), "weights"),
+])
+def test_eval_with_a_model_compares_the_whole_spec(tmp_path, edit, named):
+    import numpy as np
+
+    model = ROOT / "models" / "unicycle_rho0.3.pt"
+    spec = load_spec(UNI)
+    text = UNI.read_text()
+    if "region" in edit:
+        text = text.replace("region E1 = 1 - 2/3*((x-2)^2 + (y-8)^2)", edit["region"])
+    else:
+        text = text.replace("weights squared", edit["weights"])
+    other = tmp_path / "other.stl"
+    other.write_text(text)
+    traces = tmp_path / "t.npy"
+    np.save(traces, np.zeros((2, spec.horizon + 1, 3)))
+    assert run("eval", UNI, traces, "--model", model).exit_code == 0
+    res = run("eval", other, traces, "--model", model)
+    assert res.exit_code == 2 and named in res.stderr, res.output
