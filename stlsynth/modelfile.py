@@ -52,7 +52,13 @@ from stlsynth import __version__
 from stlsynth.checks import MAX_SPEC_BYTES, check_input_file
 from stlsynth.controller import Controller
 from stlsynth.dynamics.base import Dynamics
-from stlsynth.errors import ModelFileError, StlsynthError, UntrustedCodeError, UsageError
+from stlsynth.errors import (
+    ModelFileError,
+    StlsynthError,
+    UntrustedCodeError,
+    UsageError,
+    arg,
+)
 from stlsynth.outputs import atomic_write, check_output_path
 from stlsynth.spec.model import Spec
 
@@ -456,6 +462,14 @@ def load_model(path: str | Path, map_location: Any = "cpu", *, dynamics: str | N
         raise UsageError(f"A model file path must be a str or pathlib.Path; got "
                          f"{type(path).__name__}.")
     path = Path(path)
+    if dynamics is not None:  # the caller's plugin: its faults are the caller's, named so
+        from stlsynth.dynamics.registry import lookup
+
+        try:
+            lookup(dynamics, None)
+        except StlsynthError as exc:
+            raise UsageError(f"{arg('dynamics', dynamics)} cannot be used: {exc.message}"
+                             ) from None
     data = _read(path, map_location)
     base_dir = None
     for cand in (data.get("spec_dir"), str(path.resolve().parent)):

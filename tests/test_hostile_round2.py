@@ -633,3 +633,47 @@ def test_eval_with_a_model_compares_the_whole_spec(tmp_path, edit, named):
     assert run("eval", UNI, traces, "--model", model).exit_code == 0
     res = run("eval", other, traces, "--model", model)
     assert res.exit_code == 2 and named in res.stderr, res.output
+
+
+# ------------------------------------------------------------ messages
+
+
+def test_the_nesting_limit_says_what_counts():
+    from stlsynth.errors import SpecError
+    from stlsynth.spec import spec_from_text
+
+    spec_from_text("signals x\nhorizon 3\nspec " + "(" * 250 + "x > 0" + ")" * 250)  # accepted
+    with pytest.raises(SpecError, match="parentheses are not"):
+        spec_from_text("signals x\nhorizon 3\nspec " + "!" * 250 + "x > 0")
+
+
+def test_train_on_a_spec_with_nan_robustness_says_nan(tmp_path):
+    spec = _variant(tmp_path, "nan.stl", spec="spec G[1,20] in(Z)",
+                    region="region Z = sqrt(-1 - x^2)")
+    res = run("train", spec, "--iters", 1, "--no-compile", "--out", tmp_path / "m.pt")
+    assert res.exit_code == 2 and "NaN" in res.stderr, res.output
+    assert "does not depend on the controller" not in res.stderr
+
+
+def test_a_bad_dynamics_flag_is_blamed_not_the_stored_spec(tmp_path):
+    res = run("simulate", ROOT / "models" / "unicycle_rho0.3.pt", "--n", 2,
+              "--dynamics", tmp_path / "nothere.py:X")
+    assert res.exit_code == 2 and "--dynamics" in res.stderr, res.output
+    assert "no longer checks" not in res.stderr and "Restore" not in res.stderr
+
+
+@pytest.mark.parametrize("name", ["c:skull:.stl", "[bold]x[red].stl", ":warning:.stl"])
+def test_user_text_is_printed_faithfully_no_emoji_no_markup(tmp_path, monkeypatch, name):
+    monkeypatch.chdir(tmp_path)
+    res = run("check", name)
+    assert res.exit_code == 2 and name in res.stderr, res.stderr
+    spec = _copy_spec(tmp_path / "ok.stl")
+    plot = name.replace(".stl", ".png")
+    res = run("simulate", spec, "--n", 2, "--plot", plot)
+    assert res.exit_code == 0 and plot in res.stdout, res.output
+
+
+def test_simulate_takes_counts_as_risk_does():
+    res = run("simulate", UNI, "--n", "1e1", "--json")
+    assert res.exit_code == 0 and json.loads(res.stdout)["n"] == 10, res.output
+    assert run("simulate", UNI, "--n", "1.5").exit_code == 2

@@ -424,8 +424,8 @@ _HEAD = "signals x, y\nhorizon 3\n"
 ], ids=["parentheses", "negations", "eventually", "sum"])
 def test_runaway_nesting_is_a_located_error(body):
     msg = check_error(_HEAD + body)
-    assert msg.startswith("t.stl:3:1: This line nests too deeply: stlsynth follows formulas "
-                          "and expressions at most 200 levels deep")
+    assert msg.startswith("t.stl:3:1: This line nests too deeply to be read: stlsynth reads "
+                          "a few hundred levels of nesting at most (parentheses")
 
 
 def test_nesting_past_the_limit_after_parsing_is_refused():

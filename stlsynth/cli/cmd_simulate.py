@@ -23,7 +23,8 @@ from stlsynth.cli.common import (
 def simulate(
     target: Annotated[Path, typer.Argument(help="A model file (.pt) or a spec file (.stl); a "
                                            "spec runs a freshly initialised controller.")],
-    n: Annotated[int, typer.Option("--n", help="Number of trajectories.")] = 500,
+    n: Annotated[str, typer.Option("--n", help="Number of trajectories, e.g. 500 or 1e3.")]
+    = "500",
     seed: Annotated[int, typer.Option(help="Scenario seed (and controller seed for a spec).")]
     = 0,
     plot: Annotated[Path | None, typer.Option(help="Write a figure (.png/.pdf/.svg).",

@@ -24,8 +24,9 @@ from rich.markup import escape
 from stlsynth.errors import StlsynthError, UsageError, printable
 from stlsynth.outputs import path_error
 
-console = Console()
-err_console = Console(stderr=True)
+# No emoji codes: a file name such as "c:skull:.stl" is printed as written.
+console = Console(emoji=False)
+err_console = Console(stderr=True, emoji=False)
 
 
 @dataclass

@@ -401,8 +401,12 @@ def _syntax_message(exc: UnexpectedInput, text: str) -> tuple[SourcePos, str]:
 
 #: What the nesting error says; the checker refuses anything deeper than MAX_DEPTH levels.
 TOO_DEEP = ("nests too deeply: stlsynth follows formulas and expressions at most {depth} "
-            "levels deep (each operator and function call is a level, and so, while reading, "
-            "is each parenthesis). Simplify it.")
+            "levels deep (each operator and function call is a level; parentheses are not). "
+            "Simplify it.")
+#: What the parser says when a line nests too deeply to be read at all (parentheses count).
+TOO_DEEP_TO_READ = ("nests too deeply to be read: stlsynth reads a few hundred levels of "
+                    "nesting at most (parentheses, operators and function calls each count "
+                    "here). Simplify it.")
 MAX_DEPTH = 200
 
 
@@ -415,7 +419,7 @@ def _longest_line_pos(text: str) -> SourcePos:
 
 def _too_deep(text: str, filename: str | None) -> SpecSyntaxError:
     return SpecSyntaxError([Diagnostic(_longest_line_pos(text),
-                                       "This line " + TOO_DEEP.format(depth=MAX_DEPTH))],
+                                       "This line " + TOO_DEEP_TO_READ)],
                            text, filename)
 
 

@@ -175,14 +175,22 @@ def _describe(hint: Any) -> str:
 
 
 def check_plugin(spec: Any) -> None:
-    """Run the spec's dynamics plugin over two scenarios with a fresh controller
-    (:func:`stlsynth.rollout.check_dynamics`), so a plugin that raises or returns the wrong
-    shape is named (by method and step) before training builds anything, as simulate does."""
+    """Simulate two scenarios with a fresh controller as ``simulate`` does (the plugin
+    checked by :func:`stlsynth.rollout.check_dynamics`, the robustness by
+    :func:`stlsynth.checks.check_finite_scores`), so a plugin that raises or returns the
+    wrong shape, or a spec whose robustness is NaN, is named before training builds
+    anything."""
     if spec.dynamics is None:
         return  # training refuses a signals-only spec with its own message
+    from stlsynth.checks import check_finite_scores
     from stlsynth.dynamics.registry import make
-    from stlsynth.rollout import check_dynamics
+    from stlsynth.rollout import simulate_chunks
+    from stlsynth.semantics.exact import exact_robustness
     from stlsynth.simulate import fresh_controller
+    from stlsynth.spec.nnf import constant_value
 
     plugin = make(spec.dynamics, Path(spec.filename).parent if spec.filename else None)
-    check_dynamics(spec, plugin, fresh_controller(plugin))
+    chunk = next(simulate_chunks(spec, plugin, fresh_controller(plugin), 2,
+                                 scores={"robustness": exact_robustness(spec)}))
+    check_finite_scores(chunk.scores["robustness"].double().numpy(), "robustness",
+                        infinite_ok=constant_value(spec) is not None)
