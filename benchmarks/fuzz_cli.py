@@ -9,7 +9,15 @@ after ``--case-timeout`` seconds) and checks the promises of docs/security.md:
 * no case runs past ``--case-timeout`` seconds;
 * no input file changes (SHA-256 before and after);
 * no code from a model file runs: model files name a dynamics module and a plugin file
-  that each leave a marker when imported; the marker must never appear.
+  that each leave a marker when imported; the marker must never appear;
+* no two outputs of one run on one file (``--plot``/``--save`` through a link, ``train
+  --log X --out X``, a spec inside ``train --plot DIR``): such a run exits 2;
+* a model file whose config, options or metrics were edited without recomputing its digest
+  is refused (exit 2);
+* no silent nonsense: ``eval --json`` counts every distinct trace id (``01`` and ``1`` are
+  two), a CSV with an empty row among its data is refused, no emoji code is rendered from
+  a file name, and a command that succeeds prints something (a plugin raising SystemExit on
+  import must not end it silently).
 
     python benchmarks/fuzz_cli.py --seconds 180 --seed 1 --out /tmp/fuzz
 
@@ -41,6 +49,26 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 MARKER = "CODE_RAN"
+#: Plugins that misbehave: SystemExit on import, a step that raises / returns a wrong shape.
+BAD_PLUGINS = {
+    "quits.py": "raise SystemExit(0)\n",
+    "faulty.py": """
+from stlsynth.dynamics.unicycle import Unicycle
+
+
+class Raises(Unicycle):
+    def step(self, x, u, p, k):
+        if k == 3:
+            raise ValueError("bad step")
+        return super().step(x, u, p, k)
+
+
+class Shape(Unicycle):
+    def step(self, x, u, p, k):
+        out = super().step(x, u, p, k)
+        return out[:, :2] if k == 3 else out
+""",
+}
 EVIL_PLUGIN = f"""
 import pathlib
 pathlib.Path(__file__).with_name({MARKER!r}).write_text("imported")
@@ -57,28 +85,35 @@ SPEC_SNIPPETS = [
     "weights bogus", "reward 1/0 discount 2 over [0, 99]", "spec true", "spec false",
     "sqrt(x - 100)", "exp(1000)", "min()", "max(x)", "\r\n", "\ufeff", "é", "# comment",
     "G[0,1] G[0,1] G[0,1] G[0,1] G[0,1] x > 0",
+    "horizon 999999", "dynamics quits.py:X", "dynamics faulty.py:Raises",
+    "dynamics faulty.py:Shape", "region Z = sqrt(-1 - x^2)", "spec G[1,5] in(Z)",
+    "(" * 250 + "x > 0" + ")" * 250, ":skull:",
 ]
 #: Hostile option values by option.
 OPTION_VALUES = {
-    "--n": ["0", "-1", "1.5", "1e19", "1e20", "nan", "abc", "3", "2000", str(2**70)],
+    "--n": ["0", "-1", "1.5", "1e19", "1e20", "nan", "abc", "3", "2000", str(2**70), "1e3"],
     "--seed": ["-1", str(2**63), str(2**70), "0", "abc", "1.5"],
     "--chunk": ["0", "1", "1e12", "abc", "1024"],
     "--workers": ["0", "-3", "2", "abc"],
-    "--beta": ["0", "1", "0.5", "nan", "-1", "2", "0.999999999"],
+    "--beta": ["0", "1", "0.5", "nan", "-1", "2", "0.999999999", "1e-17", "1e-300",
+               "5e-324"],
     "--confidence": ["0", "1", "nan", "0.95"],
     "--device": ["cuda", "cuda:7", "tpu", "cpu", "\x1b[1m"],
     "--dtype": ["float16", "float64", "int8", ""],
     "--hidden": ["0", "-5", "30000,30000", "a,b", "", "5"],
     "--activation": ["bogus", "relu", ""],
     "--rows": ["-1", "0", "3"],
-    "--dynamics": ["unicycle", "helper.py:Evil", "this:Foo", "nope", "quadrotor"],
+    "--dynamics": ["unicycle", "helper.py:Evil", "this:Foo", "nope", "quadrotor",
+                   "nothere.py:X", "faulty.py:Raises"],
+    "--ray": ["bogus:1", "127.0.0.1:1", "ray://bogus:1", "nope"],
 }
 COMMAND_OPTIONS = {
     "check": [],
     "eval": ["--rows"],
     "simulate": ["--n", "--seed", "--device", "--hidden", "--activation", "--dynamics"],
     "risk": ["--n", "--seed", "--chunk", "--workers", "--beta", "--confidence", "--device",
-             "--dtype", "--dynamics"],
+             "--dtype", "--dynamics", "--ray"],
+    "export": [],
 }
 
 
@@ -169,7 +204,10 @@ class Fuzzer:
         return "\n".join(lines) + self.rng.choice(["\n", "", "\n\n"])
 
     def spec_file(self, case: Path) -> Path:
-        p = case / self.rng.choice(["s.stl", "s\x1b[1m.stl", "s.txt", "s"])
+        p = case / self.rng.choice(["s.stl", "s\x1b[1m.stl", "s.txt", "s", "s:skull:.stl",
+                                    "s[bold].stl", "s" + "a" * 300 + ".stl"])
+        if len(p.name) > 255:  # a name no file system holds: the command must say so
+            return p
         text = self.rng.choice(self.specs)
         self.last_spec = text
         if self.rng.random() < 0.6:
@@ -178,6 +216,7 @@ class Fuzzer:
         return p
 
     def trace_file(self, case: Path) -> Path:
+        self.trace_ids = self.empty_row = None
         kind = self.rng.choice(["npy", "npy", "csv", "csv", "other"])
         n_states = self.rng.choice([1, 2, 3, 12])
         steps = self.rng.choice([0, 1, 11, 21, 31])
@@ -211,27 +250,38 @@ class Fuzzer:
                  and self.rng.random() < 0.7 else
                  self.rng.choice([["speed", "gap"], ["x", "y", "theta"], ["a"]]))
         rows = ["trace,step," + ",".join(names)]
-        for t in range(self.rng.randint(0, 3)):
+        ids = self.rng.sample(["0", "00", "01", "1", "1.0", " 1", "a"], self.rng.randint(0, 3))
+        if self.rng.random() < 0.5:
+            ids = [str(t) for t in range(len(ids))]
+        for t in ids:
             for k in range(self.rng.choice([0, 11, 21])):
                 vals = [self.rng.choice(["1", "-2.5", "nan", "inf", "x", "", "1e400"])
                         if self.rng.random() < 0.05 else f"{self.rng.uniform(-9, 9):.3f}"
                         for _ in names]
                 rows.append(f"{t},{k}," + ",".join(vals))
+        self.trace_ids = len({t.strip() for t in ids})
+        self.empty_row = False
+        if len(rows) > 3 and self.rng.random() < 0.2:  # a row dropped would shift the steps
+            rows.insert(self.rng.randrange(2, len(rows) - 1),
+                        self.rng.choice(["," * (len(names) + 1), "", "# a comment", "  "]))
+            self.empty_row = True
         text = "\n".join(rows)
         if self.rng.random() < 0.4:
             text = self.mutate_text(text)
+            self.trace_ids = self.empty_row = None  # no longer known
         p.write_text(text)
         return p
 
     def model_file(self, case: Path) -> Path:
         import torch
 
-        from stlsynth.modelfile import spec_digest
+        from stlsynth.modelfile import record_digest, spec_digest
 
+        self.tampered = False  # config / options / metrics edited, record digest stale
         data = {k: v for k, v in self.rng.choice(self.models).items()}
         data["controller_state"] = {k: v.clone() for k, v in data["controller_state"].items()}
         for _ in range(self.rng.randint(0, 3)):
-            op = self.rng.randrange(9)
+            op = self.rng.randrange(12)
             if op == 0 and isinstance(data.get("spec_text"), str):
                 data["spec_text"] = self.mutate_text(data["spec_text"])
             elif op == 1:  # the plugin names code; the digest recomputed, as an attacker would
@@ -243,6 +293,8 @@ class Fuzzer:
                 data["spec_text"], data["dynamics"] = text, target
                 old = data.get("digest") if isinstance(data.get("digest"), dict) else {}
                 data["digest"] = {**old, "spec": spec_digest(text)}
+                with contextlib.suppress(TypeError, ValueError, RuntimeError):
+                    data["digest"]["record"] = record_digest(data)
             elif op == 2:
                 key = self.rng.choice(sorted(data))
                 data[key] = self.rng.choice([None, True, 1, 1.5, "x", [], {}, 2**70])
@@ -260,10 +312,28 @@ class Fuzzer:
                                              "hidden": self.rng.choice([[5], [10**9], [0], []])}
             elif op == 6:
                 data["format_version"] = self.rng.choice([True, 0, 2, "1", 1.0])
+            elif op == 9 and isinstance(data.get("controller_config"), dict):
+                key, value = self.rng.choice([
+                    ("activation", "relu"), ("hidden", [5.5]), ("hidden", [float("inf")]),
+                    ("n_states", float("inf")), ("n_states", True), ("time_scale", 1.0)])
+                data["controller_config"] = {**data["controller_config"], key: value}
+                self.tampered = True
+            elif op == 10 and isinstance(data.get("metrics"), dict):
+                data["metrics"] = {**data["metrics"], "E_performance": 1e9}
+                self.tampered = True
+            elif op == 11 and isinstance(data.get("options"), dict):
+                data["options"] = {**data["options"], "rho": 0.99}
+                self.tampered = True
             elif op == 7:
                 data["dynamics"] = self.rng.choice(["quadrotor", "unicycle", None])
             else:
                 data["digest"] = None
+        d = data.get("digest")
+        try:
+            stale = isinstance(d, dict) and d.get("record") != record_digest(data)
+        except (TypeError, ValueError, RuntimeError):
+            stale = False  # a file that cannot even be digested fails to load anyway
+        self.tampered = self.tampered and stale
         p = case / self.rng.choice(["m.pt", "m.svg", "m.npy", "m"])
         torch.save(data, p)
         if self.rng.random() < 0.15:
@@ -278,16 +348,29 @@ class Fuzzer:
         case = self.work / f"case{index:05d}"
         case.mkdir(parents=True)
         shutil.copy(self.base / "helper.py", case / "helper.py")
+        for name, text in BAD_PLUGINS.items():
+            (case / name).write_text(text)
         command = self.rng.choice(sorted(COMMAND_OPTIONS) + (["train"] if self.train else []))
         inputs: list[Path] = []
+        self.collide = False  # two outputs of the run name one file: must exit 2
+        self.case_tampered = False  # an edited model with a stale digest: must exit 2
+        self.trace_ids = self.empty_row = None
         if command == "check":
             inputs = [self.spec_file(case)]
         elif command == "eval":
             inputs = [self.spec_file(case), self.trace_file(case)]
         elif command == "simulate":
-            inputs = [self.model_file(case) if self.rng.random() < 0.6 else self.spec_file(case)]
-        elif command == "risk":
+            if self.rng.random() < 0.05:
+                (case / "folder").mkdir()
+                inputs = [case / "folder"]
+            elif self.rng.random() < 0.6:
+                inputs = [self.model_file(case)]
+                self.case_tampered = self.tampered
+            else:
+                inputs = [self.spec_file(case)]
+        elif command in ("risk", "export"):
             inputs = [self.model_file(case)]
+            self.case_tampered = self.tampered
         else:
             inputs = [self.spec_file(case)]
         args = [command, *map(str, inputs)]
@@ -300,19 +383,61 @@ class Fuzzer:
             args += ["--n", "20"]
         if command == "train":
             args += ["--iters", "2", "--batch", "128", "--val-samples", "16", "--no-compile",
-                     "--validation-samples", "16", "--out", str(case / "out.pt")]
+                     "--validation-samples", "16", "--certify-samples", "0"]
+            args += self._train_outputs(case, inputs)
+        if command == "export":
+            args += self._export_outputs(case)
         if command == "eval" and self.rng.random() < 0.2:
             args += ["--model", str(self.model_file(case))]
             inputs.append(Path(args[-1]))
+            self.case_tampered = self.tampered
         if command in ("simulate", "risk") and self.rng.random() < 0.3:
             out = self.rng.choice([*map(str, inputs), str(case / "p.png"), "/dev/full",
-                                   str(case / "nodir" / "p.png")])
+                                   str(case / "nodir" / "p.png"), str(case / ":skull:.png"),
+                                   str(case / ("p" * 300 + ".png")), str(case / "p.png/")])
             args += ["--plot", out]
         if command == "simulate" and self.rng.random() < 0.2:
             args += ["--save", self.rng.choice([str(case / "t.npy"), *map(str, inputs)])]
-        if self.rng.random() < 0.3:
+        if command == "simulate" and self.rng.random() < 0.1:  # two outputs, one file
+            (case / "b.npy").symlink_to(case / "a.png")
+            args += ["--plot", str(case / "a.png"), "--save", str(case / "b.npy")]
+            self.collide = True
+        if self.rng.random() < 0.3 or (command == "eval" and self.trace_ids is not None):
             args.append("--json")
         return command, args, inputs
+
+    def _train_outputs(self, case: Path, inputs: list[Path]) -> list[str]:
+        """``train``'s output flags: usually a plain ``--out``, sometimes two outputs on one
+        file, or the spec itself where a ``--plot`` folder's figure goes."""
+        kind = self.rng.randrange(6)
+        if kind == 0:
+            self.collide = True
+            return ["--log", str(case / "x.jsonl"), "--out", str(case / "x.jsonl")]
+        if kind == 1:
+            self.collide = True
+            return ["--checkpoint", str(case / "x.pt"), "--checkpoint-every", "1",
+                    "--out", str(case / "x.pt")]
+        if kind == 2:
+            self.collide = True
+            return ["--plot", str(case / "p"), "--out", str(case / "p" / "tradeoff.png")]
+        if kind == 3 and inputs[0].exists():  # the spec inside the plot folder
+            (case / "p").mkdir(exist_ok=True)
+            moved = case / "p" / "betas.png"
+            shutil.copy(inputs[0], moved)
+            inputs[0] = moved
+            self.collide = True
+            return ["--plot", str(case / "p"), "--out", str(case / "out.pt")]
+        return ["--out", str(case / self.rng.choice(["out.pt", "newdir/", "o" * 300 + ".pt"]))]
+
+    def _export_outputs(self, case: Path) -> list[str]:
+        if self.rng.random() < 0.3:
+            (case / "c.pt").write_bytes(b"old")
+            (case / "d.onnx").symlink_to(case / "c.pt")
+            self.collide = True
+            return ["--onnx", str(case / "d.onnx"), "--torchscript", str(case / "c.pt")]
+        return self.rng.choice([["--torchscript", str(case / "c.pt")],
+                                ["--torchscript", str(case / "c.onnx")], [],
+                                ["--onnx", str(case / "c.onnx")]])
 
     def run_case(self, index: int) -> Outcome:
         """Make case ``index`` and run it in a forked child (a hang inside C code, which no
@@ -329,7 +454,7 @@ class Fuzzer:
             try:
                 result = self._invoke(args, case)
             except BaseException as exc:  # noqa: BLE001 - reported, never raised
-                result = (None, f"fuzzer child failed: {exc!r}")
+                result = (None, f"fuzzer child failed: {exc!r}", "", "")
             with os.fdopen(write_end, "w") as fh:
                 json.dump(result, fh)
             os._exit(0)
@@ -348,7 +473,8 @@ class Fuzzer:
         with os.fdopen(read_end) as fh:
             text = fh.read()
         if text:
-            code, problem = json.loads(text)
+            code, problem, stdout, output = json.loads(text)
+            problem = problem or self._silent_nonsense(command, args, code, stdout, output)
         elif not done:
             pass  # killed: the timeout problem stands
         else:
@@ -361,16 +487,42 @@ class Fuzzer:
             a.startswith("--dynamics=") and ":" in a for a in args)
         # a spec you pass yourself may import what its dynamics line names (docs/security.md);
         # spec files here are named s*, model files m* (whatever their suffix)
-        if command in ("check", "eval", "train", "simulate") and inputs[0].name.startswith("s"):
-            named = named or "dynamics" in inputs[0].read_text(errors="replace")
+        if command in ("check", "eval", "train", "simulate") and \
+                not inputs[0].name.startswith("m"):
+            try:
+                named = named or "dynamics" in inputs[0].read_text(errors="replace")
+            except OSError:
+                pass  # a folder, or a name too long to exist
         if markers and not named:  # code the user named (a spec, --dynamics) may run
             problem = (problem or "") + " code from a model file ran"
         for p in markers:
             p.unlink()
         return Outcome(command, code, problem, time.perf_counter() - t0, args)
 
-    def _invoke(self, args: list[str], case: Path) -> tuple[int | None, str | None]:
-        """In the child: the CLI on ``args`` from folder ``case``; (exit code, problem)."""
+    def _silent_nonsense(self, command: str, args: list[str], code: int | None, stdout: str,
+                         output: str) -> str | None:
+        """The promises about what a run says (checked here, from its output): see the
+        module docstring."""
+        if self.collide and code == 0:
+            return "two outputs of one run on one file were accepted"
+        if self.case_tampered and code == 0:
+            return "a model file with an edited config / options / metrics was accepted"
+        if command == "eval" and self.empty_row and code == 0:
+            return "an empty row among a CSV's data was dropped (later steps shifted)"
+        if command == "eval" and code == 0 and self.trace_ids is not None and "--json" in args:
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                n = json.loads(stdout)["n"]
+                if n != self.trace_ids:
+                    return f"eval counted {n} traces, the file has {self.trace_ids} ids"
+        if any(ch in output for ch in ("\U0001f480", "\u26a0")):
+            return "an emoji code in user text was rendered"
+        if code == 0 and not output.strip():
+            return "exit 0 without a word"
+        return None
+
+    def _invoke(self, args: list[str], case: Path) -> tuple:
+        """In the child: the CLI on ``args`` from folder ``case``; (exit code, problem,
+        stdout, all output)."""
         from typer.testing import CliRunner
 
         from stlsynth.cli import app
@@ -378,14 +530,15 @@ class Fuzzer:
         os.chdir(case)
         res = CliRunner().invoke(app, args, catch_exceptions=True)
         out = res.output
+        stdout = res.stdout[-200_000:]
         if res.exception is not None and not isinstance(res.exception, SystemExit):
             return res.exit_code, ("exception escaped: " + "".join(
-                traceback.format_exception(res.exception))[-1500:])
+                traceback.format_exception(res.exception))[-1500:]), stdout, out[-5000:]
         if "Traceback" in out or "internal error" in out:
-            return res.exit_code, "traceback / internal error: " + out[-1500:]
+            return res.exit_code, "traceback / internal error: " + out[-1500:], stdout, out
         if res.exit_code not in (0, 2, 130):
-            return res.exit_code, f"exit status {res.exit_code}: {out[-800:]}"
-        return res.exit_code, None
+            return res.exit_code, f"exit status {res.exit_code}: {out[-800:]}", stdout, out
+        return res.exit_code, None, stdout, out[-20000:]
 
 
 def _replace_number(line: str, rng: random.Random) -> str:
