@@ -385,6 +385,7 @@ class Fuzzer:
             args += ["--iters", "2", "--batch", "128", "--val-samples", "16", "--no-compile",
                      "--validation-samples", "16", "--certify-samples", "0"]
             args += self._train_outputs(case, inputs)
+            args[1] = str(inputs[0])  # the spec may have moved into the --plot folder
         if command == "export":
             args += self._export_outputs(case)
         if command == "eval" and self.rng.random() < 0.2:

@@ -97,6 +97,9 @@ def check_output_path(path: str | Path, suffixes: Sequence[str] | None, what: st
     folder, device, pipe or socket of that name, a missing folder, or a folder that refuses
     new files (probed by creating and removing a temporary file). A symlink is checked
     where it points (it is written through)."""
+    if not isinstance(path, str | os.PathLike):
+        raise UsageError(f"The path of {what} must be a str or pathlib.Path; got "
+                         f"{type(path).__name__} {path!r}.")
     check_path_name(path, what)
     if str(path).endswith(("/", os.sep)):
         raise UsageError(f'Cannot write {what} to "{path}": a name ending in "/" is a folder. '
@@ -190,6 +193,9 @@ def check_outputs(outputs: Iterable[Output], inputs: Iterable[str | Path | None]
     for o in outputs:
         if o.path is None:
             continue
+        if not isinstance(o.path, str | os.PathLike):
+            raise UsageError(f"The path of {o.what} must be a str or pathlib.Path; got "
+                             f"{type(o.path).__name__} {o.path!r}.")
         p = Path(o.path)
         check_path_name(p, o.what)
         for q, other in seen:

@@ -268,6 +268,9 @@ def run_sweep(spec_path: str | Path, rho: Any, seed: Any, out: str | Path, *,
             raise UsageError(f"The training options must not set {name}: the sweep sets it per "
                              f"run (use {arg('rho')}, {arg('seed')}, {arg('beta')}, "
                              f"{arg('out')}).")
+    from stlsynth.train.guard import check_option_types
+
+    check_option_types(train_options)
     mod = _train_module()
     known = {f.name for f in dataclasses.fields(mod.TrainOptions)}
     if beta is not None:

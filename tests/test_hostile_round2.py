@@ -677,3 +677,23 @@ def test_simulate_takes_counts_as_risk_does():
     res = run("simulate", UNI, "--n", "1e1", "--json")
     assert res.exit_code == 0 and json.loads(res.stdout)["n"] == 10, res.output
     assert run("simulate", UNI, "--n", "1.5").exit_code == 2
+
+
+def test_sweep_names_the_training_option_of_a_wrong_type(tmp_path):
+    from stlsynth.sweep import run_sweep
+
+    with pytest.raises(UsageError, match=r"\biters\b"):
+        run_sweep(UNI, "0.1", "0", tmp_path / "sw", risk_n=1000, train_options={"iters": "5"})
+    assert not (tmp_path / "sw").exists()
+
+
+def test_library_paths_of_the_wrong_type_are_usage_errors(tmp_path):
+    from stlsynth.outputs import check_output_path
+    from stlsynth.simulate import save_trajectories, simulate
+
+    with pytest.raises(UsageError, match="str or pathlib.Path"):
+        load_spec(123)
+    with pytest.raises(UsageError, match="str or pathlib.Path"):
+        check_output_path(123, None, "a model file")
+    with pytest.raises(UsageError, match="str or pathlib.Path"):
+        save_trajectories(simulate(UNI, n=2), 4.5)

@@ -9,6 +9,7 @@ Nothing here imports torch.
 
 from __future__ import annotations
 
+from os import PathLike
 from pathlib import Path
 
 from stlsynth.errors import UsageError
@@ -56,5 +57,8 @@ def load_spec(path: str | Path) -> Spec:
         UsageError: the file cannot be read.
         SpecError: syntax or meaning faults, all of them, located.
     """
+    if not isinstance(path, str | PathLike):
+        raise UsageError(f"load_spec needs the path of a spec file (str or pathlib.Path); got "
+                         f"{type(path).__name__}.")
     p = Path(path)
     return spec_from_text(read_spec_text(p), str(path), p.parent)
