@@ -272,6 +272,24 @@ class Fuzzer:
         p.write_text(text)
         return p
 
+    def monitor_traces(self, case: Path) -> Path:
+        """A CSV for specs/monitor_example.stl (11 steps of speed, gap) whose trace ids are
+        text that reads as the same number (``01``, ``1``, ``1.0``), sometimes with an empty
+        row among the data: eval must count every id, and refuse the empty row."""
+        ids = self.rng.sample(["0", "00", "01", "1", "1.0", "+1", "a"], self.rng.randint(1, 4))
+        rows = ["trace,step,speed,gap"]
+        for t in ids:
+            rows += [f"{t},{k},{self.rng.uniform(0, 40):.2f},{self.rng.uniform(0, 30):.2f}"
+                     for k in range(11)]
+        self.trace_ids, self.empty_row = len(set(ids)), False
+        if self.rng.random() < 0.3:
+            rows.insert(self.rng.randrange(2, len(rows) - 1),
+                        self.rng.choice([",,,", "", "# note", " ", ",,"]))
+            self.empty_row = True
+        p = case / "t.csv"
+        p.write_text("\n".join(rows) + self.rng.choice(["\n", "\n\n", ""]))
+        return p
+
     def model_file(self, case: Path) -> Path:
         import torch
 
@@ -357,6 +375,8 @@ class Fuzzer:
         self.trace_ids = self.empty_row = None
         if command == "check":
             inputs = [self.spec_file(case)]
+        elif command == "eval" and self.rng.random() < 0.4:  # a valid pair: ids, rows
+            inputs = [ROOT / "specs" / "monitor_example.stl", self.monitor_traces(case)]
         elif command == "eval":
             inputs = [self.spec_file(case), self.trace_file(case)]
         elif command == "simulate":
@@ -374,8 +394,9 @@ class Fuzzer:
         else:
             inputs = [self.spec_file(case)]
         args = [command, *map(str, inputs)]
+        oracle = self.trace_ids is not None and command == "eval"  # its answer is known
         for opt in COMMAND_OPTIONS.get(command, []):
-            if self.rng.random() < 0.3:  # --opt=value: "-1" stays a value, not an option
+            if self.rng.random() < 0.3 and not oracle:  # --opt=value: "-1" stays a value
                 args.append(f"{opt}={self.rng.choice(OPTION_VALUES[opt])}")
         if command == "risk" and not any(a.startswith("--n=") for a in args):
             args += ["--n", "2000", "--beta", "0.9"]
@@ -388,7 +409,7 @@ class Fuzzer:
             args[1] = str(inputs[0])  # the spec may have moved into the --plot folder
         if command == "export":
             args += self._export_outputs(case)
-        if command == "eval" and self.rng.random() < 0.2:
+        if command == "eval" and self.rng.random() < 0.2 and not oracle:
             args += ["--model", str(self.model_file(case))]
             inputs.append(Path(args[-1]))
             self.case_tampered = self.tampered
