@@ -68,6 +68,8 @@ def connect(address: str, num_cpus: int | None = None) -> Cluster:
     ray = import_ray()
     t0 = time.perf_counter()
     started = False
+    if address not in ("auto", "local"):
+        _probe(address)  # also when this process already has an instance: never ignored
     if not ray.is_initialized():
         with _signals_kept():
             started = _init(ray, address, num_cpus)
@@ -138,7 +140,6 @@ def _init(ray, address: str, num_cpus: int | None) -> bool:
             ray.init(num_cpus=num_cpus, **opts)  # none running: start one here
             started = True
     else:
-        _probe(address)
         try:
             ray.init(address=address, **opts)
         except Exception as exc:  # noqa: BLE001 - any failure to reach it is the address

@@ -351,17 +351,18 @@ def _check_controller_config(path: Path, cfg: Mapping) -> None:
     hidden = cfg.get("hidden")
     scale = cfg.get("time_scale", 1.0)
     faults = [f"unknown field {k!r}" for k in cfg if k not in _CONTROLLER_FIELDS]
-    faults += [f"{k} is {cfg.get(k)!r}, not a whole number >= 1" for k in ("n_states",
-                                                                          "n_controls")
+    faults += [f"{k} must be a whole number >= 1, got {cfg.get(k)!r}" for k in ("n_states",
+                                                                               "n_controls")
                if not whole(cfg.get(k))]
     if not isinstance(hidden, list | tuple) or not hidden or not all(map(whole, hidden)):
-        faults.append(f"hidden is {hidden!r}, not a list of whole numbers >= 1")
+        faults.append(f"hidden must be a list of whole numbers >= 1, got {hidden!r}")
     if not isinstance(cfg.get("activation"), str) or cfg["activation"] not in ACTIVATIONS:
-        faults.append(f"activation is {cfg.get('activation')!r}, not one of "
-                      f"{', '.join(ACTIVATIONS)}")
+        faults.append(f"activation must be one of {', '.join(ACTIVATIONS)}, got "
+                      f"{cfg.get('activation')!r}")
     if isinstance(scale, bool) or not isinstance(scale, int | float) or \
             not (math.isfinite(scale) and scale > 0):
-        faults.append(f"time_scale is {scale!r}, not a finite number > 0")
+        faults.append(f"time_scale must be a finite number > 0, got {scale!r}: every action "
+                      "depends on it")
     if faults:
         raise ModelFileError(f'Model file "{path}": its controller config is damaged '
                              f"({'; '.join(faults)}). Retrain.")
