@@ -442,7 +442,7 @@ class Fuzzer:
         if kind == 2:
             self.collide = True
             return ["--plot", str(case / "p"), "--out", str(case / "p" / "tradeoff.png")]
-        if kind == 3 and inputs[0].exists():  # the spec inside the plot folder
+        if kind == 3 and len(inputs[0].name) < 255 and inputs[0].exists():  # spec in DIR
             (case / "p").mkdir(exist_ok=True)
             moved = case / "p" / "betas.png"
             shutil.copy(inputs[0], moved)
