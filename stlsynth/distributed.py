@@ -68,6 +68,8 @@ def connect(address: str, num_cpus: int | None = None) -> Cluster:
     ray = import_ray()
     t0 = time.perf_counter()
     started = False
+    if address not in ("auto", "local"):
+        _probe(address)  # also when this process already has an instance: never ignored
     if not ray.is_initialized():
         with _signals_kept():
             started = _init(ray, address, num_cpus)
@@ -91,6 +93,36 @@ def _signals_kept():
         for sig, handler in kept.items():
             if handler is not None and signal.getsignal(sig) is not handler:
                 signal.signal(sig, handler)
+
+
+#: Seconds :func:`_probe` waits for a Ray address to accept a connection.
+CONNECT_TIMEOUT = 10.0
+
+
+def _probe(address: str, timeout: float = CONNECT_TIMEOUT) -> None:
+    """:class:`UsageError` unless ``address`` (``host:port`` or ``ray://host:port``) is a
+    host that resolves and accepts a TCP connection within ``timeout`` seconds: ``ray.init``
+    retries an unreachable address for ever (and ignores SIGTERM while it does)."""
+    import socket
+
+    where = address.removeprefix("ray://")
+    host, sep, port_text = where.rpartition(":")
+    host = host.strip("[]")
+    try:
+        port = int(port_text)
+        if not sep or not host or not 0 < port < 65536:
+            raise ValueError
+    except ValueError:
+        raise UsageError(f"{arg('ray')} must be auto, local or a Ray address as host:port or "
+                         f'ray://host:port (such as ray://head:10001); got "{address}".'
+                         ) from None
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except OSError as exc:
+        reason = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
+        raise UsageError(f'Cannot reach a Ray cluster at "{address}": connecting to {host} '
+                         f"port {port} failed ({reason}). Start one (ray start --head), check "
+                         "the address, or use auto or local.") from None
 
 
 def _init(ray, address: str, num_cpus: int | None) -> bool:

@@ -14,6 +14,7 @@ from stlsynth.cli.common import (
     console,
     emit_json,
     handle_errors,
+    output_file,
     refuse_inapplicable,
 )
 
@@ -22,15 +23,18 @@ from stlsynth.cli.common import (
 def simulate(
     target: Annotated[Path, typer.Argument(help="A model file (.pt) or a spec file (.stl); a "
                                            "spec runs a freshly initialised controller.")],
-    n: Annotated[int, typer.Option("--n", help="Number of trajectories.")] = 500,
+    n: Annotated[str, typer.Option("--n", help="Number of trajectories, e.g. 500 or 1e3.")]
+    = "500",
     seed: Annotated[int, typer.Option(help="Scenario seed (and controller seed for a spec).")]
     = 0,
-    plot: Annotated[Path | None, typer.Option(help="Write a figure (.png/.pdf/.svg).")] = None,
+    plot: Annotated[Path | None, typer.Option(help="Write a figure (.png/.pdf/.svg).",
+                                              parser=output_file)] = None,
     save: Annotated[Path | None, typer.Option(help="Write trajectories (.npy [N, H+1, n] or "
-                                              ".csv), readable by stlsynth eval.")] = None,
+                                              ".csv), readable by stlsynth eval.",
+                                              parser=output_file)] = None,
     animate: Annotated[Path | None, typer.Option(
         help="Write an animation of a few trajectories played step by step (.gif, or .mp4 "
-        "where ffmpeg is installed).")] = None,
+        "where ffmpeg is installed).", parser=output_file)] = None,
     fps: Annotated[int, typer.Option(help="Frames (steps) per second of --animate.")] = 8,
     animate_n: Annotated[int, typer.Option(help="Trajectories in the --animate animation "
                                            "(violating ones first).")] = 8,
@@ -47,22 +51,23 @@ def simulate(
     with handle_errors():
         from stlsynth.controller import parse_hidden
         from stlsynth.modelfile import is_model_file
-        from stlsynth.plots.common import check_plot_path
-        from stlsynth.simulate import check_save_path, save_trajectories
+        from stlsynth.outputs import Output, check_outputs
+        from stlsynth.plots.common import SUFFIXES
+        from stlsynth.plots.animation import SUFFIXES as ANIMATION_SUFFIXES
+        from stlsynth.simulate import SAVE_SUFFIXES, save_trajectories
         from stlsynth.simulate import simulate as run
 
         model_only = {"--dynamics": dynamics_opt, "--trust-plugins": trust_plugins or None}
         spec_only = {"--hidden": hidden, "--activation": activation}
         refuse_inapplicable(spec_only if is_model_file(target) else model_only,
                             "a model file" if is_model_file(target) else "a spec file")
-        if plot is not None:
-            check_plot_path(plot, inputs=(target,))
-        if save is not None:
-            check_save_path(save, inputs=(target, plot))
+        check_outputs([Output(plot, "the plot", SUFFIXES),
+                       Output(save, "the trajectories", SAVE_SUFFIXES),
+                       Output(animate, "an animation", ANIMATION_SUFFIXES)], inputs=(target,))
         if animate is not None:
             from stlsynth.plots.animation import check_animation_path
 
-            check_animation_path(animate, inputs=(target, plot, save))
+            check_animation_path(animate, inputs=(target,))
         res = run(target, n=n, seed=seed, device=device,
                   hidden=parse_hidden(hidden) if hidden else None, activation=activation,
                   dynamics=dynamics_opt, trust_plugins=trust_plugins)
