@@ -52,8 +52,8 @@ def simulate(
         from stlsynth.controller import parse_hidden
         from stlsynth.modelfile import is_model_file
         from stlsynth.outputs import Output, check_outputs
-        from stlsynth.plots.common import SUFFIXES
         from stlsynth.plots.animation import SUFFIXES as ANIMATION_SUFFIXES
+        from stlsynth.plots.common import SUFFIXES
         from stlsynth.simulate import SAVE_SUFFIXES, save_trajectories
         from stlsynth.simulate import simulate as run
 
