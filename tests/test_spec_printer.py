@@ -108,6 +108,7 @@ def decls() -> st.SearchStrategy:
         st.builds(lambda ns: ast.SignalsDecl(tuple(ns)), st.lists(names, min_size=1,
                                                                    max_size=3)),
         st.builds(ast.HorizonDecl, st.integers(0, 50)),
+        st.builds(ast.SubstepsDecl, st.integers(0, 50)),
         st.builds(ast.ConstDecl, names, e),
         st.builds(lambda items: ast.InitBox(tuple(items)),
                   st.lists(_interval(names), min_size=1, max_size=3)),

@@ -252,6 +252,15 @@ class HorizonDecl:
 
 
 @dataclass(frozen=True, slots=True)
+class SubstepsDecl:
+    """``substeps K``: every state predicate is judged also at K - 1 intermediate states
+    of every step (docs/semantics.md, "Between the steps")."""
+
+    count: int
+    pos: SourcePos | None = field(**_POS)
+
+
+@dataclass(frozen=True, slots=True)
 class ConstDecl:
     """``const NAME = expr`` (expr over numbers and earlier constants)."""
 
@@ -347,7 +356,7 @@ class SpecDecl:
     pos: SourcePos | None = field(**_POS)
 
 
-Decl = (DynamicsDecl | SignalsDecl | HorizonDecl | ConstDecl | InitBox | InitBall | ParamDecl
+Decl = (DynamicsDecl | SignalsDecl | HorizonDecl | SubstepsDecl | ConstDecl | InitBox | InitBall | ParamDecl
         | RegionDecl | RewardDecl | WeightsDecl | FormulaDecl | SpecDecl)
 
 

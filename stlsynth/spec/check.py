@@ -34,6 +34,7 @@ from stlsynth.spec.parser import MAX_DEPTH, TOO_DEEP
 RESERVED = frozenset({"F", "G", "U", "in", "true", "false"})
 
 _SINGLE = {ast.DynamicsDecl: "dynamics", ast.SignalsDecl: "signals", ast.HorizonDecl: "horizon",
+           ast.SubstepsDecl: "substeps",
            ast.RewardDecl: "reward", ast.WeightsDecl: "weights", ast.SpecDecl: "spec"}
 
 
@@ -400,6 +401,7 @@ class _Checker:
         if dyn is not None:
             sig = None  # both declared (reported): check the rest as a control problem
         horizon = self._horizon(first.get(ast.HorizonDecl))
+        substeps = self._substeps(first.get(ast.SubstepsDecl), horizon)
 
         init: list = []
         covered: dict[str, SourcePos | None] = {}
@@ -480,7 +482,8 @@ class _Checker:
             consts=MappingProxyType(dict(self.consts)),
             regions=MappingProxyType(dict(self.regions)), init=tuple(init),
             params=tuple(params), fixed_params=MappingProxyType(fixed), reward=reward,
-            weights=weights, formulas=MappingProxyType(dict(self.formulas)))
+            weights=weights, formulas=MappingProxyType(dict(self.formulas)),
+            substeps=substeps)
 
     def _shallow(self, decl: ast.Decl, formula: ast.Formula | None) -> ast.Formula | None:
         """``formula`` (named formulas inlined) if it nests at most MAX_DEPTH levels and
@@ -570,6 +573,28 @@ class _Checker:
                                "Use a coarser time step, or check for a typo.")
             return MAX_HORIZON
         return decl.steps
+
+    def _substeps(self, decl, horizon: int) -> int:
+        if decl is None:
+            return 1
+        if decl.count < 1:
+            self.err(decl.pos, f"substeps {decl.count}: the count of states judged per step "
+                               "must be at least 1 (1: the steps only, as without the line; "
+                               'e.g. "substeps 10" judges 9 intermediate states per step).')
+            return 1
+        if decl.count > MAX_SUBSTEPS:
+            self.err(decl.pos, f"substeps {decl.count} is more than stlsynth handles (at most "
+                               f"{MAX_SUBSTEPS}: every trajectory is judged at that many states "
+                               "per step, so time and memory grow with it). 10 to 20 resolve "
+                               "obstacles a few steps wide; use a finer time step for more.")
+            return MAX_SUBSTEPS
+        if horizon >= 1 and horizon * decl.count > MAX_HORIZON:
+            self.err(decl.pos, f"substeps {decl.count} with horizon {horizon} judges "
+                               f"{horizon * decl.count:,} states per trajectory, more than the "
+                               f"{MAX_HORIZON:,} stlsynth handles. Use fewer substeps or a "
+                               "shorter horizon.")
+            return 1
+        return decl.count
 
     def _const(self, d: ast.ConstDecl) -> None:
         if not self.check_name_free(d.name, d.pos, "constant"):
@@ -706,6 +731,8 @@ class _Checker:
 
 #: The longest horizon a spec may declare (steps).
 MAX_HORIZON = 1_000_000
+#: The most states a ``substeps K`` line may judge per step.
+MAX_SUBSTEPS = 100
 
 
 #: The most nodes a formula may have with its named formulas written out.

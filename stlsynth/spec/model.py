@@ -129,6 +129,9 @@ class Spec:
         weights: the smooth semantics' weight form, a name of :data:`WEIGHT_FORMS`.
         formulas: the named formulas (``formula NAME = ...``), by name, references inlined
             (``formula`` contains their bodies; plots use the names as labels).
+        substeps: K of a ``substeps K`` line (1 without one): the semantics judge every
+            predicate also at the K - 1 intermediate states of each step, on trajectories
+            refined to ``[N, H*K+1, n]`` (:mod:`stlsynth.semantics.substeps`).
     """
 
     source: str
@@ -146,6 +149,7 @@ class Spec:
     reward: Reward | None = None
     weights: WeightForm = DEFAULT_WEIGHTS
     formulas: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
+    substeps: int = 1
 
     @property
     def state_index(self) -> dict[str, int]:

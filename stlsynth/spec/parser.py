@@ -128,6 +128,10 @@ class _ToAst(Transformer):
     def horizon(self, meta, children):
         return ast.HorizonDecl(self._int(children[0], "The horizon"), pos=_meta_pos(meta))
 
+    def substeps(self, meta, children):
+        return ast.SubstepsDecl(self._int(children[0], "The substeps count"),
+                                pos=_meta_pos(meta))
+
     def const(self, meta, children):
         name, value = children
         return ast.ConstDecl(str(name), self.expr(value, "A constant's value"),
@@ -297,7 +301,7 @@ class _ToAst(Transformer):
 # --------------------------------------------------------------------------- syntax errors
 
 _DECL_KEYWORDS = {"DYNAMICS", "SIGNALS", "HORIZON", "CONST", "INIT", "PARAM", "REGION",
-                  "REWARD", "WEIGHTS", "FORMULA", "SPEC"}
+                  "REWARD", "WEIGHTS", "FORMULA", "SPEC", "SUBSTEPS"}
 _ARITH_OPS = {"PLUS", "MINUS", "STAR", "SLASH", "CIRCUMFLEX"}
 _WORDS = {"NAME": "a name", "NUMBER": "a number", "DYN_TARGET": "a dynamics name",
           "ESCAPED_STRING": "a quoted string", "CMP": "a comparison (< <= > >=)",

@@ -112,6 +112,8 @@ def format_decl(decl: ast.Decl) -> str:
             return "signals " + ", ".join(names)
         case ast.HorizonDecl(steps=steps):
             return f"horizon {steps}"
+        case ast.SubstepsDecl(count=count):
+            return f"substeps {count}"
         case ast.ConstDecl(name=name, value=value):
             return f"const {name} = {format_expr(value)}"
         case ast.InitBox(intervals=items):
