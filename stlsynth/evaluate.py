@@ -90,7 +90,8 @@ def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = No
     Args:
         spec: the checked spec.
         traces: trajectories, states in ``spec.states`` order, at least
-            ``spec.needed_steps + 1`` steps.
+            ``spec.needed_steps + 1`` steps; with the spec's ``substeps K``, judged on
+            straight lines between the recorded steps.
         ids: a label per trace (default ``0..N-1``).
         smooth: also compute the smooth CBF with default parameters (beta ones, lambda
             from the seeded draw).
@@ -103,6 +104,12 @@ def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = No
     from stlsynth.semantics.exact import exact_robustness
 
     data = np.asarray(traces, dtype=np.float64)
+    if spec.substeps > 1:  # recorded steps only: straight lines between them
+        import torch
+
+        from stlsynth.semantics.substeps import refine_linear
+
+        data = refine_linear(torch.from_numpy(data), spec.substeps).numpy()
     rob = _chunked(exact_robustness(spec), data)
     smooth_values, source = None, None
     if smooth or model_path is not None:

@@ -110,6 +110,7 @@ class EpisodeBatch:
         self._performance = performance(self.spec) if has_reward else None
         self.k = 0
         self.traj: Tensor | None = None
+        self._fine: list[Tensor] | None = None
         self.x: Tensor | None = None
         self.params: dict[str, Tensor] = {}
         self._k0_reward: Tensor | None = None
@@ -124,6 +125,7 @@ class EpisodeBatch:
                                            device=self.device)
         self.traj = self.x.new_zeros((n, self.horizon + 1, self.n_states))
         self.traj[:, 0] = self.x
+        self._fine = [self.x] if self.spec.substeps > 1 else None  # substeps: [N, n] each
         self.k = 0
         self._k0_reward = self._term(self.x, 0)
         return self.observation()
@@ -154,7 +156,12 @@ class EpisodeBatch:
         if not bool(torch.isfinite(raw).all()):
             raise UsageError("Actions hold NaN or infinite values; give finite raw outputs.")
         u = self.dynamics.bound(raw)
-        self.x = self.dynamics.step(self.x, u, self.params, self.k)
+        prev, self.x = self.x, self.dynamics.step(self.x, u, self.params, self.k)
+        if self._fine is not None:
+            from stlsynth.dynamics.base import intermediate_states
+
+            self._fine += [*intermediate_states(self.dynamics, prev, u, self.params, self.k,
+                                                self.spec.substeps, self.x), self.x]
         self.k += 1
         self.traj[:, self.k] = self.x
         reward = self._term(self.x, self.k)
@@ -165,7 +172,10 @@ class EpisodeBatch:
         return self.observation(), reward
 
     def robustness(self) -> Tensor:
-        """Exact robustness ``[N]`` of the finished trajectories."""
+        """Exact robustness ``[N]`` of the finished trajectories (with the spec's
+        ``substeps``, of their refined paths)."""
+        if self._fine is not None:
+            return self._robustness(torch.stack(self._fine, 1))
         return self._robustness(self.traj)
 
     def performance(self) -> Tensor | None:

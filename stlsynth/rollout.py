@@ -16,9 +16,10 @@ import torch
 from torch import Tensor
 
 from stlsynth.controller import Controller
-from stlsynth.dynamics.base import Dynamics
+from stlsynth.dynamics.base import Dynamics, has_substates, intermediate_states
 from stlsynth.errors import StlsynthError, UsageError, arg
 from stlsynth.sampling import BLOCK, sample_scenarios
+from stlsynth.semantics.substeps import judges_refined, steps_of
 from stlsynth.spec.model import Spec
 
 #: Default scenarios per chunk (one sampling block), for ``simulate`` and ``risk`` alike.
@@ -61,11 +62,16 @@ def resolve_device(device: torch.device | str | None) -> torch.device:
 
 
 def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapping[str, Tensor],
-            horizon: int, controller_params: Mapping[str, Tensor] | None = None) -> Tensor:
+            horizon: int, controller_params: Mapping[str, Tensor] | None = None,
+            substeps: int = 1) -> Tensor:
     """Closed-loop trajectories ``[N, H+1, n]`` from ``x0 [N, n]`` with ``params {name: [N]}``.
 
     ``controller_params`` is passed to the controller's functional form (unbatched or
     batched per sample), so gradients flow to it; otherwise to the module's parameters.
+    With ``substeps K > 1`` the result is the refined trajectory ``[N, H*K+1, n]``: row
+    ``k*K`` is step k, rows ``k*K+1 .. k*K+K-1`` its intermediate states under the held
+    control (:func:`~stlsynth.dynamics.base.intermediate_states`), what a spec with
+    ``substeps K`` is judged on (:mod:`stlsynth.semantics.substeps`).
 
     Layout: states are kept state-major (:func:`~stlsynth.dynamics.base.columns`): the
     controller and the plugin get ``x [N, n]`` whose columns are contiguous, and the result
@@ -82,6 +88,9 @@ def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapp
                          f"{controller.n_controls} controls but dynamics \"{dynamics.name}\" has "
                          f"{dynamics.n_states} states and {dynamics.n_controls} controls. "
                          "Use a controller built for this dynamics.")
+    if substeps > 1:
+        return _rollout_substeps(dynamics, controller, x0, params, horizon, controller_params,
+                                 substeps)
     if not torch.is_grad_enabled():
         buf = x0.new_empty((horizon + 1, x0.shape[1], x0.shape[0]))  # [H+1, n, N]
         buf[0].copy_(x0.t())
@@ -95,6 +104,22 @@ def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapp
         x = xs[-1].t()
         raw = controller(x, k, controller_params)
         xs.append(dynamics.step(x, dynamics.bound(raw), params, k).t().contiguous())
+    return torch.stack(xs).permute(2, 0, 1)
+
+
+def _rollout_substeps(dynamics: Dynamics, controller: Controller, x0: Tensor,
+                      params: Mapping[str, Tensor], horizon: int,
+                      controller_params: Mapping[str, Tensor] | None, K: int) -> Tensor:
+    """:func:`rollout` with ``substeps K > 1``: ``[N, H*K+1, n]``, the steps bitwise those
+    of the plain rollout (the intermediate states are computed beside them)."""
+    xs = [x0.t().contiguous()]  # [n, N] each
+    for k in range(horizon):
+        x = xs[-1].t()
+        u = dynamics.bound(controller(x, k, controller_params))
+        nxt = dynamics.step(x, u, params, k)
+        xs.extend(s.t().contiguous() for s in intermediate_states(dynamics, x, u, params, k,
+                                                                  K, nxt))
+        xs.append(nxt.t().contiguous())
     return torch.stack(xs).permute(2, 0, 1)
 
 
@@ -142,7 +167,23 @@ def check_dynamics(spec: Spec, dynamics: Dynamics, controller: Controller,
             _expect(dynamics, f"bound() at step {k}", u, x, dynamics.n_controls)
             nxt = _plugin_call(dynamics, f"step() at step {k}", dynamics.step, x, u, params, k)
             _expect(dynamics, f"step() at step {k}", nxt, x, dynamics.n_states)
+            if spec.substeps > 1 and has_substates(dynamics):
+                _check_substates(spec, dynamics, x, u, params, k, nxt)
             x = nxt
+
+
+def _check_substates(spec: Spec, dynamics: Dynamics, x: Tensor, u: Tensor,
+                     params: Mapping[str, Tensor], k: int, nxt: Tensor) -> None:
+    """The plugin's ``substates`` at step ``k``: K - 1 tensors like ``x``."""
+    what = f"substates() at step {k}"
+    out = _plugin_call(dynamics, what, intermediate_states, dynamics, x, u, params, k,
+                       spec.substeps, nxt)
+    if len(out) != spec.substeps - 1:
+        raise UsageError(f'Dynamics plugin "{dynamics.name}": {what} returned {len(out)} '
+                         f"states; the spec's substeps {spec.substeps} needs "
+                         f"{spec.substeps - 1} (the fractions 1/K .. (K-1)/K of the step).")
+    for s in out:
+        _expect(dynamics, what, s, x, dynamics.n_states)
 
 
 @dataclass(frozen=True)
@@ -156,6 +197,8 @@ class Chunk:
     params: dict[str, Tensor]
     traj: Tensor
     scores: dict[str, Tensor] = field(default_factory=dict)
+    #: With the spec's ``substeps K > 1``: the refined trajectories ``[M, H*K+1, n]``.
+    fine: Tensor | None = None
 
 
 class ChunkRunner:
@@ -176,7 +219,9 @@ class ChunkRunner:
         seed: scenario seed.
         chunk_size: scenarios per batch in :meth:`chunks`, rounded up to
             :func:`padded_rows` (a smaller batch is padded to that many rows anyway).
-        scores: named per-trajectory functions, e.g. ``{"robustness": exact_robustness(spec)}``.
+        scores: named per-trajectory functions, e.g. ``{"robustness": exact_robustness(spec)}``;
+            with the spec's ``substeps K > 1`` one that judges refined trajectories
+            (:func:`~stlsynth.semantics.substeps.judges_refined`) gets the chunk's ``fine``.
     """
 
     def __init__(self, spec: Spec, dynamics: Dynamics, controller: Controller, *, seed: int = 0,
@@ -211,13 +256,17 @@ class ChunkRunner:
             torch.set_num_threads(1)
         try:
             with torch.no_grad():
-                traj = _plugin_call(self.dynamics, "a rollout", rollout, self.dynamics,
-                                    self.controller, xp, pp, self.spec.horizon)
-                scores = {k: self._score(f, traj)[:m] for k, f in self.scores.items()}
+                K = self.spec.substeps
+                fine = _plugin_call(self.dynamics, "a rollout", rollout, self.dynamics,
+                                    self.controller, xp, pp, self.spec.horizon, None, K)
+                traj = fine if K == 1 else steps_of(fine, K).contiguous()
+                scores = {k: self._score(f, fine if judges_refined(f) else traj)[:m]
+                          for k, f in self.scores.items()}
         finally:
             if one:
                 torch.set_num_threads(threads)
-        return Chunk(start, stop, x0, params, traj[:m], scores)
+        return Chunk(start, stop, x0, params, traj[:m], scores,
+                     None if K == 1 else fine[:m])
 
     def _score(self, f: Callable[[Tensor], Tensor], traj: Tensor) -> Tensor:
         """``f(traj) [B]``; on the CPU from row slices of ``traj [B, H+1, n]`` (each a

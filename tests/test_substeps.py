@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from stlsynth.errors import SpecError, SpecSyntaxError
+from stlsynth.errors import SpecError, SpecSyntaxError, UsageError
 from stlsynth.spec import format_spec, parse_spec, spec_from_text
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,3 +44,257 @@ def test_bad_substeps_lines_are_named(line, fault):
 def test_substeps_must_be_a_whole_number():
     with pytest.raises(SpecSyntaxError, match="whole number"):
         spec_from_text(with_substeps(REACH_AVOID, "substeps 2.5"))
+
+
+# --------------------------------------------------------------------------- the semantics
+
+import dataclasses  # noqa: E402
+
+import torch  # noqa: E402
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from stlsynth.semantics.exact import exact_robustness  # noqa: E402
+from stlsynth.semantics.layout import cbf_layout  # noqa: E402
+from stlsynth.semantics.smooth import SmoothCBF  # noqa: E402
+from stlsynth.semantics.substeps import refine_linear  # noqa: E402
+from stlsynth.spec import ast, format_formula, needed_steps  # noqa: E402
+from tests.strategies import SPEC_HEADER, formulas  # noqa: E402
+
+SETTINGS = settings(max_examples=120, deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow])
+
+
+def _scaled_ast(f, K: int):
+    """The formula with every interval bound multiplied by K, written on the AST (a second
+    implementation, independent of the semantics' own scaling of the normal form)."""
+    if isinstance(f, ast.Eventually | ast.Always):
+        return dataclasses.replace(f, a=f.a * K, b=f.b * K, arg=_scaled_ast(f.arg, K))
+    if isinstance(f, ast.Until):
+        return dataclasses.replace(f, a=f.a * K, b=f.b * K, left=_scaled_ast(f.left, K),
+                                   right=_scaled_ast(f.right, K))
+    if isinstance(f, ast.Not):
+        return dataclasses.replace(f, arg=_scaled_ast(f.arg, K))
+    if isinstance(f, ast.And | ast.Or):
+        return dataclasses.replace(f, args=tuple(_scaled_ast(a, K) for a in f.args))
+    if isinstance(f, ast.Implies):
+        return dataclasses.replace(f, left=_scaled_ast(f.left, K), right=_scaled_ast(f.right, K))
+    return f
+
+
+def _spec(f, horizon: int, substeps: int | None = None):
+    head = SPEC_HEADER.format(horizon=max(horizon, 1))
+    if substeps is not None:
+        head += f"substeps {substeps}\n"
+    return spec_from_text(head + f"spec {format_formula(f)}\n")
+
+
+def _fine(draw, rows: int, n: int = 3) -> torch.Tensor:
+    vals = draw(st.lists(st.floats(-3, 3, allow_nan=False), min_size=n * rows * 2,
+                         max_size=n * rows * 2))
+    return torch.tensor(vals, dtype=torch.float64).reshape(n, rows, 2)
+
+
+@SETTINGS
+@given(f=formulas(max_leaves=5, with_bool=True), K=st.integers(1, 4), extra=st.integers(0, 1),
+       data=st.data())
+def test_exact_with_substeps_is_plain_robustness_of_the_refined_trace(f, K, extra, data):
+    """Exact robustness with ``substeps K`` on a refined trajectory equals the plain
+    semantics of the formula with its intervals scaled by K (written out), on the same
+    trajectory."""
+    H = max(needed_steps(f, K), 1) + extra
+    spec_k, plain = _spec(f, H, K), _spec(_scaled_ast(f, K), H * K)
+    fine = _fine(data.draw, H * K + 1)
+    got = exact_robustness(spec_k)(fine)
+    want = exact_robustness(plain)(fine)
+    assert torch.equal(got, want), (got, want)
+    assert [r[:2] for r in cbf_layout(spec_k)] == [r[:2] for r in cbf_layout(plain)]
+
+
+@SETTINGS
+@given(f=formulas(max_leaves=5, with_bool=True), K=st.integers(2, 4),
+       form=st.sampled_from(["squared", "softmax", "boltzmann", "lse"]), data=st.data())
+def test_smooth_with_substeps_never_exceeds_exact(f, K, form, data):
+    H = max(needed_steps(f, K), 1)
+    spec_k = _spec(f, H, K)
+    cbf = SmoothCBF(spec_k, weights=form, lam_init=data.draw(st.floats(-3, 3))).double()
+    fine = _fine(data.draw, H * K + 1)
+    smooth, exact = cbf(fine), exact_robustness(spec_k)(fine)
+    assert not torch.isnan(smooth).any()
+    assert (smooth <= exact + 1e-9 * (1 + exact.abs().nan_to_num(posinf=0.0))).all()
+
+
+def test_refine_linear_is_the_straight_line_between_steps():
+    traj = torch.tensor([[[0.0, 0.0], [1.0, 2.0], [3.0, 2.0]]], dtype=torch.float64)
+    fine = refine_linear(traj, 4)
+    assert fine.shape == (1, 9, 2)
+    assert torch.equal(fine[:, ::4], traj)
+    assert torch.allclose(fine[0, 1], torch.tensor([0.25, 0.5], dtype=torch.float64))
+    assert torch.allclose(fine[0, 6], torch.tensor([2.0, 2.0], dtype=torch.float64))
+    assert refine_linear(traj, 1) is traj
+
+
+# The double integrator's reach-avoid, two steps that jump over the obstacle's corner.
+_JUMP = torch.tensor([[0.2, 0.2], [2.2, 2.2], [4.7, 4.7], [6.2, 7.0]]
+                     + [[7.0, 7.0]] * 7, dtype=torch.float64)
+
+
+def _jump_traj():
+    return torch.cat([_JUMP, torch.zeros(11, 2, dtype=torch.float64)], 1)[None]
+
+
+def test_g_is_strict_between_the_steps_and_the_interval_ends_at_its_last_step():
+    plain = spec_from_text(REACH_AVOID)
+    fine_spec = spec_from_text(with_substeps(REACH_AVOID, "substeps 10"))
+    traj = _jump_traj()
+    assert float(exact_robustness(plain)(traj)) > 0          # no step is inside
+    assert float(exact_robustness(fine_spec)(refine_linear(traj, 10))) < 0   # the path is
+    # G[0,1] looks at the path from step 0 to step 1 only: the crossing is in step 1 -> 2
+    early = REACH_AVOID.replace("G[0,10] !obstacle", "G[0,1] !obstacle")
+    s1 = spec_from_text(with_substeps(early, "substeps 10"))
+    assert float(exact_robustness(s1)(refine_linear(traj, 10))) > 0
+    s2 = spec_from_text(with_substeps(early.replace("G[0,1]", "G[0,2]"), "substeps 10"))
+    assert float(exact_robustness(s2)(refine_linear(traj, 10))) < 0
+
+
+def test_f_counts_an_intermediate_state_as_a_visit():
+    text = SPEC_HEADER.format(horizon=2) + "substeps 4\nspec F[0,2] x >= 1.5\n"
+    spec = spec_from_text(text)
+    traj = torch.tensor([[[0.0, 0.0], [2.0, 0.0], [0.0, 0.0]]], dtype=torch.float64)
+    assert float(exact_robustness(spec)(refine_linear(traj, 4))) == 0.5
+    # F[0,0] is step 0 only; F[1,1] is step 1 only (the states between are not in it)
+    one = spec_from_text(text.replace("F[0,2]", "F[1,1]"))
+    assert float(exact_robustness(one)(refine_linear(traj, 4))) == 0.5
+    none = spec_from_text(text.replace("F[0,2]", "F[2,2]"))
+    assert float(exact_robustness(none)(refine_linear(traj, 4))) == -1.5
+
+
+def test_an_until_left_operand_may_need_one_more_step_with_substeps():
+    """``(G[0,1] x > 0) U[0,2] y > 0`` judges its left operand up to the state just before
+    step 2, whose ``G[0,1]`` reaches the path to step 3: the checker asks for horizon 3."""
+    text = SPEC_HEADER.format(horizon=2) + "spec (G[0,1] x > 0) U[0,2] y > 0\n"
+    assert spec_from_text(text).needed_steps == 2
+    with pytest.raises(SpecError, match="up to 3"):
+        spec_from_text(text.replace("horizon 2\n", "horizon 2\nsubsteps 4\n"))
+    assert spec_from_text(text.replace("horizon 2\n", "horizon 3\nsubsteps 4\n")
+                          ).needed_steps == 3
+
+
+# --------------------------------------------------------------------------- intermediate states
+
+from stlsynth.controller import Controller  # noqa: E402
+from stlsynth.dynamics.base import Dynamics, intermediate_states  # noqa: E402
+from stlsynth.dynamics.double_integrator import DoubleIntegrator  # noqa: E402
+from stlsynth.dynamics.pendulum import Pendulum  # noqa: E402
+from stlsynth.dynamics.quadrotor import Quadrotor  # noqa: E402
+from stlsynth.dynamics.unicycle import Unicycle  # noqa: E402
+from stlsynth.rollout import ChunkRunner, rollout  # noqa: E402
+
+D64 = torch.float64
+PLUGINS = [DoubleIntegrator, Unicycle, Quadrotor, Pendulum]
+
+
+def _inputs(dyn, n=5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn((n, dyn.n_states), generator=g, dtype=D64)
+    u = dyn.bound(2 * torch.randn((n, dyn.n_controls), generator=g, dtype=D64))
+    p = {k: torch.full((n,), info.lo, dtype=D64) for k, info in dyn.params.items()}
+    return x, u, p
+
+
+@pytest.mark.parametrize("cls", PLUGINS)
+def test_substates_lie_between_the_steps_and_agree_across_counts(cls):
+    dyn = cls()
+    x, u, p = _inputs(dyn)
+    nxt = dyn.step(x, u, p, 0)
+    fine = intermediate_states(dyn, x, u, p, 0, 8, nxt)
+    assert len(fine) == 7 and all(s.shape == x.shape and s.dtype == D64 for s in fine)
+    path = [x, *fine, nxt]
+    jumps = torch.stack([(b - a).abs().amax() for a, b in zip(path, path[1:], strict=False)])
+    assert float(jumps.amax()) <= 0.5 * float((nxt - x).abs().amax()) + 1e-12  # no jump
+    if cls is not Pendulum:   # exact plants: the state at 1/2 does not depend on K
+        half = intermediate_states(dyn, x, u, p, 0, 2, nxt)[0]
+        assert torch.allclose(fine[3], half, rtol=1e-12, atol=1e-12)
+
+
+def _integrate(f, x, t, n=20000):
+    """Classic RK4 of ``x' = f(x)`` over time ``t``."""
+    h = t / n
+    for _ in range(n):
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+def test_unicycle_and_quadrotor_substates_are_the_continuous_model():
+    uni = Unicycle()
+    x, u, p = _inputs(uni, 3)
+    p = {"delta": torch.zeros(3, dtype=D64)}
+    v, w = u.unbind(1)
+    want = _integrate(lambda s: torch.stack([v * torch.cos(s[:, 2]), v * torch.sin(s[:, 2]), w],
+                                            1), x, 0.3, 3000)
+    got = uni.substates(x, u, p, 0, 10)[2]
+    assert torch.allclose(got, want, atol=1e-9)
+    quad = Quadrotor()
+    x, u, p = _inputs(quad, 3)
+    p = {"delta": torch.zeros(3, dtype=D64)}
+    acc = torch.stack([9.81 * torch.tan(u[:, 0]), -9.81 * torch.tan(u[:, 1]), 9.81 - u[:, 2]], 1)
+    want = _integrate(lambda s: torch.cat([s[:, 3:], acc], 1), x, 0.05 * 0.7, 1000)
+    assert torch.allclose(quad.substates(x, u, p, 0, 10)[6], want, atol=1e-9)
+
+
+class _NoSubstates(Dynamics):
+    """A plugin without the optional method (the double integrator's step)."""
+
+    name = "plain_di"
+    state_names = DoubleIntegrator.state_names
+    control_names = DoubleIntegrator.control_names
+    params = DoubleIntegrator.params
+    bound = DoubleIntegrator.bound
+    step = DoubleIntegrator.step
+
+
+@pytest.mark.parametrize("grad", [False, True])
+@pytest.mark.parametrize("cls", [Unicycle, _NoSubstates])
+def test_rollout_with_substeps_keeps_the_steps_bitwise(cls, grad):
+    dyn = cls()
+    c = Controller(dyn.n_states, dyn.n_controls, (8,), generator=torch.Generator().manual_seed(1))
+    x0 = torch.randn((6, dyn.n_states), generator=torch.Generator().manual_seed(2))
+    p = {k: torch.zeros(6) for k in dyn.params}
+    with torch.set_grad_enabled(grad):
+        plain = rollout(dyn, c, x0, p, 7)
+        fine = rollout(dyn, c, x0, p, 7, substeps=5)
+    assert fine.shape == (6, 36, dyn.n_states)
+    assert torch.equal(fine[:, ::5], plain)
+    if cls is _NoSubstates:   # no plugin method: straight lines
+        assert torch.allclose(fine, refine_linear(plain, 5), atol=1e-6)
+
+
+def test_chunk_runner_scores_the_refined_path_and_keeps_the_steps():
+    spec = spec_from_text(with_substeps(REACH_AVOID, "substeps 4"))
+    plain_spec = spec_from_text(REACH_AVOID)
+    dyn = DoubleIntegrator()
+    c = Controller(4, 2, (16,), generator=torch.Generator().manual_seed(0))
+    run = ChunkRunner(spec, dyn, c, seed=3, scores={"robustness": exact_robustness(spec)})
+    ch = run.chunk(0, 50)
+    plain = ChunkRunner(plain_spec, dyn, c, seed=3).chunk(0, 50)
+    assert torch.equal(ch.traj, plain.traj) and ch.fine.shape == (50, 41, 4)
+    assert torch.equal(ch.scores["robustness"], exact_robustness(spec)(ch.fine))
+    assert plain.fine is None
+
+
+def test_a_plugin_whose_substates_have_the_wrong_shape_is_named():
+    class Bad(DoubleIntegrator):
+        name = "bad_di"
+
+        def substates(self, x, u, p, k, K):
+            return [x[:, :2]] * (K - 1)
+
+    spec = spec_from_text(with_substeps(REACH_AVOID, "substeps 3"))
+    c = Controller(4, 2, (16,), generator=torch.Generator().manual_seed(0))
+    with pytest.raises(UsageError, match="substates"):
+        ChunkRunner(spec, Bad(), c)
+

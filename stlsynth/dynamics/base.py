@@ -19,6 +19,11 @@ Example (a double integrator)::
         def step(self, x, u, p, k):      # x [N, 2], u [N, 1] bounded, p {"drag": [N]}
             ...
 
+Optional third method, ``substates(x, u, p, k, K)``: the K - 1 states at fractions
+``1/K .. (K-1)/K`` of step k under the held control, a sequence of ``[N, n]`` tensors, for a
+spec's ``substeps K`` line (:func:`intermediate_states`; docs/dynamics.md, "Between the
+steps"). Without it, consecutive states are joined by straight lines.
+
 Layout: the rollout keeps states state-major, so ``x`` (and the controller's raw actions)
 arrive as ``[N, n]`` views whose columns ``x[:, i]`` are contiguous. A plugin that builds its
 result with :func:`columns` (instead of ``torch.stack(..., dim=1)``) keeps that layout, so
@@ -41,6 +46,28 @@ def columns(*cols: Tensor) -> Tensor:
     import torch
 
     return torch.stack(cols).t()
+
+
+def has_substates(dynamics) -> bool:
+    """Whether a plugin (class or instance) gives its own intermediate states."""
+    return callable(getattr(dynamics, "substates", None))
+
+
+def intermediate_states(dynamics, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int,
+                        K: int, nxt: Tensor) -> list[Tensor]:
+    """The K - 1 states ``[N, n]`` between ``x`` (step k) and ``nxt`` (step k + 1), at
+    fractions ``j/K``, ``j = 1 .. K-1``, under the held bounded control ``u [N, m]``: the
+    plugin's ``substates`` if it has one, else the straight line ``x + (j/K)(nxt - x)``."""
+    import torch
+
+    if has_substates(dynamics):
+        return list(dynamics.substates(x, u, p, k, K))
+    return [torch.lerp(x, nxt, j / K) for j in range(1, K)]
+
+
+def fractions(K: int) -> list[float]:
+    """``[1/K, .., (K-1)/K]``: where a step's intermediate states lie."""
+    return [j / K for j in range(1, K)]
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,10 @@ States ``(x, y, vx, vy)``; raw controller outputs ``(a1, a2)`` bounded to the ac
     x+ = x + vx        y+ = y + vy
     vx+ = (1-d) vx + ax    vy+ = (1-d) vy + ay
 
-(explicit Euler with step 1: the position moves with the old velocity).
+(explicit Euler with step 1: the position moves with the old velocity). Within a step the
+position moves along that velocity and the velocity changes at a constant rate, so the
+state at fraction ``s`` of the step is ``x + s vx``, ``vx + s (ax - d vx)``: the straight
+line between the steps is exact for this model (:meth:`DoubleIntegrator.substates`).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from stlsynth.dynamics.base import Dynamics, ParamInfo, columns
+from stlsynth.dynamics.base import Dynamics, ParamInfo, columns, fractions
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -48,3 +51,12 @@ class DoubleIntegrator(Dynamics):
         pos, vel = x[:, :2], x[:, 2:]
         keep = (1.0 - p["drag"]).unsqueeze(1)
         return columns(*(pos + vel).unbind(1), *torch.addcmul(u, keep, vel).unbind(1))
+
+    def substates(self, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int, K: int
+                  ) -> list[Tensor]:
+        """The K - 1 states ``[N, 4]`` at fractions ``s = j/K`` of step k under the held
+        accelerations: ``pos + s vel``, ``vel + s (u - drag vel)``."""
+        pos, vel = x[:, :2], x[:, 2:]
+        dv = u - p["drag"].unsqueeze(1) * vel
+        return [columns(*(pos + s * vel).unbind(1), *(vel + s * dv).unbind(1))
+                for s in fractions(K)]

@@ -7,6 +7,10 @@ up. Semi-implicit Euler with ``DT = 0.1``, ``l = 1``, damping ``B = 0.05``::
 
     omega+ = omega + DT (g/l sin(theta) - B omega + u / (m l^2))
     theta+ = theta + DT omega+
+
+Between the steps (:meth:`Pendulum.substates`): K sub-steps of the same scheme with
+``DT / K``, the j-th shifted by the share ``j/K`` of the gap between the K-th and the
+step's own next state, so the path is close to the continuous pendulum and meets both steps.
 """
 
 from __future__ import annotations
@@ -51,3 +55,21 @@ class Pendulum(Dynamics):
         acc = G * torch.sin(theta) - B * omega + u[:, 0] / p["mass"]
         omega = omega + DT * acc
         return columns(theta + DT * omega, omega)
+
+    def substates(self, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int, K: int
+                  ) -> list[Tensor]:
+        """The K - 1 states ``[N, 2]`` at fractions ``j/K`` of step k under the held torque:
+        semi-implicit Euler sub-steps of ``DT/K``, with the share ``j/K`` of the last
+        sub-step's gap to :meth:`step` added (the path ends at the step's state)."""
+        import torch
+
+        h = DT / K
+        theta, omega = x[:, 0], x[:, 1]
+        path = []
+        for _ in range(K):
+            acc = G * torch.sin(theta) - B * omega + u[:, 0] / p["mass"]
+            omega = omega + h * acc
+            theta = theta + h * omega
+            path.append(columns(theta, omega))
+        gap = self.step(x, u, p, k) - path[-1]
+        return [path[j - 1] + (j / K) * gap for j in range(1, K)]

@@ -10,6 +10,8 @@ multiplying every state::
     velocity+ = (1+d) velocity + T acc
 
 (The paper prints the first-order terms only; the authors' code integrates the exact ZOH.)
+The state at fraction ``s`` of a step is the same hold over ``s T`` with ``s d``
+(:meth:`Quadrotor.substates`).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from stlsynth.dynamics.base import Dynamics, ParamInfo, columns
+from stlsynth.dynamics.base import Dynamics, ParamInfo, columns, fractions
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -53,3 +55,18 @@ class Quadrotor(Dynamics):
         vel = x[:, 3:6]
         drift = columns(*(T * vel + (0.5 * T * T) * acc).unbind(1), *(T * acc).unbind(1))
         return torch.addcmul(drift, (1.0 + p["delta"]).unsqueeze(1), x)
+
+    def substates(self, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int, K: int
+                  ) -> list[Tensor]:
+        """The K - 1 states ``[N, 6]`` at fractions ``s = j/K`` of step k: the held
+        accelerations over ``s T``, ``(1 + s delta)`` the model error so far."""
+        import torch
+
+        acc = columns(G * torch.tan(u[:, 0]), -G * torch.tan(u[:, 1]), G - u[:, 2])
+        vel = x[:, 3:6]
+        out = []
+        for s in fractions(K):
+            t = s * T
+            drift = columns(*(t * vel + (0.5 * t * t) * acc).unbind(1), *(t * acc).unbind(1))
+            out.append(torch.addcmul(drift, (1.0 + s * p["delta"]).unsqueeze(1), x))
+        return out

@@ -11,7 +11,9 @@ With ``d`` (``delta``) multiplying every state::
 The removable singularity at ``w = 0`` is evaluated as
 ``v/w (sin(theta+w) - sin theta) = v cos(theta + w/2) sinc(w/2)`` (and likewise for y),
 with ``sinc(h) = sin(h)/h`` from a Taylor series near 0: finite values and gradients for
-every ``w``.
+every ``w``. The state at fraction ``s`` of a step is the same formula with ``s v``,
+``s w`` and ``s d`` (the arc driven so far; :meth:`Unicycle.substates`), exact for the
+continuous model under the held control.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from stlsynth.dynamics.base import Dynamics, ParamInfo, columns
+from stlsynth.dynamics.base import Dynamics, ParamInfo, columns, fractions
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -68,3 +70,22 @@ class Unicycle(Dynamics):
         arc = v * stable_sinc(half)
         scale = (1.0 + p["delta"]).unsqueeze(1)
         return torch.addcmul(columns(arc * torch.cos(mid), arc * torch.sin(mid), w), scale, x)
+
+    def substates(self, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int, K: int
+                  ) -> list[Tensor]:
+        """The K - 1 states ``[N, 3]`` at fractions ``s = j/K`` of step k: the arc of speed
+        ``v`` and turn rate ``w`` driven for ``s`` of the step, ``(1 + s delta)`` the model
+        error so far."""
+        import torch
+
+        theta = x[:, 2]
+        v, w = u.unbind(1)
+        out = []
+        for s in fractions(K):
+            half = (0.5 * s) * w
+            mid = theta + half
+            arc = (s * v) * stable_sinc(half)
+            scale = (1.0 + s * p["delta"]).unsqueeze(1)
+            out.append(torch.addcmul(columns(arc * torch.cos(mid), arc * torch.sin(mid),
+                                             s * w), scale, x))
+        return out

@@ -20,6 +20,7 @@ import torch
 from stlsynth.semantics import nnf
 from stlsynth.semantics.expr import Columns, Window, lower_columns
 from stlsynth.semantics.inputs import check_traj
+from stlsynth.semantics.substeps import judged, substeps_of, too_short
 from stlsynth.spec.model import Region
 
 SignalFn = Callable[[torch.Tensor], torch.Tensor]
@@ -41,8 +42,12 @@ def exact_robustness(spec_or_formula, *, states=None, consts: Mapping[str, float
     The returned function accepts any float dtype on any device and raises
     :class:`~stlsynth.errors.UsageError` for a wrong last dimension or too few steps; its
     ``horizon`` attribute is the last step the formula looks at (traces need one more step).
+    For a spec with ``substeps K`` (its ``substeps`` attribute) it judges refined
+    trajectories ``[..., H*K+1, n]`` and ``horizon`` is a refined index
+    (:mod:`stlsynth.semantics.substeps`).
     """
-    problem = nnf.resolve(spec_or_formula, states, consts, regions)
+    K = substeps_of(spec_or_formula)
+    problem = judged(nnf.resolve(spec_or_formula, states, consts, regions), spec_or_formula)
     need = nnf.horizon(problem.node)
     root = _Lowering(problem).run(problem.node, 0, 0)
 
@@ -54,9 +59,13 @@ def exact_robustness(spec_or_formula, *, states=None, consts: Mapping[str, float
     n = len(problem.states)
 
     def robustness(traj: torch.Tensor) -> torch.Tensor:
+        if K > 1 and hasattr(traj, "shape") and len(traj.shape) >= 2 \
+                and traj.shape[-2] < need + 1:
+            raise too_short(traj.shape[-2], need, K, "The spec")
         return fn(check_traj(traj, n, need))[..., 0]
 
     robustness.horizon = need
+    robustness.substeps = K
     return robustness
 
 
@@ -64,8 +73,9 @@ def robustness_signal(spec_or_formula, *, states=None,
                       consts: Mapping[str, float] | None = None,
                       regions: Mapping[str, Region] | None = None) -> SignalFn:
     """Lower to ``fn(traj[..., T+1, n]) -> [..., T+1-h]``: robustness at every step ``t``
-    with ``t + h <= T``, where ``h`` is the formula's horizon (the last step it looks at)."""
-    problem = nnf.resolve(spec_or_formula, states, consts, regions)
+    with ``t + h <= T``, where ``h`` is the formula's horizon (the last step it looks at).
+    For a spec with ``substeps K``, over refined trajectories and refined indices."""
+    problem = judged(nnf.resolve(spec_or_formula, states, consts, regions), spec_or_formula)
     need = nnf.horizon(problem.node)
     lowering = _Lowering(problem)
     by_length: dict[int, SignalFn] = {}

@@ -167,12 +167,15 @@ def cbf_layout(spec_or_formula, *, states=None, consts=None, regions=None,
 
     Accepts what :func:`~stlsynth.semantics.nnf.resolve` accepts (a checked Spec, or an AST
     formula with ``regions``); ``weights`` None: the spec's (the default form for a bare
-    formula). Torch is not imported.
+    formula); a spec's ``substeps K`` scales the intervals, as the lowering does. Torch is
+    not imported.
     """
+    from stlsynth.semantics.substeps import judged
+
     if weights is None:
         weights = getattr(spec_or_formula, "weights", DEFAULT_WEIGHTS)
     if not isinstance(spec_or_formula, nnf.NODE_TYPES) and states is None:
         states = ()  # names are not resolved here, only the formula's structure matters
-    problem = nnf.resolve(spec_or_formula, states, consts, regions)
+    problem = judged(nnf.resolve(spec_or_formula, states, consts, regions), spec_or_formula)
     return [(s.name, s.size, s.description)
             for s in param_layout(problem.node, per_operator_lambda, weights)]

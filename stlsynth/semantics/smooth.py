@@ -49,6 +49,7 @@ from stlsynth.semantics import nnf, sliding
 from stlsynth.semantics.expr import Columns, Window, lower_columns
 from stlsynth.semantics.inputs import check_traj
 from stlsynth.semantics.layout import ParamSlot, param_layout
+from stlsynth.semantics.substeps import judged, substeps_of, too_short
 from stlsynth.spec import ast
 from stlsynth.spec.model import (
     DEFAULT_WEIGHTS,
@@ -95,7 +96,8 @@ class SmoothCBF(nn.Module):
                  generator: torch.Generator | None = None, per_operator_lambda: bool = False,
                  k_init: float = DEFAULT_K_INIT):
         super().__init__()
-        problem = nnf.resolve(spec, states, consts, regions)
+        problem = judged(nnf.resolve(spec, states, consts, regions), spec)
+        self.substeps = substeps_of(spec)
         if weights is None:
             weights = spec.weights if isinstance(spec, Spec) else DEFAULT_WEIGHTS
         if (fault := weight_form_error(weights)) is not None:
@@ -152,8 +154,12 @@ class SmoothCBF(nn.Module):
         ``params`` may override any parameter by name, either unbatched (the parameter's
         shape) or batched per trajectory (``[*batch, *shape]`` with ``batch = traj.shape[:-2]``),
         e.g. the expanded leaves of :meth:`expand_params` for per-sample gradients in one
-        backward pass.
+        backward pass. A spec with ``substeps K`` is judged on refined trajectories
+        ``[..., H*K+1, n]`` (:mod:`stlsynth.semantics.substeps`).
         """
+        if self.substeps > 1 and hasattr(traj, "shape") and len(traj.shape) >= 2 \
+                and traj.shape[-2] < self.horizon + 1:
+            raise too_short(traj.shape[-2], self.horizon, self.substeps, "The spec")
         traj = check_traj(traj, len(self.states), self.horizon)
         return self._root(Columns(traj), self._resolve(traj, params))[..., 0]
 

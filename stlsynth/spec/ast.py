@@ -356,7 +356,8 @@ class SpecDecl:
     pos: SourcePos | None = field(**_POS)
 
 
-Decl = (DynamicsDecl | SignalsDecl | HorizonDecl | SubstepsDecl | ConstDecl | InitBox | InitBall | ParamDecl
+Decl = (DynamicsDecl | SignalsDecl | HorizonDecl | SubstepsDecl | ConstDecl | InitBox | InitBall
+        | ParamDecl
         | RegionDecl | RewardDecl | WeightsDecl | FormulaDecl | SpecDecl)
 
 

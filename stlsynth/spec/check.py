@@ -38,18 +38,22 @@ _SINGLE = {ast.DynamicsDecl: "dynamics", ast.SignalsDecl: "signals", ast.Horizon
            ast.RewardDecl: "reward", ast.WeightsDecl: "weights", ast.SpecDecl: "spec"}
 
 
-def needed_steps(formula: ast.Formula) -> int:
+def needed_steps(formula: ast.Formula, substeps: int = 1) -> int:
     """The last step (from 0) that ``formula`` looks at; references must be inlined.
 
     The one definition is :func:`stlsynth.spec.nnf.horizon` of the normalised formula (what
     the semantics evaluate): predicates need 0; ``F/G[a,b] phi`` need ``b + need(phi)``;
     ``l U[a,b] r`` needs ``max(b - 1 + need(l), b + need(r))``; Boolean operators take the
     maximum; ``true``/``false`` fold away first, so ``G[0,5] true`` needs 0 (no step is
-    looked at).
+    looked at). With ``substeps K`` the step whose path the refined formula reaches
+    (``ceil(refined index / K)``): an until's left operand is judged up to the state just
+    before step ``b``, so a temporal left operand may look up to a step further.
     """
+    from stlsynth.semantics.substeps import scale
     from stlsynth.spec import nnf
 
-    return nnf.horizon(nnf.to_nnf(formula, _AnyRegion()))
+    node = nnf.to_nnf(formula, _AnyRegion())
+    return -(-nnf.horizon(scale(node, substeps)) // substeps)
 
 
 class _AnyRegion(dict):
@@ -453,7 +457,7 @@ class _Checker:
                 case ast.SpecDecl() if d is first.get(ast.SpecDecl):
                     formula = self._shallow(d, self.formula(d.formula))
                     if formula is not None:
-                        self._fits(d, formula, horizon)
+                        self._fits(d, formula, horizon, substeps)
 
         if dyn is not None and self.states_known:
             missing = [s for s in self.states if s not in covered]
@@ -477,7 +481,7 @@ class _Checker:
             raise SpecError([self.diags[i] for i in order], source, filename)
         return Spec(
             source=source, filename=filename, dynamics=self.dynamics_name, states=self.states,
-            horizon=horizon, needed_steps=needed_steps(formula),
+            horizon=horizon, needed_steps=needed_steps(formula, substeps),
             formula=formula,
             consts=MappingProxyType(dict(self.consts)),
             regions=MappingProxyType(dict(self.regions)), init=tuple(init),
@@ -718,9 +722,10 @@ class _Checker:
                             f"[0, {horizon}]; use steps between 0 and {horizon}.")
         return Reward(d.expr, discount, start, end)
 
-    def _fits(self, d: ast.SpecDecl, formula: ast.Formula, horizon: int) -> None:
+    def _fits(self, d: ast.SpecDecl, formula: ast.Formula, horizon: int, substeps: int
+              ) -> None:
         try:
-            need = needed_steps(formula)
+            need = needed_steps(formula, substeps)
         except UsageError:
             return  # an unknown region: already reported where it is used
         if horizon >= 1 and need > horizon:

@@ -28,6 +28,7 @@ from torch import Tensor
 
 from stlsynth.rollout import rollout
 from stlsynth.sampling import sample_scenarios
+from stlsynth.semantics.substeps import steps_of
 
 #: Seed offset of the planner's draws (population, initial states of the cloning data).
 _PLAN_SEED_OFFSET = 4_513
@@ -134,7 +135,8 @@ def find_plans(prob, count: int, *, population: int | None, iters: int, lr: floa
     last_top = -torch.inf
     with torch.enable_grad():
         for i in range(iters + 1):
-            traj = rollout(dyn, _OpenLoop(dyn.n_states, U), x0, p, H)
+            traj = rollout(dyn, _OpenLoop(dyn.n_states, U), x0, p, H,
+                           substeps=prob.spec.substeps)
             with torch.no_grad():
                 rob = prob.rob_fn(traj).double()
                 better = rob > best_rob
@@ -298,12 +300,15 @@ def imitate(prob, theta: Tensor, plan: Plan, *, steps: int = 1000, track_steps: 
             return traj[:, :H].reshape(n * H, -1), u.reshape(n * H, -1)
 
     def closed_loop(flat: Tensor) -> tuple[float, Tensor]:
-        """Mean exact robustness of ``flat``'s rollouts from ``x0``, and the rollouts."""
+        """Mean exact robustness of ``flat``'s rollouts from ``x0``, and the rollouts (their
+        steps; the robustness judges the spec's substeps too)."""
+        K = prob.spec.substeps
         with torch.no_grad():
             own = rollout(dyn, prob.controller, x0, p, H,
-                          controller_params=prob.theta_layout.views(prob.plain(flat)))
+                          controller_params=prob.theta_layout.views(prob.plain(flat)),
+                          substeps=K)
             r = prob.rob_fn(own).double().mean()
-        return (float(r) if torch.isfinite(r) else -float("inf")), own
+        return (float(r) if torch.isfinite(r) else -float("inf")), steps_of(own, K)
 
     with torch.no_grad():
         data = [(*labelled(expert.rollout(dyn, x0, p, H)), ks)]
@@ -353,7 +358,8 @@ def tighten(prob, theta: Tensor, phi: Tensor, *, steps: int = 100, lr: float = 0
                              device=prob.device)
     with torch.no_grad():
         traj = rollout(prob.dynamics, prob.controller, x0, p, prob.spec.horizon,
-                       controller_params=prob.theta_layout.views(prob.plain(theta)))
+                       controller_params=prob.theta_layout.views(prob.plain(theta)),
+                       substeps=prob.spec.substeps)
     ph = phi.detach().clone().requires_grad_(True)
     opt = torch.optim.Adam([ph], lr=lr)
     with torch.enable_grad():
@@ -419,6 +425,7 @@ def milp_plan(prob, r_min: float | None = None) -> Plan | None:
         return None
     raw = raw.to(dtype=prob.dtype, device=prob.device)
     with torch.no_grad():
-        traj = rollout(dyn, _OpenLoop(dyn.n_states, raw.unsqueeze(0)), xc, pc, H)
+        traj = rollout(dyn, _OpenLoop(dyn.n_states, raw.unsqueeze(0)), xc, pc, H,
+                       substeps=prob.spec.substeps)
         rob = float(prob.rob_fn(traj).double()[0])
     return Plan(raw, rob, "milp") if math.isfinite(rob) else None

@@ -21,6 +21,7 @@ from stlsynth.semantics import satisfied
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.semantics.reward import performance
 from stlsynth.semantics.smooth import SmoothCBF
+from stlsynth.semantics.substeps import steps_of
 from stlsynth.spec import nnf
 from stlsynth.spec.ceiling import check_reachable, robustness_ceiling
 from stlsynth.spec.model import Spec
@@ -255,10 +256,13 @@ class Problem:
         """``perf [N]``, ``J [N]``, ``traj [N, H+1, n]`` from scenarios ``x0 [N, n]``, ``p``
         with flat controller parameters ``theta`` (plain: the controller's own, as in a model
         file) and CBF parameters ``phi``, shared (``[P]``, ``[Q]``) or per sample
-        (``[N, P]``, ``[N, Q]``)."""
+        (``[N, P]``, ``[N, Q]``). With the spec's ``substeps K``, ``traj`` is the refined
+        ``[N, H*K+1, n]`` that ``cbf`` and ``rob_fn`` judge; the reward sees the steps."""
+        K = self.spec.substeps
         traj = rollout(self.dynamics, self.controller, x0, p, self.spec.horizon,
-                       controller_params=self.theta_layout.views(theta))
-        return self.perf_fn(traj), self.cbf(traj, params=self.phi_layout.views(phi)), traj
+                       controller_params=self.theta_layout.views(theta), substeps=K)
+        return (self.perf_fn(steps_of(traj, K)), self.cbf(traj, params=self.phi_layout.views(phi)),
+                traj)
 
     def plain(self, theta: Tensor) -> Tensor:
         """The controller's own flat parameters ``[*lead, P]`` from the trainer's.
