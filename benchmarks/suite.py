@@ -82,7 +82,17 @@ HELD_OUT: dict[str, tuple[Path, float, str]] = {
     "unicycle_gates": (HELDOUT / "unicycle_gates.stl", 0.05,
                        "a gate box, then a goal box, around a rock"),
 }
+#: The problems whose straight path between two steps can cross what they avoid, with
+#: ``substeps 10`` (issue 30): the same rho; compare with their plain rows (not part of the
+#: default suite).
+SUBSTEPS: dict[str, tuple[Path, float, str]] = {
+    f"{name}_substeps": (SUITE / f"{name}_substeps.stl", PROBLEMS[name][1],
+                         f"{name}, judged also between the steps (substeps 10)")
+    for name in ("di_reach_avoid", "door_puzzle", "stepping_stones", "multitarget")
+}
 ALL_PROBLEMS = {**PROBLEMS, **PAPER_PROBLEMS, **HELD_OUT}
+#: Every problem ``--problems`` may name (the substeps variants only by name).
+NAMED_PROBLEMS = {**ALL_PROBLEMS, **SUBSTEPS}
 COLUMNS = ("satisfied", "neg_var_0.99", "E_performance", "wall_s", "ms_per_iteration",
            "iterations", "first_feasible_iteration", "best_iteration")
 
@@ -92,12 +102,12 @@ def run_name(problem: str, form: str, seed: int) -> str:
 
 
 def parse_problems(text: str) -> list[str] | None:
-    """``"a,b"`` -> the named problems of :data:`ALL_PROBLEMS`; None (after saying which
+    """``"a,b"`` -> the named problems of :data:`NAMED_PROBLEMS`; None (after saying which
     name is unknown and what the choices are, on stderr) if one is not."""
     problems = [p for p in text.split(",") if p]
-    bad = [p for p in problems if p not in ALL_PROBLEMS]
+    bad = [p for p in problems if p not in NAMED_PROBLEMS]
     if bad:
-        print(f"Unknown problem {bad[0]!r}; choose from {', '.join(ALL_PROBLEMS)}.",
+        print(f"Unknown problem {bad[0]!r}; choose from {', '.join(NAMED_PROBLEMS)}.",
               file=sys.stderr)
         return None
     return problems
@@ -126,7 +136,7 @@ def run_one(problem: str, form: str, seed: int, iters: int | None, n_eval: int,
     from stlsynth.spec import load_spec
     from stlsynth.train import train
 
-    path, rho, _ = ALL_PROBLEMS[problem]
+    path, rho, _ = NAMED_PROBLEMS[problem]
     spec = load_spec(path)
     options: dict = {"rho": rho, "seed": seed}
     if iters is not None:

@@ -41,6 +41,8 @@ class SimulationResult:
         satisfied: ``[N]`` bool, ``robustness >= 0``.
         x0, params: the sampled initial states ``[N, n]`` and parameters ``{name: [N]}``.
         summary: plain-data digest (fractions, means, minima, what was simulated).
+        paths: with the spec's ``substeps K > 1``, the refined trajectories
+            ``[N, H*K+1, n]`` the semantics judged (steps and intermediate states); else None.
     """
 
     spec: Spec
@@ -52,6 +54,7 @@ class SimulationResult:
     x0: np.ndarray
     params: dict[str, np.ndarray]
     summary: dict = field(default_factory=dict)
+    paths: np.ndarray | None = None
 
 
 def fresh_controller(dynamics: Dynamics, hidden: tuple[int, ...] | None = None,
@@ -125,12 +128,14 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
     _check_memory(spec, n, chunk_size, next(controller.parameters()).dtype)
     rob_fn = exact_robustness(spec)
     perf_fn = performance(spec) if spec.reward is not None else None
-    trajs, robs, perfs, x0s, pars = [], [], [], [], []
+    trajs, robs, perfs, x0s, pars, fines = [], [], [], [], [], []
     scores = {"robustness": rob_fn} if perf_fn is None else {"robustness": rob_fn,
                                                               "performance": perf_fn}
     for ch in simulate_chunks(spec, plugin, controller, n, seed=seed, chunk_size=chunk_size,
                               scores=scores):  # the runner risk uses: the same robustness
         trajs.append(ch.traj.cpu())
+        if ch.fine is not None:
+            fines.append(ch.fine.cpu())
         robs.append(ch.scores["robustness"].cpu())
         if perf_fn is not None:
             perfs.append(ch.scores["performance"].cpu())
@@ -153,10 +158,15 @@ def simulate(model_or_spec: TrainedModel | Spec | str | Path, n: int = 500, seed
         "reward_window": ([spec.reward.start, spec.reward.end]
                           if spec.reward is not None else None),
     }
+    if spec.substeps > 1:
+        from stlsynth.summary import substeps_text
+
+        summary["substeps"] = {"count": spec.substeps, "path": substeps_text(spec, plugin)}
     return SimulationResult(
         spec=spec, dynamics=plugin, trajectories=torch.cat(trajs).numpy(), robustness=rob,
         performance=perf, satisfied=sat, x0=torch.cat(x0s).numpy(),
-        params={k: torch.cat([p[k] for p in pars]).numpy() for k in pars[0]}, summary=summary)
+        params={k: torch.cat([p[k] for p in pars]).numpy() for k in pars[0]}, summary=summary,
+        paths=torch.cat(fines).numpy() if fines else None)
 
 
 def _check_memory(spec: Spec, n: int, chunk_size: int, dtype: torch.dtype) -> None:
@@ -165,7 +175,8 @@ def _check_memory(spec: Spec, n: int, chunk_size: int, dtype: torch.dtype) -> No
 
     item = torch.empty((), dtype=dtype).element_size()
     # trajectories twice (chunks + their concatenation), x0 and parameters, scores (float64)
-    per_traj = 2 * item * (spec.horizon + 2) * len(spec.states) + 8 * (len(spec.params) + 4)
+    rows = spec.horizon + 2 + (spec.horizon * spec.substeps + 1 if spec.substeps > 1 else 0)
+    per_traj = 2 * item * rows * len(spec.states) + 8 * (len(spec.params) + 4)
     need = n * per_traj + min(n, chunk_size) * bytes_per_scenario(spec, item)
     available = memory_available("cpu")
     if available is None or need <= 0.8 * available:

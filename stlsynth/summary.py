@@ -36,6 +36,28 @@ def _init_data(item: BoxSet | BallSet) -> dict:
     return {"text": describe_init(item), "short": describe_init(item, 6), **data}
 
 
+def substeps_text(spec: Spec, plugin=None) -> str:
+    """Where a spec's ``substeps K`` intermediate states come from, in one sentence:
+    ``plugin`` (a class or instance; looked up from the spec when None) gives them with
+    its ``substates`` method, or they lie on straight lines between the steps."""
+    from stlsynth.dynamics.base import has_substates
+
+    K = spec.substeps
+    judged = f"every predicate judged also at {K - 1} intermediate states per step"
+    if spec.dynamics is None:
+        return f"{judged}, on straight lines between the recorded steps"
+    if plugin is None:
+        from pathlib import Path
+
+        from stlsynth.dynamics.registry import lookup
+
+        plugin = lookup(spec.dynamics, Path(spec.filename).parent if spec.filename else None)
+    if has_substates(plugin):
+        return f"{judged}, from the plugin's substates() (the held control)"
+    return (f"{judged}, by linear interpolation between the steps (the plugin has no "
+            "substates() method; docs/dynamics.md, \"Between the steps\")")
+
+
 def spec_summary(spec: Spec) -> dict:
     """Everything ``stlsynth check`` reports, as JSON-ready data.
 
@@ -45,7 +67,7 @@ def spec_summary(spec: Spec) -> dict:
     ([{text, short, kind, names, lo/hi or center/radius}]),
     params, fixed_params, default_params (plugin parameters the spec leaves at their
     nominal value), reward, weights, cbf_layout ([{name, size, description}]), n_beta,
-    n_cbf_params.
+    n_cbf_params; with a ``substeps K`` line also substeps ({count, path}).
     """
     from stlsynth.semantics.layout import cbf_layout
     from stlsynth.spec import nnf
@@ -70,6 +92,8 @@ def spec_summary(spec: Spec) -> dict:
         reward = {"expr": format_expr(r.expr), "discount": r.discount, "start": r.start,
                   "end": r.end}
     top, source = ceiling_and_source(nnf.resolve(spec))
+    extra = ({"substeps": {"count": spec.substeps, "path": substeps_text(spec)}}
+             if spec.substeps > 1 else {})
     return {
         "file": spec.filename,
         "dynamics": spec.dynamics,
@@ -92,4 +116,5 @@ def spec_summary(spec: Spec) -> dict:
         "cbf_layout": layout,
         "n_beta": sum(e["size"] for e in layout if e["name"].startswith("beta")),
         "n_cbf_params": sum(e["size"] for e in layout),
+        **extra,
     }

@@ -298,3 +298,53 @@ def test_a_plugin_whose_substates_have_the_wrong_shape_is_named():
     with pytest.raises(UsageError, match="substates"):
         ChunkRunner(spec, Bad(), c)
 
+
+
+# --------------------------------------------------------------------------- the warning
+
+import json  # noqa: E402
+
+from typer.testing import CliRunner  # noqa: E402
+
+from stlsynth.between import between_steps, warning  # noqa: E402
+from stlsynth.cli import app  # noqa: E402
+
+# An untrained double-integrator controller drifts down through y = -1 between two steps,
+# and few steps land in the thin band: satisfied at the steps, violated on the path.
+WALL = """\
+dynamics double_integrator
+horizon 10
+init x in [0.1, 0.3], y in [0.1, 0.3], vx = 0, vy = 0
+param drag = 0
+formula wall = y >= -1.1 & y <= -1
+spec G[0,10] !wall
+"""
+
+
+def test_between_steps_counts_paths_that_cross_an_avoided_box_between_steps():
+    traj = _jump_traj()
+    plain = spec_from_text(REACH_AVOID)
+    info = between_steps(plain, torch.cat([traj, traj.flip(-1) * 0 + traj[:, :1]]))
+    assert info["checked"] == 2 and info["violating_between_steps"] == 1
+    assert "substeps 10" in warning(info)
+    assert warning({**info, "violating_between_steps": 0}) is None
+    assert between_steps(spec_from_text(with_substeps(REACH_AVOID, "substeps 5")), traj) is None
+
+
+def test_simulate_warns_and_reports_the_count_without_the_declaration(tmp_path):
+    (tmp_path / "wall.stl").write_text(WALL)
+    res = CliRunner().invoke(app, ["simulate", str(tmp_path / "wall.stl"), "--n", "30",
+                                   "--json"])
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.stdout)
+    satisfied_at_steps = round(s["satisfied_fraction"] * 30)
+    assert satisfied_at_steps >= 20   # few steps land in the band
+    assert s["between_steps"]["violating_between_steps"] == satisfied_at_steps  # all cross it
+    assert "substeps 10" in res.stderr
+    (tmp_path / "wall10.stl").write_text(WALL.replace("horizon 10\n", "horizon 10\nsubsteps 10\n"))
+    res = CliRunner().invoke(app, ["simulate", str(tmp_path / "wall10.stl"), "--n", "30",
+                                   "--json"])
+    s = json.loads(res.stdout)
+    assert s["satisfied_fraction"] == 0.0 and "between_steps" not in s
+    assert s["substeps"]["count"] == 10 and "substates()" in s["substeps"]["path"]
+    assert "warning" not in res.stderr

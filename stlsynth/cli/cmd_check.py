@@ -72,6 +72,8 @@ def _check_table(s: dict) -> Table:
     else:
         table.add_row("signals", ", ".join(s["states"]))
     table.add_row("horizon", f"{s['horizon']} (the formula looks at steps 0..{s['needed_steps']})")
+    if "substeps" in s:  # issue 30
+        table.add_row("substeps", f"{s['substeps']['count']}: {s['substeps']['path']}")
     for r in s["regions"]:
         text = f"inside {r['inside']} >= 0"
         if r["outside"] is not None:

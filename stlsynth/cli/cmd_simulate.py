@@ -57,6 +57,9 @@ def simulate(
                   hidden=parse_hidden(hidden) if hidden else None, activation=activation,
                   dynamics=dynamics_opt, trust_plugins=trust_plugins)
         s = dict(res.summary)
+        from stlsynth.between import between_steps
+        from stlsynth.cli.between import note
+        note(s, between_steps(res.spec, res.trajectories))  # issue 30: the path between steps
         if save is not None:
             s["saved"] = str(save_trajectories(res, save))
         if plot is not None:

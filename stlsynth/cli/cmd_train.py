@@ -115,6 +115,9 @@ def _train(
                    "branches": result.branches, "runtime_s": result.runtime_s,
                    "requirement_met": None if cert is None else cert["holds"],
                    "certificate": cert, "metrics": result.metrics, "options": result.options}
+        from stlsynth.between import after_training
+        from stlsynth.cli.between import note
+        note(summary, after_training(spec, result.controller))  # issue 30: between steps
         if plot is not None:
             from stlsynth.plots.training import plot_training, read_log
 

@@ -63,6 +63,10 @@ class _Scene:
         self.idx = [spec.state_index[s] for s in self.pos_names]
         keep = drawn_subset(result.satisfied, max_traj)
         self.traj = result.trajectories[keep][..., self.idx].astype(np.float64)
+        # the lines: the path the semantics judged (issue 30), else the steps joined
+        self.K, self.path_label = path_of(result)
+        self.path = (self.traj if result.paths is None
+                     else result.paths[keep][..., self.idx].astype(np.float64))
         self.sat = result.satisfied[keep]
         self.x0 = result.x0[keep][..., self.idx]
         self.dot = float(np.clip(600 / len(keep), 0.5, 3.0))  # initial-state marker size
@@ -425,6 +429,19 @@ def _violated_zorder(scene: _Scene) -> float:
     return Z_VIOLATED if (~scene.sat).sum() <= _EMPHASISE_MAX else Z_VIOLATED_MANY
 
 
+def path_of(result) -> tuple[int, str]:
+    """``(K, legend text)`` of the lines drawn between the steps: the path a spec with
+    ``substeps K`` is judged on (the plugin's intermediate states, or straight lines it
+    judges), or, without the line, straight lines that only the eye interpolates."""
+    from stlsynth.dynamics.base import has_substates
+
+    K = result.spec.substeps
+    if K == 1 or result.paths is None:
+        return 1, "straight lines between steps (the eye's, not judged)"
+    how = "plugin substates" if has_substates(result.dynamics) else "straight lines"
+    return K, f"judged path between steps ({how}, substeps {K})"
+
+
 def _add_lines(ax, scene: _Scene, segs: list[np.ndarray], three_d: bool = False) -> None:
     """Trajectory polylines ``segs[i] [T+1, d]`` (one per drawn trajectory) as two
     collections: satisfying ones, then violating ones on top of them and of the region
@@ -534,7 +551,7 @@ def _step_marks_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
 
 def _panel_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
     _contours_2d(ax, scene, dims)
-    _add_lines(ax, scene, list(scene.traj[..., list(dims)]))
+    _add_lines(ax, scene, list(scene.path[..., list(dims)]))
     _step_marks_2d(ax, scene, dims)
     _init_outline_2d(ax, scene, dims)
     ax.set_xlim(scene.lo[dims[0]], scene.hi[dims[0]])
@@ -576,7 +593,7 @@ def _panel_3d(ax, scene: _Scene) -> None:
             ax.text(p[0], p[1], p[2], scene.label(name), color=color, fontweight="bold",
                     fontsize=scene.fontsize,
                     zorder=Z_LABEL, path_effects=_HALO)
-    _add_lines(ax, scene, list(scene.traj), three_d=True)
+    _add_lines(ax, scene, list(scene.path), three_d=True)
     ax.scatter(scene.x0[:, 0], scene.x0[:, 1], scene.x0[:, 2], s=scene.dot, color=INIT,
                zorder=Z_INIT)
     ax.set_xlim(scene.lo[0], scene.hi[0])
@@ -600,7 +617,8 @@ def _panel_1d(ax, scene: _Scene) -> None:
                         **({"hatches": ["///"]} if name in scene.avoid else {}))
             ax.text(steps[-1], ys[np.argmax(v)], f" {scene.label(name)}", color=color,
                     va="center")
-    _add_lines(ax, scene, [np.column_stack((steps, t[:, 0])) for t in scene.traj])
+    at = np.arange(scene.path.shape[1]) / scene.K   # the steps and, with substeps, between
+    _add_lines(ax, scene, [np.column_stack((at, t[:, 0])) for t in scene.path])
     ax.scatter(np.zeros(len(scene.x0)), scene.x0[:, 0], s=scene.dot, color=INIT, zorder=Z_INIT)
     from matplotlib.ticker import MaxNLocator
 
@@ -623,7 +641,9 @@ def _legend(fig, scene: _Scene, axes) -> None:
     if len(scene.idx) >= 2:
         handles.append(Line2D([], [], color=STEP_MARK, marker="o", linestyle="",
                               markersize=1.5, alpha=0.6, label="state at each step"))
-    fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
+    handles.append(Line2D([], [], color="0.45", linewidth=0.8, label=scene.path_label))
+    fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 3),
+               frameon=False)
     if scene.norm is not None:
         sm = matplotlib.cm.ScalarMappable(norm=scene.norm, cmap=scene.cmap)
         fig.colorbar(sm, ax=axes, shrink=0.6, label="performance (satisfying trajectories)")
