@@ -110,17 +110,26 @@ def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapp
 def _rollout_substeps(dynamics: Dynamics, controller: Controller, x0: Tensor,
                       params: Mapping[str, Tensor], horizon: int,
                       controller_params: Mapping[str, Tensor] | None, K: int) -> Tensor:
-    """:func:`rollout` with ``substeps K > 1``: ``[N, H*K+1, n]``, the steps bitwise those
-    of the plain rollout (the intermediate states are computed beside them)."""
+    """:func:`rollout` with ``substeps K > 1``: ``[N, H*K+1, n]``. The steps are the plain
+    rollout's, bitwise (the same loop); the intermediate states are computed after it, each
+    step's ``K - 1`` at once (straight lines: all steps in one operation)."""
     xs = [x0.t().contiguous()]  # [n, N] each
+    us = []
     for k in range(horizon):
         x = xs[-1].t()
         u = dynamics.bound(controller(x, k, controller_params))
-        nxt = dynamics.step(x, u, params, k)
-        xs.extend(s.t().contiguous() for s in intermediate_states(dynamics, x, u, params, k,
-                                                                  K, nxt))
-        xs.append(nxt.t().contiguous())
-    return torch.stack(xs).permute(2, 0, 1)
+        xs.append(dynamics.step(x, u, params, k).t().contiguous())
+        us.append(u)
+    steps = torch.stack(xs)                                          # [H+1, n, N]
+    if has_substates(dynamics):
+        subs = torch.stack([intermediate_states(dynamics, xs[k].t(), us[k], params, k, K,
+                                                xs[k + 1].t()).transpose(-1, -2)
+                            for k in range(horizon)])                # [H, K-1, n, N]
+    else:
+        w = torch.arange(1, K, dtype=steps.dtype, device=steps.device) / K
+        subs = torch.lerp(steps[:-1, None], steps[1:, None], w.reshape(-1, 1, 1))
+    fine = torch.cat((steps[:-1, None], subs), 1).flatten(0, 1)      # [H*K, n, N]
+    return torch.cat((fine, steps[-1:])).permute(2, 0, 1)
 
 
 def _plugin_call(dynamics: Dynamics, what: str, fn, *args):
@@ -178,10 +187,12 @@ def _check_substates(spec: Spec, dynamics: Dynamics, x: Tensor, u: Tensor,
     what = f"substates() at step {k}"
     out = _plugin_call(dynamics, what, intermediate_states, dynamics, x, u, params, k,
                        spec.substeps, nxt)
-    if len(out) != spec.substeps - 1:
-        raise UsageError(f'Dynamics plugin "{dynamics.name}": {what} returned {len(out)} '
-                         f"states; the spec's substeps {spec.substeps} needs "
-                         f"{spec.substeps - 1} (the fractions 1/K .. (K-1)/K of the step).")
+    K = spec.substeps
+    if out.ndim != 3 or out.shape[0] != K - 1:
+        raise UsageError(f'Dynamics plugin "{dynamics.name}": {what} returned shape '
+                         f"{list(out.shape)}; the spec's substeps {K} needs {K - 1} states "
+                         f"[{K - 1}, N, {dynamics.n_states}] (the fractions 1/K .. (K-1)/K of "
+                         "the step).")
     for s in out:
         _expect(dynamics, what, s, x, dynamics.n_states)
 

@@ -3,12 +3,33 @@ checks (issue 30)."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from typer.testing import CliRunner
 
+from stlsynth.between import between_steps, warning
+from stlsynth.cli import app
+from stlsynth.controller import Controller
+from stlsynth.dynamics.base import Dynamics, intermediate_states
+from stlsynth.dynamics.double_integrator import DoubleIntegrator
+from stlsynth.dynamics.pendulum import Pendulum
+from stlsynth.dynamics.quadrotor import Quadrotor
+from stlsynth.dynamics.unicycle import Unicycle
 from stlsynth.errors import SpecError, SpecSyntaxError, UsageError
-from stlsynth.spec import format_spec, parse_spec, spec_from_text
+from stlsynth.rollout import ChunkRunner, rollout
+from stlsynth.semantics.exact import exact_robustness
+from stlsynth.semantics.layout import cbf_layout
+from stlsynth.semantics.smooth import SmoothCBF
+from stlsynth.semantics.substeps import refine_linear
+from stlsynth.spec import ast, format_formula, format_spec, needed_steps, parse_spec, spec_from_text
+from tests.strategies import SPEC_HEADER, formulas
 
 ROOT = Path(__file__).resolve().parents[1]
 REACH_AVOID = (ROOT / "benchmarks" / "suite" / "di_reach_avoid.stl").read_text()
@@ -48,18 +69,6 @@ def test_substeps_must_be_a_whole_number():
 
 # --------------------------------------------------------------------------- the semantics
 
-import dataclasses  # noqa: E402
-
-import torch  # noqa: E402
-from hypothesis import HealthCheck, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
-
-from stlsynth.semantics.exact import exact_robustness  # noqa: E402
-from stlsynth.semantics.layout import cbf_layout  # noqa: E402
-from stlsynth.semantics.smooth import SmoothCBF  # noqa: E402
-from stlsynth.semantics.substeps import refine_linear  # noqa: E402
-from stlsynth.spec import ast, format_formula, needed_steps  # noqa: E402
-from tests.strategies import SPEC_HEADER, formulas  # noqa: E402
 
 SETTINGS = settings(max_examples=120, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])
@@ -182,13 +191,6 @@ def test_an_until_left_operand_may_need_one_more_step_with_substeps():
 
 # --------------------------------------------------------------------------- intermediate states
 
-from stlsynth.controller import Controller  # noqa: E402
-from stlsynth.dynamics.base import Dynamics, intermediate_states  # noqa: E402
-from stlsynth.dynamics.double_integrator import DoubleIntegrator  # noqa: E402
-from stlsynth.dynamics.pendulum import Pendulum  # noqa: E402
-from stlsynth.dynamics.quadrotor import Quadrotor  # noqa: E402
-from stlsynth.dynamics.unicycle import Unicycle  # noqa: E402
-from stlsynth.rollout import ChunkRunner, rollout  # noqa: E402
 
 D64 = torch.float64
 PLUGINS = [DoubleIntegrator, Unicycle, Quadrotor, Pendulum]
@@ -299,15 +301,8 @@ def test_a_plugin_whose_substates_have_the_wrong_shape_is_named():
         ChunkRunner(spec, Bad(), c)
 
 
-
 # --------------------------------------------------------------------------- the warning
 
-import json  # noqa: E402
-
-from typer.testing import CliRunner  # noqa: E402
-
-from stlsynth.between import between_steps, warning  # noqa: E402
-from stlsynth.cli import app  # noqa: E402
 
 # An untrained double-integrator controller drifts down through y = -1 between two steps,
 # and few steps land in the thin band: satisfied at the steps, violated on the path.
@@ -348,3 +343,32 @@ def test_simulate_warns_and_reports_the_count_without_the_declaration(tmp_path):
     assert s["satisfied_fraction"] == 0.0 and "between_steps" not in s
     assert s["substeps"]["count"] == 10 and "substates()" in s["substeps"]["path"]
     assert "warning" not in res.stderr
+
+
+# --------------------------------------------------------------------------- pictures
+
+
+def test_pictures_draw_the_judged_path_and_say_which_lines_they_are(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.collections import LineCollection
+
+    from stlsynth.plots.trajectories import trajectory_figure
+    from stlsynth.simulate import simulate
+
+    def drawn(text):
+        (tmp_path / "s.stl").write_text(text)
+        res = simulate(tmp_path / "s.stl", n=8, seed=1)
+        fig = trajectory_figure(res)
+        lines = [c for ax in fig.axes for c in ax.collections if isinstance(c, LineCollection)]
+        labels = [t.get_text() for leg in fig.legends for t in leg.get_texts()]
+        return res, lines[0].get_segments()[0], labels
+
+    res, seg, labels = drawn(WALL)
+    assert res.paths is None and seg.shape[0] == 11
+    assert any("not judged" in t for t in labels)
+    res, seg, labels = drawn(WALL.replace("horizon 10\n", "horizon 10\nsubsteps 5\n"))
+    assert res.paths.shape == (8, 51, 4) and seg.shape[0] == 51
+    assert np.allclose(res.paths[:, ::5], res.trajectories)
+    assert any("judged path" in t and "substeps 5" in t for t in labels)

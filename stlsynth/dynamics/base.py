@@ -20,7 +20,7 @@ Example (a double integrator)::
             ...
 
 Optional third method, ``substates(x, u, p, k, K)``: the K - 1 states at fractions
-``1/K .. (K-1)/K`` of step k under the held control, a sequence of ``[N, n]`` tensors, for a
+``1/K .. (K-1)/K`` of step k under the held control, one tensor ``[K-1, N, n]``, for a
 spec's ``substeps K`` line (:func:`intermediate_states`; docs/dynamics.md, "Between the
 steps"). Without it, consecutive states are joined by straight lines.
 
@@ -54,20 +54,26 @@ def has_substates(dynamics) -> bool:
 
 
 def intermediate_states(dynamics, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int,
-                        K: int, nxt: Tensor) -> list[Tensor]:
-    """The K - 1 states ``[N, n]`` between ``x`` (step k) and ``nxt`` (step k + 1), at
-    fractions ``j/K``, ``j = 1 .. K-1``, under the held bounded control ``u [N, m]``: the
-    plugin's ``substates`` if it has one, else the straight line ``x + (j/K)(nxt - x)``."""
+                        K: int, nxt: Tensor) -> Tensor:
+    """The K - 1 states between ``x [N, n]`` (step k) and ``nxt`` (step k + 1), at fractions
+    ``j/K``, ``j = 1 .. K-1``, under the held bounded control ``u [N, m]``, as one tensor
+    ``[K-1, N, n]``: the plugin's ``substates`` if it has one (a sequence of ``[N, n]`` is
+    stacked), else the straight line ``x + (j/K)(nxt - x)``."""
     import torch
 
     if has_substates(dynamics):
-        return list(dynamics.substates(x, u, p, k, K))
-    return [torch.lerp(x, nxt, j / K) for j in range(1, K)]
+        out = dynamics.substates(x, u, p, k, K)
+        return out if isinstance(out, torch.Tensor) else torch.stack(list(out))
+    return torch.lerp(x, nxt, fractions(K, x))
 
 
-def fractions(K: int) -> list[float]:
-    """``[1/K, .., (K-1)/K]``: where a step's intermediate states lie."""
-    return [j / K for j in range(1, K)]
+def fractions(K: int, like: Tensor) -> Tensor:
+    """``[1/K, .., (K-1)/K]`` as a ``[K-1, 1, 1]`` tensor of ``like``'s dtype and device
+    (broadcasting against ``[N, n]``; ``[..., 0]`` against ``[N]``): where a step's
+    intermediate states lie."""
+    import torch
+
+    return (torch.arange(1, K, dtype=like.dtype, device=like.device) / K).reshape(-1, 1, 1)
 
 
 @dataclass(frozen=True)

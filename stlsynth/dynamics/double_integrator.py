@@ -53,10 +53,12 @@ class DoubleIntegrator(Dynamics):
         return columns(*(pos + vel).unbind(1), *torch.addcmul(u, keep, vel).unbind(1))
 
     def substates(self, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int, K: int
-                  ) -> list[Tensor]:
-        """The K - 1 states ``[N, 4]`` at fractions ``s = j/K`` of step k under the held
+                  ) -> Tensor:
+        """The K - 1 states ``[K-1, N, 4]`` at fractions ``s = j/K`` of step k under the held
         accelerations: ``pos + s vel``, ``vel + s (u - drag vel)``."""
+        import torch
+
+        s = fractions(K, x)                                          # [K-1, 1, 1]
         pos, vel = x[:, :2], x[:, 2:]
         dv = u - p["drag"].unsqueeze(1) * vel
-        return [columns(*(pos + s * vel).unbind(1), *(vel + s * dv).unbind(1))
-                for s in fractions(K)]
+        return torch.cat((pos + s * vel, vel + s * dv), -1)

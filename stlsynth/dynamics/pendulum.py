@@ -18,7 +18,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from stlsynth.dynamics.base import Dynamics, ParamInfo, columns
+from stlsynth.dynamics.base import Dynamics, ParamInfo, columns, fractions
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -57,9 +57,9 @@ class Pendulum(Dynamics):
         return columns(theta + DT * omega, omega)
 
     def substates(self, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int, K: int
-                  ) -> list[Tensor]:
-        """The K - 1 states ``[N, 2]`` at fractions ``j/K`` of step k under the held torque:
-        semi-implicit Euler sub-steps of ``DT/K``, with the share ``j/K`` of the last
+                  ) -> Tensor:
+        """The K - 1 states ``[K-1, N, 2]`` at fractions ``j/K`` of step k under the held
+        torque: semi-implicit Euler sub-steps of ``DT/K``, with the share ``j/K`` of the last
         sub-step's gap to :meth:`step` added (the path ends at the step's state)."""
         import torch
 
@@ -70,6 +70,6 @@ class Pendulum(Dynamics):
             acc = G * torch.sin(theta) - B * omega + u[:, 0] / p["mass"]
             omega = omega + h * acc
             theta = theta + h * omega
-            path.append(columns(theta, omega))
+            path.append(torch.stack((theta, omega), -1))
         gap = self.step(x, u, p, k) - path[-1]
-        return [path[j - 1] + (j / K) * gap for j in range(1, K)]
+        return torch.stack(path[:-1]) + fractions(K, x) * gap

@@ -57,16 +57,13 @@ class Quadrotor(Dynamics):
         return torch.addcmul(drift, (1.0 + p["delta"]).unsqueeze(1), x)
 
     def substates(self, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int, K: int
-                  ) -> list[Tensor]:
-        """The K - 1 states ``[N, 6]`` at fractions ``s = j/K`` of step k: the held
+                  ) -> Tensor:
+        """The K - 1 states ``[K-1, N, 6]`` at fractions ``s = j/K`` of step k: the held
         accelerations over ``s T``, ``(1 + s delta)`` the model error so far."""
         import torch
 
+        s = fractions(K, x)                                          # [K-1, 1, 1]
         acc = columns(G * torch.tan(u[:, 0]), -G * torch.tan(u[:, 1]), G - u[:, 2])
-        vel = x[:, 3:6]
-        out = []
-        for s in fractions(K):
-            t = s * T
-            drift = columns(*(t * vel + (0.5 * t * t) * acc).unbind(1), *(t * acc).unbind(1))
-            out.append(torch.addcmul(drift, (1.0 + s * p["delta"]).unsqueeze(1), x))
-        return out
+        t = s * T
+        drift = torch.cat((t * x[:, 3:6] + (0.5 * t * t) * acc, t * acc), -1)
+        return drift + (1.0 + s * p["delta"].unsqueeze(1)) * x

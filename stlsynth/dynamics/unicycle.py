@@ -72,20 +72,17 @@ class Unicycle(Dynamics):
         return torch.addcmul(columns(arc * torch.cos(mid), arc * torch.sin(mid), w), scale, x)
 
     def substates(self, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int, K: int
-                  ) -> list[Tensor]:
-        """The K - 1 states ``[N, 3]`` at fractions ``s = j/K`` of step k: the arc of speed
-        ``v`` and turn rate ``w`` driven for ``s`` of the step, ``(1 + s delta)`` the model
-        error so far."""
+                  ) -> Tensor:
+        """The K - 1 states ``[K-1, N, 3]`` at fractions ``s = j/K`` of step k: the arc of
+        speed ``v`` and turn rate ``w`` driven for ``s`` of the step, ``(1 + s delta)`` the
+        model error so far."""
         import torch
 
+        s = fractions(K, x)[..., 0]                                  # [K-1, 1]
         theta = x[:, 2]
         v, w = u.unbind(1)
-        out = []
-        for s in fractions(K):
-            half = (0.5 * s) * w
-            mid = theta + half
-            arc = (s * v) * stable_sinc(half)
-            scale = (1.0 + s * p["delta"]).unsqueeze(1)
-            out.append(torch.addcmul(columns(arc * torch.cos(mid), arc * torch.sin(mid),
-                                             s * w), scale, x))
-        return out
+        half = (0.5 * s) * w                                         # [K-1, N]
+        mid = theta + half
+        arc = (s * v) * stable_sinc(half)
+        drift = torch.stack((arc * torch.cos(mid), arc * torch.sin(mid), s * w), -1)
+        return drift + (1.0 + s * p["delta"]).unsqueeze(-1) * x
