@@ -372,3 +372,42 @@ def test_pictures_draw_the_judged_path_and_say_which_lines_they_are(tmp_path):
     assert res.paths.shape == (8, 51, 4) and seg.shape[0] == 51
     assert np.allclose(res.paths[:, ::5], res.trajectories)
     assert any("judged path" in t and "substeps 5" in t for t in labels)
+
+
+def test_after_training_checks_fresh_scenarios_of_the_controller():
+    from stlsynth.between import after_training
+
+    spec = spec_from_text(WALL)
+    c = Controller(4, 2, (16,), generator=torch.Generator().manual_seed(0))
+    info = after_training(spec, c, n=40)
+    assert info["checked"] == 40 and info["violating_between_steps"] >= 20
+    assert after_training(spec_from_text(WALL.replace("horizon 10\n", "horizon 10\nsubsteps 4\n")),
+                          c) is None
+
+
+def test_eval_of_recorded_steps_judges_straight_lines_with_substeps(tmp_path):
+    """The double integrator's intermediate states are the straight line, so ``eval`` of the
+    saved steps gives ``simulate``'s robustness."""
+    from stlsynth.evaluate import evaluate
+    from stlsynth.simulate import simulate
+
+    (tmp_path / "s.stl").write_text(WALL.replace("horizon 10\n", "horizon 10\nsubsteps 6\n"))
+    res = simulate(tmp_path / "s.stl", n=20, seed=2)
+    ev = evaluate(res.spec, res.trajectories)
+    assert np.allclose(ev.robustness, res.robustness, atol=1e-5)
+    plain = evaluate(spec_from_text(WALL), res.trajectories)
+    assert (plain.robustness >= ev.robustness - 1e-6).all()   # G judged at more states
+
+
+def test_the_gym_batch_judges_the_refined_path():
+    pytest.importorskip("gymnasium")
+    from stlsynth.gym import EpisodeBatch
+
+    spec = spec_from_text(with_substeps(REACH_AVOID, "substeps 5"))
+    env = EpisodeBatch(spec, dtype=torch.float64)
+    env.reset(6, seed=4)
+    g = torch.Generator().manual_seed(5)
+    while not env.done:
+        env.step(torch.randn((6, 2), generator=g, dtype=torch.float64))
+    want = exact_robustness(spec)(refine_linear(env.traj, 5))   # the plugin's line is straight
+    assert torch.allclose(env.robustness(), want, atol=1e-9)
