@@ -86,7 +86,7 @@ HELD_OUT: dict[str, tuple[Path, float, str]] = {
 #: ``substeps 10`` (issue 30): the same rho; compare with their plain rows (not part of the
 #: default suite).
 SUBSTEPS: dict[str, tuple[Path, float, str]] = {
-    f"{name}_substeps": (SUITE / f"{name}_substeps.stl", PROBLEMS[name][1],
+    f"{name}_substeps": (SUITE / "substeps" / f"{name}.stl", PROBLEMS[name][1],
                          f"{name}, judged also between the steps (substeps 10)")
     for name in ("di_reach_avoid", "door_puzzle", "stepping_stones", "multitarget")
 }

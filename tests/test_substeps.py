@@ -28,7 +28,15 @@ from stlsynth.semantics.exact import exact_robustness
 from stlsynth.semantics.layout import cbf_layout
 from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.semantics.substeps import refine_linear
-from stlsynth.spec import ast, format_formula, format_spec, needed_steps, parse_spec, spec_from_text
+from stlsynth.spec import (
+    ast,
+    format_formula,
+    format_spec,
+    load_spec,
+    needed_steps,
+    parse_spec,
+    spec_from_text,
+)
 from tests.strategies import SPEC_HEADER, formulas
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -411,3 +419,16 @@ def test_the_gym_batch_judges_the_refined_path():
         env.step(torch.randn((6, 2), generator=g, dtype=torch.float64))
     want = exact_robustness(spec)(refine_linear(env.traj, 5))   # the plugin's line is straight
     assert torch.allclose(env.robustness(), want, atol=1e-9)
+
+
+def test_the_suite_variants_are_their_problems_with_substeps_10():
+    from benchmarks.suite import PROBLEMS, SUBSTEPS
+
+    assert set(SUBSTEPS) == {f"{n}_substeps" for n in ("di_reach_avoid", "door_puzzle",
+                                                      "stepping_stones", "multitarget")}
+    for name, (path, rho, _) in SUBSTEPS.items():
+        plain_path, plain_rho, _ = PROBLEMS[name.removesuffix("_substeps")]
+        variant, plain = load_spec(path), load_spec(plain_path)
+        assert variant.substeps == 10 and plain.substeps == 1 and rho == plain_rho
+        assert variant.formula == plain.formula and variant.horizon == plain.horizon
+        assert variant.init == plain.init and variant.reward == plain.reward

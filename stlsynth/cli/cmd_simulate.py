@@ -84,6 +84,8 @@ def _print_summary(s: dict) -> None:
     t.add_column()
     t.add_row("dynamics", escape(printable(str(s["dynamics"]))))
     t.add_row("trajectories", f"{s['n']} (seed {s['seed']}, horizon {s['horizon']})")
+    if "substeps" in s:  # issue 30
+        t.add_row("substeps", escape(f"{s['substeps']['count']}: {s['substeps']['path']}"))
     t.add_row("satisfied", f"{s['satisfied_fraction']:.2%} ({s['violations']} violating)")
     t.add_row("robustness mean / min", f"{s['robustness_mean']:.4f} / {s['robustness_min']:.4f}")
     if s["performance_mean"] is not None:
