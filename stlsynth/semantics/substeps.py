@@ -42,19 +42,9 @@ def substeps_of(spec_or_formula) -> int:
     return spec_or_formula.substeps if isinstance(spec_or_formula, Spec) else 1
 
 
-def scale(node: nnf.Node, K: int) -> nnf.Node:
-    """``node`` with every interval bound multiplied by ``K`` (labels kept): the formula over
-    refined indices. ``K = 1`` returns ``node`` itself."""
-    if K == 1 or isinstance(node, nnf.Atom | nnf.Const):
-        return node
-    if isinstance(node, nnf.And | nnf.Or):
-        return replace(node, args=tuple(scale(c, K) for c in node.args))
-    if isinstance(node, nnf.Always | nnf.Eventually):
-        return replace(node, a=node.a * K, b=node.b * K, arg=scale(node.arg, K))
-    if isinstance(node, nnf.Until | nnf.Release):
-        return replace(node, a=node.a * K, b=node.b * K, left=scale(node.left, K),
-                       right=scale(node.right, K))
-    raise nnf.unhandled(node, "substeps.scale")
+#: Every interval bound times K (:func:`stlsynth.spec.nnf.scale_intervals`; the checker uses
+#: it too, for the horizon a refined formula needs).
+scale = nnf.scale_intervals
 
 
 def judged(problem: nnf.Problem, spec_or_formula) -> nnf.Problem:

@@ -49,11 +49,10 @@ def needed_steps(formula: ast.Formula, substeps: int = 1) -> int:
     (``ceil(refined index / K)``): an until's left operand is judged up to the state just
     before step ``b``, so a temporal left operand may look up to a step further.
     """
-    from stlsynth.semantics.substeps import scale
     from stlsynth.spec import nnf
 
     node = nnf.to_nnf(formula, _AnyRegion())
-    return -(-nnf.horizon(scale(node, substeps)) // substeps)
+    return -(-nnf.horizon(nnf.scale_intervals(node, substeps)) // substeps)
 
 
 class _AnyRegion(dict):

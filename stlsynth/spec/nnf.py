@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from stlsynth.errors import UsageError, did_you_mean
 from stlsynth.spec import ast
@@ -311,6 +311,22 @@ def make_release(a: int, b: int, left: Node, right: Node, label: str = "") -> No
     if left == FALSE:
         return make_always(a, b, right, label)
     return Release(a, b, left, right, label)
+
+
+def scale_intervals(node: Node, K: int) -> Node:
+    """``node`` with every interval bound multiplied by ``K`` (labels kept): a spec's
+    ``substeps K`` formula over the refined trajectory's rows (docs/semantics.md, "Between
+    the steps"). ``K = 1`` returns ``node`` itself."""
+    if K == 1 or isinstance(node, Atom | Const):
+        return node
+    if isinstance(node, And | Or):
+        return replace(node, args=tuple(scale_intervals(c, K) for c in node.args))
+    if isinstance(node, Always | Eventually):
+        return replace(node, a=node.a * K, b=node.b * K, arg=scale_intervals(node.arg, K))
+    if isinstance(node, Until | Release):
+        return replace(node, a=node.a * K, b=node.b * K, left=scale_intervals(node.left, K),
+                       right=scale_intervals(node.right, K))
+    raise unhandled(node, "nnf.scale_intervals")
 
 
 def constant_value(spec_or_formula: Spec | ast.Formula | Node,
