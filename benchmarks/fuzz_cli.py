@@ -403,7 +403,8 @@ class Fuzzer:
         if command == "simulate" and not any(a.startswith("--n=") for a in args):
             args += ["--n", "20"]
         if command == "train":
-            args += ["--iters", "2", "--batch", "128", "--val-samples", "16", "--no-compile",
+            args += ["--rho", "0.3", "--iters", "2", "--batch", "128", "--val-samples", "16",
+                     "--no-compile",
                      "--validation-samples", "16", "--certify-samples", "0"]
             args += self._train_outputs(case, inputs)
             args[1] = str(inputs[0])  # the spec may have moved into the --plot folder

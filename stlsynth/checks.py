@@ -177,8 +177,9 @@ def bytes_per_scenario(spec: Any, dtype_bytes: int = 4) -> int:
     (without the controller's activations, see :func:`controller_bytes`): the states,
     their stacked trajectory and copies, and two live signals ``[H+1]`` per formula node.
     Measured on the unicycle: about 750 bytes (float32) and 1300 bytes (float64) per
-    scenario; this gives 3900 and 7700."""
-    steps = spec.horizon + 1
+    scenario; this gives 3900 and 7700. With ``substeps K`` the judged path has
+    ``H*K + 1`` states."""
+    steps = spec.horizon * getattr(spec, "substeps", 1) + 1
     return int(dtype_bytes * steps * (4 * len(spec.states) + 2 * node_count(spec.formula)
                                       + 16))
 

@@ -16,9 +16,10 @@ import torch
 from torch import Tensor
 
 from stlsynth.controller import Controller
-from stlsynth.dynamics.base import Dynamics
+from stlsynth.dynamics.base import Dynamics, has_substates, intermediate_states
 from stlsynth.errors import StlsynthError, UsageError, arg
 from stlsynth.sampling import BLOCK, sample_scenarios
+from stlsynth.semantics.substeps import judges_refined, steps_of
 from stlsynth.spec.model import Spec
 
 #: Default scenarios per chunk (one sampling block), for ``simulate`` and ``risk`` alike.
@@ -62,13 +63,18 @@ def resolve_device(device: torch.device | str | None) -> torch.device:
 
 def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapping[str, Tensor],
             horizon: int, controller_params: Mapping[str, Tensor] | None = None,
-            with_controls: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+            with_controls: bool = False, substeps: int = 1) -> Tensor | tuple[Tensor, Tensor]:
     """Closed-loop trajectories ``[N, H+1, n]`` from ``x0 [N, n]`` with ``params {name: [N]}``;
     with ``with_controls``, also the bounded controls applied at steps ``0..H-1``,
-    ``[N, H, m]`` (what a reward naming controls prices).
+    ``[N, H, m]`` (what a reward naming controls prices); with ``substeps K > 1`` the
+    refined trajectories ``[N, H*K+1, n]`` (:func:`_rollout_substeps`).
 
     ``controller_params`` is passed to the controller's functional form (unbatched or
     batched per sample), so gradients flow to it; otherwise to the module's parameters.
+    With ``substeps K > 1`` the result is the refined trajectory ``[N, H*K+1, n]``: row
+    ``k*K`` is step k, rows ``k*K+1 .. k*K+K-1`` its intermediate states under the held
+    control (:func:`~stlsynth.dynamics.base.intermediate_states`), what a spec with
+    ``substeps K`` is judged on (:mod:`stlsynth.semantics.substeps`).
 
     Layout: states are kept state-major (:func:`~stlsynth.dynamics.base.columns`): the
     controller and the plugin get ``x [N, n]`` whose columns are contiguous, and the result
@@ -85,6 +91,9 @@ def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapp
                          f"{controller.n_controls} controls but dynamics \"{dynamics.name}\" has "
                          f"{dynamics.n_states} states and {dynamics.n_controls} controls. "
                          "Use a controller built for this dynamics.")
+    if substeps > 1:
+        return _rollout_substeps(dynamics, controller, x0, params, horizon, controller_params,
+                                 substeps, with_controls)
     us: list[Tensor] = []  # [N, m] each, with_controls only
     if not torch.is_grad_enabled():
         buf = x0.new_empty((horizon + 1, x0.shape[1], x0.shape[0]))  # [H+1, n, N]
@@ -118,6 +127,37 @@ def is_out_of_memory(exc: BaseException) -> bool:
         return True
     text = str(exc).lower()
     return isinstance(exc, RuntimeError) and ("out of memory" in text or "alloc" in text)
+
+
+def _rollout_substeps(dynamics: Dynamics, controller: Controller, x0: Tensor,
+                      params: Mapping[str, Tensor], horizon: int,
+                      controller_params: Mapping[str, Tensor] | None, K: int,
+                      with_controls: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+    """:func:`rollout` with ``substeps K > 1``: ``[N, H*K+1, n]`` (and the controls
+    ``[N, H, m]`` with ``with_controls``). The steps are the plain rollout's, bitwise (the
+    same loop); the intermediate states are computed after it, each step's ``K - 1`` at once
+    (straight lines: all steps in one operation)."""
+    xs = [x0.t().contiguous()]  # [n, N] each
+    us = []
+    for k in range(horizon):
+        x = xs[-1].t()
+        u = dynamics.bound(controller(x, k, controller_params))
+        xs.append(dynamics.step(x, u, params, k).t().contiguous())
+        us.append(u)
+    steps = torch.stack(xs)                                          # [H+1, n, N]
+    if has_substates(dynamics):
+        subs = torch.stack([intermediate_states(dynamics, xs[k].t(), us[k], params, k, K,
+                                                xs[k + 1].t()).transpose(-1, -2)
+                            for k in range(horizon)])                # [H, K-1, n, N]
+    else:
+        w = torch.arange(1, K, dtype=steps.dtype, device=steps.device) / K
+        subs = torch.lerp(steps[:-1, None], steps[1:, None], w.reshape(-1, 1, 1))
+    fine = torch.cat((steps[:-1, None], subs), 1).flatten(0, 1)      # [H*K, n, N]
+    traj = torch.cat((fine, steps[-1:])).permute(2, 0, 1)
+    if not with_controls:
+        return traj
+    U = torch.stack(us, dim=1) if us else x0.new_zeros((x0.shape[0], 0, dynamics.n_controls))
+    return traj, U
 
 
 def _plugin_call(dynamics: Dynamics, what: str, fn, *args):
@@ -171,7 +211,25 @@ def check_dynamics(spec: Spec, dynamics: Dynamics, controller: Controller,
             _expect(dynamics, f"bound() at step {k}", u, x, dynamics.n_controls)
             nxt = _plugin_call(dynamics, f"step() at step {k}", dynamics.step, x, u, params, k)
             _expect(dynamics, f"step() at step {k}", nxt, x, dynamics.n_states)
+            if spec.substeps > 1 and has_substates(dynamics):
+                _check_substates(spec, dynamics, x, u, params, k, nxt)
             x = nxt
+
+
+def _check_substates(spec: Spec, dynamics: Dynamics, x: Tensor, u: Tensor,
+                     params: Mapping[str, Tensor], k: int, nxt: Tensor) -> None:
+    """The plugin's ``substates`` at step ``k``: K - 1 tensors like ``x``."""
+    what = f"substates() at step {k}"
+    out = _plugin_call(dynamics, what, intermediate_states, dynamics, x, u, params, k,
+                       spec.substeps, nxt)
+    K = spec.substeps
+    if out.ndim != 3 or out.shape[0] != K - 1:
+        raise UsageError(f'Dynamics plugin "{dynamics.name}": {what} returned shape '
+                         f"{list(out.shape)}; the spec's substeps {K} needs {K - 1} states "
+                         f"[{K - 1}, N, {dynamics.n_states}] (the fractions 1/K .. (K-1)/K of "
+                         "the step).")
+    for s in out:
+        _expect(dynamics, what, s, x, dynamics.n_states)
 
 
 @dataclass(frozen=True)
@@ -185,6 +243,8 @@ class Chunk:
     params: dict[str, Tensor]
     traj: Tensor
     scores: dict[str, Tensor] = field(default_factory=dict)
+    #: With the spec's ``substeps K > 1``: the refined trajectories ``[M, H*K+1, n]``.
+    fine: Tensor | None = None
 
 
 class ChunkRunner:
@@ -207,7 +267,9 @@ class ChunkRunner:
             :func:`padded_rows` (a smaller batch is padded to that many rows anyway).
         scores: named per-trajectory functions, e.g. ``{"robustness": exact_robustness(spec)}``;
             one with a true ``needs_controls`` attribute (:func:`~stlsynth.semantics.reward.
-            performance` of a reward naming controls) is called as ``f(traj, controls)``.
+            performance` of a reward naming controls) is called as ``f(traj, controls)``;
+            with the spec's ``substeps K > 1`` one that judges refined trajectories
+            (:func:`~stlsynth.semantics.substeps.judges_refined`) gets the chunk's ``fine``.
     """
 
     def __init__(self, spec: Spec, dynamics: Dynamics, controller: Controller, *, seed: int = 0,
@@ -244,15 +306,19 @@ class ChunkRunner:
             torch.set_num_threads(1)
         try:
             with torch.no_grad():
+                K = self.spec.substeps
                 out = _plugin_call(self.dynamics, "a rollout", rollout, self.dynamics,
                                    self.controller, xp, pp, self.spec.horizon, None,
-                                   self.need_controls)
-                traj, U = out if self.need_controls else (out, None)
-                scores = {k: self._score(f, traj, U)[:m] for k, f in self.scores.items()}
+                                   self.need_controls, K)
+                fine, U = out if self.need_controls else (out, None)
+                traj = fine if K == 1 else steps_of(fine, K).contiguous()
+                scores = {k: self._score(f, fine if judges_refined(f) else traj, U)[:m]
+                          for k, f in self.scores.items()}
         finally:
             if one:
                 torch.set_num_threads(threads)
-        return Chunk(start, stop, x0, params, traj[:m], scores)
+        return Chunk(start, stop, x0, params, traj[:m], scores,
+                     None if K == 1 else fine[:m])
 
     def _score(self, f: Callable[..., Tensor], traj: Tensor, U: Tensor | None) -> Tensor:
         """``f(traj) [B]`` (``f(traj, U)`` for a score with ``needs_controls``, ``U [B, H, m]``);

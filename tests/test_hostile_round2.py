@@ -23,6 +23,8 @@ from stlsynth.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 UNI = ROOT / "specs" / "unicycle.stl"
+#: A one-iteration training on the command line (the requirement stated, no compile).
+_TINY = ("--rho", "0.3", "--iters", 1, "--no-compile")
 FAST = dict(compile=False, batch=12, beta=0.9, val_samples=64, validation_samples=200,
             certify_samples=0, restarts=1)
 runner = CliRunner()
@@ -52,7 +54,7 @@ def _copy_spec(path: Path) -> Path:
 def test_train_plot_folder_files_never_replace_the_spec(tmp_path):
     spec = _copy_spec(tmp_path / "plots" / "tradeoff.png")  # a spec may have any name
     before = spec.read_bytes()
-    res = run("train", spec, "--iters", 1, "--no-compile", "--plot", tmp_path / "plots",
+    res = run("train", spec, *_TINY, "--plot", tmp_path / "plots",
               "--out", tmp_path / "m.pt")
     assert res.exit_code == 2 and "input of this command" in res.stderr, res.output
     assert spec.read_bytes() == before and not (tmp_path / "m.pt").exists()
@@ -61,7 +63,7 @@ def test_train_plot_folder_files_never_replace_the_spec(tmp_path):
 def test_train_model_inside_the_plot_folder_is_refused(tmp_path):
     spec = _copy_spec(tmp_path / "u.stl")
     for name in ("tradeoff.png", "betas.png"):
-        res = run("train", spec, "--iters", 1, "--no-compile", "--plot", tmp_path / "p",
+        res = run("train", spec, *_TINY, "--plot", tmp_path / "p",
                   "--out", tmp_path / "p" / name)
         assert res.exit_code == 2 and "would both be written" in res.stderr, res.output
     assert not (tmp_path / "p").exists()  # nothing created before the refusal
@@ -72,7 +74,7 @@ def test_train_model_inside_the_plot_folder_is_refused(tmp_path):
 def test_train_two_outputs_on_one_file_are_refused(tmp_path, flags):
     spec = _copy_spec(tmp_path / "u.stl")
     target = tmp_path / "x.jsonl"
-    args = ["train", spec, "--iters", 1, "--no-compile", "--checkpoint-every", 1]
+    args = ["train", spec, *_TINY, "--checkpoint-every", 1]
     for f in flags:
         args += [f, target]
     if "--out" not in flags:
@@ -107,7 +109,7 @@ def test_export_two_outputs_on_one_file_through_a_link(tmp_path):
 def test_train_plot_folder_that_cannot_be_created_fails_before_training(tmp_path):
     spec = _copy_spec(tmp_path / "u.stl")
     (tmp_path / "file").write_text("a file")
-    res = run("train", spec, "--iters", 1, "--no-compile", "--plot", tmp_path / "file" / "p",
+    res = run("train", spec, *_TINY, "--plot", tmp_path / "file" / "p",
               "--out", tmp_path / "m.pt")
     assert res.exit_code == 2 and "is a file, not a folder" in res.stderr, res.output
     assert not (tmp_path / "m.pt").exists()
@@ -120,7 +122,7 @@ def test_in_folder_outputs_in_a_missing_folder_are_accepted(tmp_path):
 
 def test_an_output_named_with_a_trailing_slash_is_refused(tmp_path):
     spec = _copy_spec(tmp_path / "u.stl")
-    res = run("train", spec, "--iters", 1, "--no-compile", "--out", f"{tmp_path}/newdir/")
+    res = run("train", spec, *_TINY, "--out", f"{tmp_path}/newdir/")
     assert res.exit_code == 2 and "folder" in res.output, res.output
     assert not (tmp_path / "newdir").exists()
     with pytest.raises(UsageError, match="ending in"):
@@ -526,7 +528,7 @@ def _faulty_spec(tmp_path: Path, mode: str) -> Path:
                                            ("shape", "shape [2, 2]")])
 def test_train_names_a_faulty_plugin_as_simulate_does(tmp_path, mode, message):
     spec = _faulty_spec(tmp_path, mode)
-    for cmd in (["simulate", spec, "--n", 2], ["train", spec, "--iters", 1, "--no-compile",
+    for cmd in (["simulate", spec, "--n", 2], ["train", spec, *_TINY,
                                                "--out", tmp_path / "m.pt"]):
         res = run(*cmd)
         assert res.exit_code == 2 and message in res.stderr and "step 3" in res.stderr, \
@@ -539,7 +541,7 @@ def test_a_plugin_raising_system_exit_on_import_is_a_usage_error(tmp_path):
     spec = tmp_path / "q.stl"
     spec.write_text(UNI.read_text().replace("dynamics unicycle", "dynamics quits.py:X"))
     for cmd in (["check", spec], ["simulate", spec, "--n", 2],
-                ["train", spec, "--iters", 1, "--no-compile", "--out", tmp_path / "m.pt"]):
+                ["train", spec, *_TINY, "--out", tmp_path / "m.pt"]):
         res = run(*cmd)
         assert res.exit_code == 2 and "SystemExit" in res.stderr, res.output
 
@@ -650,7 +652,7 @@ def test_the_nesting_limit_says_what_counts():
 def test_train_on_a_spec_with_nan_robustness_says_nan(tmp_path):
     spec = _variant(tmp_path, "nan.stl", spec="spec G[1,20] in(Z)",
                     region="region Z = sqrt(-1 - x^2)")
-    res = run("train", spec, "--iters", 1, "--no-compile", "--out", tmp_path / "m.pt")
+    res = run("train", spec, *_TINY, "--out", tmp_path / "m.pt")
     assert res.exit_code == 2 and "NaN" in res.stderr, res.output
     assert "does not depend on the controller" not in res.stderr
 

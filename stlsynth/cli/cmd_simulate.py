@@ -72,6 +72,9 @@ def simulate(
                   hidden=parse_hidden(hidden) if hidden else None, activation=activation,
                   dynamics=dynamics_opt, trust_plugins=trust_plugins)
         s = dict(res.summary)
+        from stlsynth.between import between_steps
+        from stlsynth.cli.between import note
+        note(s, between_steps(res.spec, res.trajectories))  # issue 30: the path between steps
         if save is not None:
             s["saved"] = str(save_trajectories(res, save))
         if plot is not None:
@@ -100,6 +103,8 @@ def _print_summary(s: dict) -> None:
     t.add_column()
     t.add_row("dynamics", escape(printable(str(s["dynamics"]))))
     t.add_row("trajectories", f"{s['n']} (seed {s['seed']}, horizon {s['horizon']})")
+    if "substeps" in s:  # issue 30
+        t.add_row("substeps", escape(f"{s['substeps']['count']}: {s['substeps']['path']}"))
     t.add_row("satisfied", f"{s['satisfied_fraction']:.2%} ({s['violations']} violating)")
     t.add_row("robustness mean / min", f"{s['robustness_mean']:.4f} / {s['robustness_min']:.4f}")
     if s["performance_mean"] is not None:

@@ -160,6 +160,9 @@ def _train(
                    "first_feasible": result.metrics.get("first_feasible"),
                    "early_stop": result.metrics.get("early_stop"),
                    "certificate": cert, "metrics": result.metrics, "options": result.options}
+        from stlsynth.between import after_training
+        from stlsynth.cli.between import note
+        note(summary, after_training(spec, result.controller))  # issue 30: between steps
         if plot is not None:
             from stlsynth.plots.training import plot_training, read_log
 

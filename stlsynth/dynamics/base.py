@@ -19,6 +19,11 @@ Example (a double integrator)::
         def step(self, x, u, p, k):      # x [N, 2], u [N, 1] bounded, p {"drag": [N]}
             ...
 
+Optional third method, ``substates(x, u, p, k, K)``: the K - 1 states at fractions
+``1/K .. (K-1)/K`` of step k under the held control, one tensor ``[K-1, N, n]``, for a
+spec's ``substeps K`` line (:func:`intermediate_states`; docs/dynamics.md, "Between the
+steps"). Without it, consecutive states are joined by straight lines.
+
 Layout: the rollout keeps states state-major, so ``x`` (and the controller's raw actions)
 arrive as ``[N, n]`` views whose columns ``x[:, i]`` are contiguous. A plugin that builds its
 result with :func:`columns` (instead of ``torch.stack(..., dim=1)``) keeps that layout, so
@@ -41,6 +46,34 @@ def columns(*cols: Tensor) -> Tensor:
     import torch
 
     return torch.stack(cols).t()
+
+
+def has_substates(dynamics) -> bool:
+    """Whether a plugin (class or instance) gives its own intermediate states."""
+    return callable(getattr(dynamics, "substates", None))
+
+
+def intermediate_states(dynamics, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int,
+                        K: int, nxt: Tensor) -> Tensor:
+    """The K - 1 states between ``x [N, n]`` (step k) and ``nxt`` (step k + 1), at fractions
+    ``j/K``, ``j = 1 .. K-1``, under the held bounded control ``u [N, m]``, as one tensor
+    ``[K-1, N, n]``: the plugin's ``substates`` if it has one (a sequence of ``[N, n]`` is
+    stacked), else the straight line ``x + (j/K)(nxt - x)``."""
+    import torch
+
+    if has_substates(dynamics):
+        out = dynamics.substates(x, u, p, k, K)
+        return out if isinstance(out, torch.Tensor) else torch.stack(list(out))
+    return torch.lerp(x, nxt, fractions(K, x))
+
+
+def fractions(K: int, like: Tensor) -> Tensor:
+    """``[1/K, .., (K-1)/K]`` as a ``[K-1, 1, 1]`` tensor of ``like``'s dtype and device
+    (broadcasting against ``[N, n]``; ``[..., 0]`` against ``[N]``): where a step's
+    intermediate states lie."""
+    import torch
+
+    return (torch.arange(1, K, dtype=like.dtype, device=like.device) / K).reshape(-1, 1, 1)
 
 
 @dataclass(frozen=True)

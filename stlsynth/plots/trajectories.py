@@ -71,6 +71,12 @@ class _Scene:
         self.full = result.trajectories[keep].astype(np.float64)  # [N, T+1, n]
         self.bodies = [self.full[..., i] for i in self.body_idx]  # [N, T+1, d] each
         self.traj = self.bodies[0]
+        # the lines: the path the semantics judged (issue 30), else the steps joined
+        self.K, self.path_label = path_of(result)
+        full_path = (self.full if result.paths is None
+                     else result.paths[keep].astype(np.float64))  # [N, T*K+1, n]
+        self.body_paths = [full_path[..., i] for i in self.body_idx]
+        self.path = self.body_paths[0]
         self.sat = result.satisfied[keep]
         self.x0s = [result.x0[keep][..., i] for i in self.body_idx]
         self.x0 = self.x0s[0]
@@ -472,6 +478,19 @@ def _violated_zorder(scene: _Scene) -> float:
     return Z_VIOLATED if (~scene.sat).sum() <= _EMPHASISE_MAX else Z_VIOLATED_MANY
 
 
+def path_of(result) -> tuple[int, str]:
+    """``(K, legend text)`` of the lines drawn between the steps: the path a spec with
+    ``substeps K`` is judged on (the plugin's intermediate states, or straight lines it
+    judges), or, without the line, straight lines that only the eye interpolates."""
+    from stlsynth.dynamics.base import has_substates
+
+    K = result.spec.substeps
+    if K == 1 or result.paths is None:
+        return 1, "straight lines between steps (the eye's, not judged)"
+    how = "plugin substates" if has_substates(result.dynamics) else "straight lines"
+    return K, f"judged path between steps ({how}, substeps {K})"
+
+
 def _add_lines(ax, scene: _Scene, segs: list[np.ndarray], three_d: bool = False,
                colors: list | None = None, body: int = 0) -> None:
     """Trajectory polylines ``segs[i] [T+1, d]`` (one per drawn trajectory) as two
@@ -623,8 +642,8 @@ def _step_marks_2d(ax, scene: _Scene, dims: tuple[int, int], body: int = 0) -> N
 
 def _panel_2d(ax, scene: _Scene, dims: tuple[int, int]) -> None:
     _contours_2d(ax, scene, dims)
-    for b, body in enumerate(scene.bodies):  # every body in the same panel
-        _add_lines(ax, scene, list(body[..., list(dims)]), colors=scene.body_colors[b], body=b)
+    for b, path in enumerate(scene.body_paths):  # every body in the same panel
+        _add_lines(ax, scene, list(path[..., list(dims)]), colors=scene.body_colors[b], body=b)
         _step_marks_2d(ax, scene, dims, b)
         _init_outline_2d(ax, scene, dims, b)
     ax.set_xlim(scene.lo[dims[0]], scene.hi[dims[0]])
@@ -666,8 +685,8 @@ def _panel_3d(ax, scene: _Scene) -> None:
             ax.text(p[0], p[1], p[2], scene.label(name), color=color, fontweight="bold",
                     fontsize=scene.fontsize,
                     zorder=Z_LABEL, path_effects=_HALO)
-    for b, body in enumerate(scene.bodies):
-        _add_lines(ax, scene, list(body), three_d=True, colors=scene.body_colors[b], body=b)
+    for b, path in enumerate(scene.body_paths):
+        _add_lines(ax, scene, list(path), three_d=True, colors=scene.body_colors[b], body=b)
         x0 = scene.x0s[b]
         ax.scatter(x0[:, 0], x0[:, 1], x0[:, 2], s=scene.dot, color=INIT, zorder=Z_INIT)
     ax.set_xlim(scene.lo[0], scene.hi[0])
@@ -691,7 +710,8 @@ def _panel_1d(ax, scene: _Scene) -> None:
                         **({"hatches": ["///"]} if name in scene.avoid else {}))
             ax.text(steps[-1], ys[np.argmax(v)], f" {scene.label(name)}", color=color,
                     va="center")
-    _add_lines(ax, scene, [np.column_stack((steps, t[:, 0])) for t in scene.traj])
+    at = np.arange(scene.path.shape[1]) / scene.K   # the steps and, with substeps, between
+    _add_lines(ax, scene, [np.column_stack((at, t[:, 0])) for t in scene.path])
     ax.scatter(np.zeros(len(scene.x0)), scene.x0[:, 0], s=scene.dot, color=INIT, zorder=Z_INIT)
     from matplotlib.ticker import MaxNLocator
 
@@ -747,7 +767,8 @@ def _legend(fig, scene: _Scene, axes) -> None:
             what += f" ({len(rows)} trajectories)"
         handles.append(Line2D([], [], color=STEP_MARK, marker="o", linestyle="",
                               markersize=1.5, alpha=0.6, label=what))
-    fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 4),
+    handles.append(Line2D([], [], color="0.45", linewidth=0.8, label=scene.path_label))
+    fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 3),
                frameon=False)
     if scene.norm is not None:
         sm = matplotlib.cm.ScalarMappable(norm=scene.norm, cmap=scene.cmap)

@@ -257,6 +257,15 @@ class HorizonDecl:
 
 
 @dataclass(frozen=True, slots=True)
+class SubstepsDecl:
+    """``substeps K``: every state predicate is judged also at K - 1 intermediate states
+    of every step (docs/semantics.md, "Between the steps")."""
+
+    count: int
+    pos: SourcePos | None = field(**_POS)
+
+
+@dataclass(frozen=True, slots=True)
 class ConstDecl:
     """``const NAME = expr`` (expr over numbers and earlier constants)."""
 
@@ -362,8 +371,8 @@ class SpecDecl:
     pos: SourcePos | None = field(**_POS)
 
 
-Decl = (DynamicsDecl | SignalsDecl | HorizonDecl | ConstDecl | InitBox | InitBall | ParamDecl
-        | RegionDecl | RewardDecl | WeightsDecl | RequireDecl | FormulaDecl | SpecDecl)
+Decl = (DynamicsDecl | SignalsDecl | HorizonDecl | SubstepsDecl | ConstDecl | InitBox | InitBall
+        | ParamDecl | RegionDecl | RewardDecl | WeightsDecl | RequireDecl | FormulaDecl | SpecDecl)
 
 
 @dataclass(frozen=True, slots=True)

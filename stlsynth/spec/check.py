@@ -34,22 +34,25 @@ from stlsynth.spec.parser import MAX_DEPTH, TOO_DEEP
 RESERVED = frozenset({"F", "G", "U", "in", "true", "false"})
 
 _SINGLE = {ast.DynamicsDecl: "dynamics", ast.SignalsDecl: "signals", ast.HorizonDecl: "horizon",
-           ast.RewardDecl: "reward", ast.WeightsDecl: "weights", ast.SpecDecl: "spec",
-           ast.RequireDecl: "require"}
+           ast.SubstepsDecl: "substeps", ast.RewardDecl: "reward", ast.WeightsDecl: "weights",
+           ast.SpecDecl: "spec", ast.RequireDecl: "require"}
 
 
-def needed_steps(formula: ast.Formula) -> int:
+def needed_steps(formula: ast.Formula, substeps: int = 1) -> int:
     """The last step (from 0) that ``formula`` looks at; references must be inlined.
 
     The one definition is :func:`stlsynth.spec.nnf.horizon` of the normalised formula (what
     the semantics evaluate): predicates need 0; ``F/G[a,b] phi`` need ``b + need(phi)``;
     ``l U[a,b] r`` needs ``max(b - 1 + need(l), b + need(r))``; Boolean operators take the
     maximum; ``true``/``false`` fold away first, so ``G[0,5] true`` needs 0 (no step is
-    looked at).
+    looked at). With ``substeps K`` the step whose path the refined formula reaches
+    (``ceil(refined index / K)``): an until's left operand is judged up to the state just
+    before step ``b``, so a temporal left operand may look up to a step further.
     """
     from stlsynth.spec import nnf
 
-    return nnf.horizon(nnf.to_nnf(formula, _AnyRegion()))
+    node = nnf.to_nnf(formula, _AnyRegion())
+    return -(-nnf.horizon(nnf.scale_intervals(node, substeps)) // substeps)
 
 
 class _AnyRegion(dict):
@@ -452,6 +455,7 @@ class _Checker:
         if dyn is not None:
             sig = None  # both declared (reported): check the rest as a control problem
         horizon = self._horizon(first.get(ast.HorizonDecl))
+        substeps = self._substeps(first.get(ast.SubstepsDecl), horizon)
 
         init: list = []
         covered: dict[str, SourcePos | None] = {}
@@ -506,7 +510,7 @@ class _Checker:
                 case ast.SpecDecl() if d is first.get(ast.SpecDecl):
                     formula = self._shallow(d, self.formula(d.formula))
                     if formula is not None:
-                        self._fits(d, formula, horizon)
+                        self._fits(d, formula, horizon, substeps)
 
         if dyn is not None and self.states_known:
             missing = [s for s in self.states if s not in covered]
@@ -530,12 +534,13 @@ class _Checker:
             raise SpecError([self.diags[i] for i in order], source, filename)
         return Spec(
             source=source, filename=filename, dynamics=self.dynamics_name, states=self.states,
-            horizon=horizon, needed_steps=needed_steps(formula),
+            horizon=horizon, needed_steps=needed_steps(formula, substeps),
             formula=formula,
             consts=MappingProxyType(dict(self.consts)),
             regions=MappingProxyType(dict(self.regions)), init=tuple(init),
             params=tuple(params), fixed_params=MappingProxyType(fixed), reward=reward,
-            weights=weights, formulas=MappingProxyType(dict(self.formulas)), rho=rho)
+            weights=weights, formulas=MappingProxyType(dict(self.formulas)), rho=rho,
+            substeps=substeps)
 
     def _shallow(self, decl: ast.Decl, formula: ast.Formula | None) -> ast.Formula | None:
         """``formula`` (named formulas inlined) if it nests at most MAX_DEPTH levels and
@@ -628,6 +633,28 @@ class _Checker:
                                "Use a coarser time step, or check for a typo.")
             return MAX_HORIZON
         return decl.steps
+
+    def _substeps(self, decl, horizon: int) -> int:
+        if decl is None:
+            return 1
+        if decl.count < 1:
+            self.err(decl.pos, f"substeps {decl.count}: the count of states judged per step "
+                               "must be at least 1 (1: the steps only, as without the line; "
+                               'e.g. "substeps 10" judges 9 intermediate states per step).')
+            return 1
+        if decl.count > MAX_SUBSTEPS:
+            self.err(decl.pos, f"substeps {decl.count} is more than stlsynth handles (at most "
+                               f"{MAX_SUBSTEPS}: every trajectory is judged at that many states "
+                               "per step, so time and memory grow with it). 10 to 20 resolve "
+                               "obstacles a few steps wide; use a finer time step for more.")
+            return MAX_SUBSTEPS
+        if horizon >= 1 and horizon * decl.count > MAX_HORIZON:
+            self.err(decl.pos, f"substeps {decl.count} with horizon {horizon} judges "
+                               f"{horizon * decl.count:,} states per trajectory, more than the "
+                               f"{MAX_HORIZON:,} stlsynth handles. Use fewer substeps or a "
+                               "shorter horizon.")
+            return 1
+        return decl.count
 
     def _const(self, d: ast.ConstDecl) -> None:
         if not self.check_name_free(d.name, d.pos, "constant"):
@@ -773,9 +800,10 @@ class _Checker:
         return Reward(d.expr, discount, start, end,
                       controls=self.plugin_controls if uses_controls else ())
 
-    def _fits(self, d: ast.SpecDecl, formula: ast.Formula, horizon: int) -> None:
+    def _fits(self, d: ast.SpecDecl, formula: ast.Formula, horizon: int, substeps: int
+              ) -> None:
         try:
-            need = needed_steps(formula)
+            need = needed_steps(formula, substeps)
         except UsageError:
             return  # an unknown region: already reported where it is used
         if horizon >= 1 and need > horizon:
@@ -786,6 +814,8 @@ class _Checker:
 
 #: The longest horizon a spec may declare (steps).
 MAX_HORIZON = 1_000_000
+#: The most states a ``substeps K`` line may judge per step.
+MAX_SUBSTEPS = 100
 
 
 #: The most nodes a formula may have with its named formulas written out.

@@ -138,6 +138,9 @@ class Spec:
         rho: the margin the spec requires (``require rho R``), or None: the requirement
             ``P(robustness >= rho) >= beta`` is then the caller's to state
             (:func:`stlsynth.spec.requirement.required_rho`).
+        substeps: K of a ``substeps K`` line (1 without one): the semantics judge every
+            predicate also at the K - 1 intermediate states of each step, on trajectories
+            refined to ``[N, H*K+1, n]`` (:mod:`stlsynth.semantics.substeps`).
     """
 
     source: str
@@ -156,6 +159,7 @@ class Spec:
     weights: WeightForm = DEFAULT_WEIGHTS
     formulas: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
     rho: float | None = None
+    substeps: int = 1
 
     @property
     def state_index(self) -> dict[str, int]:

@@ -129,6 +129,10 @@ class _ToAst(Transformer):
     def horizon(self, meta, children):
         return ast.HorizonDecl(self._int(children[0], "The horizon"), pos=_meta_pos(meta))
 
+    def substeps(self, meta, children):
+        return ast.SubstepsDecl(self._int(children[0], "The substeps count"),
+                                pos=_meta_pos(meta))
+
     def const(self, meta, children):
         name, value = children
         return ast.ConstDecl(str(name), self.expr(value, "A constant's value"),

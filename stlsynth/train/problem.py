@@ -19,6 +19,7 @@ from stlsynth.sampling import sample_batch, sample_scenarios
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.semantics.reward import performance
 from stlsynth.semantics.smooth import SmoothCBF
+from stlsynth.semantics.substeps import steps_of
 from stlsynth.spec import nnf
 from stlsynth.spec.ceiling import check_reachable
 from stlsynth.spec.model import Spec
@@ -231,16 +232,18 @@ class Problem:
         """``perf [N]``, ``J [N]``, ``traj [N, H+1, n]`` from scenarios ``x0 [N, n]``, ``p``
         with flat controller parameters ``theta`` (plain: the controller's own, as in a model
         file) and CBF parameters ``phi``, shared (``[P]``, ``[Q]``) or per sample
-        (``[N, P]``, ``[N, Q]``)."""
+        (``[N, P]``, ``[N, Q]``). With the spec's ``substeps K``, ``traj`` is the refined
+        ``[N, H*K+1, n]`` that ``cbf`` and ``rob_fn`` judge; the reward sees the steps."""
+        K = self.spec.substeps
         views = self.theta_layout.views(theta)
         if getattr(self.perf_fn, "needs_controls", False):  # a reward naming controls
             traj, U = rollout(self.dynamics, self.controller, x0, p, self.spec.horizon,
-                              controller_params=views, with_controls=True)
-            perf = self.perf_fn(traj, U)
+                              controller_params=views, with_controls=True, substeps=K)
+            perf = self.perf_fn(steps_of(traj, K), U)
         else:
             traj = rollout(self.dynamics, self.controller, x0, p, self.spec.horizon,
-                           controller_params=views)
-            perf = self.perf_fn(traj)
+                           controller_params=views, substeps=K)
+            perf = self.perf_fn(steps_of(traj, K))
         return perf, self.cbf(traj, params=self.phi_layout.views(phi)), traj
 
     def plain(self, theta: Tensor) -> Tensor:
