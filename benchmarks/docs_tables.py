@@ -161,6 +161,7 @@ def fields(path: str) -> str:
             raise SystemExit(f"{path}.{f.name} has no entry in the docstring's Attributes: "
                              "section; document it there.")
         kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+        kind = kind.replace("|", "\\|")  # a union type inside a table cell
         rows.append(f"| `{f.name}` | `{kind}` | {docs[f.name]} |")
     return "\n".join(rows)
 

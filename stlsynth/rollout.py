@@ -67,7 +67,8 @@ def rollout(dynamics: Dynamics, controller: Controller, x0: Tensor, params: Mapp
     """Closed-loop trajectories ``[N, H+1, n]`` from ``x0 [N, n]`` with ``params {name: [N]}``;
     with ``with_controls``, also the bounded controls applied at steps ``0..H-1``,
     ``[N, H, m]`` (what a reward naming controls prices); with ``substeps K > 1`` the
-    refined trajectories ``[N, H*K+1, n]`` (:func:`_rollout_substeps`).
+    refined trajectories ``[N, H*K+1, n]`` (the steps bitwise the plain rollout's, the
+    plugin's intermediate states or straight lines between them).
 
     ``controller_params`` is passed to the controller's functional form (unbatched or
     batched per sample), so gradients flow to it; otherwise to the module's parameters.
