@@ -2,7 +2,7 @@
 scenarios, write ``docs/suite.md`` (a table), ``docs/suite.json`` and one picture per problem
 (``docs/figures/suite/<problem>.png``).
 
-    python benchmarks/suite.py [--problems a,b] [--seeds 0,1,2] [--iters N]
+    python benchmarks/suite.py [--problems a,b|long|heldout] [--seeds 0,1,2] [--iters N]
         [--weights default,boltzmann] [--jobs 2] [--launcher /work/bin/heavy]
         [--runs DIR] [--option KEY=VALUE ...] [--report-only]
 
@@ -82,7 +82,37 @@ HELD_OUT: dict[str, tuple[Path, float, str]] = {
     "unicycle_gates": (HELDOUT / "unicycle_gates.stl", 0.05,
                        "a gate box, then a goal box, around a rock"),
 }
-ALL_PROBLEMS = {**PROBLEMS, **PAPER_PROBLEMS, **HELD_OUT}
+LONG = SUITE / "long"
+#: Long-horizon problems (issue 29, horizons 200 to 1000), written with their rho before any
+#: training on them; not part of the default suite (``--problems long``).
+LONG_PROBLEMS: dict[str, tuple[Path, float, str]] = {
+    "patrol_200": (LONG / "patrol_200.stl", 0.05, "G F patrol of two boxes over a wall, H = 200"),
+    "di_reach_avoid_fine": (LONG / "di_reach_avoid_fine.stl", 0.05,
+                            "di_reach_avoid at dt = 0.05, H = 200"),
+    "pendulum_settle_300": (LONG / "pendulum_settle_300.stl", 0.02,
+                            "swing up in 6 s, hold 0.1 rad for 24 s (F G), H = 300"),
+    "quadrotor_stations_200": (LONG / "quadrotor_stations_200.stl", 0.002,
+                               "hover at A, then at B, then home, H = 200"),
+    "multi_goal_500": (LONG / "multi_goal_500.stl", 0.05,
+                       "eight goals in turn, each with a deadline, H = 500"),
+    "patrol_fine_1000": (LONG / "patrol_fine_1000.stl", 0.05,
+                         "patrol_200 at dt = 0.2, H = 1000"),
+}
+LONG_HELDOUT = HELDOUT / "long"
+#: Long held-out problems (issue 29): written, rho fixed, before any training; for measuring
+#: generality at the end (``--problems long_heldout``).
+LONG_HELD_OUT: dict[str, tuple[Path, float, str]] = {
+    "di_three_box_patrol_300": (LONG_HELDOUT / "di_three_box_patrol_300.stl", 0.05,
+                                "three boxes every 30 steps around a pillar, H = 300"),
+    "unicycle_tour_250": (LONG_HELDOUT / "unicycle_tour_250.stl", 0.05,
+                          "four gates in turn around a rock, H = 250"),
+    "quadrotor_station_keep_400": (LONG_HELDOUT / "quadrotor_station_keep_400.stl", 0.002,
+                                   "reach a 4 cm box in 2 s, keep station 18 s, H = 400"),
+}
+ALL_PROBLEMS = {**PROBLEMS, **PAPER_PROBLEMS, **HELD_OUT, **LONG_PROBLEMS, **LONG_HELD_OUT}
+#: Names that ``--problems`` expands to a whole group.
+GROUPS: dict[str, dict] = {"suite": PROBLEMS, "paper": PAPER_PROBLEMS, "heldout": HELD_OUT,
+                           "long": LONG_PROBLEMS, "long_heldout": LONG_HELD_OUT}
 COLUMNS = ("satisfied", "neg_var_0.99", "E_performance", "wall_s", "ms_per_iteration",
            "iterations", "first_feasible_iteration", "best_iteration")
 
@@ -92,13 +122,17 @@ def run_name(problem: str, form: str, seed: int) -> str:
 
 
 def parse_problems(text: str) -> list[str] | None:
-    """``"a,b"`` -> the named problems of :data:`ALL_PROBLEMS`; None (after saying which
-    name is unknown and what the choices are, on stderr) if one is not."""
-    problems = [p for p in text.split(",") if p]
+    """``"a,b"`` -> the named problems of :data:`ALL_PROBLEMS` (a name of :data:`GROUPS`
+    stands for its problems); None (after saying which name is unknown and what the choices
+    are, on stderr) if one is not."""
+    problems: list[str] = []
+    for p in (p for p in text.split(",") if p):
+        names = list(GROUPS[p]) if p in GROUPS else [p]
+        problems += [q for q in names if q not in problems]
     bad = [p for p in problems if p not in ALL_PROBLEMS]
     if bad:
-        print(f"Unknown problem {bad[0]!r}; choose from {', '.join(ALL_PROBLEMS)}.",
-              file=sys.stderr)
+        print(f"Unknown problem {bad[0]!r}; choose from {', '.join(ALL_PROBLEMS)} or a group "
+              f"({', '.join(GROUPS)}).", file=sys.stderr)
         return None
     return problems
 
@@ -262,7 +296,8 @@ def report(records: list[dict], md: Path, js: Path, figures: Path | None,
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--problems", default=",".join(PROBLEMS),
-                    help=f"comma list of {', '.join(ALL_PROBLEMS)}")
+                    help=f"comma list of {', '.join(ALL_PROBLEMS)}, or of the groups "
+                         f"{', '.join(GROUPS)}")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--iters", type=int, default=None, help="training iterations (cap)")
     ap.add_argument("--weights", default="default",

@@ -1,12 +1,14 @@
 """A planar double integrator, step 1 (the stlpy benchmarks' linear system).
 
 States ``(x, y, vx, vy)``; raw controller outputs ``(a1, a2)`` bounded to the accelerations
-``(ax, ay) = 0.5 tanh(a)`` in ``[-0.5, 0.5]``. With ``drag`` (``d``) damping the velocity::
+``(ax, ay) = 0.5 tanh(a)`` in ``[-0.5, 0.5]``. With ``drag`` (``d``) damping the velocity
+and the time step ``dt`` (default 1)::
 
-    x+ = x + vx        y+ = y + vy
-    vx+ = (1-d) vx + ax    vy+ = (1-d) vy + ay
+    x+ = x + dt vx        y+ = y + dt vy
+    vx+ = (1-d) vx + dt ax    vy+ = (1-d) vy + dt ay
 
-(explicit Euler with step 1: the position moves with the old velocity).
+(explicit Euler: the position moves with the old velocity). ``param dt = 0.1`` is the same
+physical task at a ten times finer step (ten times the steps for the same time).
 """
 
 from __future__ import annotations
@@ -30,10 +32,12 @@ class DoubleIntegrator(Dynamics):
     state_names = ("x", "y", "vx", "vy")
     control_names = ("ax", "ay")
     params = {"drag": ParamInfo(default=0.0, lo=0.0, hi=0.05,
-                                doc="velocity damping: (1-drag) multiplies vx, vy")}
+                                doc="velocity damping: (1-drag) multiplies vx, vy"),
+              "dt": ParamInfo(default=1.0, lo=1.0, hi=1.0,
+                              doc="time step (fix it with `param dt = 0.1`)")}
     position_states = ("x", "y")
     default_hidden = (16,)
-    doc = "x+ = x + v, v+ = (1-drag) v + a, |a| <= 0.5 per axis; step 1"
+    doc = "x+ = x + dt v, v+ = (1-drag) v + dt a, |a| <= 0.5 per axis; dt = 1 by default"
 
     def bound(self, raw: Tensor) -> Tensor:
         """Raw ``[N, 2]`` -> accelerations ``0.5 tanh(raw)`` ``[N, 2]``."""
@@ -42,9 +46,15 @@ class DoubleIntegrator(Dynamics):
         return A_MAX * torch.tanh(raw)
 
     def step(self, x: Tensor, u: Tensor, p: Mapping[str, Tensor], k: int) -> Tensor:
-        """State ``[N, 4]``, accelerations ``[N, 2]``, ``{"drag": [N]}`` -> ``[N, 4]``."""
+        """State ``[N, 4]``, accelerations ``[N, 2]``, ``{"drag": [N], "dt": [N]}`` (``dt``
+        absent: 1) -> ``[N, 4]``."""
         import torch
 
         pos, vel = x[:, :2], x[:, 2:]
         keep = (1.0 - p["drag"]).unsqueeze(1)
-        return columns(*(pos + vel).unbind(1), *torch.addcmul(u, keep, vel).unbind(1))
+        dt = p.get("dt")
+        if dt is None:
+            return columns(*(pos + vel).unbind(1), *torch.addcmul(u, keep, vel).unbind(1))
+        dt = dt.unsqueeze(1)
+        return columns(*torch.addcmul(pos, dt, vel).unbind(1),
+                       *torch.addcmul(dt * u, keep, vel).unbind(1))

@@ -1,0 +1,103 @@
+"""Long horizons (issue 29): the long suite's specs, the double integrator's time step, a
+smoke training at H = 300."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from stlsynth.dynamics.double_integrator import DoubleIntegrator
+from stlsynth.spec import load_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+LONG = sorted((ROOT / "benchmarks" / "suite" / "long").glob("*.stl"))
+LONG_HELD_OUT = sorted((ROOT / "benchmarks" / "suite" / "heldout" / "long").glob("*.stl"))
+D64 = torch.float64
+
+
+@pytest.mark.parametrize("path", LONG + LONG_HELD_OUT, ids=[p.stem for p in LONG + LONG_HELD_OUT])
+def test_every_long_suite_spec_passes_check(path):
+    from typer.testing import CliRunner
+
+    import stlsynth.cli  # noqa: F401  (registers the commands)
+    from stlsynth.cli.app import app
+
+    res = CliRunner().invoke(app, ["check", str(path)])
+    assert res.exit_code == 0 and "OK" in res.output, res.output
+    spec = load_spec(path)
+    assert spec.dynamics is not None and spec.reward is not None
+    assert 200 <= spec.horizon <= 1000 and spec.needed_steps <= spec.horizon
+
+
+def test_the_long_suite_has_the_kinds_the_issue_asks_for():
+    from benchmarks.suite import LONG_HELD_OUT as held_out
+    from benchmarks.suite import LONG_PROBLEMS, parse_problems
+
+    assert len(LONG_PROBLEMS) >= 5 and len(held_out) >= 2
+    assert {p for p, _, _ in LONG_PROBLEMS.values()} == set(LONG)
+    assert {p for p, _, _ in held_out.values()} == set(LONG_HELD_OUT)
+    specs = [load_spec(p) for p in LONG]
+    assert {"double_integrator", "pendulum", "quadrotor"} <= {s.dynamics for s in specs}
+    assert any(s.fixed_params.get("dt", 1.0) < 1.0 for s in specs)  # a fine time step
+    assert max(s.horizon for s in specs) == 1000
+    assert parse_problems("long") == list(LONG_PROBLEMS)
+    assert parse_problems("long,patrol_200") == list(LONG_PROBLEMS)
+
+
+def test_fine_reach_avoid_is_the_short_one_at_a_finer_step():
+    """di_reach_avoid_fine.stl: di_reach_avoid.stl's sets and time span, at dt = 0.05."""
+    short = load_spec(ROOT / "benchmarks" / "suite" / "di_reach_avoid.stl")
+    fine = load_spec(ROOT / "benchmarks" / "suite" / "long" / "di_reach_avoid_fine.stl")
+    dt = fine.fixed_params["dt"]
+    assert fine.horizon * dt == pytest.approx(short.horizon)
+    assert fine.init == short.init and fine.dynamics == short.dynamics
+
+
+def test_double_integrator_time_step_by_hand():
+    dyn = DoubleIntegrator()
+    x = torch.tensor([[1.0, 2.0, 0.5, -0.25]], dtype=D64)
+    u = torch.tensor([[0.1, -0.2]], dtype=D64)
+    p = {"drag": torch.zeros(1, dtype=D64), "dt": torch.full((1,), 0.1, dtype=D64)}
+    assert dyn.step(x, u, p, 0)[0].tolist() == pytest.approx([1.05, 1.975, 0.51, -0.27])
+    # dt = 1 (the default every sampled scenario carries) is the old step, bit for bit
+    g = torch.Generator().manual_seed(0)
+    x, u = torch.randn(64, 4, generator=g), torch.randn(64, 2, generator=g)
+    drag = torch.rand(64, generator=g) * 0.05
+    old = dyn.step(x, u, {"drag": drag}, 0)
+    assert torch.equal(dyn.step(x, u, {"drag": drag, "dt": torch.ones(64)}, 0), old)
+    # the fine step converges to the continuous double integrator's motion
+    p = {"drag": torch.zeros(1, dtype=D64), "dt": torch.full((1,), 1e-3, dtype=D64)}
+    x = torch.zeros(1, 4, dtype=D64)
+    for k in range(1000):
+        x = dyn.step(x, torch.tensor([[0.5, 0.0]], dtype=D64), p, k)
+    assert x[0, 0].item() == pytest.approx(0.25, rel=1e-2) and x[0, 2].item() == pytest.approx(0.5)
+
+
+def test_double_integrator_gradcheck_in_dt():
+    dyn = DoubleIntegrator()
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(3, 4, dtype=D64, generator=g).requires_grad_()
+    raw = torch.randn(3, 2, dtype=D64, generator=g).requires_grad_()
+    dt = (0.05 + torch.rand(3, dtype=D64, generator=g)).requires_grad_()
+    assert torch.autograd.gradcheck(
+        lambda x, r, d: dyn.step(x, dyn.bound(r), {"drag": torch.zeros(3, dtype=D64), "dt": d},
+                                 0), (x, raw, dt))
+
+
+def test_smoke_training_at_horizon_300():
+    """A few iterations on the 300-step pendulum settle: finite and the smooth robustness
+    rises above the untrained controller's."""
+    from stlsynth.train import train
+
+    spec = load_spec(ROOT / "benchmarks" / "suite" / "long" / "pendulum_settle_300.stl")
+    smoke = dict(compile=False, batch=128, val_samples=32, validation_samples=64, val_every=10,
+                 restarts=1, certify_samples=0, rho=0.02, seed=0)
+    assert spec.horizon == 300
+    before = train(spec, iters=1, **smoke).metrics
+    after = train(spec, iters=30, **smoke).metrics
+    for key in ("E_J", "E_robustness", "E_performance"):
+        assert math.isfinite(after[key]), (key, after)
+    assert after["E_J"] > before["E_J"], (before["E_J"], after["E_J"])
