@@ -47,6 +47,21 @@ _NODES_SMOOTH = 300
 #: A wall-clock guard in seconds over both solves (only a pathological problem reaches it;
 #: then the plan depends on the machine's speed).
 _TIME_LIMIT = 300.0
+#: Horizons above this plan over receding windows of :data:`WINDOW` steps
+#: (:func:`plan_receding`; ``plan_window`` None): patrol_200's whole program (1206 binaries)
+#: reaches the time guard with margin -1, the H = 100 patrol's (606) solves in about 40 s.
+LONG_HORIZON = 150
+WINDOW = 40
+#: Node limits of a window's two solves (a 40-step window of patrol_200, 246 binaries:
+#: about 9 s and 8 s on this shared machine).
+_WINDOW_NODES = (300, 100)
+#: A window's first solve seeks a margin of at most this fraction of the formula's bound:
+#: the search for the greatest margin is what the node limits cut short (the bound is
+#: seldom proved), while a plan at half of it is found and is proved best at once.
+_WINDOW_CAP = 0.5
+#: A committed predicate counts as met down to this relative tolerance below the windows'
+#: margin (the solver's states meet its rows to about 1e-9).
+_COMMIT_TOL = 1e-6
 #: The relative error up to which a step counts as affine.
 _AFFINE_TOL = 1e-6
 #: Dynamics that are not affine but nearly so over the control box and the states' spread
@@ -234,12 +249,22 @@ _Value = int | bool
 
 
 class _Encoder:
-    """The formula's satisfaction with margin ``r`` over the state variables ``X[t][i]``."""
+    """The formula's satisfaction with margin ``r`` over the state variables ``X[t][i]``.
 
-    def __init__(self, prog: _Program, problem: nnf.Problem, X: list[list[int]], r: int,
-                 box_lo: np.ndarray, box_hi: np.ndarray, r_hi: float):
+    A receding window (:func:`plan_receding`) encodes only steps ``start..end``: a node at a
+    step after ``end`` is true (the future is left to later windows: STL looks only
+    forward), and a leaf at a step before ``start`` is a constant, whether the committed
+    state ``fixed[t] [n]`` meets it with margin ``threshold``."""
+
+    def __init__(self, prog: _Program, problem: nnf.Problem, X: list[list[int] | None],
+                 r: int, box_lo: np.ndarray, box_hi: np.ndarray, r_hi: float,
+                 fixed: np.ndarray | None = None, threshold: float = 0.0,
+                 end: int | None = None):
         self.prog, self.problem, self.X, self.r = prog, problem, X, r
         self.box_lo, self.box_hi, self.r_hi = box_lo, box_hi, r_hi
+        self.fixed, self.threshold = fixed, threshold
+        self.start = 0 if fixed is None else len(fixed)
+        self.end = end  # None: the whole horizon, a step beyond it is not encodable
         self.memo: dict[tuple[int, int], _Value] = {}
         self.keep: list[object] = []  # keeps memoised nodes alive (ids stay unique)
 
@@ -278,7 +303,10 @@ class _Encoder:
 
     def leaves(self, group: list[Affine], t: int) -> _Value:
         """One binary ``z`` with ``a(x_t) >= r`` for every ``a`` of ``group`` when
-        ``z = 1`` (a box is one binary, not four)."""
+        ``z = 1`` (a box is one binary, not four); before the window, a constant."""
+        if t < self.start:
+            x = self.fixed[t]
+            return all(a.const + float(np.dot(a.coef, x)) >= self.threshold for a in group)
         z = self.prog.var(0.0, 1.0, integer=True)
         for a in group:
             coef = np.array(a.coef)
@@ -338,6 +366,8 @@ class _Encoder:
         return self.memo[key]
 
     def _node(self, nd: nnf.Node, t: int) -> _Value:
+        if self.end is not None and t > self.end:
+            return True
         if t >= len(self.X):
             raise _Unsupported
         if isinstance(nd, nnf.Atom):
@@ -361,33 +391,58 @@ class _Encoder:
 
 
 def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarray,
-         hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, r_min: float | None = None
+         hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, r_min: float | None = None,
+         *, prefix: np.ndarray | None = None, u_prev: np.ndarray | None = None,
+         end: int | None = None, threshold: float = 0.0, time_limit: float = _TIME_LIMIT,
+         nodes: tuple[int, int] = (_NODES_BEST, _NODES_SMOOTH), r_cap: float = 1.0
          ) -> MilpResult | None:
     """The plan from ``x0 [n]`` under ``model`` with bounded controls in ``[lo, hi] [m]``
     shrunk by ``_SHRINK`` about their middle, states of the predicates kept in
     ``[box_lo, box_hi] [n]`` (inf where free); None when the formula is not encodable or no
     plan is found. ``r_min``: the first solve seeks only plans of margin at least that (a
     lower bound on ``r``, so branches that cannot reach it are pruned); None at once where
-    the formula's bound on ``r`` is below it."""
+    the formula's bound on ``r`` is below it.
+
+    One window of :func:`plan_receding`: ``prefix [s, n]`` the committed states of steps
+    ``0..s-1`` (``x0`` is step ``s``'s, ``u_prev [m]`` step ``s-1``'s control), ``end`` the
+    window's last step (None: the horizon), ``threshold`` the margin at which the committed
+    states' predicates count as met, ``time_limit`` the wall-clock guard of both solves,
+    ``nodes`` their branch-and-bound node limits, ``r_cap`` the fraction of the formula's
+    bound on ``r`` that the first solve seeks at most (below 1 it seeks the margin alone,
+    without the total variation's tie-break, and so stops once a plan reaches the cap: no
+    gap left to close; the tie-break kept the solver proving the smoothest of the plans at
+    the bound until its node limit).
+    The result's ``u [end - s, m]`` and ``x [end - s + 1, n]`` are the window's."""
     t0 = time.perf_counter()
     H, n, m = model.B.shape
+    s = 0 if prefix is None else len(prefix)
+    stop = H if end is None else min(end, H)
     mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * _SHRINK
     prog = _Program()
-    X = [[prog.var(float(x0[i]), float(x0[i])) for i in range(n)]]
-    for _ in range(H):
+    X: list[list[int] | None] = [None] * s
+    X.append([prog.var(float(x0[i]), float(x0[i])) for i in range(n)])
+    for _ in range(s, stop):
         X.append([prog.var(float(box_lo[i]), float(box_hi[i])) for i in range(n)])
     U = [[prog.var(float(mid[j] - half[j]), float(mid[j] + half[j])) for j in range(m)]
-         for _ in range(H)]
-    for t in range(H):
+         for _ in range(s, stop)]
+    for t in range(s, stop):
         for i in range(n):
             terms = {X[t + 1][i]: 1.0}
             for a in range(n):
                 terms[X[t][a]] = terms.get(X[t][a], 0.0) - float(model.A[t, i, a])
             for j in range(m):
-                terms[U[t][j]] = -float(model.B[t, i, j])
+                terms[U[t - s][j]] = -float(model.B[t, i, j])
             prog.row(terms, float(model.c[t, i]), float(model.c[t, i]))
     D = []  # |u[t+1] - u[t]| in half ranges
-    for t in range(H - 1):
+    if u_prev is not None and U:  # the step from the committed control into the window
+        D.append([])
+        for j in range(m):
+            d = prog.var(0.0, math.inf)
+            w = 1.0 / max(half[j], 1e-12)
+            prog.row({d: 1.0, U[0][j]: -w}, -w * float(u_prev[j]), math.inf)
+            prog.row({d: 1.0, U[0][j]: w}, w * float(u_prev[j]), math.inf)
+            D[-1].append(d)
+    for t in range(len(U) - 1):
         D.append([])
         for j in range(m):
             d = prog.var(0.0, math.inf)
@@ -401,8 +456,11 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
     r_up = min(r_hi, robustness_ceiling(problem, box_lo, box_hi, lp=False))
     if r_min is not None and r_min > r_up:
         return None
+    if r_cap < 1.0:
+        r_up *= r_cap
     r = prog.var(-r_hi if r_min is None else max(-r_hi, r_min), r_up)
-    enc = _Encoder(prog, problem, X, r, box_lo, box_hi, r_hi)
+    enc = _Encoder(prog, problem, X, r, box_lo, box_hi, r_hi, fixed=prefix,
+                   threshold=threshold, end=end)
     try:
         top = enc.node(problem.node, 0)
     except _Unsupported:
@@ -418,9 +476,9 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
             tv[d] = 1.0
     statuses = []
     # 1. the greatest margin (total variation only breaks ties)
-    c1 = 1e-4 * tv / max(1, len(D) * m)
+    c1 = (1e-4 * tv / max(1, len(D) * m)) if r_cap >= 1.0 else np.zeros(nv)
     c1[r] -= 1.0
-    res = prog.solve(c1, _NODES_BEST, _TIME_LIMIT)
+    res = prog.solve(c1, nodes[0], time_limit)
     statuses.append(f"{res.message} {time.perf_counter() - t0:.1f}s")
     if res.x is None:
         return None
@@ -429,14 +487,70 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
     # 2. the smoothest plan with at least _KEEP of that margin
     keep = _KEEP * r_best if r_best > 0 else r_best - 0.05 * r_hi
     prog.lb[r] = keep
-    left = max(1.0, _TIME_LIMIT - (time.perf_counter() - t0))
-    res2 = prog.solve(tv, _NODES_SMOOTH, left)
+    left = max(1.0, time_limit - (time.perf_counter() - t0))
+    res2 = prog.solve(tv, nodes[1], left)
     statuses.append(f"{res2.message} {time.perf_counter() - t0:.1f}s")
     if res2.x is not None:
         best = res2.x
-    x = np.array([[best[v] for v in row] for row in X])
+    x = np.array([[best[v] for v in row] for row in X[s:]])
     u = np.array([[best[v] for v in row] for row in U])
     return MilpResult(u, x, float(best[r]), r_best, tuple(statuses),
+                      time.perf_counter() - t0)
+
+
+def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarray,
+                  hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, window: int,
+                  floor: float | None = None) -> MilpResult | None:
+    """:func:`plan` over receding windows, for horizons whose whole program is too large
+    (patrol_200: 1206 binaries, the first solve stops at the time guard with margin -1).
+
+    Each window encodes steps ``s..s+window`` (about ``window / H`` of the binaries; later
+    steps are left true), from the committed state at ``s``; its first ``window / 2``
+    steps are committed (all of them in the last window), and the next window starts
+    there. A window's first solve seeks only margins of at least ``floor`` (the pruning
+    is what finds a plan within the node limits; patrol_200's first 40-step window: margin
+    0.37 in 300 nodes, against 0.07 in 3000 without it for 60 steps), and without it where
+    none has. Predicates at committed steps are constants, met when their margin reaches the
+    least margin of the windows so far (what those windows guaranteed). Every window's
+    solves are the same two (greatest margin up to :data:`_WINDOW_CAP` of its bound, then
+    smoothest near it), with the node limits :data:`_WINDOW_NODES`; the wall-clock guard
+    :data:`_TIME_LIMIT` is shared by all windows. Returns the whole plan (``u [H, m]``,
+    ``x [H+1, n]``), ``r`` and ``r_best`` the least over the
+    windows, the windows' statuses; None when a window finds no plan (its committed
+    prefix cannot meet the formula, or the solver finds none)."""
+    t0 = time.perf_counter()
+    H, n, m = model.B.shape
+    commit = max(1, window // 2)
+    xs = [np.asarray(x0, dtype=float)]
+    us: list[np.ndarray] = []
+    r_all, r_best_all = math.inf, math.inf
+    statuses: list[str] = []
+    s = 0
+    while s < H:
+        end = min(H, s + window)
+        kw = dict(prefix=np.array(xs[:-1]).reshape(len(xs) - 1, n) if s else None,
+                  u_prev=us[-1] if us else None, end=end,
+                  threshold=(r_all - _COMMIT_TOL * (1 + abs(r_all))
+                             if math.isfinite(r_all) else 0.0),
+                  nodes=_WINDOW_NODES, r_cap=_WINDOW_CAP)
+        res = None
+        for r_min in ((floor, None) if floor is not None else (None,)):
+            left = _TIME_LIMIT - (time.perf_counter() - t0)
+            if left <= 1.0:
+                return None
+            res = plan(problem, model, xs[-1], lo, hi, box_lo, box_hi, r_min,
+                       time_limit=left, **kw)
+            if res is not None:
+                break
+        if res is None:
+            return None
+        take = len(res.u) if end == H else min(commit, len(res.u))
+        us.extend(res.u[:take])
+        xs.extend(res.x[1:take + 1])
+        r_all, r_best_all = min(r_all, res.r), min(r_best_all, res.r_best)
+        statuses.append(f"[{s},{end}] r {res.r:.3f}: " + "; ".join(res.status))
+        s += take
+    return MilpResult(np.array(us), np.array(xs), r_all, r_best_all, tuple(statuses),
                       time.perf_counter() - t0)
 
 

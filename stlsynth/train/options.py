@@ -92,6 +92,10 @@ class TrainOptions:
             same without the floor, but asks it only when no searched plan reaches rho (the
             default of files recorded before ``best``); ``first`` always puts it first;
             ``off`` never asks it.
+        plan_window: the planner's receding window in steps (:func:`~stlsynth.train.plan.
+            milp_window`): None gives 40 above 150 steps of horizon (one program over the
+            whole horizon below), 0 never a window, N a window of N steps where the horizon
+            exceeds N.
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
             every iteration, whatever the branch (they only tighten the lower bound J of the
             robustness; the paper updates them in the STL branch only).
@@ -182,6 +186,7 @@ class TrainOptions:
     plan_warmup: int = 50
     plan_first_perf_weight: float = 0.0
     plan_milp: str = "best"
+    plan_window: int | None = None
     cbf_every_step: bool = True
     val_every: int = 100
     val_samples: int = 2000
@@ -308,6 +313,11 @@ def check_options(o: TrainOptions) -> None:
     _choice("tail_set", o.tail_set, TAIL_SETS)
     _choice("warm_start", o.warm_start, WARM_STARTS)
     _choice("plan_milp", o.plan_milp, PLAN_MILP)
+    need(o.plan_window is None or (isinstance(o.plan_window, int)
+                                   and not isinstance(o.plan_window, bool)
+                                   and o.plan_window >= 0),
+         f"{arg('plan_window')} must be a whole number >= 0 (0: one program over the whole "
+         f"horizon) or None (automatic), got {o.plan_window!r}.")
     need(isinstance(o.plan_warmup, int) and not isinstance(o.plan_warmup, bool)
          and o.plan_warmup >= 0, f"{arg('plan_warmup')} must be a whole number >= 0 (0: "
          f"no warm-up), got {o.plan_warmup!r}.")
@@ -458,6 +468,9 @@ OPTION_HELP: dict[str, str] = {
                  "the best searched one, and such a plan leads) | fallback (asked only "
                  "when no searched plan reaches --rho) | first (its plan always leads) | "
                  "off.",
+    "plan_window": "warm-start plan: the mixed-integer planner's receding window in steps "
+                   "(default: 40 above 150 steps of horizon, else the whole horizon; 0: "
+                   "always the whole horizon).",
     "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
                      "--lr.",
     "plan_warmup": "warm-start plan: a planned candidate's step size rises linearly over "

@@ -388,7 +388,9 @@ def milp_plan(prob, r_min: float | None = None) -> Plan | None:
     centre, or None where the problem is not linear with piecewise-affine predicates or no
     plan is found (with ``r_min``: none of margin at least ``r_min``). The predicates'
     states are kept within their geometry's hull widened by its width on each side
-    (:meth:`~stlsynth.train.problem.Problem.geometry`)."""
+    (:meth:`~stlsynth.train.problem.Problem.geometry`). Long horizons plan over receding
+    windows (:func:`milp_window`; the plan's source names the window, ``milp_window40``;
+    each window seeks margins of at least ``rho`` first, and ``r_min`` is not used)."""
     from stlsynth.spec import nnf
     from stlsynth.train import milp
 
@@ -409,9 +411,11 @@ def milp_plan(prob, r_min: float | None = None) -> Plan | None:
     width = torch.clamp(g_hi - g_lo, min=1e-3)
     box_lo = torch.nan_to_num(g_lo - width, nan=-torch.inf).numpy()
     box_hi = torch.nan_to_num(g_hi + width, nan=torch.inf).numpy()
-    res = milp.plan(nnf.resolve(prob.spec), model, xc[0].double().cpu().numpy(),
-                    lo.double().cpu().numpy(), hi.double().cpu().numpy(), box_lo, box_hi,
-                    r_min)
+    window = milp_window(prob.opts.plan_window, H)
+    args = (nnf.resolve(prob.spec), model, xc[0].double().cpu().numpy(),
+            lo.double().cpu().numpy(), hi.double().cpu().numpy(), box_lo, box_hi)
+    res = (milp.plan(*args, r_min) if window is None
+           else milp.plan_receding(*args, window, floor=prob.opts.rho))
     if res is None:
         return None
     raw = milp.invert_bound(dyn, torch.as_tensor(res.u))
@@ -421,4 +425,18 @@ def milp_plan(prob, r_min: float | None = None) -> Plan | None:
     with torch.no_grad():
         traj = rollout(dyn, _OpenLoop(dyn.n_states, raw.unsqueeze(0)), xc, pc, H)
         rob = float(prob.rob_fn(traj).double()[0])
-    return Plan(raw, rob, "milp") if math.isfinite(rob) else None
+    source = "milp" if window is None else f"milp_window{window}"
+    return Plan(raw, rob, source) if math.isfinite(rob) else None
+
+
+def milp_window(option: int | None, horizon: int) -> int | None:
+    """The receding window of the mixed-integer planner (:func:`~stlsynth.train.milp.
+    plan_receding`) under ``plan_window`` ``option`` at ``horizon``, or None for one
+    program over the whole horizon: None (the default) gives ``milp.WINDOW`` above
+    ``milp.LONG_HORIZON`` steps, 0 never a window, N a window of N steps where the horizon
+    exceeds N."""
+    from stlsynth.train import milp
+
+    if option is None:
+        return milp.WINDOW if horizon > milp.LONG_HORIZON else None
+    return option if 0 < option < horizon else None
