@@ -101,3 +101,60 @@ def test_smoke_training_at_horizon_300():
     for key in ("E_J", "E_robustness", "E_performance"):
         assert math.isfinite(after[key]), (key, after)
     assert after["E_J"] > before["E_J"], (before["E_J"], after["E_J"])
+
+
+def _patrol(H: int):
+    from benchmarks.horizon_scaling import spec_text
+    from stlsynth.spec import spec_from_text
+
+    return spec_from_text(spec_text("patrol", H), filename="patrol.stl")
+
+
+def test_receding_windows_plan_a_patrol_that_meets_its_margin():
+    """plan_receding on a 40-step patrol over a wall in 20-step windows: the whole plan's
+    trajectory under the real dynamics meets the formula with the least margin of the
+    windows (the exact monitor), and the committed steps chain (u [H, m], x [H+1, n])."""
+    import numpy as np
+
+    from stlsynth.dynamics.registry import make as make_dynamics
+    from stlsynth.semantics.exact import exact_robustness
+    from stlsynth.spec import nnf
+    from stlsynth.train import milp
+    from stlsynth.train.plan import _control_box
+
+    spec = _patrol(40)
+    dyn = make_dynamics("double_integrator")
+    p = {"drag": torch.zeros(1), "dt": torch.ones(1)}
+    lo, hi = _control_box(dyn, torch.zeros(1, 2))
+    x0 = torch.tensor([0.5, 0.5, 0.0, 0.0])
+    model = milp.linear_model(dyn, x0, p, 40, lo, hi, torch.ones(4),
+                              torch.Generator().manual_seed(0))
+    box = np.array([-5.0, -4.5, -np.inf, -np.inf])
+    res = milp.plan_receding(nnf.resolve(spec), model, x0.double().numpy(),
+                             lo.double().numpy(), hi.double().numpy(), box,
+                             np.array([10.0, 4.5, np.inf, np.inf]), 20, floor=0.05)
+    assert res is not None and res.u.shape == (40, 2) and res.x.shape == (41, 4)
+    assert len(res.status) == 3  # windows committing 10, 10, then the last 20 steps
+    x = [x0.double().unsqueeze(0)]
+    u = torch.as_tensor(res.u)
+    pd = {k: v.double() for k, v in p.items()}
+    for k in range(40):
+        x.append(dyn.step(x[-1], u[k:k + 1], pd, k))
+    traj = torch.stack(x, 1)
+    assert torch.allclose(traj[0], torch.as_tensor(res.x), atol=1e-6)
+    rob = float(exact_robustness(spec)(traj)[0])
+    assert res.r > 0 and rob >= res.r - 1e-5, (rob, res.r)
+
+
+def test_the_window_rule_and_its_option():
+    from stlsynth.errors import UsageError
+    from stlsynth.train import make_options
+    from stlsynth.train.plan import milp_window
+
+    assert milp_window(None, 100) is None and milp_window(None, 150) is None
+    assert milp_window(None, 200) == 40 and milp_window(0, 1000) is None
+    assert milp_window(30, 200) == 30 and milp_window(300, 200) is None
+    spec = _patrol(40)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(UsageError, match="plan_window"):
+            make_options(spec, None, plan_window=bad)

@@ -394,8 +394,8 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
          hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, r_min: float | None = None,
          *, prefix: np.ndarray | None = None, u_prev: np.ndarray | None = None,
          end: int | None = None, threshold: float = 0.0, time_limit: float = _TIME_LIMIT,
-         nodes: tuple[int, int] = (_NODES_BEST, _NODES_SMOOTH), r_cap: float = 1.0
-         ) -> MilpResult | None:
+          nodes: tuple[int, int] = (_NODES_BEST, _NODES_SMOOTH), r_cap: float = 1.0,
+         keep_min: float = -math.inf) -> MilpResult | None:
     """The plan from ``x0 [n]`` under ``model`` with bounded controls in ``[lo, hi] [m]``
     shrunk by ``_SHRINK`` about their middle, states of the predicates kept in
     ``[box_lo, box_hi] [n]`` (inf where free); None when the formula is not encodable or no
@@ -411,7 +411,8 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
     bound on ``r`` that the first solve seeks at most (below 1 it seeks the margin alone,
     without the total variation's tie-break, and so stops once a plan reaches the cap: no
     gap left to close; the tie-break kept the solver proving the smoothest of the plans at
-    the bound until its node limit).
+    the bound until its node limit), ``keep_min`` a margin that the second solve keeps
+    where the first reached it (above ``_KEEP`` of the first's).
     The result's ``u [end - s, m]`` and ``x [end - s + 1, n]`` are the window's."""
     t0 = time.perf_counter()
     H, n, m = model.B.shape
@@ -486,6 +487,7 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
     best = res.x
     # 2. the smoothest plan with at least _KEEP of that margin
     keep = _KEEP * r_best if r_best > 0 else r_best - 0.05 * r_hi
+    keep = max(keep, min(keep_min, r_best))
     prog.lb[r] = keep
     left = max(1.0, time_limit - (time.perf_counter() - t0))
     res2 = prog.solve(tv, nodes[1], left)
@@ -507,11 +509,14 @@ def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: 
     Each window encodes steps ``s..s+window`` (about ``window / H`` of the binaries; later
     steps are left true), from the committed state at ``s``; its first ``window / 2``
     steps are committed (all of them in the last window), and the next window starts
-    there. A window's first solve seeks only margins of at least ``floor`` (the pruning
-    is what finds a plan within the node limits; patrol_200's first 40-step window: margin
-    0.37 in 300 nodes, against 0.07 in 3000 without it for 60 steps), and without it where
-    none has. Predicates at committed steps are constants, met when their margin reaches the
-    least margin of the windows so far (what those windows guaranteed). Every window's
+    there. A window's first solve seeks only margins of at least the windows' margin so
+    far, else of at least ``floor``, else any (the pruning is what finds a plan within the
+    node limits; patrol_200's first 40-step window: margin 0.37 in 300 nodes, against 0.07
+    in 3000 without it for 60 steps), and its second solve keeps the windows' margin where
+    the first reached it (without that, patrol_200's margin fell from 0.30 in the first
+    window to 0.06 in the last). Predicates at committed steps are constants, met when
+    their margin reaches the least margin of the windows so far (what those windows
+    guaranteed). Every window's
     solves are the same two (greatest margin up to :data:`_WINDOW_CAP` of its bound, then
     smoothest near it), with the node limits :data:`_WINDOW_NODES`; the wall-clock guard
     :data:`_TIME_LIMIT` is shared by all windows. Returns the whole plan (``u [H, m]``,
@@ -528,13 +533,15 @@ def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: 
     s = 0
     while s < H:
         end = min(H, s + window)
+        held = r_all - _COMMIT_TOL * (1 + abs(r_all)) if math.isfinite(r_all) else None
         kw = dict(prefix=np.array(xs[:-1]).reshape(len(xs) - 1, n) if s else None,
                   u_prev=us[-1] if us else None, end=end,
-                  threshold=(r_all - _COMMIT_TOL * (1 + abs(r_all))
-                             if math.isfinite(r_all) else 0.0),
-                  nodes=_WINDOW_NODES, r_cap=_WINDOW_CAP)
+                  threshold=0.0 if held is None else held,
+                  nodes=_WINDOW_NODES, r_cap=_WINDOW_CAP,
+                  keep_min=-math.inf if held is None else held)
         res = None
-        for r_min in ((floor, None) if floor is not None else (None,)):
+        floors = [f for f in (held, floor) if f is not None]
+        for r_min in [*sorted(set(floors), reverse=True), None]:
             left = _TIME_LIMIT - (time.perf_counter() - t0)
             if left <= 1.0:
                 return None
