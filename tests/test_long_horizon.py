@@ -158,3 +158,20 @@ def test_the_window_rule_and_its_option():
     for bad in (-1, 2.5, True):
         with pytest.raises(UsageError, match="plan_window"):
             make_options(spec, None, plan_window=bad)
+
+
+@pytest.mark.parametrize("family", ["reach_avoid", "patrol"])
+def test_horizon_scaling_families_are_one_task_at_every_horizon(family):
+    """benchmarks/horizon_scaling.py: every horizon's spec checks; the reach-avoid keeps
+    its 10 time units (dt = 10 / H), the patrol its 20-step windows over H steps."""
+    from benchmarks.horizon_scaling import spec_text
+    from stlsynth.spec import spec_from_text
+
+    for H in (50, 100, 200, 500, 1000):
+        spec = spec_from_text(spec_text(family, H), filename="h.stl")
+        assert spec.horizon == H and spec.needed_steps == H
+        dt = spec.fixed_params["dt"]
+        assert (H * dt == pytest.approx(10.0)) if family == "reach_avoid" else dt == 1.0
+    short = spec_from_text(spec_text("reach_avoid", 10), filename="h.stl")
+    suite = load_spec(ROOT / "benchmarks" / "suite" / "di_reach_avoid.stl")
+    assert short.init == suite.init and short.fixed_params["dt"] == 1.0
