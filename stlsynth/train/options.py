@@ -317,7 +317,7 @@ def check_options(o: TrainOptions) -> None:
                                    and not isinstance(o.plan_window, bool)
                                    and o.plan_window >= 0),
          f"{arg('plan_window')} must be a whole number >= 0 (0: one program over the whole "
-         f"horizon) or None (automatic), got {o.plan_window!r}.")
+         f"horizon), or left unset (automatic), got {o.plan_window!r}.")
     need(isinstance(o.plan_warmup, int) and not isinstance(o.plan_warmup, bool)
          and o.plan_warmup >= 0, f"{arg('plan_warmup')} must be a whole number >= 0 (0: "
          f"no warm-up), got {o.plan_warmup!r}.")
