@@ -395,7 +395,7 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
          *, prefix: np.ndarray | None = None, u_prev: np.ndarray | None = None,
          end: int | None = None, threshold: float = 0.0, time_limit: float = _TIME_LIMIT,
           nodes: tuple[int, int] = (_NODES_BEST, _NODES_SMOOTH), r_cap: float = 1.0,
-         keep_min: float = -math.inf) -> MilpResult | None:
+         keep_min: float = -math.inf, r_top: float = math.inf) -> MilpResult | None:
     """The plan from ``x0 [n]`` under ``model`` with bounded controls in ``[lo, hi] [m]``
     shrunk by ``_SHRINK`` about their middle, states of the predicates kept in
     ``[box_lo, box_hi] [n]`` (inf where free); None when the formula is not encodable or no
@@ -412,7 +412,8 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
     without the total variation's tie-break, and so stops once a plan reaches the cap: no
     gap left to close; the tie-break kept the solver proving the smoothest of the plans at
     the bound until its node limit), ``keep_min`` a margin that the second solve keeps
-    where the first reached it (above ``_KEEP`` of the first's).
+    where the first reached it (above ``_KEEP`` of the first's), ``r_top`` a further
+    bound on the margin sought under ``r_cap``.
     The result's ``u [end - s, m]`` and ``x [end - s + 1, n]`` are the window's."""
     t0 = time.perf_counter()
     H, n, m = model.B.shape
@@ -458,7 +459,7 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
     if r_min is not None and r_min > r_up:
         return None
     if r_cap < 1.0:
-        r_up *= r_cap
+        r_up = min(r_up * r_cap, r_top)
     r = prog.var(-r_hi if r_min is None else max(-r_hi, r_min), r_up)
     enc = _Encoder(prog, problem, X, r, box_lo, box_hi, r_hi, fixed=prefix,
                    threshold=threshold, end=end)
@@ -512,9 +513,10 @@ def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: 
     there. A window's first solve seeks only margins of at least the windows' margin so
     far, else of at least ``floor``, else any (the pruning is what finds a plan within the
     node limits; patrol_200's first 40-step window: margin 0.37 in 300 nodes, against 0.07
-    in 3000 without it for 60 steps), and its second solve keeps the windows' margin where
-    the first reached it (without that, patrol_200's margin fell from 0.30 in the first
-    window to 0.06 in the last). Predicates at committed steps are constants, met when
+    in 3000 without it for 60 steps), and its second solve keeps the windows' margin (at
+    most the formula's ceiling, which bounds the margin sought too) where the first reached it
+    (without that, patrol_200's margin fell from 0.30 in the first window to 0.06 in the
+    last). Predicates at committed steps are constants, met when
     their margin reaches the least margin of the windows so far (what those windows
     guaranteed). Every window's
     solves are the same two (greatest margin up to :data:`_WINDOW_CAP` of its bound, then
@@ -526,6 +528,10 @@ def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: 
     t0 = time.perf_counter()
     H, n, m = model.B.shape
     commit = max(1, window // 2)
+    # A window that leaves a deadline to later ones can reach margins the whole formula
+    # cannot (di_reach_avoid_fine: 1.84 against its ceiling 1, racing off to the state
+    # box's edge, where the next window could not stop): margins sought and kept capped.
+    limit = robustness_ceiling(problem)
     xs = [np.asarray(x0, dtype=float)]
     us: list[np.ndarray] = []
     r_all, r_best_all = math.inf, math.inf
@@ -533,12 +539,13 @@ def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: 
     s = 0
     while s < H:
         end = min(H, s + window)
-        held = r_all - _COMMIT_TOL * (1 + abs(r_all)) if math.isfinite(r_all) else None
+        held = (min(r_all, limit) - _COMMIT_TOL * (1 + abs(r_all)) if math.isfinite(r_all)
+                else None)
         kw = dict(prefix=np.array(xs[:-1]).reshape(len(xs) - 1, n) if s else None,
                   u_prev=us[-1] if us else None, end=end,
                   threshold=0.0 if held is None else held,
                   nodes=_WINDOW_NODES, r_cap=_WINDOW_CAP,
-                  keep_min=-math.inf if held is None else held)
+                  keep_min=-math.inf if held is None else held, r_top=limit)
         res = None
         floors = [f for f in (held, floor) if f is not None]
         for r_min in [*sorted(set(floors), reverse=True), None]:
