@@ -48,6 +48,9 @@ OPTION_HELP: dict[str, str] = {
                  "the best searched one, and such a plan leads) | fallback (asked only "
                  "when no searched plan reaches --rho) | first (its plan always leads) | "
                  "off.",
+    "plan_window": "warm-start plan: the mixed-integer planner's receding window in steps "
+                   "(default: 40 above 150 steps of horizon, else the whole horizon; 0: "
+                   "always the whole horizon).",
     "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
                      "--lr.",
     "plan_warmup": "warm-start plan: a planned candidate's step size rises linearly over "
@@ -131,7 +134,7 @@ GROUPS: dict[str, tuple[str, ...]] = {
                   "multiplier", "dual_lr", "multiplier_max", "robustness_first",
                   "first_perf_weight", "tail_set", "robustness_weight"),
     "Warm start": ("warm_start", "escalate", "plan_population", "plan_iters", "plan_milp",
-                   "plan_lr_scale", "plan_warmup", "plan_first_perf_weight"),
+                   "plan_window", "plan_lr_scale", "plan_warmup", "plan_first_perf_weight"),
     "Controller": ("hidden", "activation", "init_scale", "init_out_scale", "time_scale",
                    "normalize", "normalize_cap"),
     "CBF (smooth semantics)": ("weights", "per_operator_lambda", "beta_init", "k_init",

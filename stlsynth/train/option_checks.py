@@ -60,6 +60,11 @@ def check_options(o) -> None:
     _choice("tail_set", o.tail_set, TAIL_SETS)
     _choice("warm_start", o.warm_start, WARM_STARTS)
     _choice("plan_milp", o.plan_milp, PLAN_MILP)
+    need(o.plan_window is None or (isinstance(o.plan_window, int)
+                                   and not isinstance(o.plan_window, bool)
+                                   and o.plan_window >= 0),
+         f"{arg('plan_window')} must be a whole number >= 0 (0: one program over the whole "
+         f"horizon), or left unset (automatic), got {o.plan_window!r}.")
     need(isinstance(o.plan_warmup, int) and not isinstance(o.plan_warmup, bool)
          and o.plan_warmup >= 0, f"{arg('plan_warmup')} must be a whole number >= 0 (0: "
          f"no warm-up), got {o.plan_warmup!r}.")

@@ -90,6 +90,10 @@ class TrainOptions:
             same without the floor, but asks it only when no searched plan reaches rho (the
             default of files recorded before ``best``); ``first`` always puts it first;
             ``off`` never asks it.
+        plan_window: the planner's receding window in steps (:func:`~stlsynth.train.plan.
+            milp_window`): None gives 40 above 150 steps of horizon (one program over the
+            whole horizon below), 0 never a window, N a window of N steps where the horizon
+            exceeds N.
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
             every iteration, whatever the branch (they only tighten the lower bound J of the
             robustness; the paper updates them in the STL branch only).
@@ -180,6 +184,7 @@ class TrainOptions:
     plan_warmup: int = 50
     plan_first_perf_weight: float = 0.0
     plan_milp: str = "best"
+    plan_window: int | None = None
     cbf_every_step: bool = True
     val_every: int = 100
     early_stop: int = 5
