@@ -259,7 +259,7 @@ def test_resume_with_the_checkpoints_own_values_goes_on(checkpoint, tmp_path):
                                  "simulate {uni} --n 1 --plot {long}.png",
                                  "risk {long}.pt --n 1000", "eval {uni} {long}.csv",
                                  "train {long}.stl", "export {long}.pt --torchscript x.pt",
-                                 "train {uni} --iters 1 --no-compile --out {long}.pt",
+                                 "train {uni} --rho 0.3 --iters 1 --no-compile --out {long}.pt",
                                  "sweep {long}.stl --out sw"])
 def test_a_name_longer_than_the_file_system_allows_is_a_usage_error(tmp_path, cmd):
     args = cmd.format(long=tmp_path / ("a" * 300), uni=UNI).split()

@@ -91,7 +91,7 @@ def test_the_summary_reports_the_first_feasible_time_and_the_stop(tmp_path):
         "--validation-samples", "300", "--certify-samples", "500", "--json",
         "--out", str(tmp_path / "m.pt")])
     assert res.exit_code == 0, res.output
-    s = json.loads(res.output)
+    s = json.loads(res.stdout)
     assert set(s["first_feasible"]) == {"iteration", "time_s"}
     assert s["early_stop"]["constant_reward"] and "rule" in s["early_stop"]
     from stlsynth.modelfile import load_model

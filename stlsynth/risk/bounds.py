@@ -56,8 +56,10 @@ def _binom_cdf(k: int, n: int, p: float) -> float:
     (the terms fall geometrically; a few standard deviations of them)."""
     if k < 0:
         return 0.0
-    if k >= n:
+    if k >= n or p <= 0.0:
         return 1.0
+    if p >= 1.0:  # every draw succeeds (1 - beta rounds to 1 for beta below 1e-16)
+        return 0.0
     if n > FAST_LIMIT:
         from scipy.special import bdtr
 
