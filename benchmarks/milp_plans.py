@@ -29,6 +29,7 @@ from rich.table import Table
 
 from stlsynth.spec import load_spec
 from stlsynth.train import Problem, make_options, milp
+from stlsynth.train import fit as plan_fit
 from stlsynth.train import plan as P
 
 
@@ -67,7 +68,7 @@ def main() -> None:
             row += ["n/a", "-", "-", "-"]
         else:
             row += [f"{t_milp:.1f}", f"{res.r_best:.3f}", f"{best.rob:.3f}",
-                    f"{P.roughness(prob.dynamics, best.raw):.3f}"]
+                    f"{plan_fit.roughness(prob.dynamics, best.raw):.3f}"]
         if args.no_search:
             row += ["-"] * 6
         else:
@@ -76,7 +77,7 @@ def main() -> None:
                                  iters=prob.opts.plan_iters)
             t_search = time.perf_counter() - t
             row += [f"{t_search:.1f}", f"{plans[0].rob:.3f}" if plans else "-",
-                    f"{P.roughness(prob.dynamics, plans[0].raw):.3f}" if plans else "-"]
+                    f"{plan_fit.roughness(prob.dynamics, plans[0].raw):.3f}" if plans else "-"]
             results.clear()
             t = time.perf_counter()
             floored = P.milp_plan(prob, P.milp_margin_floor("best", plans))

@@ -6,7 +6,7 @@ Two measurements on ``benchmarks/suite/patrol.stl`` (no training), one torch thr
 
 1. **A good plan's fit against the input scale.** A hand-made plan (acceleration
    ``0.3 cos(2 pi (k + 1/2) / 16)`` in x, none in y: a 16-step oscillation between A and
-   B from rest) is cloned by :func:`~stlsynth.train.plan.imitate`, as a planned candidate
+   B from rest) is cloned by :func:`~stlsynth.train.fit.imitate`, as a planned candidate
    would be, with the controller's input scale of the positions set to the uncapped
    spread of the 100-step exploration (``normalize_cap 0``), to the default (that spread
    capped at twice the spec's geometry), to other values, and with no normalisation.
@@ -41,6 +41,7 @@ from stlsynth.rollout import rollout
 from stlsynth.sampling import sample_scenarios
 from stlsynth.spec import load_spec
 from stlsynth.train import Problem, make_options
+from stlsynth.train import fit as plan_fit
 from stlsynth.train import plan as P
 
 SPEC = Path(__file__).parent / "suite" / "patrol.stl"
@@ -95,8 +96,8 @@ def given_plans(workspace_scale: bool):
 
 def centre_robustness(prob: Problem, raw: torch.Tensor) -> float:
     """Exact robustness of the open-loop rollout of ``raw [H, m]`` from the centre."""
-    xc, pc = P._centre(prob, 1, prob.opts.seed + P._PLAN_SEED_OFFSET)
-    traj = rollout(prob.dynamics, P._OpenLoop(prob.dynamics.n_states, raw.unsqueeze(0)),
+    xc, pc = P.centre(prob, 1, prob.opts.seed + P.PLAN_SEED_OFFSET)
+    traj = rollout(prob.dynamics, P.OpenLoop(prob.dynamics.n_states, raw.unsqueeze(0)),
                    xc, pc, prob.spec.horizon)
     return float(prob.rob_fn(traj))
 
@@ -104,7 +105,7 @@ def centre_robustness(prob: Problem, raw: torch.Tensor) -> float:
 def fit(prob: Problem, plan: P.Plan) -> tuple[float, float]:
     """Satisfied fraction and mean exact robustness of ``plan``'s fit in closed loop."""
     theta, _ = prob.initial_flat(1)
-    flat = P.imitate(prob, theta, plan)
+    flat = plan_fit.imitate(prob, theta, plan)
     x0, p = sample_scenarios(prob.spec, prob.dynamics, 0, 256, seed=3, dtype=prob.dtype,
                              device=prob.device)
     with torch.no_grad():
@@ -144,7 +145,7 @@ def main() -> None:
                  "default": f"default ({capped[0]:.1f}, {capped[1]:.1f})"}.get(label, label)
         table.add_row(shown, f"{100 * sat:.1f}%", f"{mean:.3f}", f"{time.perf_counter() - t:.0f}")
     console.print(f"hand-made plan: robustness {plan.rob:.3f} from the centre, roughness "
-                  f"{P.roughness(base.dynamics, plan.raw):.3f}")
+                  f"{plan_fit.roughness(base.dynamics, plan.raw):.3f}")
     console.print(table)
 
     t = time.perf_counter()
@@ -161,7 +162,7 @@ def main() -> None:
         named.append((f"milp ({time.perf_counter() - t:.0f} s)", best))
     for name, pl in named:
         sat, mean = fit(base, pl)
-        table.add_row(name, f"{pl.rob:.3f}", f"{P.roughness(base.dynamics, pl.raw):.3f}",
+        table.add_row(name, f"{pl.rob:.3f}", f"{plan_fit.roughness(base.dynamics, pl.raw):.3f}",
                       f"{100 * sat:.1f}%", f"{mean:.3f}")
     console.print(table)
 

@@ -185,3 +185,13 @@ class Controller(nn.Module):
         independent leaves with ``requires_grad`` (for per-sample gradients)."""
         return {name: p.detach().unsqueeze(0).expand(n, *p.shape).clone().requires_grad_()
                 for name, p in self.named_parameters()}
+
+
+def scale_output(ctrl: Controller, factor: float) -> None:
+    """Multiply the controller's output layer (weights and bias) by ``factor`` in place, so
+    a fresh controller starts with raw outputs near 0, where every bound responds."""
+    if factor != 1.0:
+        with torch.no_grad():
+            last = ctrl.layers[-1]
+            last.weight.mul_(factor)
+            last.bias.mul_(factor)

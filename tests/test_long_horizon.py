@@ -120,14 +120,14 @@ def test_receding_windows_plan_a_patrol_that_meets_its_margin():
     from stlsynth.semantics.exact import exact_robustness
     from stlsynth.spec import nnf
     from stlsynth.train import milp
-    from stlsynth.train.plan import _control_box
+    from stlsynth.train.linear_model import control_box, linear_model
 
     spec = _patrol(40)
     dyn = make_dynamics("double_integrator")
     p = {"drag": torch.zeros(1), "dt": torch.ones(1)}
-    lo, hi = _control_box(dyn, torch.zeros(1, 2))
+    lo, hi = control_box(dyn, torch.zeros(1, 2))
     x0 = torch.tensor([0.5, 0.5, 0.0, 0.0])
-    model = milp.linear_model(dyn, x0, p, 40, lo, hi, torch.ones(4),
+    model = linear_model(dyn, x0, p, 40, lo, hi, torch.ones(4),
                               torch.Generator().manual_seed(0))
     box = np.array([-5.0, -4.5, -np.inf, -np.inf])
     res = milp.plan_receding(nnf.resolve(spec), model, x0.double().numpy(),

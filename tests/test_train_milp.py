@@ -15,7 +15,7 @@ from stlsynth.errors import UsageError
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.spec import nnf, spec_from_text
 from stlsynth.train import Problem, make_options, milp
-from stlsynth.train.plan import _control_box
+from stlsynth.train.linear_model import control_box, linear_model
 
 HEAD = """
 dynamics double_integrator
@@ -36,8 +36,8 @@ def solve(spec):
     dyn = make_dynamics("double_integrator")
     H = spec.horizon
     p = {"drag": torch.tensor([float(dict(spec.fixed_params).get("drag", 0.0))])}
-    lo, hi = _control_box(dyn, torch.zeros(1, 2))
-    model = milp.linear_model(dyn, torch.zeros(4), p, H, lo, hi, torch.ones(4),
+    lo, hi = control_box(dyn, torch.zeros(1, 2))
+    model = linear_model(dyn, torch.zeros(4), p, H, lo, hi, torch.ones(4),
                               torch.Generator().manual_seed(0))
     assert model is not None
     box_lo = np.array([-30.0, -30.0, -np.inf, -np.inf])
@@ -54,9 +54,9 @@ def solve(spec):
 
 def test_the_linear_model_is_the_dynamics_and_a_nonlinear_one_is_refused():
     dyn = make_dynamics("double_integrator")
-    lo, hi = _control_box(dyn, torch.zeros(1, 2))
+    lo, hi = control_box(dyn, torch.zeros(1, 2))
     p = {"drag": torch.tensor([0.02])}
-    model = milp.linear_model(dyn, torch.zeros(4), p, 3, lo, hi, torch.ones(4),
+    model = linear_model(dyn, torch.zeros(4), p, 3, lo, hi, torch.ones(4),
                               torch.Generator().manual_seed(0))
     x = torch.randn(5, 4, dtype=torch.float64)
     u = 0.4 * torch.rand(5, 2, dtype=torch.float64) - 0.2
@@ -64,8 +64,8 @@ def test_the_linear_model_is_the_dynamics_and_a_nonlinear_one_is_refused():
     got = x @ torch.as_tensor(model.A[1]).T + u @ torch.as_tensor(model.B[1]).T
     torch.testing.assert_close(got + torch.as_tensor(model.c[1]), want)
     uni = make_dynamics("unicycle")
-    lo, hi = _control_box(uni, torch.zeros(1, 2))
-    assert milp.linear_model(uni, torch.zeros(3), {"delta": torch.zeros(1)}, 3, lo, hi,
+    lo, hi = control_box(uni, torch.zeros(1, 2))
+    assert linear_model(uni, torch.zeros(3), {"delta": torch.zeros(1)}, 3, lo, hi,
                              torch.ones(3), torch.Generator().manual_seed(0)) is None
 
 
@@ -74,9 +74,9 @@ def test_nearly_affine_dynamics_get_their_tangent_model():
     tangent model predicts it to 1e-3 over the box (the unicycle's and the pendulum's
     errors are far larger: none for them, above)."""
     quad = make_dynamics("quadrotor")
-    lo, hi = _control_box(quad, torch.zeros(1, 3))
+    lo, hi = control_box(quad, torch.zeros(1, 3))
     p = {"delta": torch.zeros(1)}
-    model = milp.linear_model(quad, torch.zeros(6), p, 4, lo, hi, 0.05 * torch.ones(6),
+    model = linear_model(quad, torch.zeros(6), p, 4, lo, hi, 0.05 * torch.ones(6),
                               torch.Generator().manual_seed(0))
     assert model is not None
     x = 0.05 * torch.randn(16, 6, dtype=torch.float64)
@@ -86,8 +86,8 @@ def test_nearly_affine_dynamics_get_their_tangent_model():
     assert float((got + torch.as_tensor(model.c[2]) - want).abs().max()) < 5e-4
     assert model.B[2][3, 0] == pytest.approx(0.05 * 9.81, rel=1e-3)   # vx+ = vx + T g u1
     pend = make_dynamics("pendulum")
-    lo, hi = _control_box(pend, torch.zeros(1, 1))
-    assert milp.linear_model(pend, torch.tensor([3.0, 0.0]), {"mass": torch.ones(1)}, 3,
+    lo, hi = control_box(pend, torch.zeros(1, 1))
+    assert linear_model(pend, torch.tensor([3.0, 0.0]), {"mass": torch.ones(1)}, 3,
                              lo, hi, torch.ones(2), torch.Generator().manual_seed(0)) is None
 
 
@@ -144,8 +144,8 @@ def test_the_greatest_margin_is_the_closed_form_one():
 def test_a_nonlinear_predicate_is_not_planned():
     spec = di_spec("spec F[0,10] x^2 + y^2 >= 4")
     dyn = make_dynamics("double_integrator")
-    lo, hi = _control_box(dyn, torch.zeros(1, 2))
-    model = milp.linear_model(dyn, torch.zeros(4), {"drag": torch.zeros(1)}, 10, lo, hi,
+    lo, hi = control_box(dyn, torch.zeros(1, 2))
+    model = linear_model(dyn, torch.zeros(4), {"drag": torch.zeros(1)}, 10, lo, hi,
                               torch.ones(4), torch.Generator().manual_seed(0))
     assert milp.plan(nnf.resolve(spec), model, np.zeros(4), lo.numpy(), hi.numpy(),
                      np.full(4, -9.0), np.full(4, 9.0)) is None
@@ -250,7 +250,7 @@ def test_a_bad_cap_is_named(bad):
 
 
 def test_roughness_is_in_half_ranges_of_the_bound():
-    from stlsynth.train.plan import roughness
+    from stlsynth.train.fit import roughness
 
     dyn = make_dynamics("double_integrator")
     assert roughness(dyn, torch.full((10, 2), 0.3)) == 0.0

@@ -12,7 +12,8 @@ from stlsynth.rollout import rollout
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.spec import spec_from_text
 from stlsynth.train import Problem, make_options
-from stlsynth.train.plan import _centre, _OpenLoop, find_plans, imitate
+from stlsynth.train.fit import imitate
+from stlsynth.train.plan import OpenLoop, centre, find_plans
 
 # Two goal boxes to the left and right of the start: either one satisfies, straight up
 # satisfies neither (a controller that averages the two pulls fails).
@@ -44,11 +45,11 @@ def test_plans_are_sorted_distinct_and_their_robustness_is_recomputed(prob):
     assert robs[0] > 0  # an easy problem: the search finds a satisfying plan
     # The stated robustness is the exact robustness of the plan's rollout from the centre,
     # recomputed here with a fresh monitor.
-    x0, p = _centre(prob, 1, prob.opts.seed + 4_513)
+    x0, p = centre(prob, 1, prob.opts.seed + 4_513)
     rob_fn = exact_robustness(prob.spec)
     for pl in plans:
         with torch.no_grad():
-            traj = rollout(prob.dynamics, _OpenLoop(4, pl.raw.unsqueeze(0)), x0, p, 10)
+            traj = rollout(prob.dynamics, OpenLoop(4, pl.raw.unsqueeze(0)), x0, p, 10)
         assert float(rob_fn(traj)) == pytest.approx(pl.rob, abs=1e-5)
     if len(plans) == 2:
         assert not torch.equal(plans[0].raw, plans[1].raw)
@@ -64,11 +65,11 @@ def test_a_fitted_controller_follows_its_plan(prob):
     plan = prob.plans()[0]
     theta0 = prob._random_flat(1)[0]
     theta = imitate(prob, theta0, plan, steps=400)
-    x0, p = _centre(prob, 1, 0)
+    x0, p = centre(prob, 1, 0)
     ctrl_views = prob.theta_layout.views(prob.plain(theta))
     with torch.no_grad():
         traj = rollout(prob.dynamics, prob.controller, x0, p, 10, controller_params=ctrl_views)
-        ref = rollout(prob.dynamics, _OpenLoop(4, plan.raw.unsqueeze(0)), x0, p, 10)
+        ref = rollout(prob.dynamics, OpenLoop(4, plan.raw.unsqueeze(0)), x0, p, 10)
         before = rollout(prob.dynamics, prob.controller, x0, p, 10,
                          controller_params=prob.theta_layout.views(prob.plain(theta0)))
     err = (traj - ref).abs().max().item()
@@ -103,7 +104,7 @@ def test_bad_plan_options_are_named(bad, text):
 
 
 def test_tighten_raises_the_bound_and_keeps_it_below_the_robustness(prob):
-    from stlsynth.train.plan import tighten
+    from stlsynth.train.fit import tighten
 
     theta, phi = prob._random_flat(1)
     theta = imitate(prob, theta, prob.plans()[0], steps=100, track_steps=0)
@@ -200,7 +201,7 @@ spec G[0,30] abs(theta) < 0.3
 
 def test_the_tracking_expert_holds_an_unstable_plan_and_the_fit_learns_its_feedback():
     from stlsynth.sampling import sample_scenarios
-    from stlsynth.train.plan import _lqr_gains, _Tracking
+    from stlsynth.train.fit import _lqr_gains, _Tracking
 
     spec = spec_from_text(UPRIGHT, filename="upright.stl")
     prob = Problem(spec, make_options(spec, None, rho=0.02, seed=1, **FAST))
@@ -208,9 +209,9 @@ def test_the_tracking_expert_holds_an_unstable_plan_and_the_fit_learns_its_feedb
     raw = torch.zeros((H, 1), dtype=prob.dtype)
     xc, pc = torch.zeros((1, 2), dtype=prob.dtype), {"mass": torch.ones(1, dtype=prob.dtype)}
     with torch.no_grad():
-        ref = rollout(dyn, _OpenLoop(2, raw.unsqueeze(0)), xc, pc, H)[0]  # [H+1, 2]
+        ref = rollout(dyn, OpenLoop(2, raw.unsqueeze(0)), xc, pc, H)[0]  # [H+1, 2]
         x0, p = sample_scenarios(spec, dyn, 0, 256, seed=5, dtype=prob.dtype)
-        replay = rollout(dyn, _OpenLoop(2, raw.unsqueeze(0).expand(256, -1, -1)), x0, p, H)
+        replay = rollout(dyn, OpenLoop(2, raw.unsqueeze(0).expand(256, -1, -1)), x0, p, H)
         scale = torch.tensor([0.1, 0.1], dtype=prob.dtype)
         K = _lqr_gains(dyn, raw, ref, pc, scale)
         tracked = _Tracking(dyn, raw, ref, K).rollout(dyn, x0, p, H)

@@ -71,3 +71,10 @@ def test_train_help_shows_the_groups_as_panels_with_their_defaults():
     first = text[at[0]:at[1]].splitlines()
     assert len(first) < 40
     assert "--early-stop" in text and "[default: (5)]" in text and "--no-strict" not in text
+
+
+def test_the_train_files_stay_small():
+    """Issue 32's sizes: no file of stlsynth/train/ over 350 lines, the loop under 250."""
+    sizes = {p.name: len(p.read_text().splitlines()) for p in TRAIN.glob("*.py")}
+    assert {n: k for n, k in sizes.items() if k > 350} == {}
+    assert sizes["loop.py"] < 250

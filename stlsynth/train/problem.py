@@ -11,7 +11,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from stlsynth.controller import Controller
+from stlsynth.controller import Controller, scale_output
 from stlsynth.dynamics.registry import make as make_dynamics
 from stlsynth.errors import UsageError
 from stlsynth.rollout import resolve_device, rollout
@@ -41,16 +41,6 @@ class Scales(NamedTuple):
     perf: float
     J: float
     J_value: float
-
-
-def _scale_output(ctrl: Controller, factor: float) -> None:
-    """Multiply the controller's output layer (weights and bias) by ``factor`` in place, so
-    a fresh controller starts with raw outputs near 0, where every bound responds."""
-    if factor != 1.0:
-        with torch.no_grad():
-            last = ctrl.layers[-1]
-            last.weight.mul_(factor)
-            last.bias.mul_(factor)
 
 
 class _Explorer:
@@ -99,7 +89,7 @@ class Problem:
                                          else 1.0 / max(spec.horizon, 1)),
                                      generator=gen, init_scale=opts.init_scale,
                                      dtype=self.dtype).to(self.device)
-        _scale_output(self.controller, opts.init_out_scale)
+        scale_output(self.controller, opts.init_out_scale)
         self.cbf_config = {"weights": opts.weights or spec.weights,
                            "per_operator_lambda": opts.per_operator_lambda}
         self.cbf = SmoothCBF(spec, lam_init=opts.lam_init, beta_init=opts.beta_init,
@@ -158,7 +148,7 @@ class Problem:
         theta, phi = self._random_flat(start)
         phi = self._escalated(phi)
         if plan and self.has_plan(start):
-            from stlsynth.train.plan import imitate, tighten
+            from stlsynth.train.fit import imitate, tighten
 
             theta = imitate(self, theta, self.plans()[start - 1])
             phi = tighten(self, theta, phi)
@@ -219,7 +209,7 @@ class Problem:
         gen = torch.Generator().manual_seed(o.seed + 1_000_003 * start)
         ctrl = Controller.from_config(self.controller.config(), dtype=self.dtype)
         ctrl.reset_parameters(gen, o.init_scale)
-        _scale_output(ctrl, o.init_out_scale)
+        scale_output(ctrl, o.init_out_scale)
         cbf = SmoothCBF(self.spec, lam_init=o.lam_init, beta_init=o.beta_init,
                         **_k_init(o), generator=gen,
                         **self.cbf_config)
