@@ -432,3 +432,20 @@ def test_the_suite_variants_are_their_problems_with_substeps_10():
         assert variant.substeps == 10 and plain.substeps == 1 and rho == plain_rho
         assert variant.formula == plain.formula and variant.horizon == plain.horizon
         assert variant.init == plain.init and variant.reward == plain.reward
+
+
+
+@pytest.mark.parametrize("text, plain", [("x > 0 U[2,3] true", "G[0,3] x > 0"),
+                                         ("!(x > 0 U[2,3] true)", "!G[0,3] x > 0")])
+def test_a_folded_until_prefix_covers_the_path_up_to_its_step(text, plain):
+    """``l U[a,b] true`` folds to ``G[0,a-1] l`` (its negation to a release's prefix, an
+    ``F``); with ``substeps 2`` the left side is still judged up to the state just before
+    step a (refined index 2a - 1 = 3), as the until scaled by K is (a Hypothesis
+    counterexample: only refined indices 0..2 were judged)."""
+    fine = torch.ones((1, 7, 2), dtype=torch.float64)
+    fine[0, 3, 0] = -1.0  # between steps 1 and 2
+    got = exact_robustness(spec_from_text(SPEC_HEADER.format(horizon=3)
+                                          + f"substeps 2\nspec {text}\n"))(fine)
+    want = exact_robustness(spec_from_text(SPEC_HEADER.format(horizon=6)
+                                           + f"spec {plain}\n"))(fine)
+    assert torch.equal(got, want) and abs(float(got[0])) == 1.0

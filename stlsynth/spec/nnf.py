@@ -72,22 +72,28 @@ class Or:
 
 @dataclass(frozen=True, slots=True)
 class Always:
-    """``G[a,b] arg``: arg at every step of ``t+a .. t+b``."""
+    """``G[a,b] arg``: arg at every step of ``t+a .. t+b``. ``before_next``: the node is an
+    until's prefix (``l U[a,b] true`` folded to ``G[0,a-1] l``), which covers the path up
+    to just before step ``b + 1``: with ``substeps K`` it scales to ``(b+1) K - 1``, not
+    ``b K`` (:func:`scale_intervals`). It does not take part in equality."""
 
     a: int
     b: int
     arg: Node
     label: str = field(**_LABEL)
+    before_next: bool = field(default=False, compare=False)
 
 
 @dataclass(frozen=True, slots=True)
 class Eventually:
-    """``F[a,b] arg``: arg at some step of ``t+a .. t+b``."""
+    """``F[a,b] arg``: arg at some step of ``t+a .. t+b``; ``before_next`` as for
+    :class:`Always` (a release's prefix, ``l R[a,b] false`` folded to ``F[0,a-1] l``)."""
 
     a: int
     b: int
     arg: Node
     label: str = field(**_LABEL)
+    before_next: bool = field(default=False, compare=False)
 
 
 @dataclass(frozen=True, slots=True)
@@ -311,10 +317,15 @@ def make_until(a: int, b: int, left: Node, right: Node, label: str = "") -> Node
     if right == FALSE or left == FALSE:
         return FALSE
     if right == TRUE:  # max over k of G[0,k-1] left is reached at k = a
-        return TRUE if a == 0 else make_always(0, a - 1, left, label)
+        return TRUE if a == 0 else _prefix(make_always(0, a - 1, left, label))
     if left == TRUE:
         return make_eventually(a, b, right, label)
     return Until(a, b, left, right, label)
+
+
+def _prefix(node: Node) -> Node:
+    """An until's (or release's) folded prefix, marked ``before_next`` (a constant stays)."""
+    return replace(node, before_next=True) if isinstance(node, Always | Eventually) else node
 
 
 def make_release(a: int, b: int, left: Node, right: Node, label: str = "") -> Node:
@@ -324,7 +335,7 @@ def make_release(a: int, b: int, left: Node, right: Node, label: str = "") -> No
     if right == TRUE or left == TRUE:
         return TRUE
     if right == FALSE:  # min over k of F[0,k-1] left is reached at k = a
-        return FALSE if a == 0 else make_eventually(0, a - 1, left, label)
+        return FALSE if a == 0 else _prefix(make_eventually(0, a - 1, left, label))
     if left == FALSE:
         return make_always(a, b, right, label)
     return Release(a, b, left, right, label)
@@ -339,7 +350,8 @@ def scale_intervals(node: Node, K: int) -> Node:
     if isinstance(node, And | Or):
         return replace(node, args=tuple(scale_intervals(c, K) for c in node.args))
     if isinstance(node, Always | Eventually):
-        return replace(node, a=node.a * K, b=node.b * K, arg=scale_intervals(node.arg, K))
+        b = (node.b + 1) * K - 1 if node.before_next else node.b * K
+        return replace(node, a=node.a * K, b=b, arg=scale_intervals(node.arg, K))
     if isinstance(node, Until | Release):
         return replace(node, a=node.a * K, b=node.b * K, left=scale_intervals(node.left, K),
                        right=scale_intervals(node.right, K))
