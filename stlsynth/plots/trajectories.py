@@ -486,9 +486,9 @@ def path_of(result) -> tuple[int, str]:
 
     K = result.spec.substeps
     if K == 1 or result.paths is None:
-        return 1, "straight lines between steps (the eye's, not judged)"
+        return 1, "straight lines between steps\n(the eye's, not judged)"
     how = "plugin substates" if has_substates(result.dynamics) else "straight lines"
-    return K, f"judged path between steps ({how}, substeps {K})"
+    return K, f"judged path between steps\n({how}, substeps {K})"
 
 
 def _add_lines(ax, scene: _Scene, segs: list[np.ndarray], three_d: bool = False,
