@@ -14,8 +14,8 @@
    ``torch.compile`` under ``--compile-baseline``, compile time reported apart).
 
 Ratios are per iteration and per scenario-gradient (one scenario's gradient costs the
-baseline 1/60 of its step, the default 1/1000 of its own). Run it under ``/work/bin/heavy``
-(one thread); numbers are of this machine and this run only.
+baseline 1/60 of its step, the default 1/1000 of its own). Run it on a core of its own
+(e.g. ``taskset -c 1``; one thread); numbers are of this machine and this run only.
 """
 
 from __future__ import annotations

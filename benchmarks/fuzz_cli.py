@@ -22,8 +22,8 @@ after ``--case-timeout`` seconds) and checks the promises of docs/security.md:
     python benchmarks/fuzz_cli.py --seconds 180 --seed 1 --out /tmp/fuzz
 
 Prints a table of cases by command and outcome, writes every failing case (command line and
-input files) under ``--out``, and exits 1 if any case failed. Run it through
-``/work/bin/heavy`` on shared machines. ``--train`` adds a few tiny training runs.
+input files) under ``--out``, and exits 1 if any case failed. On a shared machine give it
+a core of its own (e.g. ``taskset -c 1``). ``--train`` adds a few tiny training runs.
 """
 
 from __future__ import annotations

@@ -19,7 +19,8 @@ the total budget (constant learning rate), so the 1x point of a 10x run is a 1x 
 ``report`` evaluates the shipped models (models/*.pt) on the same scenarios through the same
 vector env (their raw outputs unclipped, as in ``stlsynth simulate``), reads every run file,
 prints the tables of docs/rl-baseline.md and draws satisfied fraction against wall time.
-Run it through /work/bin/heavy (timings): ``heavy python benchmarks/rl_baseline.py run ...``.
+For timings give it a core of its own
+(e.g. ``taskset -c 1 python benchmarks/rl_baseline.py run ...``).
 """
 
 from __future__ import annotations

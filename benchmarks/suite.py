@@ -3,7 +3,7 @@ scenarios, write ``docs/suite.md`` (a table), ``docs/suite.json`` and one pictur
 (``docs/figures/suite/<problem>.png``).
 
     python benchmarks/suite.py [--problems a,b|long|heldout] [--seeds 0,1,2] [--iters N]
-        [--weights default,boltzmann] [--jobs 2] [--launcher /work/bin/heavy]
+        [--weights default,boltzmann] [--jobs 2] [--launcher 'taskset -c 1']
         [--runs DIR] [--option KEY=VALUE ...] [--report-only]
 
 Every (problem, weight form, seed) is one run; ``--jobs`` child processes share the runs
