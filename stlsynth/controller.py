@@ -4,6 +4,12 @@ An MLP over ``[state, time]`` (time = the raw step index ``k`` times ``time_scal
 authors feed ``k = 0..H-1`` unscaled) with ``m`` linear outputs: the raw actions that the
 dynamics plugin's fixed bounding layer maps to bounded controls.
 
+With ``feedforward L`` (long horizons) the raw actions also get a learned open-loop term per
+step, ``u_ff[min(k, L-1)]`` (a table ``feedforward [L, m]``, zeros at initialisation): a small
+network of ``[x, t]`` cannot store the hundreds of distinct actions a long plan holds, while
+the table holds them and leaves the network the feedback (a tracking law
+``u[k] + K (x - ref[k])`` is ``(u[k] - K ref[k]) + K x``: a table plus a state feedback).
+
 The forward pass has a functional form for per-sample gradients: ``params`` (names as in
 ``named_parameters()``) may be unbatched (``weight [out, in]``) or batched per sample
 (``weight [N, out, in]``, ``bias [N, out]``), so a trainer can expand the parameters along
@@ -74,13 +80,15 @@ class Controller(nn.Module):
         generator: seeds the initialisation (uniform ``+-1/sqrt(fan_in)``, PyTorch's
             default scale, or ``+-init_scale`` when given).
         init_scale: half-width of the uniform initialisation of every weight and bias.
+        feedforward: L > 0 adds the per-step table ``feedforward [L, m]`` (zeros), added to
+            the raw actions at step ``min(k, L - 1)``; 0 (default): none.
         dtype: parameter dtype.
     """
 
     def __init__(self, n_states: int, n_controls: int, hidden: Sequence[int] = (16,),
                  activation: str = "tanh", *, time_scale: float = 1.0,
                  generator: torch.Generator | None = None, init_scale: float | None = None,
-                 dtype: torch.dtype = torch.float32):
+                 feedforward: int = 0, dtype: torch.dtype = torch.float32):
         super().__init__()
         try:
             hidden = tuple(hidden)
@@ -88,7 +96,10 @@ class Controller(nn.Module):
             raise UsageError(f"Hidden layer sizes must be a sequence of positive integers such "
                              f"as (16, 16); got {hidden!r}.") from None
         _check_config(n_states, n_controls, hidden, activation)
-        hidden = tuple(int(h) for h in hidden)
+        if not _whole(feedforward) or feedforward < 0:
+            raise UsageError(f"feedforward must be a whole number >= 0 (the steps of the "
+                             f"per-step table; 0: none), got {feedforward!r}.")
+        hidden, self.feedforward = tuple(int(h) for h in hidden), int(feedforward)
         n_states, n_controls = int(n_states), int(n_controls)
         self.n_states, self.n_controls = n_states, n_controls
         if not math.isfinite(float(time_scale)):
@@ -97,6 +108,7 @@ class Controller(nn.Module):
         self.hidden, self.activation, self.time_scale = hidden, activation, float(time_scale)
         self._act = ACTIVATIONS[activation]
         shapes = self.param_shapes(self.config())
+        table = shapes.pop("feedforward_table", None)
         count = sum(math.prod(v) for v in shapes.values())
         too_big = UsageError(f"A controller with hidden sizes {list(hidden)} has {count:,} "
                              "weights, more than this machine can allocate. Choose smaller "
@@ -110,12 +122,17 @@ class Controller(nn.Module):
             if "alloc" not in str(exc) and not isinstance(exc, MemoryError):
                 raise
             raise too_big from None
+        if table is not None:
+            self.feedforward_table = nn.Parameter(torch.zeros(table, dtype=dtype))
         self.reset_parameters(generator, init_scale)
 
     def reset_parameters(self, generator: torch.Generator | None = None,
                          init_scale: float | None = None) -> None:
-        """Re-draw every weight and bias uniformly (seeded by ``generator``)."""
+        """Re-draw every weight and bias uniformly (seeded by ``generator``); the
+        feed-forward table, if any, back to zeros (it draws nothing)."""
         with torch.no_grad():
+            if self.feedforward:
+                self.feedforward_table.zero_()
             for layer in self.layers:
                 s = init_scale if init_scale is not None else layer.in_features ** -0.5
                 for p in (layer.weight, layer.bias):
@@ -123,20 +140,27 @@ class Controller(nn.Module):
                     p.copy_((2.0 * u - 1.0) * s)
 
     def config(self) -> dict:
-        """Plain-data constructor arguments (stored in model files)."""
-        return {"n_states": self.n_states, "n_controls": self.n_controls,
-                "hidden": list(self.hidden), "activation": self.activation,
-                "time_scale": self.time_scale}
+        """Plain-data constructor arguments (stored in model files; ``feedforward`` only
+        when there is a table, so a controller without one has the config it always had)."""
+        cfg = {"n_states": self.n_states, "n_controls": self.n_controls,
+               "hidden": list(self.hidden), "activation": self.activation,
+               "time_scale": self.time_scale}
+        if self.feedforward:
+            cfg["feedforward"] = self.feedforward
+        return cfg
 
     @staticmethod
     def param_shapes(config: Mapping) -> dict[str, tuple[int, ...]]:
         """The ``state_dict`` shapes a controller built from ``config`` has (no allocation):
-        ``layers.i.weight [out, in]`` and ``layers.i.bias [out]``, the time input included."""
+        ``layers.i.weight [out, in]`` and ``layers.i.bias [out]``, the time input included,
+        then ``feedforward_table [L, m]`` with a table."""
         sizes = (int(config["n_states"]) + 1, *(int(h) for h in config["hidden"]),
                  int(config["n_controls"]))
         shapes: dict[str, tuple[int, ...]] = {}
         for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
             shapes[f"layers.{i}.weight"], shapes[f"layers.{i}.bias"] = (b, a), (b,)
+        if int(config.get("feedforward", 0)):
+            shapes["feedforward_table"] = (int(config["feedforward"]), int(config["n_controls"]))
         return shapes
 
     @classmethod
@@ -144,7 +168,7 @@ class Controller(nn.Module):
         """A controller built from :meth:`config` output (weights freshly initialised)."""
         return cls(int(config["n_states"]), int(config["n_controls"]), tuple(config["hidden"]),
                    str(config["activation"]), time_scale=float(config.get("time_scale", 1.0)),
-                   dtype=dtype)
+                   feedforward=int(config.get("feedforward", 0)), dtype=dtype)
 
     def forward(self, x: Tensor, k: int | Tensor, params: Mapping[str, Tensor] | None = None
                 ) -> Tensor:
@@ -170,7 +194,24 @@ class Controller(nn.Module):
                 h = torch.addmm(b.unsqueeze(1) if b.dim() == 1 else b.t(), w, h.t()).t()
             if i < last:
                 h = self._act(h)
+        if self.feedforward:
+            table = self.feedforward_table if params is None else \
+                params.get("feedforward_table", self.feedforward_table)
+            h = h + self._table_rows(table, k, x)
         return h
+
+    def _table_rows(self, table: Tensor, k: int | Tensor, x: Tensor) -> Tensor:
+        """The feed-forward rows at steps ``min(k, L-1)``: ``table [L, m]`` or per sample
+        ``[N, L, m]`` -> ``[m]`` (scalar step, unbatched table) or ``[N, m]``."""
+        last = self.feedforward - 1
+        if isinstance(k, Tensor) and k.dim() > 0:
+            idx = k.reshape(-1).long().clamp(0, last)
+            if table.dim() == 3:
+                idx = idx.expand(table.shape[0]) if idx.numel() == 1 else idx
+                return table[torch.arange(table.shape[0], device=x.device), idx]
+            return table[idx]
+        row = min(max(int(k), 0), last)
+        return table[..., row, :]
 
     def _time_bias(self, w_t: Tensor, b: Tensor, k: int | Tensor, x: Tensor) -> Tensor:
         """``b + (k * time_scale) * w_t``: ``[out]`` for a scalar step and unbatched

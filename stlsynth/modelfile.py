@@ -363,13 +363,17 @@ def _check_controller_config(path: Path, cfg: Mapping) -> None:
             not (math.isfinite(scale) and scale > 0):
         faults.append(f"time_scale must be a finite number > 0, got {scale!r}: every action "
                       "depends on it")
+    if "feedforward" in cfg and not whole(cfg["feedforward"]):
+        faults.append(f"feedforward must be a whole number >= 1 (the table's steps), got "
+                      f"{cfg['feedforward']!r}")
     if faults:
         raise ModelFileError(f'Model file "{path}": its controller config is damaged '
                              f"({'; '.join(faults)}). Retrain.")
 
 
 #: The fields of ``Controller.config()``.
-_CONTROLLER_FIELDS = ("n_states", "n_controls", "hidden", "activation", "time_scale")
+_CONTROLLER_FIELDS = ("n_states", "n_controls", "hidden", "activation", "time_scale",
+                      "feedforward")
 
 
 def _check_old_record(path: Path, data: Mapping, spec: Spec) -> None:

@@ -87,6 +87,9 @@ OPTION_HELP: dict[str, str] = {
     "init_scale": "Initial weights U[-s, s].",
     "time_scale": "The controller's time input is k * this (default 1/horizon; the "
                   "authors: 1).",
+    "feedforward": "A learned open-loop action per step added to the network's (default: "
+                   "on above 150 steps of horizon, where a small network cannot hold a long "
+                   "plan's actions).",
     "weights": "Weighted-average form of the smooth semantics (default: the spec's).",
     "per_operator_lambda": "One smoothing lambda per conjunctive operator.",
     "beta_init": "Initial value of every beta of the smooth semantics.",
@@ -119,6 +122,7 @@ BOOL_FLAGS: dict[str, str] = {
     "cbf_every_step": "--cbf-every-step/--cbf-stl-branch-only",
     "per_operator_lambda": "--per-operator-lambda/--one-lambda",
     "normalize": "--normalize/--no-normalize",
+    "feedforward": "--feedforward/--no-feedforward",
     "robustness_first": "--robustness-first/--no-robustness-first",
     "compile": "--compile/--no-compile",
 }
@@ -136,7 +140,7 @@ GROUPS: dict[str, tuple[str, ...]] = {
     "Warm start": ("warm_start", "escalate", "plan_population", "plan_iters", "plan_milp",
                    "plan_window", "plan_lr_scale", "plan_warmup", "plan_first_perf_weight"),
     "Controller": ("hidden", "activation", "init_scale", "init_out_scale", "time_scale",
-                   "normalize", "normalize_cap"),
+                   "feedforward", "normalize", "normalize_cap"),
     "CBF (smooth semantics)": ("weights", "per_operator_lambda", "beta_init", "k_init",
                                "lam_init", "cbf_every_step"),
     "Runtime and final checks": ("device", "compile", "dtype", "threads",

@@ -47,10 +47,10 @@ _NODES_SMOOTH = 300
 #: A wall-clock guard in seconds over both solves (only a pathological problem reaches it;
 #: then the plan depends on the machine's speed).
 _TIME_LIMIT = 300.0
-#: Horizons above this plan over receding windows of :data:`WINDOW` steps
-#: (:func:`plan_receding`; ``plan_window`` None): patrol_200's whole program (1206 binaries)
-#: reaches the time guard with margin -1, the H = 100 patrol's (606) solves in about 40 s.
-LONG_HORIZON = 150
+#: Horizons above ``options.LONG_HORIZON`` plan over receding windows of :data:`WINDOW`
+#: steps (:func:`plan_receding`; ``plan_window`` None): patrol_200's whole program (1206
+#: binaries) reaches the time guard with margin -1, the H = 100 patrol's (606) solves in
+#: about 40 s.
 WINDOW = 40
 #: Node limits of a window's two solves (a 40-step window of patrol_200, 246 binaries:
 #: about 9 s and 8 s on this shared machine).

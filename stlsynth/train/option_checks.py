@@ -65,6 +65,9 @@ def check_options(o) -> None:
                                    and o.plan_window >= 0),
          f"{arg('plan_window')} must be a whole number >= 0 (0: one program over the whole "
          f"horizon), or left unset (automatic), got {o.plan_window!r}.")
+    need(o.feedforward is None or isinstance(o.feedforward, bool),
+         f"{arg('feedforward')} must be true, false or left unset (automatic: on above "
+         f"150 steps), got {o.feedforward!r}.")
     need(isinstance(o.plan_warmup, int) and not isinstance(o.plan_warmup, bool)
          and o.plan_warmup >= 0, f"{arg('plan_warmup')} must be a whole number >= 0 (0: "
          f"no warm-up), got {o.plan_warmup!r}.")

@@ -28,6 +28,11 @@ from stlsynth.train.option_checks import (  # noqa: F401  (re-exported)
     initial_multiplier,
 )
 
+#: Horizons above this many steps are long: the mixed-integer planner plans over receding
+#: windows there (:func:`~stlsynth.train.plan.milp_window`) and the controller gets a
+#: feed-forward table (:func:`feedforward_steps`).
+LONG_HORIZON = 150
+
 
 @dataclass(frozen=True)
 class TrainOptions:
@@ -128,6 +133,10 @@ class TrainOptions:
             then multiplied by ``init_out_scale``, so raw outputs start near 0; time input
             ``k * time_scale``, None: ``1 / horizon`` so it stays in [0, 1), the authors
             feed the raw step index, ``time_scale=1``).
+        feedforward: the controller's per-step feed-forward table (``Controller``'s
+            ``feedforward``, one row per step of the horizon): None (default) gives one
+            above :data:`LONG_HORIZON` steps, where a small network cannot hold a long
+            plan's actions; True / False always / never.
         weights: weighted-average form (None: the spec's), per_operator_lambda.
         beta_init, lam_init: initial CBF parameters (lam_init None: U[-1, 1]).
         k_init: initial sharpness of the value-dependent weight forms (``boltzmann``,
@@ -203,6 +212,7 @@ class TrainOptions:
     init_scale: float = 1.0
     init_out_scale: float = 0.1
     time_scale: float | None = None
+    feedforward: bool | None = None
     weights: str | None = None
     per_operator_lambda: bool = False
     beta_init: float = 1.0
@@ -299,3 +309,10 @@ def plain_options(o: TrainOptions) -> dict:
         if isinstance(v, tuple):
             d[k] = list(v)
     return d
+
+
+def feedforward_steps(opts: TrainOptions, horizon: int) -> int:
+    """The rows of the controller's feed-forward table under ``opts.feedforward`` at
+    ``horizon``: ``horizon`` when on (None: above :data:`LONG_HORIZON` steps), else 0."""
+    on = horizon > LONG_HORIZON if opts.feedforward is None else opts.feedforward
+    return int(horizon) if on else 0

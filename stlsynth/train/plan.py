@@ -29,6 +29,7 @@ from torch import Tensor
 from stlsynth.rollout import rollout
 from stlsynth.sampling import sample_scenarios
 from stlsynth.train.linear_model import control_box, invert_bound, linear_model
+from stlsynth.train.options import LONG_HORIZON
 
 #: Seed offset of the planner's draws (population, initial states of the cloning data).
 PLAN_SEED_OFFSET = 4_513
@@ -241,10 +242,10 @@ def milp_window(option: int | None, horizon: int) -> int | None:
     """The receding window of the mixed-integer planner (:func:`~stlsynth.train.milp.
     plan_receding`) under ``plan_window`` ``option`` at ``horizon``, or None for one
     program over the whole horizon: None (the default) gives ``milp.WINDOW`` above
-    ``milp.LONG_HORIZON`` steps, 0 never a window, N a window of N steps where the horizon
+    ``options.LONG_HORIZON`` steps, 0 never a window, N a window of N steps where the horizon
     exceeds N."""
     from stlsynth.train import milp
 
     if option is None:
-        return milp.WINDOW if horizon > milp.LONG_HORIZON else None
+        return milp.WINDOW if horizon > LONG_HORIZON else None
     return option if 0 < option < horizon else None

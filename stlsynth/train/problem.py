@@ -25,7 +25,7 @@ from stlsynth.spec.ceiling import check_reachable
 from stlsynth.spec.model import Spec
 from stlsynth.train.layout import FlatLayout
 from stlsynth.train.option_checks import check_training_memory
-from stlsynth.train.options import TrainOptions
+from stlsynth.train.options import TrainOptions, feedforward_steps
 
 #: Seed offset of the scenarios that set the tail method's scales.
 _SCALE_SEED_OFFSET = 3_571
@@ -88,6 +88,7 @@ class Problem:
                                          opts.time_scale if opts.time_scale is not None
                                          else 1.0 / max(spec.horizon, 1)),
                                      generator=gen, init_scale=opts.init_scale,
+                                     feedforward=feedforward_steps(opts, spec.horizon),
                                      dtype=self.dtype).to(self.device)
         scale_output(self.controller, opts.init_out_scale)
         self.cbf_config = {"weights": opts.weights or spec.weights,
