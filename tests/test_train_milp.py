@@ -256,3 +256,19 @@ def test_roughness_is_in_half_ranges_of_the_bound():
     assert roughness(dyn, torch.full((10, 2), 0.3)) == 0.0
     flip = torch.tensor([[30.0, -30.0], [-30.0, 30.0]]).repeat(5, 1)  # saturated, alternating
     assert roughness(dyn, flip) == pytest.approx(2.0, abs=1e-6)
+
+
+def test_highs_messages_on_descriptor_1_do_not_reach_stdout():
+    """HiGHS's C++ core writes some messages straight to file descriptor 1 (seen in
+    ``train --json`` at 200 steps: "HighsMipSolverData::..." before the JSON): while a
+    program is solved, descriptor 1 goes to stderr, and stdout is back afterwards."""
+    import subprocess
+    import sys
+
+    code = ("import os; from stlsynth.train.milp_encode import _quiet_stdout\n"
+            "with _quiet_stdout(): os.write(1, b'solver noise\\n')\n"
+            "print('after')\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True)
+    assert done.stdout == "after\n"
+    assert "solver noise" in done.stderr

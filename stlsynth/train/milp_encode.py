@@ -5,7 +5,10 @@ the encoder of a formula over state variables (:class:`Encoder`), for
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import sys
 
 import numpy as np
 
@@ -62,12 +65,32 @@ class Program:
 
         A = csr_array((self.vals, (self.rows, self.cols)),
                       shape=(len(self.row_lb), len(self.lb)))
-        return milp(objective, integrality=np.array(self.integer),
+        with _quiet_stdout():
+            return milp(objective, integrality=np.array(self.integer),
                     bounds=Bounds(np.array(self.lb), np.array(self.ub)),
                     constraints=LinearConstraint(A, np.array(self.row_lb),
                                                  np.array(self.row_ub)),
                     options={"node_limit": nodes, "time_limit": time_limit,
                              "disp": False})
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """File descriptor 1 sent to stderr while HiGHS runs: its C++ core prints some
+    internal messages (``HighsMipSolverData::...``) to the process's stdout whatever
+    ``disp`` says, which would corrupt ``--json`` output there."""
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):  # no real descriptor 1 (a test's captured stdout)
+        yield
+        return
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 #: A Boolean value of the encoding: a variable's index, or a constant.
