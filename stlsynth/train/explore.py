@@ -6,6 +6,13 @@ validation set nor satisfies the spec on a ``beta`` fraction of it (gradient asc
 found the satisfying behaviour), from controllers fitted to open-loop plans. Each is scored
 as it ends (:mod:`~stlsynth.train.select`).
 
+With ``multistart="until-feasible"`` (the default above ``LONG_HORIZON`` steps) the planned
+candidates come first (starts ``1 .. restarts-1``, then the random start 0), their plans
+are used from the outset, and the round ends at the first candidate that meets the
+requirement on the validation set (``SearchState.ended_at``): at long horizons every
+candidate costs time in proportion to the horizon, and the refinement continues the
+feasible one anyway.
+
 When no candidate of the first round met the requirement, :func:`escalation_eta` may ask
 for a second round (:func:`escalate`, then :func:`explore` again): the same candidates,
 plans found afresh, every eta started higher."""
@@ -14,6 +21,7 @@ from __future__ import annotations
 
 from stlsynth.train.ascent import Iterate, Run, ascend
 from stlsynth.train.certify import quick_validate
+from stlsynth.train.options import until_feasible
 from stlsynth.train.select import Candidate, SearchState, candidate_eta, keep, score
 
 #: The largest eta of the default initial draw (lam ~ U[-1, 1], eta = lam^2 + 1).
@@ -34,8 +42,10 @@ def explore(run: Run, search: SearchState, it: Iterate
     o, clock = run.prob.opts, run.clock
     K, R = o.restarts, o.restart_iters
     begin, end = (search.rounds - 1) * K * R, search.rounds * K * R
-    if K <= 1:
+    if K <= 1 or search.ended_at is not None:
         return search, it, False
+    if clock.iteration == 0 and _order(run.prob, 0) != 0:
+        it = round_start(run, search)
     while clock.iteration < clock.total and not run.observer.stopped:
         i = clock.iteration
         if i > end:
@@ -44,9 +54,30 @@ def explore(run: Run, search: SearchState, it: Iterate
             search = _end_candidate(run, search, it)
             if i == end:
                 return search, it, True
-            it = start_candidate(run, search, (i // R) % K)
+            if until_feasible(o, run.prob.spec.horizon) and search.kept.score[0] > 0:
+                search.ended_at = i
+                clock.set_budget(o, search.rounds, i)
+                return search, it, True
+            it = start_candidate(run, search, _order(run.prob, (i // R) % K))
         it = ascend(run, it, min((i // R + 1) * R, clock.total))
     return search, it, False
+
+
+def _order(prob, slot: int) -> int:
+    """The start trained in a round's slot ``slot``: the slot itself, or under
+    ``until-feasible`` the planned starts first (``1 .. restarts-1``, then 0)."""
+    if not until_feasible(prob.opts, prob.spec.horizon):
+        return slot
+    return (slot + 1) % prob.opts.restarts
+
+
+def round_start(run: Run, search: SearchState) -> Iterate:
+    """A round's first candidate: start 0 (plans decided when it ends), or under
+    ``until-feasible`` start 1, with the plans used from the outset (``warm_start="plan"``)."""
+    prob = run.prob
+    if _order(prob, 0) != 0 and search.use_plans is None:
+        search.use_plans = prob.opts.warm_start == "plan"
+    return start_candidate(run, search, _order(prob, 0))
 
 
 def _end_candidate(run: Run, search: SearchState, it: Iterate) -> SearchState:
@@ -55,7 +86,7 @@ def _end_candidate(run: Run, search: SearchState, it: Iterate) -> SearchState:
     prob, o, i = run.prob, run.prob.opts, run.clock.iteration
     v = quick_validate(prob, run.val, it.theta, it.phi)
     s = score(o.rho, v)
-    search = keep(search, Candidate(s, (i // o.restart_iters - 1) % o.restarts,
+    search = keep(search, Candidate(s, _order(prob, (i // o.restart_iters - 1) % o.restarts),
                                     search.rounds, it.planned, candidate_eta(prob, it.phi),
                                     it.clone()))
     if search.use_plans is None:
@@ -113,4 +144,4 @@ def escalate(run: Run, search: SearchState, eta: float) -> tuple[SearchState, It
     run.prob.escalate(eta)
     search.use_plans = None  # decided again when the round's first candidate ends
     run.clock.set_budget(run.prob.opts, search.rounds)
-    return search, start_candidate(run, search, 0)
+    return search, round_start(run, search)

@@ -62,6 +62,9 @@ OPTION_HELP: dict[str, str] = {
     "cbf_every_step": "paper: update lambda and the betas in every iteration, or only in "
                       "the STL branch (the paper).",
     "val_every": "Validate (keep-best) every N iterations.",
+    "multistart": "all (every candidate) | until-feasible (plans first; the round ends at the "
+                  "first candidate meeting the requirement). Default: until-feasible above "
+                  "150 steps of horizon.",
     "early_stop": "Stop once the requirement holds on validation and the best feasible "
                   "performance has not risen (by more than --early-stop-tol x |best|) for N "
                   "validations after the multi-start; a constant reward (or none): at the "
@@ -130,8 +133,8 @@ BOOL_FLAGS: dict[str, str] = {
 #: The option groups, in the order ``stlsynth train --help`` shows them (one panel each).
 GROUPS: dict[str, tuple[str, ...]] = {
     "Requirement": ("rho", "beta", "confidence", "method", "seed"),
-    "Budget": ("iters", "batch", "restarts", "restart_iters", "early_stop", "early_stop_tol",
-               "keep_best", "val_every", "val_samples"),
+    "Budget": ("iters", "batch", "restarts", "restart_iters", "multistart", "early_stop",
+               "early_stop_tol", "keep_best", "val_every", "val_samples"),
     "Optimiser": ("lr", "lr_stl", "betas", "betas_stl", "eps", "bias_correction",
                   "reset_every", "lr_schedule", "lr_final", "fresh_batch", "tau",
                   "grad_perf", "grad_stl", "decide", "decide_samples", "quantile",

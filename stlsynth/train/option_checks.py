@@ -15,6 +15,7 @@ DECIDE = ("sample", "quantile", "mean")
 SCHEDULES = ("constant", "cosine")
 TAIL_SETS = ("hinge", "cvar")
 WARM_STARTS = ("plan", "random")
+MULTISTARTS = ("all", "until-feasible")
 #: When the warm start's mixed-integer planner (:mod:`stlsynth.train.milp`) is asked.
 PLAN_MILP = ("best", "fallback", "first", "off")
 BRANCHES = ("perf", "stl", "slow")  # the paper's lines 12 (both improved), 14 (STL), 16 (slow)
@@ -59,6 +60,8 @@ def check_options(o) -> None:
     _choice("lr_schedule", o.lr_schedule, SCHEDULES)
     _choice("tail_set", o.tail_set, TAIL_SETS)
     _choice("warm_start", o.warm_start, WARM_STARTS)
+    if o.multistart is not None:
+        _choice("multistart", o.multistart, MULTISTARTS)
     _choice("plan_milp", o.plan_milp, PLAN_MILP)
     need(o.plan_window is None or (isinstance(o.plan_window, int)
                                    and not isinstance(o.plan_window, bool)

@@ -67,6 +67,12 @@ class TrainOptions:
             controller fitted to one of the best distinct open-loop plans that a population
             search finds, :mod:`stlsynth.train.plan`, random where it finds fewer; when it
             meets it, as ``random``) or ``random`` (differently seeded initialisations).
+        multistart: how a multi-start round runs: ``all`` (every candidate for
+            ``restart_iters``, random candidate 0 first) or ``until-feasible`` (the planned
+            candidates first, candidate 0 last, and the round ends at the first candidate
+            that meets the requirement on the validation set; every candidate costs time in
+            proportion to the horizon). None (default): ``until-feasible`` above
+            :data:`LONG_HORIZON` steps, else ``all``.
         escalate: when no multi-start candidate meets the requirement on the validation
             set and the kept one's eta is below :func:`~stlsynth.semantics.smooth.
             scale_eta` (A / ceiling: J's worst-case looseness at the formula's robustness
@@ -186,6 +192,7 @@ class TrainOptions:
     restarts: int = 4
     restart_iters: int = 200
     warm_start: str = "plan"
+    multistart: str | None = None
     escalate: bool = True
     plan_population: int | None = None
     plan_iters: int = 800
@@ -316,3 +323,10 @@ def feedforward_steps(opts: TrainOptions, horizon: int) -> int:
     ``horizon``: ``horizon`` when on (None: above :data:`LONG_HORIZON` steps), else 0."""
     on = horizon > LONG_HORIZON if opts.feedforward is None else opts.feedforward
     return int(horizon) if on else 0
+
+
+def until_feasible(opts: TrainOptions, horizon: int) -> bool:
+    """Whether the multi-start runs ``until-feasible`` (``opts.multistart``; None: above
+    :data:`LONG_HORIZON` steps)."""
+    mode = opts.multistart or ("until-feasible" if horizon > LONG_HORIZON else "all")
+    return mode == "until-feasible"

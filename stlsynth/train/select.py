@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 from torch import Tensor
 
 from stlsynth.train.ascent import Iterate
+from stlsynth.train.options import until_feasible
 
 if TYPE_CHECKING:
     from stlsynth.train.problem import Problem
@@ -47,13 +48,15 @@ class Candidate:
 class SearchState:
     """The multi-start's state (explore and select own it): the round (2 after an
     escalation), whether this round's candidates after the first begin from plans (None:
-    decided when its first candidate ends), the escalation (plain data) and the best
-    candidate so far."""
+    decided when its first candidate ends), the escalation (plain data), the best
+    candidate so far, and the iteration an ``until-feasible`` round ended at before its
+    last candidate (None: it did not)."""
 
     rounds: int = 1
     use_plans: bool | None = None
     escalation: dict | None = None
     kept: Candidate | None = None
+    ended_at: int | None = None
     scored: list = field(default_factory=list)  # this process's scores, in order (diagnostics)
 
     def to_dict(self) -> dict[str, Any]:
@@ -61,13 +64,17 @@ class SearchState:
                              "escalation": self.escalation}
         if self.kept is not None:
             d["cand"] = self.kept.to_dict()
+        if self.ended_at is not None:
+            d["ended_at"] = self.ended_at
         return d
 
     @classmethod
     def from_dict(cls, s: dict, dev) -> SearchState:
         c = s.get("cand")
+        ended = s.get("ended_at")
         return cls(int(s.get("rounds", 1)), s.get("use_plans"), s.get("escalation"),
-                   None if c is None else Candidate.from_dict(c, dev))
+                   None if c is None else Candidate.from_dict(c, dev),
+                   ended_at=None if ended is None else int(ended))
 
 
 def score(rho: float, v: dict) -> list[float]:
@@ -103,7 +110,9 @@ def multistart_record(prob: Problem, search: SearchState) -> dict:
             "continued": None if c is None else int(c.start),
             "continued_from_plan": bool(c is not None and c.planned),
             "rounds": search.rounds, "continued_round": None if c is None else c.round,
-            "escalation": search.escalation}
+            "escalation": search.escalation,
+            "until_feasible": until_feasible(o, prob.spec.horizon),
+            "ended_at": search.ended_at}
 
 
 def candidate_eta(prob: Problem, phi: Tensor) -> float:
