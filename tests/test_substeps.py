@@ -24,6 +24,7 @@ from stlsynth.dynamics.quadrotor import Quadrotor
 from stlsynth.dynamics.unicycle import Unicycle
 from stlsynth.errors import SpecError, SpecSyntaxError, UsageError
 from stlsynth.rollout import ChunkRunner, rollout
+from stlsynth.semantics import sliding
 from stlsynth.semantics.exact import exact_robustness
 from stlsynth.semantics.layout import cbf_layout
 from stlsynth.semantics.smooth import SmoothCBF
@@ -125,16 +126,43 @@ def test_exact_with_substeps_is_plain_robustness_of_the_refined_trace(f, K, extr
     got = exact_robustness(spec_k)(fine)
     want = exact_robustness(plain)(fine)
     assert torch.equal(got, want), (got, want)
-    assert [r[:2] for r in cbf_layout(spec_k)] == [r[:2] for r in cbf_layout(plain)]
+
+
+@SETTINGS
+@given(f=formulas(max_leaves=5, with_bool=True), K=st.integers(2, 4),
+       form=st.sampled_from(["squared", "boltzmann"]), per_op=st.booleans())
+def test_smooth_layout_with_substeps_weighs_steps_and_a_release_rows(f, K, form, per_op):
+    """With ``substeps K`` the smooth CBF's ``F`` / ``U`` weigh steps (the plain formula's
+    ``b-a+1`` weights), a release the refined rows (``bK+1``); the reported layout is the
+    module's."""
+    H = max(needed_steps(f, K), 1)
+    spec_k, plain = _spec(f, H, K), _spec(f, H)
+    got = [r[:2] for r in cbf_layout(spec_k, weights=form, per_operator_lambda=per_op)]
+    cbf = SmoothCBF(spec_k, weights=form, per_operator_lambda=per_op)
+    assert got == [(n, p.numel()) for n, p in cbf.named_parameters()]
+    want = [r[:2] for r in cbf_layout(plain, weights=form, per_operator_lambda=per_op)]
+    for (name, size), (pname, psize) in zip(got, want, strict=True):
+        assert name == pname
+        assert size == (psize - 1) * K + 1 if name.endswith("_R") else size == psize
 
 
 @SETTINGS
 @given(f=formulas(max_leaves=5, with_bool=True), K=st.integers(2, 4),
        form=st.sampled_from(["squared", "softmax", "boltzmann", "lse"]), data=st.data())
 def test_smooth_with_substeps_never_exceeds_exact(f, K, form, data):
-    H = max(needed_steps(f, K), 1)
+    """Smooth <= exact with ``substeps K`` (existential choices at step rows, universal
+    reductions by cells, a release on the rows) for every trajectory and every value of the
+    CBF parameters (drawn at random, one lambda or one per operator), also when the
+    trajectory is longer than the formula needs (operators evaluated at several rows)."""
+    H = max(needed_steps(f, K), 1) + data.draw(st.integers(0, 1))
     spec_k = _spec(f, H, K)
-    cbf = SmoothCBF(spec_k, weights=form, lam_init=data.draw(st.floats(-3, 3))).double()
+    cbf = SmoothCBF(spec_k, weights=form, lam_init=data.draw(st.floats(-3, 3)),
+                    per_operator_lambda=data.draw(st.booleans())).double()
+    gen = torch.Generator().manual_seed(data.draw(st.integers(0, 2**31 - 1)))
+    scale = data.draw(st.sampled_from([0.0, 1.0, 4.0]))
+    with torch.no_grad():
+        for p in cbf.parameters():
+            p.add_(torch.randn(p.shape, generator=gen, dtype=p.dtype) * scale)
     fine = _fine(data.draw, H * K + 1)
     smooth, exact = cbf(fine), exact_robustness(spec_k)(fine)
     assert not torch.isnan(smooth).any()
@@ -449,3 +477,56 @@ def test_a_folded_until_prefix_covers_the_path_up_to_its_step(text, plain):
     want = exact_robustness(spec_from_text(SPEC_HEADER.format(horizon=6)
                                            + f"spec {plain}\n"))(fine)
     assert torch.equal(got, want) and abs(float(got[0])) == 1.0
+
+
+NESTED = ["G[0,3] F[1,2] x >= 0", "F[0,3] G[0,2] (x >= 0 | y >= 0.5)",
+          "G[0,2] (x >= 0 U[1,2] y >= 0)", "F[0,2] (x >= 0 U[0,2] F[0,1] y >= 0)",
+          "!(x >= 0 U[1,3] y >= 0)", "G[0,2] !(x >= 0 U[0,2] y >= 0)",
+          "(G[0,1] x >= 0) U[0,2] (y >= 0 & F[0,1] x <= 1)",
+          "G[1,3] (x >= 0 & F[0,1] in(A))", "F[0,2] !(x >= 0 U[1,2] !in(B))"]
+
+
+@pytest.mark.parametrize("text", NESTED)
+@pytest.mark.parametrize("form", ["squared", "softmax", "boltzmann", "lse"])
+def test_nested_operators_stay_below_exact_with_substeps(text, form):
+    """Operators nested under temporal ones are evaluated at every refined row (off the
+    steps): their smooth values stay below the exact ones for random parameters."""
+    K = 3
+    spec = spec_from_text(SPEC_HEADER.format(horizon=8) + f"substeps {K}\nspec {text}\n")
+    gen = torch.Generator().manual_seed(7)
+    for trial in range(4):
+        cbf = SmoothCBF(spec, weights=form, per_operator_lambda=bool(trial % 2),
+                        generator=gen).double()
+        with torch.no_grad():
+            for p in cbf.parameters():
+                p.add_(torch.randn(p.shape, generator=gen, dtype=p.dtype) * trial)
+        fine = torch.randn(64, 8 * K + 1, 2, generator=gen, dtype=torch.float64)
+        smooth, exact = cbf(fine), exact_robustness(spec)(fine)
+        assert not torch.isnan(smooth).any()
+        assert (smooth <= exact + 1e-9).all(), (smooth - exact).max()
+
+
+@pytest.mark.parametrize("form", ["boltzmann", "lse"])
+def test_a_long_f_under_an_f_takes_the_blocked_windows_on_the_steps(form):
+    """``F[0,12]`` under ``F[0,40]`` runs on the step rows, 41 windows of 13 steps: the
+    blocked sliding sums (:mod:`stlsynth.semantics.sliding`), the same values as the
+    direct windows up to rounding, below exact."""
+    K = 2
+    text = SPEC_HEADER.format(horizon=52) + f"substeps {K}\nspec F[0,40] F[0,12] in(A)\n"
+    spec = spec_from_text(text)
+    cbf = SmoothCBF(spec, weights=form).double()
+    gen = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for p in cbf.parameters():
+            p.add_(torch.randn(p.shape, generator=gen, dtype=p.dtype))
+    fine = torch.randn(32, 52 * K + 1, 2, generator=gen, dtype=torch.float64)
+    got = cbf(fine)
+    sliding.MIN_WIDTH, saved = 10**9, sliding.MIN_WIDTH
+    try:
+        direct = SmoothCBF(spec, weights=form).double()
+        direct.load_state_dict(cbf.state_dict())
+        want = direct(fine)
+    finally:
+        sliding.MIN_WIDTH = saved
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+    assert (got <= exact_robustness(spec)(fine) + 1e-9).all()

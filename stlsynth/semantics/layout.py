@@ -168,16 +168,17 @@ def cbf_layout(spec_or_formula, *, states=None, consts=None, regions=None,
     Accepts what :func:`~stlsynth.semantics.nnf.resolve` accepts (a checked Spec, or an AST
     formula with ``regions``); ``weights`` None: the spec's (the default form for a bare
     formula); ``with_names``: descriptions name a spec's named formulas instead of writing
-    them out; a spec's ``substeps K`` scales the intervals, as the lowering does. Torch is
-    not imported.
+    them out; with a spec's ``substeps K`` the layout of
+    :func:`~stlsynth.semantics.substeps.smooth_node` (``F`` / ``U`` weights per step, a
+    release's per refined row), as the lowering has it. Torch is not imported.
     """
-    from stlsynth.semantics.substeps import judged
+    from stlsynth.semantics.substeps import smooth_node, substeps_of
 
     if weights is None:
         weights = getattr(spec_or_formula, "weights", DEFAULT_WEIGHTS)
     if not isinstance(spec_or_formula, nnf.NODE_TYPES) and states is None:
         states = ()  # names are not resolved here, only the formula's structure matters
-    problem = judged(nnf.resolve(spec_or_formula, states, consts, regions,
-                                 with_names=with_names), spec_or_formula)
+    problem = nnf.resolve(spec_or_formula, states, consts, regions, with_names=with_names)
+    node = smooth_node(problem.node, substeps_of(spec_or_formula))
     return [(s.name, s.size, s.description)
-            for s in param_layout(problem.node, per_operator_lambda, weights)]
+            for s in param_layout(node, per_operator_lambda, weights)]

@@ -49,7 +49,7 @@ from stlsynth.semantics import nnf, sliding
 from stlsynth.semantics.expr import Columns, Window, lower_columns
 from stlsynth.semantics.inputs import check_traj
 from stlsynth.semantics.layout import ParamSlot, param_layout
-from stlsynth.semantics.substeps import judged, substeps_of, too_short
+from stlsynth.semantics.substeps import judged, smooth_node, substeps_of, too_short
 from stlsynth.spec import ast
 from stlsynth.spec.model import (
     DEFAULT_WEIGHTS,
@@ -96,8 +96,9 @@ class SmoothCBF(nn.Module):
                  generator: torch.Generator | None = None, per_operator_lambda: bool = False,
                  k_init: float = DEFAULT_K_INIT):
         super().__init__()
-        problem = judged(nnf.resolve(spec, states, consts, regions), spec)
-        self.substeps = substeps_of(spec)
+        base = nnf.resolve(spec, states, consts, regions)
+        problem = judged(base, spec)
+        self.substeps = K = substeps_of(spec)
         if weights is None:
             weights = spec.weights if isinstance(spec, Spec) else DEFAULT_WEIGHTS
         if (fault := weight_form_error(weights)) is not None:
@@ -112,7 +113,8 @@ class SmoothCBF(nn.Module):
         self.horizon = nnf.horizon(problem.node)
         self.per_operator_lambda = per_operator_lambda
         self.slots: tuple[ParamSlot, ...] = tuple(
-            param_layout(problem.node, per_operator_lambda, weights))
+            param_layout(smooth_node(base.node, K) if K > 1 else problem.node,
+                         per_operator_lambda, weights))
         if generator is None:
             generator = torch.Generator().manual_seed(0)
         for slot in self.slots:
@@ -122,7 +124,13 @@ class SmoothCBF(nn.Module):
                 raise UsageError(f"{what} for {slot.name} is not finite ({value.tolist()}); "
                                  "NaN or infinite CBF parameters make every value NaN.")
             self.register_parameter(slot.name, nn.Parameter(value))
-        self._root = _Lowering(problem, self.slots, weights).run(problem.node, 0, 0, ())
+        if K == 1:
+            self._root = _Lowering(problem, self.slots, weights).run(problem.node, 0, 0, ())
+        else:  # step-level windows on the refined path (the module's docstring)
+            from stlsynth.semantics.smooth_refined import RefinedLowering
+
+            self._root = RefinedLowering(base, self.slots, weights, K).run(
+                base.node, 0, 0, K, ())
 
     @staticmethod
     def _initial(slot: ParamSlot, lam_init, beta_init, generator, k_init: float

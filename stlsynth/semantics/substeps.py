@@ -54,6 +54,26 @@ def judged(problem: nnf.Problem, spec_or_formula) -> nnf.Problem:
     return problem if K == 1 else replace(problem, node=scale(problem.node, K))
 
 
+def smooth_node(node: nnf.Node, K: int) -> nnf.Node:
+    """The formula whose :func:`~stlsynth.semantics.layout.param_layout` is the smooth CBF's
+    under ``substeps K`` (:mod:`stlsynth.semantics.smooth_refined`): ``F`` and ``U`` keep
+    their bounds in steps (their weights pick step rows: ``b-a+1`` of them, as without the
+    line), a release's bounds are scaled by ``K`` (it is lowered on the refined rows: ``bK+1``
+    weights). ``K = 1`` returns ``node`` itself."""
+    if K == 1 or isinstance(node, nnf.Atom | nnf.Const):
+        return node
+    if isinstance(node, nnf.And | nnf.Or):
+        return replace(node, args=tuple(smooth_node(c, K) for c in node.args))
+    if isinstance(node, nnf.Always | nnf.Eventually):
+        return replace(node, arg=smooth_node(node.arg, K))
+    if isinstance(node, nnf.Until):
+        return replace(node, left=smooth_node(node.left, K), right=smooth_node(node.right, K))
+    if isinstance(node, nnf.Release):
+        return replace(node, a=node.a * K, b=node.b * K, left=smooth_node(node.left, K),
+                       right=smooth_node(node.right, K))
+    raise nnf.unhandled(node, "substeps.smooth_node")
+
+
 def refine_linear(traj: torch.Tensor, K: int) -> torch.Tensor:
     """Straight lines between consecutive steps: ``traj [..., T+1, n] -> [..., T*K+1, n]``
     with ``fine[..., k*K + j, :] = traj[k] + (j/K) (traj[k+1] - traj[k])``. ``K = 1``
