@@ -530,3 +530,32 @@ def test_a_long_f_under_an_f_takes_the_blocked_windows_on_the_steps(form):
         sliding.MIN_WIDTH = saved
     torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
     assert (got <= exact_robustness(spec)(fine) + 1e-9).all()
+
+
+def _e(text: str):
+    """An expression from text (the spec parser's, through a one-predicate formula)."""
+    from stlsynth.spec import nnf
+
+    spec = spec_from_text(SPEC_HEADER.format(horizon=1) + f"spec {text} >= 0\n")
+    return nnf.to_nnf(spec.formula, spec.regions).expr
+
+
+@pytest.mark.parametrize("text, want", [
+    ("x - 8", (0, 1)), ("8 - x", (0, -1)), ("2*y - 1", (1, 1)), ("-(y / -4) + 3", (1, 1)),
+    ("x - y", None), ("x*x", None), ("1 / x", None), ("x - 2*x", None)])
+def test_a_one_state_monotone_predicate_is_judged_at_its_cells_extreme(text, want):
+    """Such a predicate's cell bound is its value at the state's cell minimum / maximum,
+    bitwise its minimum over the cell's rows (rounding is monotone)."""
+    from stlsynth.semantics.expr import Columns, lower_columns
+    from stlsynth.semantics.smooth_refined import _cell_extreme, _Column, monotone_in
+
+    expr = _e(text)
+    got = monotone_in(expr, ("x", "y"))
+    assert got == want
+    if got is None:
+        return
+    i, up = got
+    X = torch.randn(50, 4 * 3 + 1, 2, generator=torch.Generator().manual_seed(0))
+    f = lower_columns(expr, ("x", "y"))
+    cell = f(_Column(i, _cell_extreme(Columns(X), i, 0, 3, 3, up > 0)))
+    assert torch.equal(cell, f(Columns(X[:, :12])).unflatten(-1, (4, 3)).amin(-1))

@@ -20,8 +20,10 @@ monotone) while working at step granularity wherever soundness allows:
   (a ``before_next`` G: cells ``s+a .. s+b``), ``b-a+1`` operands; the left operand of an
   until enters its prefix softmin by cells likewise. The cell bound of a node:
 
-  - a predicate: its exact minimum over the cell's ``K`` rows (evaluated at every row; the
-    ``amin`` is cheap);
+  - a predicate: its exact minimum over the cell's ``K`` rows. One that reads a single state
+    monotonically (``x >= 8``, ``2*y - 1 <= 0``: :func:`monotone_in`) is evaluated once per
+    cell, at that state's cell minimum or maximum (shared by every such predicate); any
+    other at every row, then ``amin``;
   - ``&``: the softmin of its operands' cell bounds; ``|``: the node's form over them
     (<= the max of the operands' cell minima <= the cell minimum of the max);
   - a temporal node: the softmin (with the asking operator's eta) of its values at the
@@ -51,6 +53,7 @@ import torch
 from stlsynth.semantics import nnf, sliding
 from stlsynth.semantics.expr import Columns, lower_columns
 from stlsynth.semantics.layout import ParamSlot
+from stlsynth.spec import ast
 from stlsynth.spec.model import WEIGHT_FORMS
 
 SmoothFn = Callable[[Columns, dict[str, Any]], torch.Tensor]
@@ -65,11 +68,103 @@ class _Rows:
         self.cols, self.lo, self.hi, self.s = cols, lo, hi, s
 
     def __getitem__(self, i: int) -> torch.Tensor:
-        return self.cols[i][..., self.lo:self.hi + 1:self.s]
+        if self.s == 1:
+            return self.cols[i][..., self.lo:self.hi + 1]
+        # step rows: one contiguous copy per column and range (a strided view would cost
+        # every predicate reading it a slow kernel, and a full-length gradient each)
+        key = ("rows", i, self.lo, self.hi, self.s)
+        out = self.cols._cache.get(key)
+        if out is None:
+            out = self.cols._cache[key] = \
+                self.cols[i][..., self.lo:self.hi + 1:self.s].contiguous()
+        return out
 
     def full(self, value: float) -> torch.Tensor:
         X = self.cols.X
         return X.new_full((*X.shape[:-2], (self.hi - self.lo) // self.s + 1), value)
+
+
+class _Column:
+    """One state column given as a tensor (a cell minimum or maximum), for a predicate
+    that reads only that column (:func:`monotone_in`)."""
+
+    __slots__ = ("i", "col")
+
+    def __init__(self, i: int, col: torch.Tensor):
+        self.i, self.col = i, col
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        if i != self.i:
+            raise AssertionError(f"a one-column predicate read column {i}, not {self.i}")
+        return self.col
+
+    def full(self, value: float) -> torch.Tensor:
+        return self.col.new_full(self.col.shape, value)
+
+
+def monotone_in(expr: ast.Expr, states) -> tuple[int, int] | None:
+    """``(i, +1 / -1)`` when ``expr`` reads only state ``i`` and is non-decreasing (+1) or
+    non-increasing (-1) in it, built from that state and number literals by ``+``, ``-``,
+    unary minus and ``*`` / ``/`` by a literal (each step is monotone also in floating
+    point, rounding being monotone); None otherwise."""
+    index = {name: i for i, name in enumerate(states)}
+    used: set[int] = set()
+
+    def literal(e) -> float | None:
+        if isinstance(e, ast.Num):
+            return float(e.value)
+        if isinstance(e, ast.Neg):
+            v = literal(e.arg)
+            return None if v is None else -v
+        return None
+
+    def sign(e) -> int | None:          # 0: a literal
+        if literal(e) is not None:
+            return 0
+        if isinstance(e, ast.Name):
+            if e.id not in index:
+                return None
+            used.add(index[e.id])
+            return 1
+        if isinstance(e, ast.Neg):
+            s = sign(e.arg)
+            return None if s is None else -s
+        if isinstance(e, ast.BinOp) and e.op in "+-":
+            sl, sr = sign(e.left), sign(e.right)
+            if sl is None or sr is None:
+                return None
+            sr = -sr if e.op == "-" else sr
+            if sl and sr and sl != sr:
+                return None
+            return sl or sr
+        if isinstance(e, ast.BinOp) and e.op in "*/":
+            lit_r = literal(e.right)
+            if lit_r is not None and lit_r != 0:
+                s = sign(e.left)
+                return None if s is None else s * (1 if lit_r > 0 else -1)
+            lit_l = literal(e.left)
+            if e.op == "*" and lit_l is not None and lit_l != 0:
+                s = sign(e.right)
+                return None if s is None else s * (1 if lit_l > 0 else -1)
+        return None
+
+    s = sign(expr)
+    if not s or len(used) != 1:
+        return None
+    return used.pop(), s
+
+
+def _cell_extreme(C: Columns, i: int, c_lo: int, c_hi: int, K: int, low: bool
+                  ) -> torch.Tensor:
+    """The minimum (``low``) or maximum of column ``i`` over each cell ``c_lo .. c_hi``:
+    ``[..., c_hi-c_lo+1]``, made once per evaluation (every predicate on that column shares
+    it, and so does the backward pass)."""
+    key = ("cell", i, c_lo, c_hi, K, low)
+    out = C._cache.get(key)
+    if out is None:
+        cells = C[i][..., c_lo * K:c_hi * K + K].unflatten(-1, (c_hi - c_lo + 1, K))
+        out = C._cache[key] = cells.amin(-1) if low else cells.amax(-1)
+    return out
 
 
 def _temporal(node: nnf.Node) -> bool:
@@ -217,6 +312,13 @@ class RefinedLowering:
         K, n = self.K, c_hi - c_lo + 1
         if isinstance(node, nnf.Atom):
             f = lower_columns(node.expr, self.states, self.consts)
+            mono = monotone_in(node.expr, self.states)
+            if mono is not None:       # f(cell min / max of its column): the same value
+                i, up = mono
+
+                def one_column(C, P):
+                    return f(_Column(i, _cell_extreme(C, i, c_lo, c_hi, K, up > 0)))
+                return one_column
 
             def atom(C, P):
                 v = f(_Rows(C, c_lo * K, c_hi * K + K - 1, 1))         # [..., n*K]
