@@ -31,6 +31,13 @@ Since softmin <= min and min <= every form <= max, and all are monotone, the val
 lower bound of the exact robustness for every beta, k > 0 and eta > 1 (Lemmas 1-2); a
 positive smooth value implies satisfaction.
 
+With a spec's ``substeps K > 1`` the closures take refined trajectories ``[..., H*K+1, n]``
+and come from :class:`~stlsynth.semantics.smooth_refined.RefinedLowering`: ``F`` and an
+until's candidates at the step rows (``b-a+1`` weights, as without the line), ``G`` and an
+until's prefix over cells of ``K`` rows (a predicate's cell minimum), a release on the rows;
+still <= the exact robustness of the refined trajectory (docs/semantics.md, "Between the
+steps").
+
 Every dispatch on a node type or a form name ends in a branch that raises, so a new operator
 or form fails loudly where it is not handled.
 """
