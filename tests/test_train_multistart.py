@@ -80,3 +80,15 @@ def test_it_resumes_bit_for_bit_before_and_after_the_early_end(spec, whole, tmp_
     more = train(spec, resume=cut)
     assert more.iterations == whole.iterations and _same(more, whole)
     assert more.metrics["multistart"]["ended_at"] == FAST["restart_iters"]
+
+
+def test_compile_passes_the_tail_steps_keywords(spec, monkeypatch):
+    """--compile with the default (tail) method: the compiled step's wrapper passed only
+    positional arguments, so the tail's keyword controls were a TypeError (torch.compile
+    stood in by the identity here: the wrapper is what is tested, not the compiler)."""
+    import stlsynth.train.method as method
+
+    monkeypatch.setattr(method.torch, "compile", lambda f, **_: f)
+    monkeypatch.setattr(method, "_STEP_CACHE", {})
+    r = train(spec, **{**FAST, "compile": True, "iters": 30, "restarts": 1})
+    assert r.iterations == 30 and r.metrics["compile"] == "compiled"

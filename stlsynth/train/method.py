@@ -168,14 +168,14 @@ def compiled_step(prob: Problem) -> tuple[Callable, bool]:
     def status() -> str:
         return f"failed, eager: {_COMPILE_FAILURES[-1]}" if state["failed"] else "compiled"
 
-    def run(*args):
+    def run(*args, **kwargs):
         if not state["failed"]:
             try:
-                return comp(*args)
+                return comp(*args, **kwargs)
             except Exception as exc:  # noqa: BLE001 - any compiler failure: eager from now on
                 state["failed"] = True
                 _COMPILE_FAILURES.append(f"{type(exc).__name__}: {str(exc)[:300]}")
-        return eager(*args)
+        return eager(*args, **kwargs)
 
     run.status = status  # type: ignore[attr-defined]
     return run, True
