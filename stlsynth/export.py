@@ -122,7 +122,9 @@ def metadata(model: TrainedModel) -> dict[str, str]:
         "time_scale": repr(float(c.time_scale)),
         "inputs": (f"x: float32 [N, {len(states)}] states ({', '.join(states)}); k: int64 [N] "
                    f"or [1], the step 0..{model.spec.horizon - 1} (network time input = "
-                   f"k * {float(c.time_scale)!r})"),
+                   f"k * {float(c.time_scale)!r}"
+                   + (f"; plus the feed-forward table's row min(k, {c.feedforward - 1})"
+                      if c.feedforward else "") + ")"),
         "outputs": (f"u: float32 [N, {len(controls)}] bounded controls ({', '.join(controls)}), "
                     "the dynamics' bounding layer applied"),
         "spec": model.spec.source,

@@ -114,7 +114,8 @@ def test_a_model_with_a_table_trains_saves_reloads_and_exports(tmp_path):
     ort = pytest.importorskip("onnxruntime")
     from stlsynth.export import DeployedController, export_onnx
 
-    export_onnx(out, tmp_path / "m.onnx")
+    res = export_onnx(out, tmp_path / "m.onnx")
+    assert "feed-forward table's row min(k, 11)" in res.metadata["inputs"]
     sess = ort.InferenceSession(str(tmp_path / "m.onnx"))
     names = [i.name for i in sess.get_inputs()]
     got = sess.run(None, {names[0]: x.numpy(), names[1]: k.numpy()})[0]
