@@ -175,3 +175,61 @@ def test_horizon_scaling_families_are_one_task_at_every_horizon(family):
     short = spec_from_text(spec_text("reach_avoid", 10), filename="h.stl")
     suite = load_spec(ROOT / "benchmarks" / "suite" / "di_reach_avoid.stl")
     assert short.init == suite.init and short.fixed_params["dt"] == 1.0
+
+
+def test_coarsened_intervals_shrink_existential_and_widen_universal_ranges():
+    """F[a,b] -> [ceil(a/c), b // c] (its middle where empty), G[a,b] -> [a // c,
+    ceil(b/c)]; an until's range as F's, a release's as G's; c = 1 is the node itself."""
+    from stlsynth.spec import nnf, spec_from_text
+
+    text = ("dynamics double_integrator\nhorizon 400\n"
+            "init x in [0, 0.1], y = 0, vx = 0, vy = 0\n"
+            "spec F[15,105] x > 1 & G[3,97] y < 2 & F[12,18] x > 3 & (x > 0 U[25,95] y > 1)\n")
+    node = nnf.resolve(spec_from_text(text, "c.stl")).node
+    assert nnf.coarsen_intervals(node, 1) is node
+    got = [(type(a).__name__, a.a, a.b) for a in nnf.coarsen_intervals(node, 10).args]
+    assert ("Eventually", 2, 10) in got       # F[15,105]: steps 20..100
+    assert ("Always", 0, 10) in got           # G[3,97]: covered by steps 0..100
+    assert ("Eventually", 1, 1) in got        # F[12,18]: no multiple of 10 inside: 15 -> 1
+    assert ("Until", 3, 9) in got             # U[25,95]: steps 30..90
+
+
+def test_the_coarse_step_resolves_the_shortest_interval_at_long_horizons_only():
+    from stlsynth.spec import nnf
+    from stlsynth.train.plan import RESOLVE, coarse_step
+
+    def c(spec):
+        return coarse_step(nnf.resolve(spec).node, spec.horizon)
+
+    assert c(_patrol(200)) == 1                      # its 20-step recurrence window
+    fine = load_spec(ROOT / "benchmarks" / "suite" / "long" / "patrol_fine_1000.stl")
+    assert c(fine) == 100 // RESOLVE == 5            # the same patrol at a 5x finer step
+    assert c(_patrol(100)) == 1                      # not above LONG_HORIZON
+
+
+def test_a_held_control_is_the_plugins_steps_in_turn():
+    from stlsynth.dynamics.registry import make as make_dynamics
+    from stlsynth.train.plan import _Held
+
+    dyn = make_dynamics("double_integrator")
+    p = {"drag": torch.full((2,), 0.1), "dt": torch.full((2,), 0.2)}
+    x, u = torch.randn(2, 4, dtype=D64), torch.randn(2, 2, dtype=D64)
+    want = x
+    for k in range(6, 9):
+        want = dyn.step(want, u, p, k)
+    torch.testing.assert_close(_Held(dyn, 3).step(x, u, p, 2), want)
+
+
+def test_a_fine_time_step_task_is_planned_at_the_coarse_step():
+    """di_reach_avoid_fine (dt 0.05, H 200): the receding windows at the real step find no
+    plan (docs/long_horizon.md); at the coarse step (controls held 9 steps: 23 steps) the
+    program solves, and the plan meets rho on every real step."""
+    from stlsynth.train import Problem, make_options
+    from stlsynth.train.plan import milp_plan
+
+    spec = load_spec(ROOT / "benchmarks" / "suite" / "long" / "di_reach_avoid_fine.stl")
+    prob = Problem(spec, make_options(spec, rho=0.05, seed=0, compile=False))
+    plan = milp_plan(prob)
+    assert plan is not None and plan.source == "milp_coarse9"
+    assert plan.rob >= 0.05 and plan.raw.shape == (200, 2)
+    assert torch.equal(plan.raw[:9], plan.raw[:1].expand(9, 2))  # held for 9 steps

@@ -21,7 +21,7 @@ that does not help costs only its candidate's iterations.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -191,26 +191,93 @@ def milp_margin_floor(mode: str, searched: list[Plan]) -> float | None:
     return searched[0].rob / milp._KEEP
 
 
+#: Above ``LONG_HORIZON`` steps the mixed-integer planner first plans at a coarse time step
+#: that resolves the formula's shortest interval with this many steps (:func:`coarse_step`).
+RESOLVE = 20
+
+
+def coarse_step(node, horizon: int) -> int:
+    """The mixed-integer planner's coarse time step ``c`` (controls held ``c`` steps) for
+    the formula ``node`` at ``horizon``: ``shortest interval // RESOLVE`` above
+    ``LONG_HORIZON`` steps, at least 1 (the real step: a 200-step patrol whose recurrence
+    window is 20 steps has ``c = 1``; the same patrol at a five times finer step, window
+    100, has ``c = 5`` and the same program)."""
+    from stlsynth.spec import nnf
+
+    spans, todo = [], [node]
+    while todo:
+        n = todo.pop()
+        if getattr(n, "b", None) is not None and n.b > n.a:
+            spans.append(n.b - n.a)
+        todo.extend(nnf.children(n))
+    if horizon <= LONG_HORIZON or not spans:
+        return 1
+    return max(1, min(spans) // RESOLVE)
+
+
 def milp_plan(prob, r_min: float | None = None) -> Plan | None:
     """The mixed-integer planner's plan (:mod:`stlsynth.train.milp`) from the initial set's
     centre, or None where the problem is not linear with piecewise-affine predicates or no
     plan is found (with ``r_min``: none of margin at least ``r_min``). The predicates'
     states are kept within their geometry's hull widened by its width on each side
-    (:meth:`~stlsynth.train.problem.Problem.geometry`). Long horizons plan over receding
-    windows (:func:`milp_window`; the plan's source names the window, ``milp_window40``;
-    each window seeks margins of at least ``rho`` first, and ``r_min`` is not used)."""
+    (:meth:`~stlsynth.train.problem.Problem.geometry`).
+
+    Long horizons (above ``LONG_HORIZON``, ``plan_window`` unset) plan first at a coarse
+    time step where the formula's intervals allow one (:func:`coarse_step`): each control
+    held for ``c`` steps, the formula over every ``c``-th step
+    (:func:`~stlsynth.spec.nnf.coarsen_intervals`), source ``milp_coarse<c>``: the same
+    physical task at a fine time step gets the same program as at the coarse one. Where
+    that plan misses ``rho`` on the real steps, at the real step; the better is returned.
+    Programs of more than ``LONG_HORIZON`` steps are solved over receding windows
+    (:func:`milp_window`; source ``..._window40``; each window seeks margins of at least
+    ``rho`` first, and ``r_min`` is not used). Every plan is scored by the exact
+    robustness of its rollout under the real dynamics at every step."""
+    from stlsynth.spec import nnf
+
+    H, o = prob.spec.horizon, prob.opts
+    c = coarse_step(nnf.resolve(prob.spec).node, H) if o.plan_window is None else 1
+    coarse = _milp(prob, c, milp_window(None, -(-H // c)), None) if c > 1 else None
+    if coarse is not None and coarse.rob >= o.rho:
+        return coarse
+    fine = _milp(prob, 1, milp_window(o.plan_window, H), r_min)
+    found = [p for p in (coarse, fine) if p is not None]
+    return max(found, key=lambda p: p.rob) if found else None
+
+
+class _Held:
+    """A plugin's ``c`` steps under one held control, as one step (the coarse planner's
+    model: ``step(x [N, n], u [N, m], p, k)`` is steps ``k c .. k c + c - 1``)."""
+
+    def __init__(self, dyn, c: int):
+        self.dyn, self.c = dyn, c
+
+    def step(self, x: Tensor, u: Tensor, p: dict[str, Tensor], k: int) -> Tensor:
+        for j in range(self.c):
+            x = self.dyn.step(x, u, p, k * self.c + j)
+        return x
+
+
+def _milp(prob, c: int, window: int | None, r_min: float | None) -> Plan | None:
+    """:func:`milp_plan`'s plan at time step ``c`` (controls held ``c`` steps; 1: the real
+    step) over ``window`` (None: one program)."""
     from stlsynth.spec import nnf
     from stlsynth.train import milp
 
     dyn, H = prob.dynamics, prob.spec.horizon
+    Hc = -(-H // c)
+    problem = nnf.resolve(prob.spec)
+    if c > 1:
+        problem = replace(problem, node=nnf.coarsen_intervals(problem.node, c))
+        if nnf.horizon(problem.node) > Hc:
+            return None
     seed = prob.opts.seed + PLAN_SEED_OFFSET
     xc, pc = centre(prob, 1, seed)
     lo, hi = control_box(dyn, torch.zeros((1, dyn.n_controls), dtype=prob.dtype,
                                            device=prob.device))
     spread = prob.in_scale if prob.in_scale is not None else torch.ones(dyn.n_states)
-    model = linear_model(dyn, xc[0].cpu(), {k: v.cpu() for k, v in pc.items()}, H,
-                         lo.cpu(), hi.cpu(), spread.cpu(),
-                         torch.Generator().manual_seed(seed + 3))
+    model = linear_model(dyn if c == 1 else _Held(dyn, c), xc[0].cpu(),
+                         {k: v.cpu() for k, v in pc.items()}, Hc, lo.cpu(), hi.cpu(),
+                         spread.cpu(), torch.Generator().manual_seed(seed + 3))
     if model is None:
         return None
     x0, _ = sample_scenarios(prob.spec, dyn, 0, _CENTRE_SAMPLES, seed=seed,
@@ -219,8 +286,7 @@ def milp_plan(prob, r_min: float | None = None) -> Plan | None:
     width = torch.clamp(g_hi - g_lo, min=1e-3)
     box_lo = torch.nan_to_num(g_lo - width, nan=-torch.inf).numpy()
     box_hi = torch.nan_to_num(g_hi + width, nan=torch.inf).numpy()
-    window = milp_window(prob.opts.plan_window, H)
-    args = (nnf.resolve(prob.spec), model, xc[0].double().cpu().numpy(),
+    args = (problem, model, xc[0].double().cpu().numpy(),
             lo.double().cpu().numpy(), hi.double().cpu().numpy(), box_lo, box_hi)
     res = (milp.plan(*args, r_min) if window is None
            else milp.plan_receding(*args, window, floor=prob.opts.rho))
@@ -229,12 +295,13 @@ def milp_plan(prob, r_min: float | None = None) -> Plan | None:
     raw = invert_bound(dyn, torch.as_tensor(res.u))
     if raw is None:
         return None
-    raw = raw.to(dtype=prob.dtype, device=prob.device)
+    raw = raw.repeat_interleave(c, 0)[:H].to(dtype=prob.dtype, device=prob.device)
     with torch.no_grad():
         traj = rollout(dyn, OpenLoop(dyn.n_states, raw.unsqueeze(0)), xc, pc, H,
                        substeps=prob.spec.substeps)
         rob = float(prob.rob_fn(traj).double()[0])
-    source = "milp" if window is None else f"milp_window{window}"
+    source = (f"milp_coarse{c}" if c > 1 else "milp") + \
+        (f"_window{window}" if window is not None else "")
     return Plan(raw, rob, source) if math.isfinite(rob) else None
 
 
