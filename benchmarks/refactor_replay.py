@@ -132,6 +132,27 @@ def run_one(name: str, resume_at: int | None = None) -> dict:
     return rec
 
 
+def _within(new, ref) -> bool:
+    """``new`` equals ``ref`` on every key ``ref`` has (dicts compared recursively): a
+    record may gain keys (a new field of the multi-start record) without the runs
+    differing; every value the baseline recorded must be the same."""
+    if isinstance(ref, dict):
+        return isinstance(new, dict) and all(k in new and _within(new[k], v)
+                                             for k, v in ref.items())
+    return new == ref
+
+
+def _added(ref, new, path: str = "") -> list[str]:
+    """The dotted keys ``new`` has and ``ref`` lacks."""
+    if not isinstance(ref, dict) or not isinstance(new, dict):
+        return []
+    out = []
+    for k, v in new.items():
+        name = f"{path}{k}"
+        out += [name] if k not in ref else _added(ref[k], v, name + ".")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, required=True)
@@ -154,8 +175,11 @@ def main(argv: list[str] | None = None) -> int:
     bad = 0
     for key, rec in out.items():
         ref = base.get(key)
-        same = ref is not None and all(rec[k] == ref[k] for k in rec if k != "wall_s")
-        print(f"{key}: {'identical' if same else 'DIFFERENT'}")
+        added = sorted(_added(ref, rec)) if ref is not None else []
+        same = ref is not None and all(_within(rec[k], ref[k]) for k in ref if k != "wall_s")
+        print(f"{key}: {'identical' if same else 'DIFFERENT'}"
+              + (f" (record keys added since the baseline: {', '.join(added)})" if added
+                 else ""))
         bad += not same
         if "@resume" in key:
             whole = out.get(key.split("@")[0]) or base[key.split("@")[0]]
