@@ -186,3 +186,15 @@ def test_an_unbounded_shape_does_not_stretch_the_panel():
     ax = trajectory_figure(sim).axes[0]
     x0, x1 = ax.get_xlim()
     assert x1 - x0 < 25 and x0 > -15
+
+
+def test_a_ceiling_spanning_the_3d_panel_does_not_break_the_picture(tmp_path):
+    """quadrotor_stations_200's `roof = z <= 0.12`: no ray from its centre finds its
+    boundary, the level surface is all NaN, and the 3-D panel's label placement raised
+    "All-NaN slice encountered" (the suite's report of the long problems)."""
+    from stlsynth.plots.trajectories import plot_trajectories
+
+    spec = load_spec(SUITE / "long" / "quadrotor_stations_200.stl")
+    out = tmp_path / "q.png"
+    plot_trajectories(simulate(spec, n=4), out, max_traj=4)
+    assert out.stat().st_size > 0

@@ -677,7 +677,9 @@ def _panel_3d(ax, scene: _Scene) -> None:
     for name, inside, _outside in scene.regions:
         color = scene.color(name)
         surf = _level_surface(scene, name, inside)
-        if surf is not None:
+        # no ray found the boundary (a half space whose centre lies on it: a ceiling
+        # spanning the panel): nothing to draw
+        if surf is not None and np.isfinite(surf[..., 2]).any():
             ax.plot_surface(surf[..., 0], surf[..., 1], surf[..., 2], color=color, alpha=0.25,
                             linewidth=0, shade=True, zorder=Z_REGION)
             top = np.nanargmax(surf[..., 2])
