@@ -774,7 +774,12 @@ def _legend(fig, scene: _Scene, axes) -> None:
                frameon=False)
     if scene.norm is not None:
         sm = matplotlib.cm.ScalarMappable(norm=scene.norm, cmap=scene.cmap)
-        fig.colorbar(sm, ax=axes, shrink=0.6, label="performance (satisfying trajectories)")
+        bar = fig.colorbar(sm, ax=axes, shrink=0.6,
+                           label="performance (satisfying trajectories)")
+        # whole values on the ticks: an offset ("-1.457" above ticks of -0.0003 ..) reads as
+        # a different scale when the performances differ only in their fourth digit
+        bar.formatter.set_useOffset(False)
+        bar.update_ticks()
 
 
 def default_title(result: SimulationResult, drawn: int) -> str:
