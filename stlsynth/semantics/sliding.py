@@ -196,3 +196,12 @@ def sliding_boltzmann(v: torch.Tensor, w: int, beta: torch.Tensor, k: torch.Tens
         return (p * _rows(v, rows).unfold(-1, w, 1)).sum(-1)
 
     return _by_rows(z, w, float(top - beta.detach().amin()), fast, direct)
+
+
+def until_choices(rw: torch.Tensor, prefix: torch.Tensor, a: int) -> torch.Tensor:
+    """An until's choices in log space, ``[..., L, b-a+1]``: choice k is ``r`` at step
+    ``t+k`` (``rw``, ``[..., L, b-a+1]``, times ``-eta``) with ``l`` over ``t .. t+k-1``
+    (``prefix [..., L, b]``: the log-sum-exp of ``l``'s rows ``t .. t+j``), k = a..b."""
+    if a >= 1:
+        return torch.logaddexp(rw, prefix[..., a - 1:])
+    return torch.cat([rw[..., :1], torch.logaddexp(rw[..., 1:], prefix)], -1)

@@ -523,13 +523,10 @@ def _until(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str,
         lw = left(C, P).unfold(-1, b, 1) * -eta3                 # [..., L, b]: j = 0..b-1
         prefix = torch.logcumsumexp(lw, -1)                      # logsumexp over j' <= j
         rw = right(C, P).unfold(-1, b - a + 1, 1) * -eta3        # [..., L, K]: k = a..b
-        if a >= 1:
-            lse = torch.logaddexp(rw, prefix[..., a - 1:])
-        else:
-            lse = torch.cat([rw[..., :1], torch.logaddexp(rw[..., 1:], prefix)], -1)
-        return disj(lse / -eta3, P)
+        return disj(sliding.until_choices(rw, prefix, a) / -eta3, P)
 
     return until
+
 
 
 def _release(a: int, b: int, left: SmoothFn, right: SmoothFn, lam: str, beta: str, form: str

@@ -358,10 +358,6 @@ def _until_rows(a: int, b: int, K: int, left: SmoothFn, right: SmoothFn, lam: st
         rw = right(C, P).unfold(-1, (b - a) * K + 1, 1)[..., ::K] * -eta3   # [..., L, b-a+1]
         lw = left(C, P).unfold(-1, b * K, 1) * -eta3                         # [..., L, bK]
         prefix = torch.logcumsumexp(lw, -1)[..., K - 1::K]                   # k = 1..b
-        if a >= 1:
-            lse = torch.logaddexp(rw, prefix[..., a - 1:])
-        else:
-            lse = torch.cat([rw[..., :1], torch.logaddexp(rw[..., 1:], prefix)], -1)
-        return disj(lse / -eta3, P)
+        return disj(sliding.until_choices(rw, prefix, a) / -eta3, P)
 
     return until
