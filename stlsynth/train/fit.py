@@ -12,7 +12,7 @@ from torch import Tensor
 from stlsynth.rollout import rollout
 from stlsynth.sampling import sample_scenarios
 from stlsynth.semantics.substeps import steps_of
-from stlsynth.train.linear_model import control_box
+from stlsynth.train.linear_model import control_box, lqr_gains
 from stlsynth.train.plan import PLAN_SEED_OFFSET, OpenLoop, Plan, centre
 
 #: Rollouts of each plan from the initial set that the controller is fitted on.
@@ -60,34 +60,14 @@ def roughness(dyn, raw: Tensor) -> float:
 def _lqr_gains(dyn, raw: Tensor, ref: Tensor, p: dict[str, Tensor], scale: Tensor
                ) -> Tensor:
     """Time-varying LQR gains ``K [H, m, n]`` along the plan ``raw [H, m]`` with its
-    rollout ``ref [H+1, n]`` (parameters ``p {name: [1]}``): the dynamics linearised in the
-    state and the bounded control, state cost ``diag(1 / scale^2)``, control cost
+    rollout ``ref [H+1, n]`` (parameters ``p {name: [1]}``; :func:`~stlsynth.train.
+    linear_model.lqr_gains`): state cost ``diag(1 / scale^2)``, control cost
     ``diag(1 / half-range^2)`` of the bound's box. A plan replayed open loop drifts off on
     an unstable system (a pendulum held up); its tracking controller does not, so its
     rollouts are data that a feedback controller can be fitted to."""
-    H, n = raw.shape[0], ref.shape[-1]
-    dt = torch.float64
-    u = dyn.bound(raw).detach()
-    A, B = [], []
-    for k in range(H):
-        def f(x, v, k=k):
-            return dyn.step(x.unsqueeze(0), v.unsqueeze(0), p, k)[0]
-        Ak, Bk = torch.autograd.functional.jacobian(f, (ref[k].detach(), u[k]))
-        A.append(Ak.to(dt))
-        B.append(Bk.to(dt))
-    Q = torch.diag(1.0 / scale.to(dt) ** 2)
     lo, hi = control_box(dyn, raw)
-    half = (0.5 * (hi - lo)).to(dt)
-    R = torch.diag(1.0 / torch.where(half > 0, half, torch.ones_like(half)) ** 2)
-    P = Q.clone()
-    K = torch.zeros((H, raw.shape[-1], n), dtype=dt, device=raw.device)
-    for k in reversed(range(H)):
-        BtP = B[k].T @ P
-        K[k] = -torch.linalg.solve(R + BtP @ B[k], BtP @ A[k])
-        P = Q + A[k].T @ P @ (A[k] + B[k] @ K[k])
-        P = 0.5 * (P + P.T)
-    ok = torch.isfinite(K).all()
-    return (K if ok else torch.zeros_like(K)).to(raw.dtype)
+    return lqr_gains(dyn, dyn.bound(raw).detach().unsqueeze(0), ref.unsqueeze(0), p, scale,
+                     0.5 * (hi - lo))[0]
 
 
 def imitate(prob, theta: Tensor, plan: Plan, *, steps: int = 1000, track_steps: int = 100,
@@ -118,7 +98,8 @@ def imitate(prob, theta: Tensor, plan: Plan, *, steps: int = 1000, track_steps: 
     raw = plan.raw.to(prob.dtype)
     with torch.no_grad():
         xc, pc = centre(prob, 1, seed)
-        ref = rollout(dyn, OpenLoop(dyn.n_states, raw.unsqueeze(0)), xc, pc, H)  # [1, H+1, n]
+        ref = (plan.ref.to(prob.dtype).unsqueeze(0) if plan.ref is not None  # [1, H+1, n]
+               else rollout(dyn, OpenLoop(dyn.n_states, raw.unsqueeze(0)), xc, pc, H))
         target = dyn.bound(raw)  # [H, m]
     scale = prob.in_scale if prob.in_scale is not None else ref[0].std(0)
     scale = torch.where(scale > 0, scale, torch.ones_like(scale))

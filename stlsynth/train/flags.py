@@ -51,6 +51,10 @@ OPTION_HELP: dict[str, str] = {
     "plan_window": "warm-start plan: the mixed-integer planner's receding window in steps "
                    "(default: 40 above 150 steps of horizon, else the whole horizon; 0: "
                    "always the whole horizon).",
+    "plan_feedback": "warm-start plan: search plans in closed loop, each tracking its own "
+                     "path with LQR gains (default: on above 150 steps of horizon where the "
+                     "open loop amplifies a 1e-6 perturbation past 1e6, e.g. a pendulum "
+                     "held up).",
     "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
                      "--lr.",
     "plan_warmup": "warm-start plan: a planned candidate's step size rises linearly over "
@@ -126,6 +130,7 @@ BOOL_FLAGS: dict[str, str] = {
     "per_operator_lambda": "--per-operator-lambda/--one-lambda",
     "normalize": "--normalize/--no-normalize",
     "feedforward": "--feedforward/--no-feedforward",
+    "plan_feedback": "--plan-feedback/--plan-open-loop",
     "robustness_first": "--robustness-first/--no-robustness-first",
     "compile": "--compile/--no-compile",
 }
@@ -141,7 +146,7 @@ GROUPS: dict[str, tuple[str, ...]] = {
                   "multiplier", "dual_lr", "multiplier_max", "robustness_first",
                   "first_perf_weight", "tail_set", "robustness_weight"),
     "Warm start": ("warm_start", "escalate", "plan_population", "plan_iters", "plan_milp",
-                   "plan_window", "plan_lr_scale", "plan_warmup", "plan_first_perf_weight"),
+                   "plan_window", "plan_feedback", "plan_lr_scale", "plan_warmup", "plan_first_perf_weight"),
     "Controller": ("hidden", "activation", "init_scale", "init_out_scale", "time_scale",
                    "feedforward", "normalize", "normalize_cap"),
     "CBF (smooth semantics)": ("weights", "per_operator_lambda", "beta_init", "k_init",

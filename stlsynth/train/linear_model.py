@@ -133,12 +133,50 @@ def invert_bound(dyn, u: Tensor, steps: int = 200) -> Tensor | None:
 
     with torch.enable_grad():
         opt.step(closure)
+    unit = float(target.abs().max()) + 1e-12
     with torch.no_grad():
         err = (dyn.bound(raw) - target).abs().max()
-        unit = target.abs().max() + 1e-12
-    if not torch.isfinite(raw).all() or float(err) > 1e-5 * float(unit):
-        return None
+    if not torch.isfinite(raw).all() or float(err) > 1e-5 * unit:
+        # One L-BFGS over every row at once stalls where a few rows are near saturation
+        # (300 pendulum torques at 99.9% of the bound): rows are independent, so Newton
+        # row by row.
+        raw = _newton_invert(dyn, target, 1e-6 * unit)
+        with torch.no_grad():
+            err = (dyn.bound(raw) - target).abs().max()
+        if not torch.isfinite(raw).all() or float(err) > 1e-5 * unit:
+            return None
     return raw.detach()
+
+
+def _newton_invert(dyn, target: Tensor, tol: float, steps: int = 60) -> Tensor:
+    """Raw controls ``[H, m]`` with ``bound(raw) ~ target [H, m]`` (float64), by damped
+    Newton steps on every row at once (each row's ``m x m`` Jacobian; a step halved up to
+    20 times until the row's residual falls), from 0; stops once every residual is below
+    ``tol``."""
+    H, m = target.shape
+    raw = torch.zeros_like(target)
+    for _ in range(steps):
+        with torch.enable_grad():
+            r = raw.clone().requires_grad_(True)
+            y = dyn.bound(r)
+            J = torch.stack([torch.autograd.grad(y[:, i].sum(), r, retain_graph=i < m - 1)[0]
+                             for i in range(m)], 1)  # [H, m, m]
+        res = (y - target).detach()
+        size = res.abs().amax(-1)
+        if float(size.max()) <= tol:
+            break
+        delta = torch.linalg.lstsq(J.detach(), res.unsqueeze(-1)).solution[..., 0]
+        t = torch.ones(H, 1, dtype=target.dtype)
+        new = raw
+        for _ in range(20):
+            new = raw - t * delta
+            with torch.no_grad():
+                worse = (dyn.bound(new) - target).abs().amax(-1) >= size
+            if not worse.any():
+                break
+            t = torch.where(worse.unsqueeze(-1), 0.5 * t, t)
+        raw = torch.where(torch.isfinite(new), new, raw)
+    return raw
 
 
 def control_box(dyn, raw: Tensor) -> tuple[Tensor, Tensor]:
@@ -147,3 +185,54 @@ def control_box(dyn, raw: Tensor) -> tuple[Tensor, Tensor]:
     ends = dyn.bound(torch.stack([torch.full_like(raw[0], -30.0),
                                   torch.full_like(raw[0], 30.0)]))  # [2, m]
     return ends.amin(0), ends.amax(0)
+
+
+def lqr_gains(dyn, u: Tensor, ref: Tensor, p: dict[str, Tensor], scale: Tensor,
+              half: Tensor) -> Tensor:
+    """Time-varying LQR gains ``K [N, H, m, n]`` along ``N`` paths at once: bounded
+    controls ``u [N, H, m]``, their states ``ref [N, H+1, n]``, parameters ``p {name: [N]}``;
+    the dynamics linearised in the state and the bounded control at every step (one
+    backward pass per state), state cost ``diag(1 / scale^2)`` (``scale [n]``), control
+    cost ``diag(1 / half^2)`` (``half [m]``, the control box's half widths). A path whose
+    gains are not finite gets zeros (open loop)."""
+    N, H, m = u.shape
+    n = ref.shape[-1]
+    dt = torch.float64
+    AB = [jacobians(dyn, ref[:, k], u[:, k], p, k) for k in range(H)]
+    A = torch.stack([a for a, _ in AB])  # [H, N, n, n]
+    B = torch.stack([b for _, b in AB])  # [H, N, n, m]
+    Q = torch.diag(1.0 / scale.to(dt) ** 2)
+    R = torch.diag(1.0 / torch.where(half > 0, half, torch.ones_like(half)).to(dt) ** 2)
+    P = Q.expand(N, n, n).clone()
+    K = torch.zeros((N, H, m, n), dtype=dt, device=u.device)
+    for k in reversed(range(H)):
+        Bt = B[k].transpose(1, 2)
+        BtP = Bt @ P
+        K[:, k] = -torch.linalg.solve(R + BtP @ B[k], BtP @ A[k])
+        P = Q + A[k].transpose(1, 2) @ P @ (A[k] + B[k] @ K[:, k])
+        P = 0.5 * (P + P.transpose(1, 2))
+    ok = torch.isfinite(K).flatten(1).all(1)
+    return torch.where(ok.view(N, 1, 1, 1), K, torch.zeros_like(K)).to(u.dtype)
+
+
+def jacobians(dyn, x: Tensor, u: Tensor, p: dict[str, Tensor], k: int
+              ) -> tuple[Tensor, Tensor]:
+    """The step's Jacobians ``A [N, n, n]`` (in the state) and ``B [N, n, m]`` (in the
+    bounded control) at states ``x [N, n]``, controls ``u [N, m]``, parameters
+    ``p {name: [N]}``, step ``k`` (float64; one backward pass per state: rows are
+    independent)."""
+    n, m, dt = x.shape[-1], u.shape[-1], torch.float64
+    A = torch.zeros((x.shape[0], n, n), dtype=dt, device=x.device)
+    B = torch.zeros((x.shape[0], n, m), dtype=dt, device=x.device)
+    with torch.enable_grad():
+        xg = x.detach().clone().requires_grad_(True)
+        ug = u.detach().clone().requires_grad_(True)
+        y = dyn.step(xg, ug, p, k)
+        for i in range(n):
+            gx, gu = torch.autograd.grad(y[:, i].sum(), (xg, ug), retain_graph=i < n - 1,
+                                         allow_unused=True)
+            if gx is not None:
+                A[:, i] = gx.to(dt)
+            if gu is not None:
+                B[:, i] = gu.to(dt)
+    return A, B

@@ -68,6 +68,9 @@ def check_options(o) -> None:
                                    and o.plan_window >= 0),
          f"{arg('plan_window')} must be a whole number >= 0 (0: one program over the whole "
          f"horizon), or left unset (automatic), got {o.plan_window!r}.")
+    need(o.plan_feedback is None or isinstance(o.plan_feedback, bool),
+         f"{arg('plan_feedback')} must be true, false or left unset (automatic: on above "
+         f"150 steps where the open loop is ill-conditioned), got {o.plan_feedback!r}.")
     need(o.feedforward is None or isinstance(o.feedforward, bool),
          f"{arg('feedforward')} must be true, false or left unset (automatic: on above "
          f"150 steps), got {o.feedforward!r}.")

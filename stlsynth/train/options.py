@@ -105,6 +105,11 @@ class TrainOptions:
             milp_window`): None gives 40 above 150 steps of horizon (one program over the
             whole horizon below), 0 never a window, N a window of N steps where the horizon
             exceeds N.
+        plan_feedback: search the plans in closed loop (:func:`~stlsynth.train.plan.
+            plan_feedback`: each member tracks its own path with LQR gains, relinearised at
+            every restart of the search): None (default) where the horizon exceeds 150
+            steps and the open loop is ill-conditioned (a 1e-6 perturbation of the initial
+            state grows past 1e6, as on a pendulum held up), else open loop.
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
             every iteration, whatever the branch (they only tighten the lower bound J of the
             robustness; the paper updates them in the STL branch only).
@@ -201,6 +206,7 @@ class TrainOptions:
     plan_first_perf_weight: float = 0.0
     plan_milp: str = "best"
     plan_window: int | None = None
+    plan_feedback: bool | None = None
     cbf_every_step: bool = True
     val_every: int = 100
     early_stop: int = 5
