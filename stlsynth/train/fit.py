@@ -17,6 +17,10 @@ from stlsynth.train.plan import PLAN_SEED_OFFSET, OpenLoop, Plan, centre
 
 #: Rollouts of each plan from the initial set that the controller is fitted on.
 _CLONE_ROLLOUTS = 64
+#: Behaviour-cloning steps of :func:`imitate` (all DAgger rounds together).
+_CLONE_STEPS = 1000
+#: ... times this for a plan of the closed-loop search (:func:`imitate`).
+_CLOSED_LOOP_CLONING = 4
 #: Rounds of DAgger in :func:`imitate`'s behaviour cloning.
 _DAGGER_ROUNDS = 4
 #: DAgger labels the fit's states within this distance (state-scale units) of the plan's.
@@ -70,8 +74,8 @@ def _lqr_gains(dyn, raw: Tensor, ref: Tensor, p: dict[str, Tensor], scale: Tenso
                      0.5 * (hi - lo))[0]
 
 
-def imitate(prob, theta: Tensor, plan: Plan, *, steps: int = 1000, track_steps: int = 100,
-            lr: float = 0.05) -> Tensor:
+def imitate(prob, theta: Tensor, plan: Plan, *, steps: int | None = None,
+            track_steps: int = 100, lr: float = 0.05) -> Tensor:
     """Flat trainer parameters ``[P]``, from ``theta [P]``, fitted to ``plan`` in two
     phases, each by Adam:
 
@@ -87,9 +91,16 @@ def imitate(prob, theta: Tensor, plan: Plan, *, steps: int = 1000, track_steps: 
        those initial states follow the plan's rollout from the centre (mean squared state
        error over the steps, in units of the state scale).
 
+    ``steps`` None: ``_CLONE_STEPS``, times ``_CLOSED_LOOP_CLONING`` for a closed-loop
+    plan (``plan.ref``, an unstable plant's): its fit must reproduce the expert's gains
+    along the whole path, not only its actions (pendulum_settle_300's first plan: 0% of
+    256 scenarios satisfied after 1000 steps, 100% after 4000; the expert itself: 100%).
+
     Returns the fit, after a round of phase 1 or after phase 2, with the highest mean exact
     robustness over its closed-loop rollouts from those initial states.
     """
+    if steps is None:
+        steps = _CLONE_STEPS * (_CLOSED_LOOP_CLONING if plan.ref is not None else 1)
     dyn, H = prob.dynamics, prob.spec.horizon
     n = _CLONE_ROLLOUTS
     seed = prob.opts.seed + PLAN_SEED_OFFSET

@@ -28,8 +28,13 @@ from torch import Tensor
 
 from stlsynth.rollout import rollout
 from stlsynth.sampling import sample_scenarios
-from stlsynth.train.linear_model import (control_box, invert_bound, jacobians, linear_model,
-                                         lqr_gains)
+from stlsynth.train.linear_model import (
+    control_box,
+    invert_bound,
+    jacobians,
+    linear_model,
+    lqr_gains,
+)
 from stlsynth.train.options import LONG_HORIZON
 
 #: Seed offset of the planner's draws (population, initial states of the cloning data).
@@ -341,7 +346,7 @@ class _Loop:
         better = rob > self.whole_rob
         self.whole_rob = torch.where(better, rob, self.whole_rob)
         self.whole_U[better] = self.U.detach()[better]
-        for b, cur in zip(self.whole, (self.D, self.ref, self.K)):
+        for b, cur in zip(self.whole, (self.D, self.ref, self.K), strict=True):
             b[better] = cur[better]
         if self.whole_traj is None:
             self.whole_traj = traj.detach().clone()
@@ -420,13 +425,13 @@ class _Loop:
 
     def keep(self, better: Tensor) -> None:
         """The members ``better [N]`` (bool) have a new best iterate: keep their state."""
-        for b, cur in zip(self.best, (self.D, self.ref, self.K)):
+        for b, cur in zip(self.best, (self.D, self.ref, self.K), strict=True):
             b[better] = cur[better]
 
     def inherit(self, worse: Tensor, pick: Tensor) -> None:
         """Members ``worse`` restart from the best iterates of members ``pick``."""
         new = []
-        for b, cur in zip(self.best, (self.D, self.ref, self.K)):
+        for b, cur in zip(self.best, (self.D, self.ref, self.K), strict=True):
             cur = cur.clone()
             cur[worse] = b[pick]
             new.append(cur)
