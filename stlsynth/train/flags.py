@@ -53,8 +53,8 @@ OPTION_HELP: dict[str, str] = {
                    "always the whole horizon).",
     "plan_feedback": "warm-start plan: search plans in closed loop, each tracking its own "
                      "path with LQR gains (default: on above 150 steps of horizon where the "
-                     "open loop amplifies a 1e-6 perturbation past 1e6, e.g. a pendulum "
-                     "held up).",
+                     "open loop can amplify an error more than 1e6 times over the horizon, "
+                     "e.g. a pendulum held up).",
     "plan_lr_scale": "warm-start plan: a planned candidate's step size as a fraction of "
                      "--lr.",
     "plan_warmup": "warm-start plan: a planned candidate's step size rises linearly over "

@@ -108,8 +108,9 @@ class TrainOptions:
         plan_feedback: search the plans in closed loop (:func:`~stlsynth.train.plan.
             plan_feedback`: each member tracks its own path with LQR gains, relinearised at
             every restart of the search): None (default) where the horizon exceeds 150
-            steps and the open loop is ill-conditioned (a 1e-6 perturbation of the initial
-            state grows past 1e6, as on a pendulum held up), else open loop.
+            steps and the open loop is ill-conditioned (a step's Jacobian can amplify an
+            error more than 1e6 times over the horizon, as on a pendulum held up), else open
+            loop.
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
             every iteration, whatever the branch (they only tighten the lower bound J of the
             robustness; the paper updates them in the STL branch only).

@@ -155,8 +155,8 @@ def step_growth(prob) -> float:
     spec's geometry (:meth:`~stlsynth.train.problem.Problem.geometry`: its thresholds and
     the initial set; the initial set's range along a state no predicate bounds), controls
     uniform in the bound's box, the scenarios' parameters, at step 0: how fast the open
-    loop can amplify an error per step (a pendulum near upright: 0.27 at DT = 0.1; a double
-    integrator or a unicycle: 0)."""
+    loop can amplify an error per step (a pendulum near upright: 0.31 at DT = 0.1, a factor
+    1.36 per step; a double integrator or a unicycle: 0)."""
     dyn, o = prob.dynamics, prob.opts
     seed = o.seed + PLAN_SEED_OFFSET + 5
     n = _GROWTH_SAMPLES
@@ -181,8 +181,8 @@ def step_growth(prob) -> float:
 def plan_feedback(prob) -> bool:
     """Whether the plan search runs in closed loop (``plan_feedback``; None: above
     ``LONG_HORIZON`` steps where :func:`step_growth` over the horizon exceeds
-    ``_FEEDBACK_GROWTH``: a pendulum held up for 240 steps amplifies an error by about
-    1e28, so no open-loop sequence from the centre stays a plan, while a double
+    ``_FEEDBACK_GROWTH``: a pendulum near upright can amplify an error by 1e40 over 300
+    steps, so no open-loop sequence from the centre stays a plan, while a double
     integrator's errors grow only linearly)."""
     o, H = prob.opts, prob.spec.horizon
     if o.plan_feedback is not None:
