@@ -1,4 +1,4 @@
-"""The closed-loop plan search (:func:`stlsynth.train.plan.plan_feedback`, issue 29): when
+"""The closed-loop plan search (:func:`stlsynth.train.closed_loop.plan_feedback`, issue 29): when
 it applies, its LQR gains and equilibria, its plans (a path the fit tracks), and the raw
 controls of nearly saturated torques."""
 
@@ -13,18 +13,13 @@ from stlsynth.dynamics.pendulum import Pendulum
 from stlsynth.rollout import rollout
 from stlsynth.spec import load_spec, spec_from_text
 from stlsynth.train import Problem, make_options
+from stlsynth.train.closed_loop import Feedback, Loop, PreBounded, plan_feedback, step_growth
 from stlsynth.train.linear_model import control_box, invert_bound, jacobians, lqr_gains
-from stlsynth.train.plan import (
-    OpenLoop,
-    _Feedback,
-    _Loop,
-    _PreBounded,
-    find_plans,
-    plan_feedback,
-    step_growth,
-)
+from stlsynth.train.plan import PLAN_SEED_OFFSET, OpenLoop, find_plans
 
 ROOT = Path(__file__).resolve().parents[1]
+#: The plan search's seed at the default seed 0 (``find_plans`` asks with its own + 5).
+SEED = PLAN_SEED_OFFSET + 5
 LONG = ROOT / "benchmarks" / "suite" / "long"
 
 # From 0.2 rad off upright, settle within 20 steps and balance for 40 (the open loop's error
@@ -55,15 +50,16 @@ def _problem(path_or_text, rho: float, **kw) -> Problem:
 
 def test_the_closed_loop_applies_to_a_long_hold_on_an_unstable_plant_only():
     pend = _problem(LONG / "pendulum_settle_300.stl", 0.02)
-    assert step_growth(pend) == pytest.approx(0.31, abs=0.02)  # near upright, DT = 0.1
-    assert plan_feedback(pend)
+    assert step_growth(pend, SEED) == pytest.approx(0.31, abs=0.02)  # near upright, DT = 0.1
+    assert plan_feedback(pend, SEED)
     patrol = _problem(LONG / "patrol_200.stl", 0.05)
-    assert step_growth(patrol) == 0.0 and not plan_feedback(patrol)  # linear growth only
+    assert step_growth(patrol, SEED) == 0.0  # linear growth only
+    assert not plan_feedback(patrol, SEED)
     short = _problem(SWING, 0.02)
-    assert not plan_feedback(short)  # 60 steps: at most LONG_HORIZON, nothing changes
-    assert plan_feedback(_problem(SWING, 0.02, plan_feedback=True))
+    assert not plan_feedback(short, SEED)  # 60 steps: at most LONG_HORIZON, nothing changes
+    assert plan_feedback(_problem(SWING, 0.02, plan_feedback=True), SEED)
     assert not plan_feedback(_problem(LONG / "pendulum_settle_300.stl", 0.02,
-                                      plan_feedback=False))
+                                      plan_feedback=False), SEED)
 
 
 def test_the_option_is_checked():
@@ -80,7 +76,7 @@ def test_batched_lqr_gains_are_each_rows_own():
     u = 4 * torch.rand((3, H, 1), generator=g, dtype=torch.float64) - 2
     x0 = torch.tensor([[3.0, 0.1], [0.1, -0.2], [1.0, 0.0]], dtype=torch.float64)
     p = {"mass": torch.tensor([1.0, 0.95, 1.05], dtype=torch.float64)}
-    ref = rollout(_PreBounded(dyn), _Const(u), x0, p, H)
+    ref = rollout(PreBounded(dyn), _Const(u), x0, p, H)
     scale, half = torch.tensor([1.0, 2.0], dtype=torch.float64), torch.tensor([4.0])
     K = lqr_gains(dyn, u, ref, p, scale, half.double())
     assert K.shape == (3, H, 1, 2)
@@ -121,7 +117,7 @@ def test_nearly_saturated_torques_have_raw_controls():
 def test_the_equilibrium_near_upright_is_a_rest():
     prob = _problem(SWING, 0.02, plan_feedback=True)
     U = torch.zeros((2, 60, 1), dtype=prob.dtype)
-    loop = _Loop(prob, U, {"mass": torch.ones(2, dtype=prob.dtype)})
+    loop = Loop(prob, U, {"mass": torch.ones(2, dtype=prob.dtype)})
     x = torch.tensor([[0.05, 0.3], [-0.08, -0.2]], dtype=prob.dtype)
     xe, ue = loop.equilibrium(x, torch.zeros((2, 1), dtype=prob.dtype), 0)
     step = prob.dynamics.step(xe, ue, loop.p, 0)
@@ -175,6 +171,6 @@ def test_the_feedback_controller_clips_inside_the_box_and_tracks():
     U = torch.full((1, 3, 1), 10.0)
     ref = torch.zeros((1, 4, 2))
     K = torch.tensor([[[[-50.0, -10.0]]]]).expand(1, 3, 1, 2)
-    fb = _Feedback(dyn, U, torch.zeros((1, 3, 1)), ref, K, 0.999 * lo, 0.999 * hi)
+    fb = Feedback(dyn, U, torch.zeros((1, 3, 1)), ref, K, 0.999 * lo, 0.999 * hi)
     u = fb(torch.tensor([[0.5, 0.0]]), 0)
     assert float(u) == pytest.approx(-0.999 * 4.0)  # pushed back hard, clipped in the box

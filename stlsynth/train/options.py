@@ -105,12 +105,12 @@ class TrainOptions:
             milp_window`): None gives 40 above 150 steps of horizon (one program over the
             whole horizon below), 0 never a window, N a window of N steps where the horizon
             exceeds N.
-        plan_feedback: search the plans in closed loop (:func:`~stlsynth.train.plan.
-            plan_feedback`: each member tracks its own path with LQR gains, relinearised at
-            every restart of the search): None (default) where the horizon exceeds 150
-            steps and the open loop is ill-conditioned (a step's Jacobian can amplify an
-            error more than 1e6 times over the horizon, as on a pendulum held up), else open
-            loop.
+        plan_feedback: search the plans in closed loop (:func:`~stlsynth.train.
+            closed_loop.plan_feedback`: each member tracks its own path with LQR gains,
+            relinearised at every restart of the search): None (default) where the horizon
+            exceeds 150 steps and the open loop is ill-conditioned (a step's Jacobian can
+            amplify an error more than 1e6 times over the horizon, as on a pendulum held
+            up), else open loop.
         cbf_every_step: update the CBF parameters (lambda, betas) with the STL gradient in
             every iteration, whatever the branch (they only tighten the lower bound J of the
             robustness; the paper updates them in the STL branch only).

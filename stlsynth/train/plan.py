@@ -31,9 +31,7 @@ from stlsynth.sampling import sample_scenarios
 from stlsynth.train.linear_model import (
     control_box,
     invert_bound,
-    jacobians,
     linear_model,
-    lqr_gains,
 )
 from stlsynth.train.options import LONG_HORIZON
 
@@ -105,91 +103,6 @@ def _initial_population(n: int, H: int, m: int, gen: torch.Generator, dtype, dev
     return U.to(dtype=dtype, device=device)
 
 
-class _PreBounded:
-    """A plugin whose controls arrive bounded (``bound`` is the identity; everything else
-    is the plugin's): what :func:`rollout` needs for a controller that returns bounded
-    controls, like :class:`_Feedback`."""
-
-    def __init__(self, dyn):
-        self._dyn = dyn
-
-    def bound(self, u: Tensor) -> Tensor:
-        return u
-
-    def __getattr__(self, name):
-        return getattr(self._dyn, name)
-
-
-class _Feedback:
-    """The closed-loop plan search's population controller: bounded controls
-    ``clip(bound(U[:, k]) + D[:, k] + K[:, k] (x - ref[:, k]))`` for raw sequences
-    ``U [N, H, m]``, offsets ``D [N, H, m]``, references ``ref [N, H+1, n]`` and gains
-    ``K [N, H, m, n]``, clipped to ``[lo, hi]`` (within the bound's box): each member tracks its own
-    last path, so a change of ``U`` moves the path without the open loop's blow-up."""
-
-    def __init__(self, dyn, U: Tensor, D: Tensor, ref: Tensor, K: Tensor, lo: Tensor,
-                 hi: Tensor):
-        self.dyn, self.U, self.D, self.ref, self.K, self.lo, self.hi = dyn, U, D, ref, K, lo, hi
-        self.n_states, self.n_controls = dyn.n_states, dyn.n_controls
-
-    def __call__(self, x: Tensor, k: int, params=None) -> Tensor:
-        u = self.dyn.bound(self.U[:, k]) + self.D[:, k] + torch.einsum(
-            "nmj,nj->nm", self.K[:, k], x - self.ref[:, k])
-        return torch.maximum(torch.minimum(u, self.hi), self.lo)
-
-
-#: The closed-loop plan search (:func:`plan_feedback`) is used where a perturbation of the
-#: state can grow by more than this over the horizon (the largest spectral radius of a
-#: step's Jacobian, to the power H).
-_FEEDBACK_GROWTH = 1e6
-#: The closed-loop search's curriculum: stage s of this many judges the path up to step
-#: ``(s + 1) H / _STAGES``, held there after (:meth:`_Loop.held`).
-_STAGES = 4
-#: Seeded states at which :func:`step_growth` linearises the plant.
-_GROWTH_SAMPLES = 64
-
-
-def step_growth(prob) -> float:
-    """The log of the largest spectral radius of a step's state Jacobian (:func:`~stlsynth.
-    train.linear_model.jacobians`) over ``_GROWTH_SAMPLES`` seeded states uniform in the
-    spec's geometry (:meth:`~stlsynth.train.problem.Problem.geometry`: its thresholds and
-    the initial set; the initial set's range along a state no predicate bounds), controls
-    uniform in the bound's box, the scenarios' parameters, at step 0: how fast the open
-    loop can amplify an error per step (a pendulum near upright: 0.31 at DT = 0.1, a factor
-    1.36 per step; a double integrator or a unicycle: 0)."""
-    dyn, o = prob.dynamics, prob.opts
-    seed = o.seed + PLAN_SEED_OFFSET + 5
-    n = _GROWTH_SAMPLES
-    x0, p = sample_scenarios(prob.spec, dyn, 0, n, seed=seed, dtype=torch.float64,
-                             device=prob.device)
-    g_lo, g_hi = prob.geometry(x0)
-    lo = torch.where(torch.isnan(g_lo), x0.amin(0), g_lo)
-    hi = torch.where(torch.isnan(g_hi), x0.amax(0), g_hi)
-    gen = torch.Generator().manual_seed(seed)
-    x = lo + (hi - lo) * torch.rand((n, dyn.n_states), generator=gen, dtype=torch.float64
-                                    ).to(lo.device)
-    u_lo, u_hi = control_box(dyn, torch.zeros((1, dyn.n_controls), dtype=torch.float64))
-    u = u_lo + (u_hi - u_lo) * torch.rand((n, dyn.n_controls), generator=gen,
-                                          dtype=torch.float64).to(u_lo.device)
-    A, _ = jacobians(dyn, x.to(prob.dtype), u.to(prob.dtype),
-                     {k: v.to(prob.dtype) for k, v in p.items()}, 0)
-    radius = torch.linalg.eigvals(A).abs().amax(-1)
-    radius = radius[torch.isfinite(radius)]
-    return float(radius.max().log()) if radius.numel() else 0.0
-
-
-def plan_feedback(prob) -> bool:
-    """Whether the plan search runs in closed loop (``plan_feedback``; None: above
-    ``LONG_HORIZON`` steps where :func:`step_growth` over the horizon exceeds
-    ``_FEEDBACK_GROWTH``: a pendulum near upright can amplify an error by 1e40 over 300
-    steps, so no open-loop sequence from the centre stays a plan, while a double
-    integrator's errors grow only linearly)."""
-    o, H = prob.opts, prob.spec.horizon
-    if o.plan_feedback is not None:
-        return bool(o.plan_feedback)
-    return H > LONG_HORIZON and H * step_growth(prob) > math.log(_FEEDBACK_GROWTH)
-
-
 def find_plans(prob, count: int, *, population: int | None, iters: int, lr: float = 0.05
                ) -> list[Plan]:
     """Up to ``count`` distinct plans, best exact robustness first.
@@ -207,20 +120,9 @@ def find_plans(prob, count: int, *, population: int | None, iters: int, lr: floa
     skipping one whose trajectory lies within 5% of the state scale (root mean square over
     steps) of a plan already taken. Seeded by ``seed``.
 
-    In closed loop (:func:`plan_feedback`) each member tracks its own path
-    (:class:`_Feedback`): at every Adam restart the path is linearised afresh and its LQR
-    gains found (:func:`~stlsynth.train.linear_model.lqr_gains`), and the offsets make the
-    controls there what they were. A plan is then its path's bounded controls (as raw
-    controls, :func:`~stlsynth.train.linear_model.invert_bound`) with the path as its
-    reference (``Plan.ref``), which the fit tracks instead of an open-loop replay. The
-    closed-loop search also climbs the horizon in ``_STAGES`` equal stages of its
-    iterations: stage s judges (J and the exact robustness alike) the path up to step
-    ``(s + 1) H / _STAGES`` with that step's state held after it, and every member's best
-    iterate starts afresh at each stage. A pendulum that must swing up and then hold the
-    top for 240 steps scores its path's fall after a short hold as no better than hanging
-    still, so the search settles hanging; judged on a held prefix, a swing-up scores, and
-    each later stage extends a hold that the feedback already keeps near its path. The
-    early stop applies in the last stage, which judges the whole path.
+    In closed loop (:func:`~stlsynth.train.closed_loop.plan_feedback`; unstable plants at
+    long horizons) each member tracks its own path, the horizon is climbed in stages, and a
+    plan carries its path (:mod:`stlsynth.train.closed_loop`).
     """
     o, H, dyn = prob.opts, prob.spec.horizon, prob.dynamics
     seed = o.seed + PLAN_SEED_OFFSET
@@ -236,7 +138,9 @@ def find_plans(prob, count: int, *, population: int | None, iters: int, lr: floa
     best_U = U.detach().clone()
     best_traj: Tensor | None = None
     last_top = -torch.inf
-    fb = _Loop(prob, U, p) if plan_feedback(prob) else None
+    from stlsynth.train.closed_loop import Loop, plan_feedback
+
+    fb = Loop(prob, U, p) if plan_feedback(prob, seed + 5) else None
     with torch.enable_grad():
         for i in range(iters + 1):
             if fb is not None and i % _RESAMPLE_EVERY == 0:
@@ -300,159 +204,8 @@ def find_plans(prob, count: int, *, population: int | None, iters: int, lr: floa
             break
     if fb is None:
         return [Plan(best_U[j].detach(), float(best_rob[j])) for j in chosen]
-    return [q for q in (fb.plan(x0, j) for j in chosen) if q is not None]
-
-
-class _Loop:
-    """The closed-loop search's state (:func:`find_plans`): each member's offsets
-    ``D [N, H, m]``, reference ``ref [N, H+1, n]`` and gains ``K [N, H, m, n]`` of
-    :class:`_Feedback`, now and at its best iterate, for raw sequences ``U [N, H, m]`` and
-    parameters ``p {name: [N]}``. Replaced, never changed in place (the last rollout's
-    graph holds them)."""
-
-    def __init__(self, prob, U: Tensor, p: dict[str, Tensor]):
-        self.prob, self.U, self.p = prob, U, p
-        self.dyn = _PreBounded(prob.dynamics)
-        N, H, m = U.shape
-        n = prob.dynamics.n_states
-        lo, hi = control_box(prob.dynamics, U[0].detach())
-        # The box less 1e-3 of its half width: a bound's saturated end has no raw control.
-        mid, half = 0.5 * (hi + lo), 0.5 * (hi - lo) * (1 - 1e-3)
-        self.lo, self.hi = mid - half, mid + half
-        self.D = U.new_zeros((N, H, m))
-        self.ref = U.new_zeros((N, H + 1, n))
-        self.K = U.new_zeros((N, H, m, n))
-        self.best = [self.D.clone(), self.ref.clone(), self.K.clone()]
-        scale = prob.in_scale if prob.in_scale is not None else torch.ones(n)
-        self.scale = torch.where(scale > 0, scale, torch.ones_like(scale)).to(U.device)
-        self.stage, self.last_stage = -1, False
-        self.whole_rob = torch.full((N,), -torch.inf, dtype=torch.float64, device=U.device)
-        self.whole_U, self.whole_traj = U.detach().clone(), None
-        self.whole = [t.clone() for t in self.best]
-
-    def restart_stage(self, U: Tensor, best_U: Tensor, best_rob: Tensor) -> Tensor:
-        """A new stage: every member back at its best iterate of the last (``U`` set to
-        ``best_U`` in place, the state to its best); returns the stage's best robustness,
-        none yet (``-inf`` like ``best_rob``). Without this, a stage's members drift where
-        it does not judge them (after its held step) and the next stage starts there."""
-        with torch.no_grad():
-            U.copy_(best_U)
-        self.D, self.ref, self.K = (b.clone() for b in self.best)
-        return torch.full_like(best_rob, -torch.inf)
-
-    def keep_whole(self, rob: Tensor, traj: Tensor) -> None:
-        """Keep each member's best iterate judged on the whole path: robustness ``rob [N]``
-        of the whole rollout ``traj [N, T, n]`` (what the plans are taken from)."""
-        better = rob > self.whole_rob
-        self.whole_rob = torch.where(better, rob, self.whole_rob)
-        self.whole_U[better] = self.U.detach()[better]
-        for b, cur in zip(self.whole, (self.D, self.ref, self.K), strict=True):
-            b[better] = cur[better]
-        if self.whole_traj is None:
-            self.whole_traj = traj.detach().clone()
-        else:
-            self.whole_traj[better] = traj.detach()[better]
-
-    def stage_at(self, i: int, iters: int) -> bool:
-        """Enter the curriculum's stage at iteration ``i`` of ``iters``; whether it is new."""
-        stage = min(_STAGES - 1, i * _STAGES // max(iters, 1))
-        new, self.stage = stage != self.stage, stage
-        self.last_stage = stage == _STAGES - 1
-        return new
-
-    def held(self, traj: Tensor, K: int | None = None) -> Tensor:
-        """``traj [N, T, n]`` (``K`` rows a step; None: the spec's substeps) judged at the
-        current stage: its states after step ``(stage + 1) H / _STAGES`` replaced by that
-        step's (the last stage: unchanged)."""
-        H = self.prob.spec.horizon
-        K = self.prob.spec.substeps if K is None else K
-        row = ((self.stage + 1) * H // _STAGES) * K
-        if row >= traj.shape[1] - 1:
-            return traj
-        return torch.cat([traj[:, :row + 1],
-                          traj[:, row:row + 1].expand(-1, traj.shape[1] - row - 1, -1)], 1)
-
-    def controller(self, rows: slice | Tensor = slice(None), whole: bool = False
-                   ) -> _Feedback:
-        """The population's controller (``rows`` of it; ``whole``: at the best iterates
-        on the whole path)."""
-        D, ref, K = self.whole if whole else (self.D, self.ref, self.K)
-        U = self.whole_U if whole else self.U
-        return _Feedback(self.prob.dynamics, U[rows], D[rows], ref[rows], K[rows], self.lo,
-                         self.hi)
-
-    def relinearise(self, x0: Tensor) -> None:
-        """Each member's path from ``x0 [N, n]`` under its controller becomes its
-        reference, with LQR gains along it and offsets that keep its controls."""
-        dyn, H = self.prob.dynamics, self.prob.spec.horizon
-        with torch.no_grad():
-            traj, u = rollout(self.dyn, self.controller(), x0, self.p, H, with_controls=True)
-            h = (self.stage + 1) * H // _STAGES
-            if h < H:  # after the judged steps: rest at the nearest equilibrium
-                xe, ue = self.equilibrium(traj[:, h], u[:, h - 1], h)
-                traj = torch.cat([traj[:, :h + 1], xe.unsqueeze(1).expand(-1, H - h, -1)], 1)
-                u = torch.cat([u[:, :h], ue.unsqueeze(1).expand(-1, H - h, -1)], 1)
-            self.D = u - dyn.bound(self.U)
-            self.ref = traj
-            self.K = lqr_gains(dyn, u, traj, self.p, self.scale, 0.5 * (self.hi - self.lo))
-
-    def equilibrium(self, x: Tensor, u: Tensor, k: int, iters: int = 20
-                    ) -> tuple[Tensor, Tensor]:
-        """States ``[N, n]`` and controls ``[N, m]`` near ``x, u`` where the step at ``k``
-        stays put (Gauss-Newton on ``f(x, u) - x`` plus 1e-2 of the distance to ``x`` in
-        state-scale units; controls kept in the box)."""
-        dyn, w = self.prob.dynamics, 1e-2
-        n, m = x.shape[-1], u.shape[-1]
-        xa, ua, anchor = x.double(), u.double(), x.double()
-        s = self.scale.double()
-        eye = torch.eye(n, dtype=torch.float64).expand(x.shape[0], n, n)
-        p = {k_: v.double() for k_, v in self.p.items()}
-        for _ in range(iters):
-            A, B = jacobians(dyn, xa, ua, p, k)
-            r1 = (dyn.step(xa, ua, p, k) - xa) / s
-            r2 = w * (xa - anchor) / s
-            J = torch.cat([torch.cat([(A - eye) / s.view(1, n, 1), B / s.view(1, n, 1)], 2),
-                           torch.cat([w * eye / s.view(1, n, 1),
-                                      torch.zeros((x.shape[0], n, m), dtype=torch.float64)],
-                                     2)], 1)  # [N, 2n, n+m]
-            r = torch.cat([r1, r2], 1).unsqueeze(-1)
-            dz = torch.linalg.lstsq(J, r).solution[..., 0]
-            if not torch.isfinite(dz).all():
-                break
-            xa = xa - dz[:, :n]
-            ua = torch.maximum(torch.minimum(ua - dz[:, n:], self.hi.double()), self.lo.double())
-        return xa.to(x.dtype), ua.to(u.dtype)
-
-    def keep(self, better: Tensor) -> None:
-        """The members ``better [N]`` (bool) have a new best iterate: keep their state."""
-        for b, cur in zip(self.best, (self.D, self.ref, self.K), strict=True):
-            b[better] = cur[better]
-
-    def inherit(self, worse: Tensor, pick: Tensor) -> None:
-        """Members ``worse`` restart from the best iterates of members ``pick``."""
-        new = []
-        for b, cur in zip(self.best, (self.D, self.ref, self.K), strict=True):
-            cur = cur.clone()
-            cur[worse] = b[pick]
-            new.append(cur)
-        self.D, self.ref, self.K = new
-
-    def plan(self, x0: Tensor, j: int) -> Plan | None:
-        """Member ``j``'s best iterate on the whole path as a :class:`Plan` (its path from
-        ``x0``'s row, scored afresh), or None where its controls have no raw controls."""
-        prob, H = self.prob, self.prob.spec.horizon
-        with torch.no_grad():
-            ctrl = self.controller(slice(j, j + 1), whole=True)
-            traj, u = rollout(self.dyn, ctrl, x0[j:j + 1], {k: v[j:j + 1] for k, v in
-                                                             self.p.items()}, H,
-                              with_controls=True)
-            rob = float(prob.rob_fn(rollout(self.dyn, ctrl, x0[j:j + 1], {
-                k: v[j:j + 1] for k, v in self.p.items()}, H, substeps=prob.spec.substeps)
-            ).double()[0])
-        raw = invert_bound(prob.dynamics, u[0])
-        if raw is None or not math.isfinite(rob):
-            return None
-        return Plan(raw.to(prob.dtype), rob, "search_closed_loop", ref=traj[0])
+    found = [fb.plan(x0, j) for j in chosen]
+    return [Plan(q[0], q[1], "search_closed_loop", ref=q[2]) for q in found if q is not None]
 
 
 def milp_margin_floor(mode: str, searched: list[Plan]) -> float | None:
