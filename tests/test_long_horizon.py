@@ -192,6 +192,13 @@ def test_coarsened_intervals_shrink_existential_and_widen_universal_ranges():
     assert ("Always", 0, 10) in got           # G[3,97]: covered by steps 0..100
     assert ("Eventually", 1, 1) in got        # F[12,18]: no multiple of 10 inside: 15 -> 1
     assert ("Until", 3, 9) in got             # U[25,95]: steps 30..90
+    # under G, F is judged from every real step up to c - 1 after a coarse one
+    nested = nnf.resolve(spec_from_text(text.replace(
+        "spec F[15,105] x > 1 & G[3,97] y < 2 & F[12,18] x > 3 & (x > 0 U[25,95] y > 1)",
+        "spec G[0,300] F[0,100] x > 1 & G[0,300] (x > 0 U[0,50] y > 1)"), "n.stl")).node
+    g_f, g_u = nnf.coarsen_intervals(nested, 5).args
+    assert (g_f.a, g_f.b, g_f.arg.a, g_f.arg.b) == (0, 60, 1, 20)
+    assert (g_u.arg.a, g_u.arg.b) == (1, 10)
 
 
 def test_the_coarse_step_resolves_the_shortest_interval_at_long_horizons_only():
@@ -209,7 +216,7 @@ def test_the_coarse_step_resolves_the_shortest_interval_at_long_horizons_only():
 
 def test_a_held_control_is_the_plugins_steps_in_turn():
     from stlsynth.dynamics.registry import make as make_dynamics
-    from stlsynth.train.plan import _Held
+    from stlsynth.train.linear_model import Held as _Held
 
     dyn = make_dynamics("double_integrator")
     p = {"drag": torch.full((2,), 0.1), "dt": torch.full((2,), 0.2)}
@@ -233,3 +240,34 @@ def test_a_fine_time_step_task_is_planned_at_the_coarse_step():
     assert plan is not None and plan.source == "milp_coarse9"
     assert plan.rob >= 0.05 and plan.raw.shape == (200, 2)
     assert torch.equal(plan.raw[:9], plan.raw[:1].expand(9, 2))  # held for 9 steps
+
+
+THIN_WALL = """dynamics double_integrator
+horizon 60
+init x in [-0.05, 0.05], y in [-0.05, 0.05], vx = 0, vy = 0
+param drag = 0
+param dt = 0.2
+formula goal = x >= 4 & x <= 5 & y >= -0.5 & y <= 0.5
+formula wall = x >= 2 & x <= 2.2 & y >= -3 & y <= 3
+spec F[50,60] goal & G[0,60] !wall
+"""
+
+
+def test_a_coarse_plan_avoids_at_the_real_steps_between_its_own(monkeypatch):
+    """A thin wall across the way at dt 0.2, the program at c = 5 (one step per time unit):
+    judged at its own steps only, the smoothest plan of the greatest margin jumps the wall
+    between two of them (negative on the real steps); with the real steps between them in
+    the program (``coarse_model``'s ``Between``) it goes round, and its real-step
+    robustness is the program's margin."""
+    from stlsynth.spec import spec_from_text
+    from stlsynth.train import Problem, make_options
+    from stlsynth.train import plan as P
+
+    spec = spec_from_text(THIN_WALL, "thin.stl")
+    prob = Problem(spec, make_options(spec, rho=0.05, seed=0, compile=False))
+    honest = P._milp(prob, 5, None, None)
+    assert honest is not None and honest.rob >= 0.8 * 0.5 - 1e-4   # _KEEP of the goal's 0.5
+    orig = P.coarse_model
+    monkeypatch.setattr(P, "coarse_model", lambda *a, **k: (orig(*a, **k)[0], None))
+    knots_only = P._milp(prob, 5, None, None)
+    assert knots_only is not None and knots_only.rob < 0

@@ -358,32 +358,36 @@ def scale_intervals(node: Node, K: int) -> Node:
     raise unhandled(node, "nnf.scale_intervals")
 
 
-def coarsen_intervals(node: Node, c: int) -> Node:
+def coarsen_intervals(node: Node, c: int, every: bool = False) -> Node:
     """``node`` over every ``c``-th step (a warm-start plan's formula at a coarse time step,
     :func:`stlsynth.train.plan.milp_plan`; not a semantics): an existential range (``F``,
     an until's right side) shrinks to the coarse steps inside it, ``[ceil(a/c), b // c]``
     (its middle where none is), a universal one (``G``, a release's) widens to the coarse
-    steps that cover it, ``[a // c, ceil(b/c)]``. ``c = 1`` returns ``node`` itself."""
+    steps that cover it, ``[a // c, ceil(b/c)]``. Under a universal range (``every``) the
+    existential one is judged from every real step up to ``c - 1`` after a coarse one, so
+    it starts at ``ceil((a + c - 1) / c)``: ``G F[0,100]`` at ``c = 5`` asks for a visit in
+    coarse steps ``1..20`` after each, which every real step in between reaches. ``c = 1``
+    returns ``node`` itself."""
     if c == 1 or isinstance(node, Atom | Const):
         return node
     if isinstance(node, And | Or):
-        return replace(node, args=tuple(coarsen_intervals(a, c) for a in node.args))
+        return replace(node, args=tuple(coarsen_intervals(a, c, every) for a in node.args))
 
     def inside(a: int, b: int) -> tuple[int, int]:
-        lo, hi = -(-a // c), b // c
+        lo, hi = -(-(a + (c - 1 if every else 0)) // c), b // c
         return (lo, hi) if lo <= hi else ((a + b) // (2 * c),) * 2
 
     if isinstance(node, Always):
         return replace(node, a=node.a // c, b=-(-node.b // c),
-                       arg=coarsen_intervals(node.arg, c))
+                       arg=coarsen_intervals(node.arg, c, True))
     if isinstance(node, Eventually):
         a, b = inside(node.a, node.b)
         return replace(node, a=a, b=b, arg=coarsen_intervals(node.arg, c))
     if isinstance(node, Until | Release):
-        a, b = inside(node.a, node.b) if isinstance(node, Until) else \
-            (node.a // c, -(-node.b // c))
-        return replace(node, a=a, b=b, left=coarsen_intervals(node.left, c),
-                       right=coarsen_intervals(node.right, c))
+        until = isinstance(node, Until)
+        a, b = inside(node.a, node.b) if until else (node.a // c, -(-node.b // c))
+        return replace(node, a=a, b=b, left=coarsen_intervals(node.left, c, until),
+                       right=coarsen_intervals(node.right, c, not until))
     raise unhandled(node, "nnf.coarsen_intervals")
 
 

@@ -29,6 +29,43 @@ class LinearModel:
     c: np.ndarray
 
 
+@dataclass(frozen=True)
+class Between:
+    """The real steps of a coarse model (:func:`coarse_model`): the real-step model
+    ``fine`` (``A [H, n, n]`` ...) of a coarse one whose step ``t`` holds its control over
+    real steps ``t c .. t c + c - 1``."""
+
+    fine: LinearModel
+    c: int
+
+
+class Held:
+    """A plugin's ``c`` steps under one held control, as one step (the coarse planner's
+    model: ``step(x [N, n], u [N, m], p, k)`` is steps ``k c .. k c + c - 1``)."""
+
+    def __init__(self, dyn, c: int):
+        self.dyn, self.c = dyn, c
+
+    def step(self, x: Tensor, u: Tensor, p: dict[str, Tensor], k: int) -> Tensor:
+        for j in range(self.c):
+            x = self.dyn.step(x, u, p, k * self.c + j)
+        return x
+
+
+def coarse_model(dyn, x0: Tensor, p: dict[str, Tensor], H: int, c: int, lo: Tensor,
+                 hi: Tensor, spread: Tensor, seed: int
+                 ) -> tuple[LinearModel | None, Between | None]:
+    """:func:`linear_model` of ``dyn`` with controls held ``c`` steps (:class:`Held`;
+    ``ceil(H / c)`` steps; ``c = 1``: the real step) and, for ``c > 1``, the real-step
+    model between its steps (None where there is none); draws seeded by ``seed``."""
+    model = linear_model(dyn if c == 1 else Held(dyn, c), x0, p, -(-H // c), lo, hi, spread,
+                         torch.Generator().manual_seed(seed))
+    if c == 1 or model is None:
+        return model, None
+    fine = linear_model(dyn, x0, p, H, lo, hi, spread, torch.Generator().manual_seed(seed + 1))
+    return model, Between(fine, c) if fine is not None else None
+
+
 def linear_model(dyn, x0: Tensor, p: dict[str, Tensor], H: int, lo: Tensor, hi: Tensor,
                  spread: Tensor, gen: torch.Generator) -> LinearModel | None:
     """The affine model of ``dyn`` at every step ``k < H`` (parameters ``p {name: [1]}``):

@@ -31,7 +31,7 @@ import numpy as np
 
 from stlsynth.spec import nnf
 from stlsynth.spec.ceiling import robustness_ceiling
-from stlsynth.train.linear_model import LinearModel
+from stlsynth.train.linear_model import Between, LinearModel
 from stlsynth.train.milp_encode import Encoder, Program, Unsupported
 
 #: The fraction of the control box the plan may use: the bound's inverse (raw controls)
@@ -53,8 +53,11 @@ _TIME_LIMIT = 300.0
 #: about 40 s.
 WINDOW = 40
 #: Node limits of a window's two solves (a 40-step window of patrol_200, 246 binaries:
-#: about 9 s and 8 s on this shared machine).
+#: about 9 s and 8 s on this shared machine), and of its second try at a margin floor where
+#: the first found no plan (patrol_fine_1000's coarse windows, judged between their steps
+#: too: none of margin 0.05 within 300 nodes, 0.35-0.40 within 3000, about 15 s a window).
 _WINDOW_NODES = (300, 100)
+_WINDOW_RETRY_NODES = (3000, 100)
 #: A window's first solve seeks a margin of at most this fraction of the formula's bound:
 #: the search for the greatest margin is what the node limits cut short (the bound is
 #: seldom proved), while a plan at half of it is found and is proved best at once.
@@ -88,7 +91,8 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
          *, prefix: np.ndarray | None = None, u_prev: np.ndarray | None = None,
          end: int | None = None, threshold: float = 0.0, time_limit: float = _TIME_LIMIT,
           nodes: tuple[int, int] = (_NODES_BEST, _NODES_SMOOTH), r_cap: float = 1.0,
-         keep_min: float = -math.inf, r_top: float = math.inf) -> MilpResult | None:
+         keep_min: float = -math.inf, r_top: float = math.inf,
+         between: Between | None = None) -> MilpResult | None:
     """The plan from ``x0 [n]`` under ``model`` with bounded controls in ``[lo, hi] [m]``
     shrunk by ``_SHRINK`` about their middle, states of the predicates kept in
     ``[box_lo, box_hi] [n]`` (inf where free); None when the formula is not encodable or no
@@ -106,7 +110,10 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
     gap left to close; the tie-break kept the solver proving the smoothest of the plans at
     the bound until its node limit), ``keep_min`` a margin that the second solve keeps
     where the first reached it (above ``_KEEP`` of the first's), ``r_top`` a further
-    bound on the margin sought under ``r_cap``.
+    bound on the margin sought under ``r_cap``. ``between``: ``model`` is a coarse one, and
+    the real-step states between its steps are variables too (affine in the step's state
+    and control under ``between.fine``), where what the formula requires at every step of
+    a range holds as well (:class:`~stlsynth.train.milp_encode.Encoder`).
     The result's ``u [end - s, m]`` and ``x [end - s + 1, n]`` are the window's."""
     t0 = time.perf_counter()
     H, n, m = model.B.shape
@@ -121,13 +128,8 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
     U = [[prog.var(float(mid[j] - half[j]), float(mid[j] + half[j])) for j in range(m)]
          for _ in range(s, stop)]
     for t in range(s, stop):
-        for i in range(n):
-            terms = {X[t + 1][i]: 1.0}
-            for a in range(n):
-                terms[X[t][a]] = terms.get(X[t][a], 0.0) - float(model.A[t, i, a])
-            for j in range(m):
-                terms[U[t - s][j]] = -float(model.B[t, i, j])
-            prog.row(terms, float(model.c[t, i]), float(model.c[t, i]))
+        _affine_step(prog, model, t, X[t], U[t - s], X[t + 1])
+    inside = _between_states(prog, between, X, U, s, stop, box_lo, box_hi)
     D = []  # |u[t+1] - u[t]| in half ranges
     if u_prev is not None and U:  # the step from the committed control into the window
         D.append([])
@@ -155,7 +157,7 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
         r_up = min(r_up * r_cap, r_top)
     r = prog.var(-r_hi if r_min is None else max(-r_hi, r_min), r_up)
     enc = Encoder(prog, problem, X, r, box_lo, box_hi, r_hi, fixed=prefix,
-                   threshold=threshold, end=end)
+                  threshold=threshold, end=end, between=inside)
     try:
         top = enc.node(problem.node, 0)
     except Unsupported:
@@ -194,9 +196,47 @@ def plan(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarra
                       time.perf_counter() - t0)
 
 
+def _affine_step(prog: Program, model: LinearModel, k: int, x: list[int], u: list[int],
+                 nxt: list[int]) -> None:
+    """Rows ``nxt = A[k] x + B[k] u + c[k]`` (variable indices ``x``, ``nxt [n]``,
+    ``u [m]``)."""
+    n, m = model.B.shape[1:]
+    for i in range(n):
+        terms = {nxt[i]: 1.0}
+        for a in range(n):
+            terms[x[a]] = terms.get(x[a], 0.0) - float(model.A[k, i, a])
+        for j in range(m):
+            terms[u[j]] = -float(model.B[k, i, j])
+        prog.row(terms, float(model.c[k, i]), float(model.c[k, i]))
+
+
+def _between_states(prog: Program, between: Between | None, X: list, U: list, s: int,
+                    stop: int, box_lo: np.ndarray, box_hi: np.ndarray
+                    ) -> list[list[list[int]]] | None:
+    """The variables of the real-step states strictly between the coarse steps ``t`` and
+    ``t+1``, ``t = s..stop-1`` (empty lists before ``s``), chained from ``X[t]`` under the
+    held control ``U[t-s]``; None without ``between``."""
+    if between is None:
+        return None
+    H, n = between.fine.B.shape[:2]
+    out: list[list[list[int]]] = [[] for _ in range(s)]
+    for t in range(s, stop):
+        prev, seg = X[t], []
+        for j in range(1, between.c):
+            if t * between.c + j >= H:
+                break
+            x = [prog.var(float(box_lo[i]), float(box_hi[i])) for i in range(n)]
+            _affine_step(prog, between.fine, t * between.c + j - 1, prev, U[t - s], x)
+            seg.append(x)
+            prev = x
+        out.append(seg)
+    return out
+
+
 def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarray,
                   hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, window: int,
-                  floor: float | None = None) -> MilpResult | None:
+                  floor: float | None = None, between: Between | None = None
+                  ) -> MilpResult | None:
     """:func:`plan` over receding windows, for horizons whose whole program is too large
     (patrol_200: 1206 binaries, the first solve stops at the time guard with margin -1).
 
@@ -213,10 +253,12 @@ def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: 
     their margin reaches the least margin of the windows so far (what those windows
     guaranteed). Every window's
     solves are the same two (greatest margin up to :data:`_WINDOW_CAP` of its bound, then
-    smoothest near it), with the node limits :data:`_WINDOW_NODES`; the wall-clock guard
+    smoothest near it), with the node limits :data:`_WINDOW_NODES`, and at a floor where
+    they find none, again with :data:`_WINDOW_RETRY_NODES` first; the wall-clock guard
     :data:`_TIME_LIMIT` is shared by all windows. Returns the whole plan (``u [H, m]``,
     ``x [H+1, n]``), ``r`` and ``r_best`` the least over the
-    windows, the windows' statuses; None when a window finds no plan (its committed
+    windows, the windows' statuses (``between``: as in :func:`plan`); None when a window
+    finds no plan (its committed
     prefix cannot meet the formula, or the solver finds none)."""
     t0 = time.perf_counter()
     H, n, m = model.B.shape
@@ -236,17 +278,18 @@ def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: 
                 else None)
         kw = dict(prefix=np.array(xs[:-1]).reshape(len(xs) - 1, n) if s else None,
                   u_prev=us[-1] if us else None, end=end,
-                  threshold=0.0 if held is None else held,
-                  nodes=_WINDOW_NODES, r_cap=_WINDOW_CAP,
+                  threshold=0.0 if held is None else held, r_cap=_WINDOW_CAP,
                   keep_min=-math.inf if held is None else held, r_top=limit)
         res = None
         floors = [f for f in (held, floor) if f is not None]
-        for r_min in [*sorted(set(floors), reverse=True), None]:
+        tries = [(r_min, nodes) for r_min in sorted(set(floors), reverse=True)
+                 for nodes in (_WINDOW_NODES, _WINDOW_RETRY_NODES)] + [(None, _WINDOW_NODES)]
+        for r_min, nodes in tries:
             left = _TIME_LIMIT - (time.perf_counter() - t0)
             if left <= 1.0:
                 return None
             res = plan(problem, model, xs[-1], lo, hi, box_lo, box_hi, r_min,
-                       time_limit=left, **kw)
+                       time_limit=left, nodes=nodes, between=between, **kw)
             if res is not None:
                 break
         if res is None:

@@ -103,18 +103,25 @@ class Encoder:
     A receding window (:func:`plan_receding`) encodes only steps ``start..end``: a node at a
     step after ``end`` is true (the future is left to later windows: STL looks only
     forward), and a leaf at a step before ``start`` is a constant, whether the committed
-    state ``fixed[t] [n]`` meets it with margin ``threshold``."""
+    state ``fixed[t] [n]`` meets it with margin ``threshold``.
+
+    ``between[t]`` (a coarse program, :func:`~stlsynth.train.milp.plan` with ``between``)
+    lists the variables of the real-step states strictly between steps ``t`` and ``t+1``; a
+    leaf judged for every step of a range (under ``G``, an until's prefix, a release's
+    right side) holds at those states too, under the same binary, so that what the coarse
+    program avoids at its steps it avoids at the real steps between them."""
 
     def __init__(self, prog: Program, problem: nnf.Problem, X: list[list[int] | None],
                  r: int, box_lo: np.ndarray, box_hi: np.ndarray, r_hi: float,
                  fixed: np.ndarray | None = None, threshold: float = 0.0,
-                 end: int | None = None):
+                 end: int | None = None, between: list[list[list[int]]] | None = None):
         self.prog, self.problem, self.X, self.r = prog, problem, X, r
+        self.between = between
         self.box_lo, self.box_hi, self.r_hi = box_lo, box_hi, r_hi
         self.fixed, self.threshold = fixed, threshold
         self.start = 0 if fixed is None else len(fixed)
         self.end = end  # None: the whole horizon, a step beyond it is not encodable
-        self.memo: dict[tuple[int, int], _Value] = {}
+        self.memo: dict[tuple[int, int, bool], _Value] = {}
         self.keep: list[object] = []  # keeps memoised nodes alive (ids stay unique)
 
     @staticmethod
@@ -150,9 +157,10 @@ class Encoder:
         self.prog.row(terms, -math.inf, 0.0)
         return y
 
-    def leaves(self, group: list[Affine], t: int) -> _Value:
+    def leaves(self, group: list[Affine], t: int, every: bool = False) -> _Value:
         """One binary ``z`` with ``a(x_t) >= r`` for every ``a`` of ``group`` when
-        ``z = 1`` (a box is one binary, not four); before the window, a constant."""
+        ``z = 1`` (a box is one binary, not four), with ``every`` also at the real steps
+        after ``t`` (``between[t]``); before the window, a constant."""
         if t < self.start:
             x = self.fixed[t]
             return all(a.const + float(np.dot(a.coef, x)) >= self.threshold for a in group)
@@ -164,34 +172,39 @@ class Encoder:
             if not math.isfinite(low):
                 raise Unsupported
             M = self.r_hi - low + 1.0
-            terms = {self.X[t][i]: float(coef[i]) for i in used}
-            terms[self.r] = -1.0
-            terms[z] = -M
-            self.prog.row(terms, -a.const - M, math.inf)
+            states = [self.X[t]]
+            if every and self.between is not None and t < len(self.between):
+                states += self.between[t]
+            for x in states:
+                terms = {x[i]: float(coef[i]) for i in used}
+                terms[self.r] = -1.0
+                terms[z] = -M
+                self.prog.row(terms, -a.const - M, math.inf)
         return z
 
-    def pw(self, p, t: int) -> _Value:
+    def pw(self, p, t: int, every: bool) -> _Value:
         if isinstance(p, Affine):
-            return self.leaves([p], t)
+            return self.leaves([p], t, every)
         if p.op == "min" and all(isinstance(a, Affine) for a in p.args):
-            return self.leaves(list(p.args), t)
-        vals = [self.pw(a, t) for a in p.args]
+            return self.leaves(list(p.args), t, every)
+        vals = [self.pw(a, t, every) for a in p.args]
         return self.all_(vals) if p.op == "min" else self.any_(vals)
 
     def _until(self, nd: nnf.Until | nnf.Release, t: int) -> _Value:
         """Until: ``max_k min(right[t+k], left[t+j] for j < k)``; release: the dual. The
-        prefix over ``left`` is built once per ``t``."""
-        inner, outer = ((self.all_, self.any_) if isinstance(nd, nnf.Until)
-                        else (self.any_, self.all_))
-        prefix: _Value = isinstance(nd, nnf.Until)  # the empty prefix: true / false
+        prefix over ``left`` is built once per ``t``; an until's ``left`` and a release's
+        ``right`` are judged at every step of their range."""
+        until = isinstance(nd, nnf.Until)
+        inner, outer = (self.all_, self.any_) if until else (self.any_, self.all_)
+        prefix: _Value = until  # the empty prefix: true / false
         out = []
         for k in range(nd.b + 1):
             if k >= nd.a:
-                out.append(inner([self.node(nd.right, t + k), prefix]))
-            prefix = inner([prefix, self.node(nd.left, t + k)])
+                out.append(inner([self.node(nd.right, t + k, not until), prefix]))
+            prefix = inner([prefix, self.node(nd.left, t + k, until)])
         return outer(out)
 
-    def conjunction(self, nd: nnf.And, t: int) -> _Value:
+    def conjunction(self, nd: nnf.And, t: int, every: bool) -> _Value:
         """An :class:`nnf.And` of predicates whose pieces are all affine leaves under
         ``min`` is one group (:meth:`leaves`); any other is a conjunction of values."""
         group: list[Affine] = []
@@ -204,17 +217,20 @@ class Encoder:
             elif isinstance(p, Affine):
                 group.append(p)
             else:
-                return self.all_([self.node(a, t) for a in nd.args])
-        return self.leaves(group, t)
+                return self.all_([self.node(a, t, every) for a in nd.args])
+        return self.leaves(group, t, every)
 
-    def node(self, nd: nnf.Node, t: int) -> _Value:
-        key = (id(nd), t)
+    def node(self, nd: nnf.Node, t: int, every: bool = False) -> _Value:
+        """The value of ``nd`` at step ``t``; ``every``: its leaves hold between the
+        steps too (``between``; the nearest temporal operator above is universal)."""
+        every = every and self.between is not None
+        key = (id(nd), t, every)
         if key not in self.memo:
             self.keep.append(nd)
-            self.memo[key] = self._node(nd, t)
+            self.memo[key] = self._node(nd, t, every)
         return self.memo[key]
 
-    def _node(self, nd: nnf.Node, t: int) -> _Value:
+    def _node(self, nd: nnf.Node, t: int, every: bool) -> _Value:
         if self.end is not None and t > self.end:
             return True
         if t >= len(self.X):
@@ -223,15 +239,15 @@ class Encoder:
             p = piecewise(nd.expr, self.problem.states, self.problem.consts)
             if p is None:
                 raise Unsupported
-            return self.pw(p, t)
+            return self.pw(p, t, every)
         if isinstance(nd, nnf.Const):
             return nd.value > 0
         if isinstance(nd, nnf.And):
-            return self.conjunction(nd, t)
+            return self.conjunction(nd, t, every)
         if isinstance(nd, nnf.Or):
-            return self.any_([self.node(a, t) for a in nd.args])
+            return self.any_([self.node(a, t, every) for a in nd.args])
         if isinstance(nd, nnf.Always):
-            return self.all_([self.node(nd.arg, t + k) for k in range(nd.a, nd.b + 1)])
+            return self.all_([self.node(nd.arg, t + k, True) for k in range(nd.a, nd.b + 1)])
         if isinstance(nd, nnf.Eventually):
             return self.any_([self.node(nd.arg, t + k) for k in range(nd.a, nd.b + 1)])
         if isinstance(nd, nnf.Until | nnf.Release):

@@ -28,11 +28,7 @@ from torch import Tensor
 
 from stlsynth.rollout import rollout
 from stlsynth.sampling import sample_scenarios
-from stlsynth.train.linear_model import (
-    control_box,
-    invert_bound,
-    linear_model,
-)
+from stlsynth.train.linear_model import coarse_model, control_box, invert_bound
 from stlsynth.train.options import LONG_HORIZON
 
 #: Seed offset of the planner's draws (population, initial states of the cloning data).
@@ -276,19 +272,6 @@ def milp_plan(prob, r_min: float | None = None) -> Plan | None:
     return max(found, key=lambda p: p.rob) if found else None
 
 
-class _Held:
-    """A plugin's ``c`` steps under one held control, as one step (the coarse planner's
-    model: ``step(x [N, n], u [N, m], p, k)`` is steps ``k c .. k c + c - 1``)."""
-
-    def __init__(self, dyn, c: int):
-        self.dyn, self.c = dyn, c
-
-    def step(self, x: Tensor, u: Tensor, p: dict[str, Tensor], k: int) -> Tensor:
-        for j in range(self.c):
-            x = self.dyn.step(x, u, p, k * self.c + j)
-        return x
-
-
 def _milp(prob, c: int, window: int | None, r_min: float | None) -> Plan | None:
     """:func:`milp_plan`'s plan at time step ``c`` (controls held ``c`` steps; 1: the real
     step) over ``window`` (None: one program)."""
@@ -307,9 +290,8 @@ def _milp(prob, c: int, window: int | None, r_min: float | None) -> Plan | None:
     lo, hi = control_box(dyn, torch.zeros((1, dyn.n_controls), dtype=prob.dtype,
                                            device=prob.device))
     spread = prob.in_scale if prob.in_scale is not None else torch.ones(dyn.n_states)
-    model = linear_model(dyn if c == 1 else _Held(dyn, c), xc[0].cpu(),
-                         {k: v.cpu() for k, v in pc.items()}, Hc, lo.cpu(), hi.cpu(),
-                         spread.cpu(), torch.Generator().manual_seed(seed + 3))
+    model, between = coarse_model(dyn, xc[0].cpu(), {k: v.cpu() for k, v in pc.items()},
+                                  H, c, lo.cpu(), hi.cpu(), spread.cpu(), seed + 3)
     if model is None:
         return None
     x0, _ = sample_scenarios(prob.spec, dyn, 0, _CENTRE_SAMPLES, seed=seed,
@@ -320,8 +302,8 @@ def _milp(prob, c: int, window: int | None, r_min: float | None) -> Plan | None:
     box_hi = torch.nan_to_num(g_hi + width, nan=torch.inf).numpy()
     args = (problem, model, xc[0].double().cpu().numpy(),
             lo.double().cpu().numpy(), hi.double().cpu().numpy(), box_lo, box_hi)
-    res = (milp.plan(*args, r_min) if window is None
-           else milp.plan_receding(*args, window, floor=prob.opts.rho))
+    res = (milp.plan(*args, r_min, between=between) if window is None
+           else milp.plan_receding(*args, window, floor=prob.opts.rho, between=between))
     if res is None:
         return None
     raw = invert_bound(dyn, torch.as_tensor(res.u))
