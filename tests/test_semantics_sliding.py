@@ -3,6 +3,8 @@ rounding), on tame and far-flung trajectories."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -140,3 +142,29 @@ def test_the_nested_cases_take_the_blocked_path(monkeypatch):
         calls.clear()
         SmoothCBF(_spec(formula, "boltzmann"))(_trajectories(3, torch.float32))
         assert calls, formula
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("dim", [0, -1])
+def test_floored_logsumexp_is_torchs_in_value_and_gradient(dtype, dim):
+    """Values bitwise torch's; gradients torch's except where ``exp``'s argument is below
+    the floor (there torch's term is below ``exp(floor)``, here 0); -inf rows, +inf and NaN
+    as torch has them."""
+    from stlsynth.semantics.sliding import logsumexp
+
+    gen = torch.Generator().manual_seed(3)
+    x = (torch.randn(4, 50, 21, generator=gen, dtype=dtype) * 300).requires_grad_(True)
+    g = torch.randn(x.sum(dim).shape, generator=gen, dtype=dtype)
+    want, got = torch.logsumexp(x, dim), logsumexp(x, dim)
+    assert torch.equal(want, got)
+    gw, = torch.autograd.grad((want * g).sum(), x)
+    gg, = torch.autograd.grad((got * g).sum(), x)
+    below = math.exp(sliding._BUDGET[dtype][2]) * float(g.abs().max())
+    assert float((gw - gg).abs().max()) <= below
+    assert torch.equal(gw[gw.abs() > below], gg[gw.abs() > below])
+    odd = torch.tensor([[-math.inf, -math.inf], [1.0, -math.inf], [math.inf, 2.0],
+                        [math.nan, 1.0]], dtype=dtype, requires_grad=True)
+    torch.testing.assert_close(logsumexp(odd, -1), torch.logsumexp(odd, -1), equal_nan=True)
+    torch.testing.assert_close(torch.autograd.grad(logsumexp(odd, -1).sum(), odd)[0],
+                               torch.autograd.grad(torch.logsumexp(odd, -1).sum(), odd)[0],
+                               equal_nan=True)

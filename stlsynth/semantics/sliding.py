@@ -40,6 +40,44 @@ MIN_ENTRIES = 512
 _BUDGET = {torch.float32: (60.0, 30.0, -86.0), torch.float64: (600.0, 100.0, -700.0)}
 
 
+def logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``torch.logsumexp(x, dim)`` with every ``exp`` argument floored at the dtype's
+    :data:`_BUDGET` floor, forward and backward (:class:`_FlooredLSE`): the same values and
+    gradients (a floored term is below ``1e-37`` of the sum's leading term ``exp(0) = 1``,
+    so under rounding it adds nothing; its gradient, below float32's normal range, is 0)
+    without ``exp``'s slow path below the floor (a box's four faces at a step differ by
+    hundreds of units times ``eta``: about 7x the time of the whole reduction at
+    ``[4, 1000, 301]``). Plain ``torch.logsumexp`` under torch.compile and for other
+    dtypes."""
+    if x.dtype not in _BUDGET or _compiling():
+        return torch.logsumexp(x, dim)
+    return _FlooredLSE.apply(x, dim)
+
+
+class _FlooredLSE(torch.autograd.Function):
+    """:func:`logsumexp`'s value (``max + log(sum(exp(x - max)))``, as torch computes it)
+    and gradient (``grad * exp(x - value)``, as torch's, 0 below the floor)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, dim: int) -> torch.Tensor:
+        floor = _BUDGET[x.dtype][2]
+        top = x.amax(dim, keepdim=True)
+        m = torch.where(torch.isfinite(top), top, 0.0)   # all -inf, or +inf: no shift
+        out = torch.log(torch.exp((x - m).clamp_(min=floor)).sum(dim)) + m.squeeze(dim)
+        out = torch.where(top.squeeze(dim) == -math.inf, -math.inf, out)
+        ctx.save_for_backward(x, out)
+        ctx.dim = dim
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        x, out = ctx.saved_tensors
+        floor = _BUDGET[x.dtype][2]
+        d = x - out.unsqueeze(ctx.dim)
+        e = torch.exp(d.clamp(min=floor)).masked_fill_(d < floor, 0.0)
+        return grad.unsqueeze(ctx.dim) * e, None
+
+
 def _compiling() -> bool:
     """Whether torch.compile is tracing (``torch.compiler.is_compiling``, torch >= 2.3)."""
     check = getattr(getattr(torch, "compiler", None), "is_compiling", None)
@@ -174,7 +212,7 @@ def sliding_logsumexp(z: torch.Tensor, w: int, log_weights: torch.Tensor | None 
         logits = _rows(z, rows).unfold(-1, w, 1)                  # [r, L, w]
         if log_weights is not None:
             logits = logits + log_weights
-        return torch.logsumexp(logits, -1)
+        return logsumexp(logits, -1)
 
     return _by_rows(z, w, spread, fast, direct)
 

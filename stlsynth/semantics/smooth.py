@@ -271,7 +271,7 @@ def softmin(v: torch.Tensor, eta3: torch.Tensor, eta2: torch.Tensor, dim: int = 
     ``eta3`` broadcasts against ``v`` and ``eta2`` against the result (the same scalar, or
     ``[*batch, 1, 1]`` and ``[*batch, 1]`` for per-trajectory eta; with ``dim=0`` both are
     ``eta2``)."""
-    return -torch.logsumexp(v * -eta3, dim) / eta2
+    return -sliding.logsumexp(v * -eta3, dim) / eta2
 
 
 def weights_of(beta: torch.Tensor, form: str) -> torch.Tensor:
@@ -332,7 +332,7 @@ def prior_lse(v: torch.Tensor, beta: torch.Tensor, k: torch.Tensor, k_out: torch
     The prior weights sum to one, so the value is at most ``max v``."""
     if mask is not None:
         beta = beta.masked_fill(~mask, -math.inf)
-    return torch.logsumexp(torch.log_softmax(beta, dim) + k * v, dim) / k_out
+    return sliding.logsumexp(torch.log_softmax(beta, dim) + k * v, dim) / k_out
 
 
 def _front(beta: torch.Tensor, ndim: int) -> torch.Tensor:
