@@ -47,6 +47,10 @@ _NODES_SMOOTH = 300
 #: A wall-clock guard in seconds over both solves (only a pathological problem reaches it;
 #: then the plan depends on the machine's speed).
 _TIME_LIMIT = 300.0
+#: The same guard for each window of :func:`plan_receding` (all its tries): a window's
+#: solves take 5-30 s here; a guard shared by all windows would drop the whole plan of a
+#: long mission (a 1000-step patrol has 50 windows) however well each window went.
+_WINDOW_TIME_LIMIT = 120.0
 #: Horizons above ``options.LONG_HORIZON`` plan over receding windows of :data:`WINDOW`
 #: steps (:func:`plan_receding`; ``plan_window`` None): patrol_200's whole program (1206
 #: binaries) reaches the time guard with margin -1, the H = 100 patrol's (606) solves in
@@ -255,7 +259,7 @@ def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: 
     solves are the same two (greatest margin up to :data:`_WINDOW_CAP` of its bound, then
     smoothest near it), with the node limits :data:`_WINDOW_NODES`, and at a floor where
     they find none, again with :data:`_WINDOW_RETRY_NODES` first; the wall-clock guard
-    :data:`_TIME_LIMIT` is shared by all windows. Returns the whole plan (``u [H, m]``,
+    :data:`_WINDOW_TIME_LIMIT` applies to each window. Returns the whole plan (``u [H, m]``,
     ``x [H+1, n]``), ``r`` and ``r_best`` the least over the
     windows, the windows' statuses (``between``: as in :func:`plan`); None when a window
     finds no plan (its committed
@@ -284,8 +288,9 @@ def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: 
         floors = [f for f in (held, floor) if f is not None]
         tries = [(r_min, nodes) for r_min in sorted(set(floors), reverse=True)
                  for nodes in (_WINDOW_NODES, _WINDOW_RETRY_NODES)] + [(None, _WINDOW_NODES)]
+        t_window = time.perf_counter()
         for r_min, nodes in tries:
-            left = _TIME_LIMIT - (time.perf_counter() - t0)
+            left = _WINDOW_TIME_LIMIT - (time.perf_counter() - t_window)
             if left <= 1.0:
                 return None
             res = plan(problem, model, xs[-1], lo, hi, box_lo, box_hi, r_min,
