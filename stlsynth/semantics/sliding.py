@@ -56,25 +56,31 @@ def logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
 
 class _FlooredLSE(torch.autograd.Function):
     """:func:`logsumexp`'s value (``max + log(sum(exp(x - max)))``, as torch computes it)
-    and gradient (``grad * exp(x - value)``, as torch's, 0 below the floor)."""
+    and gradient (``grad * exp(x - value)``, as torch's, 0 below the floor); written for
+    torch.func too (``setup_context``, a generated vmap rule)."""
+
+    generate_vmap_rule = True
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, dim: int) -> torch.Tensor:
+    def forward(x: torch.Tensor, dim: int) -> torch.Tensor:
         floor = _BUDGET[x.dtype][2]
         top = x.amax(dim, keepdim=True)
         m = torch.where(torch.isfinite(top), top, 0.0)   # all -inf, or +inf: no shift
-        out = torch.log(torch.exp((x - m).clamp_(min=floor)).sum(dim)) + m.squeeze(dim)
-        out = torch.where(top.squeeze(dim) == -math.inf, -math.inf, out)
-        ctx.save_for_backward(x, out)
+        out = torch.log(torch.exp((x - m).clamp(min=floor)).sum(dim)) + m.squeeze(dim)
+        return torch.where(top.squeeze(dim) == -math.inf, -math.inf, out)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        x, dim = inputs
+        ctx.save_for_backward(x, output)
         ctx.dim = dim
-        return out
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
         x, out = ctx.saved_tensors
         floor = _BUDGET[x.dtype][2]
         d = x - out.unsqueeze(ctx.dim)
-        e = torch.exp(d.clamp(min=floor)).masked_fill_(d < floor, 0.0)
+        e = torch.where(d < floor, 0.0, torch.exp(d.clamp(min=floor)))
         return grad.unsqueeze(ctx.dim) * e, None
 
 
