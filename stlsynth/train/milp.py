@@ -57,11 +57,13 @@ _WINDOW_TIME_LIMIT = 120.0
 #: about 40 s.
 WINDOW = 40
 #: Node limits of a window's two solves (a 40-step window of patrol_200, 246 binaries:
-#: about 9 s and 8 s on this shared machine), and of its second try at a margin floor where
-#: the first found no plan (patrol_fine_1000's coarse windows, judged between their steps
-#: too: none of margin 0.05 within 300 nodes, 0.35-0.40 within 3000, about 15 s a window).
+#: about 9 s and 8 s on this shared machine), and of its further tries at a margin floor
+#: where the one before found no plan (patrol_fine_1000's coarse windows, judged between
+#: their steps too: seed 0, none of margin 0.05 within 300 nodes, 0.35-0.40 within 3000,
+#: about 15 s a window; seed 1's first window, none within 3000, the optimum 0.5 within
+#: 10000, in 25 s).
 _WINDOW_NODES = (300, 100)
-_WINDOW_RETRY_NODES = (3000, 100)
+_WINDOW_RETRY_NODES = ((3000, 100), (10000, 100))
 #: A window's first solve seeks a margin of at most this fraction of the formula's bound:
 #: the search for the greatest margin is what the node limits cut short (the bound is
 #: seldom proved), while a plan at half of it is found and is proved best at once.
@@ -258,7 +260,7 @@ def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: 
     guaranteed). Every window's
     solves are the same two (greatest margin up to :data:`_WINDOW_CAP` of its bound, then
     smoothest near it), with the node limits :data:`_WINDOW_NODES`, and at a floor where
-    they find none, again with :data:`_WINDOW_RETRY_NODES` first; the wall-clock guard
+    they find none, again with each of :data:`_WINDOW_RETRY_NODES` in turn; the wall-clock guard
     :data:`_WINDOW_TIME_LIMIT` applies to each window. Returns the whole plan (``u [H, m]``,
     ``x [H+1, n]``), ``r`` and ``r_best`` the least over the
     windows, the windows' statuses (``between``: as in :func:`plan`); None when a window
@@ -287,7 +289,7 @@ def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: 
         res = None
         floors = [f for f in (held, floor) if f is not None]
         tries = [(r_min, nodes) for r_min in sorted(set(floors), reverse=True)
-                 for nodes in (_WINDOW_NODES, _WINDOW_RETRY_NODES)] + [(None, _WINDOW_NODES)]
+                 for nodes in (_WINDOW_NODES, *_WINDOW_RETRY_NODES)] + [(None, _WINDOW_NODES)]
         t_window = time.perf_counter()
         for r_min, nodes in tries:
             left = _WINDOW_TIME_LIMIT - (time.perf_counter() - t_window)
