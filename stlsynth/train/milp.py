@@ -239,6 +239,32 @@ def _between_states(prog: Program, between: Between | None, X: list, U: list, s:
     return out
 
 
+def _window(try_plan, floors: list[float]) -> MilpResult | None:
+    """One window's plan, ``try_plan(r_min, nodes, seconds left)`` being :func:`plan` on
+    it: at each margin floor (the highest first) with the node limits
+    :data:`_WINDOW_NODES`, then each of :data:`_WINDOW_RETRY_NODES`, until a plan keeps at
+    least the floor (the smoothing solve may give up to ``1 - _KEEP`` of the first's
+    margin: patrol_fine_1000 seed 1's first window, 0.06 within 300 nodes, kept 0.048 below
+    its floor 0.05); the best plan found at a floor otherwise; below every floor, any plan.
+    None where none is found within :data:`_WINDOW_TIME_LIMIT`."""
+    t0 = time.perf_counter()
+    for r_min in [*sorted(set(floors), reverse=True), None]:
+        best = None
+        for nodes in (_WINDOW_NODES, *_WINDOW_RETRY_NODES) if r_min is not None else \
+                (_WINDOW_NODES,):
+            left = _WINDOW_TIME_LIMIT - (time.perf_counter() - t0)
+            if left <= 1.0:
+                return best
+            res = try_plan(r_min, nodes, left)
+            if res is not None and (best is None or res.r > best.r):
+                best = res
+            if best is not None and best.r >= r_min:
+                break
+        if best is not None:
+            return best
+    return None
+
+
 def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: np.ndarray,
                   hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, window: int,
                   floor: float | None = None, between: Between | None = None
@@ -260,9 +286,9 @@ def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: 
     guaranteed). Every window's
     solves are the same two (greatest margin up to :data:`_WINDOW_CAP` of its bound, then
     smoothest near it), with the node limits :data:`_WINDOW_NODES`, and at a floor where
-    they find none, again with each of :data:`_WINDOW_RETRY_NODES` in turn; the wall-clock guard
-    :data:`_WINDOW_TIME_LIMIT` applies to each window. Returns the whole plan (``u [H, m]``,
-    ``x [H+1, n]``), ``r`` and ``r_best`` the least over the
+    they find no plan that keeps it, again with more nodes (:func:`_window`); the
+    wall-clock guard :data:`_WINDOW_TIME_LIMIT` applies to each window. Returns the whole
+    plan (``u [H, m]``, ``x [H+1, n]``), ``r`` and ``r_best`` the least over the
     windows, the windows' statuses (``between``: as in :func:`plan`); None when a window
     finds no plan (its committed
     prefix cannot meet the formula, or the solver finds none)."""
@@ -286,19 +312,10 @@ def plan_receding(problem: nnf.Problem, model: LinearModel, x0: np.ndarray, lo: 
                   u_prev=us[-1] if us else None, end=end,
                   threshold=0.0 if held is None else held, r_cap=_WINDOW_CAP,
                   keep_min=-math.inf if held is None else held, r_top=limit)
-        res = None
         floors = [f for f in (held, floor) if f is not None]
-        tries = [(r_min, nodes) for r_min in sorted(set(floors), reverse=True)
-                 for nodes in (_WINDOW_NODES, *_WINDOW_RETRY_NODES)] + [(None, _WINDOW_NODES)]
-        t_window = time.perf_counter()
-        for r_min, nodes in tries:
-            left = _WINDOW_TIME_LIMIT - (time.perf_counter() - t_window)
-            if left <= 1.0:
-                return None
-            res = plan(problem, model, xs[-1], lo, hi, box_lo, box_hi, r_min,
-                       time_limit=left, nodes=nodes, between=between, **kw)
-            if res is not None:
-                break
+        res = _window(lambda r_min, nodes, left, kw=kw: plan(
+            problem, model, xs[-1], lo, hi, box_lo, box_hi, r_min, time_limit=left,
+            nodes=nodes, between=between, **kw), floors)
         if res is None:
             return None
         take = len(res.u) if end == H else min(commit, len(res.u))
