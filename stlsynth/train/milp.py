@@ -58,10 +58,10 @@ _WINDOW_TIME_LIMIT = 120.0
 WINDOW = 40
 #: Node limits of a window's two solves (a 40-step window of patrol_200, 246 binaries:
 #: about 9 s and 8 s on this shared machine), and of its further tries at a margin floor
-#: where the one before found no plan (patrol_fine_1000's coarse windows, judged between
-#: their steps too: seed 0, none of margin 0.05 within 300 nodes, 0.35-0.40 within 3000,
-#: about 15 s a window; seed 1's first window, none within 3000, the optimum 0.5 within
-#: 10000, in 25 s).
+#: where the one before kept no plan at that floor (:func:`_window`; patrol_fine_1000's
+#: coarse windows, judged between their steps too: seed 0, none of margin 0.05 within 300
+#: nodes, 0.35-0.40 within 3000, about 15 s a window; seed 1's first window, 0.048 kept
+#: within 300, 0.278 within 3000; at a floor of 0.05, the optimum 0.5 within 10000).
 _WINDOW_NODES = (300, 100)
 _WINDOW_RETRY_NODES = ((3000, 100), (10000, 100))
 #: A window's first solve seeks a margin of at most this fraction of the formula's bound:
