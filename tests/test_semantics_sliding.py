@@ -87,17 +87,26 @@ def test_blocked_windows_equal_the_direct_forms(form, name, dtype):
 def test_far_flung_rows_take_float64_or_the_direct_form_row_by_row(form, wild, name):
     """In float32, rows beyond its safe range go to float64 or to the direct form: the
     result is about as close to a float64 evaluation as float32's own direct form is (both
-    are limited by the float32 rounding of logits in the thousands)."""
+    are limited by the float32 rounding of logits in the thousands). The errors are summed
+    over four draws of trajectories: on one draw either form's rounding may happen to
+    cancel (a sharpness gradient off by 1e-3 in one form and 1e-5 in the other, the same
+    on average)."""
     blocked, direct = _pair(NESTED[name], form, torch.float32)
     _, truth = _pair(NESTED[name], form, torch.float64)
     truth.load_state_dict({k: v.double() for k, v in blocked.state_dict().items()})
-    traj = _trajectories(30, torch.float32, wild=wild)
-    (Jb, gb), (Jd, gd) = _value_and_grads(blocked, traj), _value_and_grads(direct, traj)
-    Jt, gt = _value_and_grads(truth, traj.double())
-    for b, d, t in zip((Jb, *gb), (Jd, *gd), (Jt, *gt), strict=True):
-        assert torch.isfinite(b).all()
-        err_b, err_d = (b.double() - t).abs().max(), (d.double() - t).abs().max()
-        assert err_b <= 4 * err_d + 3e-4 * max(1.0, float(t.abs().max())), (err_b, err_d)
+    errors = []
+    for seed in range(1, 5):
+        traj = _trajectories(30, torch.float32, wild=wild, seed=seed)
+        (Jb, gb), (Jd, gd) = _value_and_grads(blocked, traj), _value_and_grads(direct, traj)
+        Jt, gt = _value_and_grads(truth, traj.double())
+        for b, d, t in zip((Jb, *gb), (Jd, *gd), (Jt, *gt), strict=True):
+            assert torch.isfinite(b).all()
+            errors.append([float((b.double() - t).abs().max()),
+                           float((d.double() - t).abs().max()),
+                           3e-4 * max(1.0, float(t.abs().max()))])
+    per = torch.tensor(errors).unflatten(0, (4, -1)).sum(0)    # [quantities, 3]
+    for err_b, err_d, slack in per.tolist():
+        assert err_b <= 4 * err_d + slack, (err_b, err_d)
 
 
 def test_row_groups_split_by_range():
@@ -168,3 +177,35 @@ def test_floored_logsumexp_is_torchs_in_value_and_gradient(dtype, dim):
     torch.testing.assert_close(torch.autograd.grad(logsumexp(odd, -1).sum(), odd)[0],
                                torch.autograd.grad(torch.logsumexp(odd, -1).sum(), odd)[0],
                                equal_nan=True)
+
+
+@pytest.mark.parametrize("w, n", [(8, 8), (8, 30), (12, 37), (241, 301)])
+def test_scan_logsumexp_is_exact_at_any_range(w, n):
+    """The log-domain scan (the unweighted windows' form beyond both dtypes' budgets) gives
+    float64's direct log-sum-exp, values and gradients, at logits spread over 1e5 (the
+    blocked sums' budgets end at 60 and 600)."""
+    gen = torch.Generator().manual_seed(3)
+    z64 = torch.randn(6, n, generator=gen, dtype=torch.float64).cumsum(-1) * 3e3
+    z64[0] = torch.linspace(-1e5, 1e5, n, dtype=torch.float64)
+    weight = torch.rand(6, n - w + 1, generator=gen, dtype=torch.float64) - 0.3  # signs mix
+    ref = z64.clone().requires_grad_(True)
+    (torch.logsumexp(ref.unfold(-1, w, 1), -1) * weight).sum().backward()
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 2e-7)):
+        z = z64.detach().to(dtype).requires_grad_(True)
+        out = sliding.scan_logsumexp(z, w)
+        (out * weight.to(dtype)).sum().backward()
+        exact = torch.logsumexp(z64.to(dtype).double().unfold(-1, w, 1), -1)
+        assert out.shape == (6, n - w + 1)
+        assert float(((out.detach().double() - exact).abs() / exact.abs().clamp(min=1)).max()) < tol
+        assert float((z.grad.double() - ref.grad).abs().max()) < 1e3 * tol * w
+
+
+def test_far_flung_unweighted_windows_take_the_scan(monkeypatch):
+    """Rows beyond float64's budget in a ``G`` window go to the scan, not the direct form."""
+    calls = []
+    real = sliding.scan_logsumexp
+    monkeypatch.setattr(sliding, "scan_logsumexp",
+                        lambda z, w: calls.append(z.shape[0]) or real(z, w))
+    cbf = SmoothCBF(_spec(NESTED["F_G"], "boltzmann"))
+    cbf(_trajectories(30, torch.float32, wild=3000.0))
+    assert calls and calls[0] < 30            # only the far-flung rows

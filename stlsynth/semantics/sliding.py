@@ -13,8 +13,10 @@ The stabiliser of a block is the lowest of its windows' largest logits, so every
 sum holds a term of at least one; the other logits of the block pair may rise far above it.
 So before summing, :func:`row_groups` bounds that rise per trajectory: within float32's
 budget its sums run in the signal's dtype, within float64's in float64, and beyond both (an
-untrained controller flying far away) that trajectory takes the direct form. No sum
-overflows or loses its leading terms, and the values are the direct form's up to rounding.
+untrained controller flying far away, or a large eta late in training) that trajectory
+takes :func:`scan_logsumexp` where its windows are unweighted (a ``G``: a log-domain
+prefix/suffix scan, exact at any range) and the direct form otherwise. No sum overflows or
+loses its leading terms, and the values are the direct form's up to rounding.
 
 ``exp`` of an argument below about -87 (where float32 underflows) takes a scalar slow path,
 about 15 times slower per element: the blocked sums floor their arguments
@@ -199,6 +201,27 @@ def window_sums(z: torch.Tensor, w: int, kernel: torch.Tensor,
     return den, num, m
 
 
+def scan_logsumexp(z: torch.Tensor, w: int) -> torch.Tensor:
+    """``log(sum_j exp(z[r, t+j]))`` over every window of ``w`` steps, ``[R, L+w-1] ->
+    [R, L]``, at any range of ``z`` (finite): the signal cut into blocks of ``w`` steps, a
+    window starting at offset ``o`` of block ``i`` is block ``i``'s suffix from ``o`` and
+    (``o > 0``) block ``i+1``'s prefix up to ``o - 1``, both ``torch.logcumsumexp`` (van
+    Herk / Gil-Werman in the log domain). Four scans over the signal instead of ``L w``
+    exponentials. A scan's rounding grows with the terms it adds, so a float32 signal is
+    scanned in float64 (the result is float32's rounding of the exact value); at
+    ``[1000, 301]`` with ``w = 241`` it takes about a third of the direct form's time,
+    forward and backward."""
+    n = z.shape[-1]
+    length, blocks = n - w + 1, -(-n // w)
+    wide = torch.float64 if z.dtype == torch.float32 else z.dtype
+    zb = torch.nn.functional.pad(z.to(wide), (0, blocks * w - n)).unflatten(-1, (blocks, w))
+    prefix = torch.logcumsumexp(zb, -1).flatten(-2)                      # [R, blocks w]
+    suffix = torch.logcumsumexp(zb.flip(-1), -1).flip(-1).flatten(-2)
+    head, tail = suffix[..., :length], prefix[..., w - 1:w - 1 + length]
+    whole = torch.arange(length, device=z.device) % w == 0   # window = one whole block
+    return torch.where(whole, head, torch.logaddexp(head, tail)).to(z.dtype)
+
+
 def sliding_logsumexp(z: torch.Tensor, w: int, log_weights: torch.Tensor | None = None
                       ) -> torch.Tensor:
     """``log(sum_j exp(log_weights[j] + z[r, t+j]))`` for every window: ``[R, L+w-1] ->
@@ -215,10 +238,9 @@ def sliding_logsumexp(z: torch.Tensor, w: int, log_weights: torch.Tensor | None 
         return (torch.log(den) + m).to(z.dtype) + shift
 
     def direct(rows):
-        logits = _rows(z, rows).unfold(-1, w, 1)                  # [r, L, w]
-        if log_weights is not None:
-            logits = logits + log_weights
-        return logsumexp(logits, -1)
+        if log_weights is None:
+            return scan_logsumexp(_rows(z, rows), w)
+        return logsumexp(_rows(z, rows).unfold(-1, w, 1) + log_weights, -1)   # [r, L, w]
 
     return _by_rows(z, w, spread, fast, direct)
 
