@@ -127,7 +127,8 @@ def main() -> None:
     print("training step (batch 1000, 1 thread): scan vs direct form on the far rows")
     for name in a.problems.split(","):
         model = a.models / f"{name}__default__s0.pt" if a.models else None
-        for r in bench(name, factors, a.reps, model if model and model.exists() else None):
+        model = model if model is not None and model.exists() else None
+        for r in bench(name, factors, a.reps, model):
             out.append(r)
             print(f"{name:>22} H={r['horizon']:<4} {'trained' if model else 'first':>7} "
                   f"eta {r['eta'][0]:<7.1f} rows {r['paths']}"

@@ -200,12 +200,33 @@ def test_scan_logsumexp_is_exact_at_any_range(w, n):
         assert float((z.grad.double() - ref.grad).abs().max()) < 1e3 * tol * w
 
 
-def test_far_flung_unweighted_windows_take_the_scan(monkeypatch):
-    """Rows beyond float64's budget in a ``G`` window go to the scan, not the direct form."""
+def test_far_flung_unweighted_windows_take_the_scan_where_it_pays(monkeypatch):
+    """Rows beyond float64's budget in a ``G`` window go to the scan when the windows are
+    many per block (151 windows of 41 steps: 30 per block), not when they are few (the
+    NESTED ``F_G``: 41 windows of 13 steps, 8 per block): the direct form is cheaper there.
+    The scanned CBF's value and gradients match the direct form's to rounding."""
+    assert sliding.scan_pays(151, 41) and not sliding.scan_pays(41, 13)
     calls = []
     real = sliding.scan_logsumexp
     monkeypatch.setattr(sliding, "scan_logsumexp",
                         lambda z, w: calls.append(z.shape[0]) or real(z, w))
-    cbf = SmoothCBF(_spec(NESTED["F_G"], "boltzmann"))
-    cbf(_trajectories(30, torch.float32, wild=3000.0))
-    assert calls and calls[0] < 30            # only the far-flung rows
+    SmoothCBF(_spec(NESTED["F_G"], "boltzmann"))(_trajectories(30, torch.float32, wild=3000.0))
+    assert not calls
+    spec = spec_from_text("signals x, y\nhorizon 190\nspec F[0,150] G[0,40] abs(x) < 0.5\n")
+    gen = torch.Generator().manual_seed(4)
+    traj = torch.randn(12, 191, 2, generator=gen, dtype=torch.float64).cumsum(1)
+    traj[::3] *= 3000.0 * torch.linspace(0, 1, 191, dtype=torch.float64)[:, None]
+    cbf = SmoothCBF(spec).double()
+    (J, grads) = _value_and_grads(cbf, traj)
+    assert calls and calls[0] < 12            # only the far-flung rows
+    saved = sliding.MIN_WIDTH
+    sliding.MIN_WIDTH = 10**9                 # the direct form everywhere
+    try:
+        direct = SmoothCBF(spec).double()
+    finally:
+        sliding.MIN_WIDTH = saved
+    direct.load_state_dict(cbf.state_dict())
+    (Jd, gd) = _value_and_grads(direct, traj)
+    _close(J, Jd, torch.float64)
+    for a, b in zip(grads, gd, strict=True):
+        _close(a, b, torch.float64)

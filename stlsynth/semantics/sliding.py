@@ -15,7 +15,8 @@ So before summing, :func:`row_groups` bounds that rise per trajectory: within fl
 budget its sums run in the signal's dtype, within float64's in float64, and beyond both (an
 untrained controller flying far away, or a large eta late in training) that trajectory
 takes :func:`scan_logsumexp` where its windows are unweighted (a ``G``: a log-domain
-prefix/suffix scan, exact at any range) and the direct form otherwise. No sum overflows or
+prefix/suffix scan, exact at any range) and many enough to pay for it (:func:`scan_pays`),
+and the direct form otherwise. No sum overflows or
 loses its leading terms, and the values are the direct form's up to rounding.
 
 ``exp`` of an argument below about -87 (where float32 underflows) takes a scalar slow path,
@@ -40,6 +41,13 @@ MIN_ENTRIES = 512
 #: Within them no sum overflows, each window's sum is at least ``exp(-kernel range)``, and
 #: what the floor adds is below ``2w exp(floor + kernel range)`` of it (< 1e-20).
 _BUDGET = {torch.float32: (60.0, 30.0, -86.0), torch.float64: (600.0, 100.0, -700.0)}
+#: Far-flung rows of unweighted windows take :func:`scan_logsumexp` when there are at least
+#: this many windows per block of ``w`` steps (its cost grows with the padded signal, the
+#: direct form's with windows times width). Measured forward and backward, one thread, at
+#: 250-3000 rows: the scan wins 1.1-4.7x from 30 windows per block (L = 61, w = 241;
+#: L = 181, w = 41; L = 121, w = 61), is 0.7-1.9x at 20 (L = 41, w = 241 or 81) and
+#: 0.4-1.1x at 10 (L = 21, w = 241).
+SCAN_MIN_WINDOWS_PER_BLOCK = 24
 
 
 def logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -222,6 +230,12 @@ def scan_logsumexp(z: torch.Tensor, w: int) -> torch.Tensor:
     return torch.where(whole, head, torch.logaddexp(head, tail)).to(z.dtype)
 
 
+def scan_pays(length: int, w: int) -> bool:
+    """Whether ``length`` windows of ``w`` steps are cheaper by :func:`scan_logsumexp` than
+    by the direct form (:data:`SCAN_MIN_WINDOWS_PER_BLOCK`)."""
+    return length >= SCAN_MIN_WINDOWS_PER_BLOCK * -(-(length + w - 1) // w)
+
+
 def sliding_logsumexp(z: torch.Tensor, w: int, log_weights: torch.Tensor | None = None
                       ) -> torch.Tensor:
     """``log(sum_j exp(log_weights[j] + z[r, t+j]))`` for every window: ``[R, L+w-1] ->
@@ -238,9 +252,10 @@ def sliding_logsumexp(z: torch.Tensor, w: int, log_weights: torch.Tensor | None 
         return (torch.log(den) + m).to(z.dtype) + shift
 
     def direct(rows):
-        if log_weights is None:
+        if log_weights is None and scan_pays(z.shape[-1] - w + 1, w):
             return scan_logsumexp(_rows(z, rows), w)
-        return logsumexp(_rows(z, rows).unfold(-1, w, 1) + log_weights, -1)   # [r, L, w]
+        logits = _rows(z, rows).unfold(-1, w, 1)                  # [r, L, w]
+        return logsumexp(logits if log_weights is None else logits + log_weights, -1)
 
     return _by_rows(z, w, spread, fast, direct)
 
