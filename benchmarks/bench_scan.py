@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import math
 import statistics
 import sys
 import time
@@ -31,7 +32,7 @@ from pathlib import Path
 
 import suite  # benchmarks/suite.py: the problems and their rho
 import torch
-from bench_step import _load_trained
+from bench_step import _load_trained, step_args
 
 from stlsynth.semantics import sliding
 from stlsynth.spec import load_spec
@@ -51,7 +52,7 @@ def _with_eta(prob: Problem, phi: torch.Tensor, factor: float
     its value, and the etas it then has."""
     phi, off, etas = phi.clone(), 0, []
     for slot in prob.cbf.slots:
-        n = max(1, int(torch.tensor(slot.shape).prod()))
+        n = math.prod(slot.shape)
         if slot.kind == "lambda":
             eta = (phi[off:off + n] ** 2 + 1) * factor
             phi[off:off + n] = torch.sqrt(eta - 1)
@@ -68,8 +69,6 @@ def bench(name: str, factors: list[float], reps: int, model: Path | None) -> lis
     theta, phi0 = _load_trained(prob, model) if model else prob.initial_flat(0)
     step = make_step(prob)
     x0, p = prob.draw(opts.batch)
-    P, Q = theta.numel(), phi0.numel()
-    zeros = [torch.zeros(n, dtype=theta.dtype) for n in (P, P, P + Q, P + Q)]
     paths: collections.Counter = collections.Counter()
     real_groups, real_scan = sliding.row_groups, sliding.scan_logsumexp
 
@@ -83,8 +82,7 @@ def bench(name: str, factors: list[float], reps: int, model: Path | None) -> lis
     rows = []
     for factor in factors:
         phi, etas = _with_eta(prob, phi0, factor)
-        args = (theta, phi, *zeros, torch.tensor(1.0), torch.tensor(1.0), x0, p, x0[:1],
-                {k: v[:1] for k, v in p.items()})
+        args = step_args(theta, phi, x0, p)
         outs, times = {}, {"scan": [], "direct": []}
         sliding.row_groups = counted
         try:

@@ -66,6 +66,16 @@ def _load_trained(prob: Problem, model: Path) -> tuple[torch.Tensor, torch.Tenso
     return theta, prob.phi_layout.flatten(dict(prob.cbf.named_parameters())).detach()
 
 
+def step_args(theta: torch.Tensor, phi: torch.Tensor, x0: torch.Tensor, p: dict) -> tuple:
+    """The arguments of a default training step (:func:`make_step`) at the flat parameters
+    ``theta [P]``, ``phi [Q]`` on the batch ``x0 [N, n]``, ``p {name: [N]}``: zero optimiser
+    moments, unit step scales, the batch's first scenario as the validation one."""
+    P, Q = theta.numel(), phi.numel()
+    zeros = [torch.zeros(n, dtype=theta.dtype) for n in (P, P, P + Q, P + Q)]
+    return (theta, phi, *zeros, torch.tensor(1.0), torch.tensor(1.0), x0, p, x0[:1],
+            {k: v[:1] for k, v in p.items()})
+
+
 def bench(name: str, old_smooth, reps: int, model: Path | None = None) -> dict:
     """Median ms per step of both, and the largest output difference, at the first iterate
     or (``model``) a trained one."""
@@ -84,11 +94,7 @@ def bench(name: str, old_smooth, reps: int, model: Path | None = None) -> dict:
     old.load_state_dict(then.cbf.state_dict())
     then.cbf = old
     steps = {"now": make_step(now), "before": make_step(then)}
-    P, Q = theta.numel(), phi.numel()
-    zeros = [torch.zeros(n, dtype=theta.dtype) for n in (P, P, P + Q, P + Q)]
-    x0, p = now.draw(opts.batch)
-    args = (theta, phi, *zeros, torch.tensor(1.0), torch.tensor(1.0), x0, p, x0[:1],
-            {k: v[:1] for k, v in p.items()})
+    args = step_args(theta, phi, *now.draw(opts.batch))
     outs = {k: s(*args) for k, s in steps.items()}
     diff = max(float((a - b).abs().max()) for a, b in zip(outs["now"][:6], outs["before"][:6],
                                                            strict=True))

@@ -16,8 +16,8 @@ budget its sums run in the signal's dtype, within float64's in float64, and beyo
 untrained controller flying far away, or a large eta late in training) that trajectory
 takes :func:`scan_logsumexp` where its windows are unweighted (a ``G``: a log-domain
 prefix/suffix scan, exact at any range) and many enough to pay for it (:func:`scan_pays`),
-and the direct form otherwise. No sum overflows or
-loses its leading terms, and the values are the direct form's up to rounding.
+and the direct form otherwise. No sum overflows or loses its leading terms, and the values
+are the direct form's up to rounding.
 
 ``exp`` of an argument below about -87 (where float32 underflows) takes a scalar slow path,
 about 15 times slower per element: the blocked sums floor their arguments
