@@ -47,7 +47,7 @@ def drift(problem: str, seed: int, steps: int, every: int, weight: float, warmup
                         plan_warmup=warmup)
     prob = Problem(spec, opts)
     tr, clock = initial_iterate(prob), Clock()
-    clock.set_budget(opts, 1)
+    clock.set_budget(opts)
     val = sample_scenarios(spec, prob.dynamics, 0, opts.val_samples,
                            seed=opts.seed + _VAL_SEED_OFFSET, dtype=prob.dtype)
     prob._plans = _PLANS.get((problem, seed))

@@ -134,7 +134,7 @@ def test_a_planned_candidate_trains_at_the_smaller_step(warm, rho, factor):
     o = make_options(spec, None, rho=rho, seed=3, **{**FAST, "restarts": 2,
                                                      "restart_iters": 5, "warm_start": warm})
     prob, keep, clock = Problem(spec, o), KeepBest(), Clock()
-    clock.set_budget(o, 1)
+    clock.set_budget(o)
     val = sample_scenarios(spec, prob.dynamics, 0, o.val_samples, seed=9, dtype=prob.dtype)
     obs = Observer(o, keep, TrainLog(None, {}, append=False), log_every=100, progress=None,
                    progress_every=100, checkpoint=None, checkpoint_every=0,

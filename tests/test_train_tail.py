@@ -224,6 +224,42 @@ def test_escalation_reruns_the_multistart_at_the_scale_eta(tmp_path, monkeypatch
     assert given.metrics["multistart"]["rounds"] == 1 and given.iterations == 16
 
 
+def test_until_feasible_escalates_after_its_first_failed_candidate(tmp_path):
+    """Under ``until-feasible`` (every candidate costs time in proportion to the horizon) a
+    first candidate that misses the requirement at an eta below A / ceiling ends the first
+    round: the second begins there, the budget grows by the one candidate run, the
+    certificate and the summary say how many starts the first round had, and a run
+    interrupted before or after the escalation resumes bit for bit."""
+    from stlsynth.cli.cmd_train import _multistart_text
+
+    spec = spec_from_text(_SMALL_BOX, "box.stl")
+    kw = dict(FAST, seed=1, restarts=2, restart_iters=4, rho=0.01, warm_start="random",
+              multistart="until-feasible", iters=16, val_every=1)  # as the progress stop
+    whole = train(spec, **kw)
+    ms = whole.metrics["multistart"]
+    assert ms["rounds"] == 2 and ms["escalation"]["iteration"] == 4
+    assert ms["escalation"]["first_round_starts"] == 1
+    assert whole.iterations == 16 + 4  # the refinement as long as without the escalation
+    assert _multistart_text(ms).startswith("1 start met no requirement, so 2 more ran")
+    cert = whole.metrics["certificate"]
+    assert cert["holds"] or "1 start(s), then 2 more with every eta" in cert["statement"]
+    for at in (3, 6):
+        cut = tmp_path / f"cut{at}.pt"
+
+        def stop(d, at=at):
+            if d["iteration"] == at:
+                raise KeyboardInterrupt
+
+        part = train(spec, out=cut, progress=stop, progress_every=1, **kw)
+        assert part.interrupted and part.iterations == at
+        more = train(spec, resume=cut)
+        assert more.iterations == whole.iterations
+        assert more.metrics["multistart"]["escalation"] == ms["escalation"]
+        for a, b in zip(whole.controller.parameters(), more.controller.parameters(),
+                        strict=True):
+            assert torch.equal(a, b)
+
+
 def test_escalation_needs_no_feasible_candidate_and_an_eta_below_the_scale():
     """The trigger: the kept candidate infeasible and its largest eta below A / ceiling
     (about 184 here); escalate=False never."""
@@ -254,7 +290,7 @@ def test_a_planned_candidate_warms_up_and_drops_the_performance_term(spec):
     prob = Problem(spec, make_options(spec, **{**FAST, "plan_warmup": 40,
                                                "plan_first_perf_weight": 0.02}))
     tr, clock = initial_iterate(prob), Clock()
-    clock.set_budget(prob.opts, 1)
+    clock.set_budget(prob.opts)
     tr.planned, tr.lr_base, tr.t = True, 0.2, 10
     c = tail_controls(prob.opts, tr, clock)
     assert c["lr_scale"] == pytest.approx(0.2 * 10 / 40) and c["first_weight"] == 0.02

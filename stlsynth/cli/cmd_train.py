@@ -231,9 +231,10 @@ def _multistart_text(ms: dict) -> str:
     esc = ms.get("escalation")
     if not esc:
         return f"{ms['starts']} starts; continued from {where}"
-    return (f"{ms['starts']} starts met no requirement, so {ms['starts']} more ran with every "
-            f"eta started at {esc['eta']:.3g} (A / ceiling, from iteration "
-            f"{esc['iteration']}); continued from {where} of round "
+    first = esc.get("first_round_starts", ms["starts"])
+    return (f"{first} start{'s' if first != 1 else ''} met no requirement, so "
+            f"{ms['starts']} more ran with every eta started at {esc['eta']:.3g} (A / ceiling, "
+            f"from iteration {esc['iteration']}); continued from {where} of round "
             f"{ms.get('continued_round', 1)}")
 
 

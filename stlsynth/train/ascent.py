@@ -80,13 +80,15 @@ class Clock:
     total: int = 0
     refine_start: int = 0
 
-    def set_budget(self, o: TrainOptions, rounds: int, ended_at: int | None = None) -> None:
-        """``total``: ``iters`` plus ``restarts * restart_iters`` per round after the first
-        (so the refinement is as long either way); ``refine_start``: where the multi-start
-        ends (0 without one; ``ended_at`` where an ``until-feasible`` round ended early)."""
+    def set_budget(self, o: TrainOptions, round_begin: int = 0,
+                   ended_at: int | None = None) -> None:
+        """``total``: ``iters`` plus the iterations the multi-start's rounds before the
+        current one took (it began at ``round_begin``; so the refinement is as long either
+        way); ``refine_start``: where the multi-start ends (0 without one; ``ended_at``
+        where an ``until-feasible`` round ended early)."""
         K, R = o.restarts, o.restart_iters
-        self.total = o.iters + (rounds - 1) * K * R
-        self.refine_start = (ended_at if ended_at is not None else rounds * K * R) \
+        self.total = o.iters + round_begin
+        self.refine_start = (ended_at if ended_at is not None else round_begin + K * R) \
             if K > 1 else 0
 
 

@@ -106,8 +106,8 @@ def certification_samples(o: TrainOptions) -> int:
 
 
 def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = True,
-            chunk: int = CHUNK, returned: int | None = None, iterations: int | None = None
-            ) -> dict:
+            chunk: int = CHUNK, returned: int | None = None, iterations: int | None = None,
+            first_starts: int | None = None) -> dict:
     """Whether ``P(robustness >= rho) >= beta`` holds, at ``confidence``, on fresh scenarios
     (seed ``certify_seed``, distinct from training and validation).
 
@@ -116,7 +116,8 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
     with probability >= confidence, a value that robustness reaches with probability >= beta;
     the requirement is certified when ``r >= rho``. ``returned``: the iteration of the
     iterate being certified, named in the statement when none was feasible;
-    ``iterations``: the training's budget, named there (None: ``iters``).
+    ``iterations``: the training's budget, named there (None: ``iters``); ``first_starts``:
+    the multi-start's first round's candidates, named there (None: ``restarts``).
 
     Returns plain data: ``holds`` (bool), ``bound`` (r), ``rank`` (m), ``samples``, ``seed``,
     ``rho``, ``beta``, ``confidence``, ``below_rho`` (how many of the n samples have
@@ -150,7 +151,8 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
         again = ("" if prob.escalated_eta is None else
                  f", then {o.restarts} more with every eta started at "
                  f"{prob.escalated_eta:.3g} (A / ceiling; none of the first met it)")
-        tried = (f"{o.restarts} start(s){planned}{again}, {iters} iterations, method "
+        first = o.restarts if first_starts is None else first_starts
+        tried = (f"{first} start(s){planned}{again}, {iters} iterations, method "
                  f"{o.method}, batch {o.batch}")
         found = ("" if feasible_found else " No iterate met it on the validation set "
                  "during training either" + ("." if returned is None else
@@ -197,7 +199,8 @@ def certify_result(prob: Problem, theta: Tensor, phi: Tensor, *, search, keep, c
     if o.certify_samples != 0:
         metrics["certificate"] = certify(prob, theta, phi, feasible_found=(
             keep.best is not None or not o.keep_best), returned=returned,
-            iterations=clock.total)
+            iterations=clock.total, first_starts=(search.escalation or {}).get(
+                "first_round_starts"))
     metrics["multistart"] = multistart_record(prob, search)
     metrics.update({"multiplier": multiplier, "runtime_s": runtime_s,
                     "iterations": clock.iteration, "best_iteration": returned,

@@ -41,7 +41,8 @@ def explore(run: Run, search: SearchState, it: Iterate
     """
     o, clock = run.prob.opts, run.clock
     K, R = o.restarts, o.restart_iters
-    begin, end = (search.rounds - 1) * K * R, search.rounds * K * R
+    begin = search.round_begin
+    end = begin + K * R
     if K <= 1 or search.ended_at is not None:
         return search, it, False
     if clock.iteration == 0 and _order(run.prob, 0) != 0:
@@ -50,16 +51,19 @@ def explore(run: Run, search: SearchState, it: Iterate
         i = clock.iteration
         if i > end:
             break
-        if i > begin and i % R == 0:  # a candidate ends here
+        if i > begin and (i - begin) % R == 0:  # a candidate ends here
             search = _end_candidate(run, search, it)
             if i == end:
                 return search, it, True
-            if until_feasible(o, run.prob.spec.horizon) and search.kept.score[0] > 0:
-                search.ended_at = i
-                clock.set_budget(o, search.rounds, i)
-                return search, it, True
-            it = start_candidate(run, search, _order(run.prob, (i // R) % K))
-        it = ascend(run, it, min((i // R + 1) * R, clock.total))
+            if until_feasible(o, run.prob.spec.horizon):
+                if search.kept.score[0] > 0:
+                    search.ended_at = i
+                    clock.set_budget(o, begin, i)
+                    return search, it, True
+                if escalation_eta(run.prob, search) is not None:
+                    return search, it, True  # the first failed at too low an eta: escalate
+            it = start_candidate(run, search, _order(run.prob, ((i - begin) // R) % K))
+        it = ascend(run, it, min(begin + ((i - begin) // R + 1) * R, clock.total))
     return search, it, False
 
 
@@ -86,7 +90,8 @@ def _end_candidate(run: Run, search: SearchState, it: Iterate) -> SearchState:
     prob, o, i = run.prob, run.prob.opts, run.clock.iteration
     v = quick_validate(prob, run.val, it.theta, it.phi)
     s = score(o.rho, v)
-    search = keep(search, Candidate(s, _order(prob, (i // o.restart_iters - 1) % o.restarts),
+    slot = ((i - search.round_begin) // o.restart_iters - 1) % o.restarts
+    search = keep(search, Candidate(s, _order(prob, slot),
                                     search.rounds, it.planned, candidate_eta(prob, it.phi),
                                     it.clone()))
     if search.use_plans is None:
@@ -139,9 +144,11 @@ def escalate(run: Run, search: SearchState, eta: float) -> tuple[SearchState, It
     the budget extended by a round, candidate 0 started; the caller rebuilds the step
     (its scales are found again at the new eta)."""
     search.rounds += 1
-    search.escalation = {"iteration": run.clock.iteration, "eta": eta,
-                         "first_round_plans_used": bool(search.use_plans)}
+    search.round_begin = i = run.clock.iteration
+    search.escalation = {"iteration": i, "eta": eta,
+                         "first_round_plans_used": bool(search.use_plans),
+                         "first_round_starts": i // run.prob.opts.restart_iters}
     run.prob.escalate(eta)
     search.use_plans = None  # decided again when the round's first candidate ends
-    run.clock.set_budget(run.prob.opts, search.rounds)
+    run.clock.set_budget(run.prob.opts, i)
     return search, round_start(run, search)

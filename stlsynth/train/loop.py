@@ -161,7 +161,7 @@ def _pipeline(prob: Problem, state: dict | None, *, out: Path | None, log: Path 
     if state is not None:
         it, clock, search, keep = restore(prob, state, clock)
         stop.restore(state.get("early_stop"))
-    clock.set_budget(o, search.rounds, search.ended_at)
+    clock.set_budget(o, search.round_begin, search.ended_at)
     val = sample_scenarios(prob.spec, prob.dynamics, 0, o.val_samples,
                            seed=o.seed + _VAL_SEED_OFFSET, dtype=prob.dtype, device=dev)
 

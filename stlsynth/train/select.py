@@ -49,14 +49,16 @@ class SearchState:
     """The multi-start's state (explore and select own it): the round (2 after an
     escalation), whether this round's candidates after the first begin from plans (None:
     decided when its first candidate ends), the escalation (plain data), the best
-    candidate so far, and the iteration an ``until-feasible`` round ended at before its
-    last candidate (None: it did not)."""
+    candidate so far, the iteration an ``until-feasible`` round ended at before its
+    last candidate (None: it did not), and the iteration the current round began at
+    (an escalation ends an ``until-feasible`` first round at its first candidate)."""
 
     rounds: int = 1
     use_plans: bool | None = None
     escalation: dict | None = None
     kept: Candidate | None = None
     ended_at: int | None = None
+    round_begin: int = 0
     scored: list = field(default_factory=list)  # this process's scores, in order (diagnostics)
 
     def to_dict(self) -> dict[str, Any]:
@@ -66,15 +68,19 @@ class SearchState:
             d["cand"] = self.kept.to_dict()
         if self.ended_at is not None:
             d["ended_at"] = self.ended_at
+        d["round_begin"] = self.round_begin
         return d
 
     @classmethod
     def from_dict(cls, s: dict, dev) -> SearchState:
         c = s.get("cand")
         ended = s.get("ended_at")
-        return cls(int(s.get("rounds", 1)), s.get("use_plans"), s.get("escalation"),
+        esc = s.get("escalation")
+        # earlier checkpoints: a second round began after the whole first one
+        begin = s.get("round_begin", 0 if esc is None else int(esc["iteration"]))
+        return cls(int(s.get("rounds", 1)), s.get("use_plans"), esc,
                    None if c is None else Candidate.from_dict(c, dev),
-                   ended_at=None if ended is None else int(ended))
+                   ended_at=None if ended is None else int(ended), round_begin=int(begin))
 
 
 def score(rho: float, v: dict) -> list[float]:
