@@ -10,11 +10,13 @@ once with the smooth CBF module of ``--against`` (``git show REV:stlsynth/semant
 smooth.py``, imported beside this checkout's other modules, loaded with the same parameter
 values). Both steps take the same arguments; they are timed round-robin (``--reps`` rounds
 of three steps each, medians), and the largest difference of their outputs is printed, so
-a speed-up that changed the numbers beyond rounding shows. The step is taken at the first
-iterate (an untrained controller, whose trajectories may fly far away) and, with
-``--models DIR``, also at a trained one: ``DIR/<problem>__default__s0.pt`` (a suite run's
-model file), whose trajectories are what most of a training run sees. Needs git (a
-checkout). One thread; numbers are of this machine and this run only.
+a speed-up that changed the numbers beyond rounding shows (also relative to each output's
+largest entry: Adam's second moment holds squared gradients, large in absolute terms).
+The step is taken at the first iterate (an untrained controller, whose trajectories may fly
+far away) and, with ``--models DIR``, also at a trained one:
+``DIR/<problem>__default__s0.pt`` (a suite run's model file), whose trajectories are what
+most of a training run sees. Needs git (a checkout). One thread; numbers are of this
+machine and this run only.
 """
 
 from __future__ import annotations
@@ -96,8 +98,11 @@ def bench(name: str, old_smooth, reps: int, model: Path | None = None) -> dict:
     steps = {"now": make_step(now), "before": make_step(then)}
     args = step_args(theta, phi, *now.draw(opts.batch))
     outs = {k: s(*args) for k, s in steps.items()}
-    diff = max(float((a - b).abs().max()) for a, b in zip(outs["now"][:6], outs["before"][:6],
-                                                           strict=True))
+    pairs = list(zip(outs["now"][:6], outs["before"][:6], strict=True))
+    diff = max(float((a - b).abs().max()) for a, b in pairs)
+    # each output's largest difference over its largest entry: the second moment v holds
+    # squared gradients (1e6 where a gradient is 1e3), whose float32 ulp is 0.06
+    rel = max(float((a - b).abs().max() / b.abs().max().clamp_min(1e-30)) for a, b in pairs)
     times: dict[str, list[float]] = {k: [] for k in steps}
     for _ in range(reps):
         for k, s in steps.items():
@@ -108,7 +113,7 @@ def bench(name: str, old_smooth, reps: int, model: Path | None = None) -> dict:
     now_ms, before_ms = statistics.median(times["now"]), statistics.median(times["before"])
     return {"problem": name, "horizon": spec.horizon, "iterate": "trained" if model else "first",
             "ms_now": now_ms, "ms_before": before_ms,
-            "speedup": before_ms / now_ms, "max_abs_diff": diff}
+            "speedup": before_ms / now_ms, "max_abs_diff": diff, "max_rel_diff": rel}
 
 
 def main() -> None:
@@ -134,7 +139,7 @@ def main() -> None:
             rows.append(r)
             print(f"{name:>22}  H={r['horizon']:<4} {r['iterate']:>7}  now {r['ms_now']:7.1f} ms"
                   f"   before {r['ms_before']:7.1f} ms   {r['speedup']:.2f}x   max|diff| "
-                  f"{r['max_abs_diff']:.1e}", flush=True)
+                  f"{r['max_abs_diff']:.1e} (relative {r['max_rel_diff']:.1e})", flush=True)
     if a.json:
         a.json.write_text(json.dumps({"against": a.against, "rows": rows}, indent=1))
 
