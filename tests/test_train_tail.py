@@ -205,7 +205,7 @@ def test_escalation_reruns_the_multistart_at_the_scale_eta(tmp_path, monkeypatch
 
     part = train(spec, iters=16, out=ck, progress=stop_at_12, progress_every=2, **kw)
     assert part.interrupted and part.iterations == 12
-    resumed = train(spec, iters=16, resume=ck)
+    resumed = train(spec, iters=16, resume=ck, log_every=2)  # the same validations
     assert resumed.iterations == 24 and resumed.best_iteration == esc.best_iteration
     for a, b in zip(esc.controller.parameters(), resumed.controller.parameters(), strict=True):
         assert torch.equal(a, b)
@@ -303,6 +303,39 @@ def test_a_planned_candidate_warms_up_and_drops_the_performance_term(spec):
         make_options(spec, plan_warmup=-1)
     with pytest.raises(UsageError, match="plan_first_perf_weight"):
         make_options(spec, plan_first_perf_weight=-0.1)
+
+
+def test_the_cosine_waits_for_the_requirement(spec):
+    """The step size anneals from the refinement's start, or from the first scheduled
+    validation meeting the requirement where that came later; until it has held, the full
+    step. A run whose logging adds validations trains to the same parameters."""
+    prob = Problem(spec, make_options(spec, **FAST))
+    o, tr = prob.opts, initial_iterate(prob)
+    clock = Clock(iteration=60, total=110, refine_start=10)
+
+    def scale(ff):
+        clock.first_feasible = ff
+        return tail_controls(o, tr, clock)["lr_scale"]
+
+    def cosine(frac):
+        return o.lr_final + (1 - o.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
+
+    assert scale(None) == 1.0  # never met: not annealed
+    assert scale(5) == pytest.approx(cosine(50 / 100))  # met before the refinement
+    assert scale(60) == 1.0 and scale(35) == pytest.approx(cosine(25 / 75))
+    clock.iteration = 110
+    assert scale(60) == pytest.approx(o.lr_final)
+    # di_reach_avoid meets rho 0.1 after its single start began; the log's extra
+    # validations (every iteration) see it before the scheduled ones (every 20) and must
+    # not move the schedule's start
+    ra = load_spec("benchmarks/suite/di_reach_avoid.stl")
+    kw = dict(FAST, rho=0.1, beta=0.95, batch=100, iters=60, val_every=20, threads=1,
+              keep_best=False)  # the last iterate (keep-best sees the extra validations)
+    quiet = train(ra, **kw)
+    chatty = train(ra, log_every=1, **kw)
+    assert chatty.metrics["first_feasible"]["iteration"] % 20 != 0
+    assert all(torch.equal(a, b) for a, b in zip(quiet.controller.parameters(),
+                                                 chatty.controller.parameters(), strict=True))
 
 
 def test_the_compiled_step_cache_tells_seeds_apart(spec):

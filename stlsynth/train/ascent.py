@@ -71,7 +71,9 @@ class Iterate:
 class Clock:
     """The run's counters: ``iteration`` (done so far, resumed runs included), the
     ``branches`` taken, ``runtime_s`` of earlier processes, the fixed batch (``fresh_batch``
-    off), and the budget of the current multi-start round (:func:`budget`)."""
+    off), the budget of the current multi-start round (:func:`budget`), and the first
+    iteration that met the requirement at a scheduled validation (every ``val_every``, a
+    candidate's start; None: none yet): the step size's schedule waits for it."""
 
     iteration: int = 0
     branches: dict = field(default_factory=lambda: dict.fromkeys(BRANCHES, 0))
@@ -79,6 +81,7 @@ class Clock:
     fixed: tuple | None = None
     total: int = 0
     refine_start: int = 0
+    first_feasible: int | None = None
 
     def set_budget(self, o: TrainOptions, round_begin: int = 0,
                    ended_at: int | None = None) -> None:
@@ -127,11 +130,20 @@ def tail_controls(o: TrainOptions, it: Iterate, clock: Clock) -> dict:
     """The tail step's ``first`` (the robustness-first phase), ``lr_scale`` (the
     candidate's factor, times the warm-up over a planned candidate's first
     ``plan_warmup`` steps, times the schedule after the multi-start) and
-    ``first_weight`` (``plan_first_perf_weight`` for a planned candidate)."""
+    ``first_weight`` (``plan_first_perf_weight`` for a planned candidate).
+
+    The cosine schedule anneals from the refinement's start, or from the first iteration
+    that met the requirement on the validation set where that came later: until the
+    requirement has held, the step size is not lowered (a run that has not found the
+    satisfying behaviour by the multi-start's end needs its full step to find it)."""
     scale = it.lr_base
     if it.planned and o.plan_warmup:
         scale *= min(1.0, it.t / o.plan_warmup)
     start, total = clock.refine_start, clock.total
+    if clock.first_feasible is None:
+        start = total  # not yet: held at the full step
+    else:
+        start = max(start, clock.first_feasible)
     if o.lr_schedule == "cosine" and clock.iteration >= start and total > start:
         frac = (clock.iteration - start) / (total - start)
         scale *= o.lr_final + (1 - o.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))

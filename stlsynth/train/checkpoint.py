@@ -16,7 +16,8 @@ from stlsynth.train.select import SearchState
 def clock_dict(prob: Problem, clock: Clock, runtime_s: float) -> dict:
     """The clock as checkpoint data (with the generator's state)."""
     d = {"iteration": clock.iteration, "branches": dict(clock.branches),
-         "rng": prob.gen.get_state(), "runtime_s": runtime_s}
+         "rng": prob.gen.get_state(), "runtime_s": runtime_s,
+         "first_feasible_scheduled": clock.first_feasible}
     if clock.fixed is not None:
         d["fixed_x0"] = clock.fixed[0].cpu()
         d["fixed_params"] = {k: v.cpu() for k, v in clock.fixed[1].items()}
@@ -36,7 +37,9 @@ def restore(prob: Problem, s: dict, clock: Clock
         fixed = (s["fixed_x0"].to(dev), {k: v.to(dev) for k, v in s["fixed_params"].items()})
     clock = Clock(int(s["iteration"]), {k: int(v) for k, v in s["branches"].items()},
                   float(s["runtime_s"]), fixed)
-    return Iterate.from_dict(s, dev), clock, search, KeepBest.from_dict(s, dev)
+    keep = KeepBest.from_dict(s, dev)
+    clock.first_feasible = s.get("first_feasible_scheduled", keep.first_feasible)
+    return Iterate.from_dict(s, dev), clock, search, keep
 
 
 def load_checkpoint(path: str | Path, spec: Spec) -> tuple[dict, dict]:

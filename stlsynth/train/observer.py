@@ -138,12 +138,18 @@ class Observer:
     def stop_requested(self) -> bool:
         return self.signals.requested
 
-    def track(self, run: Run, it: Iterate) -> dict:
-        """Validate the current iterate and feed keep-best; the validation."""
+    def track(self, run: Run, it: Iterate, scheduled: bool = True) -> dict:
+        """Validate the current iterate and feed keep-best; the validation. ``scheduled``:
+        a validation every run makes (every ``val_every``, a candidate's start), not one
+        only a log or progress record asked for: only those set the clock's
+        ``first_feasible``, so the step size's schedule does not depend on the logging."""
         v = quick_validate(run.prob, run.val, it.theta, it.phi)
         if not math.isfinite(v["val_J"]):
             raise NonFinite(run.clock.iteration)
         self.keep.track(self.o, v, it, run.clock.iteration, round(self.runtime(), 4))
+        clock = run.clock
+        if scheduled and clock.first_feasible is None and v["val_stat"] >= self.o.rho:
+            clock.first_feasible = clock.iteration
         return v
 
     def after_step(self, run: Run, it: Iterate, so, branch: str) -> None:
@@ -154,7 +160,7 @@ class Observer:
         due_log = i % self.log_every == 0 or last
         due_prog = self.progress is not None and (i % self.progress_every == 0 or last)
         if due_val or due_log or due_prog:
-            v = self.track(run, it)
+            v = self.track(run, it, scheduled=due_val)
             if self.early_stop is not None and due_val:
                 self.stopped = self.early_stop.update(self.keep, i, i > clock.refine_start)
         if due_log or due_prog:
