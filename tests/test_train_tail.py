@@ -242,7 +242,7 @@ def test_until_feasible_escalates_after_its_first_failed_candidate(tmp_path):
     assert whole.iterations == 16 + 4  # the refinement as long as without the escalation
     assert _multistart_text(ms).startswith("1 start met no requirement, so 2 more ran")
     cert = whole.metrics["certificate"]
-    assert cert["holds"] or "1 start(s), then 2 more with every eta" in cert["statement"]
+    assert cert["holds"] or "Tried: 1 start(s), then 2 more with every eta" in cert["statement"]
     for at in (3, 6):
         cut = tmp_path / f"cut{at}.pt"
 

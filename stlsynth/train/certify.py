@@ -152,6 +152,8 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
                  f", then {o.restarts} more with every eta started at "
                  f"{prob.escalated_eta:.3g} (A / ceiling; none of the first met it)")
         first = o.restarts if first_starts is None else first_starts
+        if again and first < o.restarts:  # the plans named are the second round's
+            again, planned = again + planned, ""
         tried = (f"{first} start(s){planned}{again}, {iters} iterations, method "
                  f"{o.method}, batch {o.batch}")
         found = ("" if feasible_found else " No iterate met it on the validation set "
