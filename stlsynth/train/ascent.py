@@ -132,21 +132,18 @@ def tail_controls(o: TrainOptions, it: Iterate, clock: Clock) -> dict:
     ``plan_warmup`` steps, times the schedule after the multi-start) and
     ``first_weight`` (``plan_first_perf_weight`` for a planned candidate).
 
-    The cosine schedule anneals from the refinement's start, or from the first iteration
-    that met the requirement on the validation set where that came later: until the
-    requirement has held, the step size is not lowered (a run that has not found the
-    satisfying behaviour by the multi-start's end needs its full step to find it)."""
+    The cosine schedule anneals from the refinement's start, or from the first scheduled
+    validation that met the requirement (``clock.first_feasible``) where that came later:
+    until the requirement has held, the step size is not lowered (a run that has not found
+    the satisfying behaviour by the multi-start's end needs its full step to find it)."""
     scale = it.lr_base
     if it.planned and o.plan_warmup:
         scale *= min(1.0, it.t / o.plan_warmup)
-    start, total = clock.refine_start, clock.total
-    if clock.first_feasible is None:
-        start = total  # not yet: held at the full step
-    else:
-        start = max(start, clock.first_feasible)
-    if o.lr_schedule == "cosine" and clock.iteration >= start and total > start:
-        frac = (clock.iteration - start) / (total - start)
-        scale *= o.lr_final + (1 - o.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
+    if o.lr_schedule == "cosine" and clock.first_feasible is not None:
+        start, total = max(clock.refine_start, clock.first_feasible), clock.total
+        if clock.iteration >= start and total > start:
+            frac = (clock.iteration - start) / (total - start)
+            scale *= o.lr_final + (1 - o.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
     return {"first": not it.perf_on, "lr_scale": scale,
             "first_weight": o.plan_first_perf_weight if it.planned else o.first_perf_weight}
 

@@ -140,8 +140,8 @@ class TrainOptions:
             earns nothing.
         lr_schedule, lr_final: ``tail``: the step size after the multi-start, ``constant``
             or ``cosine`` from ``lr`` down to ``lr_final * lr`` at the last iteration (from
-            the first iteration meeting the requirement on the validation set where that
-            comes after the multi-start; until then ``lr``).
+            the first scheduled validation meeting the requirement where that comes after
+            the multi-start; until then ``lr``).
         hidden, activation, init_scale, time_scale: the controller (hidden None: the
             plugin's ``default_hidden``; init U[-init_scale, init_scale], the output layer
             then multiplied by ``init_out_scale``, so raw outputs start near 0; time input
