@@ -139,6 +139,10 @@ def test_tail_multiplier_through_resume_bit_for_bit(spec, tmp_path, rho):
         assert len(set(multipliers(full_log))) > 3  # it moved
     else:
         recs = [json.loads(x) for x in full_log.read_text().splitlines()[1:]]
+        # keep-best sees the scheduled validations (every val_every, the last), not the
+        # log's extra ones
+        recs = [x for x in recs if x["iteration"] % FAST["val_every"] == 0
+                or x["iteration"] == 24]
         ok = [x for x in recs if x["val_stat"] >= 0]  # the best effort's order
         want = (max(ok, key=lambda x: x["val_performance"]) if ok
                 else max(recs, key=lambda x: x["val_stat"]))
@@ -308,7 +312,8 @@ def test_a_planned_candidate_warms_up_and_drops_the_performance_term(spec):
 def test_the_cosine_waits_for_the_requirement(spec):
     """The step size anneals from the refinement's start, or from the first scheduled
     validation meeting the requirement where that came later; until it has held, the full
-    step. A run whose logging adds validations trains to the same parameters."""
+    step. A run whose logging adds validations trains to, and returns, the same
+    parameters."""
     prob = Problem(spec, make_options(spec, **FAST))
     o, tr = prob.opts, initial_iterate(prob)
     clock = Clock(iteration=60, total=110, refine_start=10)
@@ -327,15 +332,22 @@ def test_the_cosine_waits_for_the_requirement(spec):
     assert scale(60) == pytest.approx(o.lr_final)
     # di_reach_avoid meets rho 0.1 after its single start began; the log's extra
     # validations (every iteration) see it before the scheduled ones (every 20) and must
-    # not move the schedule's start
+    # move neither the schedule's start nor keep-best
     ra = load_spec("benchmarks/suite/di_reach_avoid.stl")
-    kw = dict(FAST, rho=0.1, beta=0.95, batch=100, iters=60, val_every=20, threads=1,
-              keep_best=False)  # the last iterate (keep-best sees the extra validations)
+    kw = dict(FAST, rho=0.1, beta=0.95, batch=100, iters=100, val_every=20, threads=1)
     quiet = train(ra, **kw)
     chatty = train(ra, log_every=1, **kw)
-    assert chatty.metrics["first_feasible"]["iteration"] % 20 != 0
-    assert all(torch.equal(a, b) for a, b in zip(quiet.controller.parameters(),
-                                                 chatty.controller.parameters(), strict=True))
+    seen = next(r["iteration"] for r in chatty.history if r["val_stat"] >= 0.1)
+    assert seen % 20 != 0  # the log saw the requirement first
+    for r in (quiet, chatty):
+        assert r.metrics["first_feasible"]["iteration"] % 20 == 0
+    assert quiet.best_iteration == chatty.best_iteration
+    for a, b in ((quiet.controller, chatty.controller), (quiet.cbf, chatty.cbf)):
+        assert all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters(),
+                                                     strict=True))
+    last = train(ra, **kw, keep_best=False), train(ra, log_every=1, **kw, keep_best=False)
+    assert all(torch.equal(a, b) for a, b in zip(last[0].controller.parameters(),
+                                                 last[1].controller.parameters(), strict=True))
 
 
 def test_the_compiled_step_cache_tells_seeds_apart(spec):

@@ -139,16 +139,19 @@ class Observer:
         return self.signals.requested
 
     def track(self, run: Run, it: Iterate, scheduled: bool = True) -> dict:
-        """Validate the current iterate and feed keep-best; the validation. ``scheduled``:
-        a validation every run makes (every ``val_every``, a candidate's start), not one
-        only a log or progress record asked for: only those set the clock's
-        ``first_feasible``, so the step size's schedule does not depend on the logging."""
+        """Validate the current iterate; the validation. ``scheduled``: a validation every
+        run makes (every ``val_every``, a candidate's start), not one only a log or
+        progress record asked for: only those feed keep-best and set the clock's
+        ``first_feasible``, so neither the returned iterate nor the step size's schedule
+        depends on the logging."""
         v = quick_validate(run.prob, run.val, it.theta, it.phi)
         if not math.isfinite(v["val_J"]):
             raise NonFinite(run.clock.iteration)
+        if not scheduled:
+            return v
         self.keep.track(self.o, v, it, run.clock.iteration, round(self.runtime(), 4))
         clock = run.clock
-        if scheduled and clock.first_feasible is None and v["val_stat"] >= self.o.rho:
+        if clock.first_feasible is None and v["val_stat"] >= self.o.rho:
             clock.first_feasible = clock.iteration
         return v
 
