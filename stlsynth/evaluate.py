@@ -159,7 +159,7 @@ def evaluate(spec: Spec, traces: np.ndarray, *, ids: tuple[str, ...] | None = No
 #: what a file recorded before the option existed was trained with.
 LEGACY_OPTIONS = {"warm_start": "random", "plan_milp": "off", "normalize_cap": 0.0,
                   "escalate": False, "plan_warmup": 0, "plan_first_perf_weight": 0.1,
-                  "early_stop": 0}
+                  "early_stop": 0, "extend": 0.0}
 
 
 def training_options(options: dict) -> dict:

@@ -40,9 +40,86 @@ def test_it_stops_on_a_plateau_after_the_requirement_holds(spec):
 
 
 def test_it_does_not_stop_before_the_requirement_holds(spec):
-    r = train(spec, iters=60, early_stop=1, early_stop_tol=1e9, **{**FAST, "rho": 1.0})
+    r = train(spec, iters=60, early_stop=1, early_stop_tol=1e9, extend=0,
+              **{**FAST, "rho": 1.0})
     assert r.metrics["first_feasible"]["iteration"] is None
     assert r.iterations == 60 and not r.metrics["early_stop"]["stopped"]
+
+
+def _keep(feasible: bool):
+    from stlsynth.train.observer import KeepBest, Kept
+
+    return KeepBest(best=Kept(1.0, 0, torch.zeros(1), torch.zeros(1)) if feasible else None)
+
+
+def test_the_extension_rule_on_given_statistics():
+    """The budget grows once, by ceil(extend * iters), only when none is feasible and the
+    best validated statistic rose over the last P validations; during the extension a
+    stall ends the run; a feasible iterate, or a flat statistic, gets no extension."""
+    from stlsynth.train.early_stop import EarlyStop
+
+    def fed(stats, feasible=False, P=2):
+        es = EarlyStop.of(make_options(None, early_stop=P, iters=1000, extend=0.25), False)
+        for i, v in enumerate(stats):
+            stop = es.update(_keep(feasible), 100 * (i + 1), True, v)
+            assert stop == (feasible and i >= P)  # feasible: the plateau rule's stop
+        return es
+
+    es = fed([-0.3, -0.2, -0.25, -0.1])  # best so far: -0.3, -0.2, -0.2, -0.1: rose
+    assert es.extend_iters == 250 and es.extension(_keep(False), 400) == 250
+    assert (es.extended_by, es.extended_at) == (250, 400)
+    assert es.extension(_keep(False), 650) == 0  # once
+    assert not es.update(_keep(False), 500, True, -0.05)  # still rising
+    assert not es.update(_keep(False), 600, True, -0.07)  # -0.1 .. -0.05: rose
+    assert es.update(_keep(False), 700, True, -0.06)  # -0.05, -0.05, -0.05: stalled
+    rec = es.record(True)
+    assert rec["reason"] == "stalled" and rec["stopped_at"] == 700
+    assert rec["extended_by"] == 250 and "250 more iterations" in rec["rule"]
+    assert fed([-0.1, -0.2, -0.3, -0.4]).extension(_keep(False), 400) == 0  # stalled
+    assert fed([-0.3, -0.1]).extension(_keep(False), 200) == 0  # too few validations
+    assert fed([-0.3, -0.2, -0.1], feasible=True).extension(_keep(True), 300) == 0
+    off = EarlyStop.of(make_options(None, early_stop=2, extend=0), False)
+    assert off.extend_iters == 0 and "more iterations" not in off.record(False)["rule"]
+    assert EarlyStop.of(make_options(None, early_stop=0), False).extend_iters == 0
+
+
+def test_a_run_still_progressing_at_its_budget_goes_on_and_resumes_bit_for_bit(spec,
+                                                                                 tmp_path):
+    """rho 1 (above what di_reach_avoid reaches): its validated statistic still rises at
+    iteration 100, so the budget grows by 50; the rule's verdict recomputed from the
+    logged validations; a resume from before and from within the extension is the
+    uninterrupted run."""
+    kw = dict(iters=100, early_stop=2, **{**FAST, "rho": 1.0})
+    whole = train(spec, log_every=20, **kw)
+    es, hist = whole.metrics["early_stop"], whole.history
+    best, stats = -float("inf"), {}
+    for h in hist:
+        best = max(best, h["val_stat"])
+        stats[h["iteration"]] = best
+    assert stats[100] > stats[60]  # rising over the last 2 validations: extend
+    assert (es["extended_by"], es["extended_at"]) == (50, 100)
+    stalled = [i for i in (140,) if stats[i] <= stats[100]]
+    assert whole.iterations == (140 if stalled else 150)
+    assert es["stopped"] == bool(stalled)
+    assert whole.metrics["first_feasible"]["iteration"] is None
+    assert "150 iterations" in whole.metrics["certificate"]["statement"]
+    short = train(spec, extend=0, **kw)
+    assert short.iterations == 100 and not short.metrics["early_stop"]["extended_by"]
+    for at in (80, 120):
+        ck = tmp_path / f"ck{at}.pt"
+        train(spec, checkpoint=ck, checkpoint_every=at, log_every=20, **kw)
+        more = train(spec, resume=ck, log_every=20)
+        assert more.iterations == whole.iterations and _same(more, whole)
+        assert more.metrics["early_stop"] == whole.metrics["early_stop"]
+
+
+def test_bad_early_stop_options_are_refused():
+    from stlsynth.errors import UsageError
+
+    for bad in (dict(early_stop=-1), dict(early_stop=1.5), dict(early_stop_tol=float("nan")),
+                dict(extend=-0.5), dict(extend=float("inf")), dict(extend="1")):
+        with pytest.raises(UsageError, match=f"^{next(iter(bad))} must be"):
+            make_options(None, **bad)
 
 
 def test_it_resumes_bit_for_bit_across_the_stop(spec, tmp_path):

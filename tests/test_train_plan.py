@@ -183,8 +183,10 @@ def test_options_recorded_before_the_warm_start_reproduce_their_run():
                                      "warm_start": "random", "plan_milp": "off",
                                      "normalize_cap": 0.0, "escalate": False,
                                      "plan_warmup": 0, "plan_first_perf_weight": 0.1,
-                                     "early_stop": 0}
+                                     "early_stop": 0, "extend": 0.0}
     assert training_options({**old, "warm_start": "plan"})["warm_start"] == "plan"
+    # a file from before the budget's extension (with the early stop) extends nothing
+    assert training_options({**old, "early_stop": 5})["extend"] == 0.0
 
 
 # Balance an inverted pendulum: the plan "no torque" holds it exactly upright, but replayed

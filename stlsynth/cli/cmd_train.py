@@ -238,6 +238,23 @@ def _multistart_text(ms: dict) -> str:
             f"{ms.get('continued_round', 1)}")
 
 
+def _early_stop_text(es: dict) -> str:
+    """The summary's early-stop row: what the rule did, then the rule."""
+    if not es["patience"]:
+        return "off"
+    grew = ("" if not es.get("extended_by") else
+            f"the budget grew by {es['extended_by']} iterations at iteration "
+            f"{es['extended_at']} (no validated iterate met the requirement yet, its best "
+            "statistic still rising); ")
+    if es["stopped"] and es.get("reason") == "stalled":
+        done = f"stopped at iteration {es['stopped_at']}: the validated statistic stalled"
+    elif es["stopped"]:
+        done = f"stopped at iteration {es['stopped_at']}"
+    else:
+        done = "did not stop"
+    return f"{grew}{done} ({es['rule']})"
+
+
 def _print_summary(s: dict) -> None:
     from rich.markup import escape
     from rich.table import Table
@@ -258,9 +275,7 @@ def _print_summary(s: dict) -> None:
               f"iteration {first['iteration']} at {first['time_s']:.1f} s")
     es = s.get("early_stop")
     if es:
-        t.add_row("early stop", escape(
-            f"stopped at iteration {es['stopped_at']}: {es['rule']}" if es["stopped"]
-            else f"did not stop ({es['rule']})" if es["patience"] else "off"))
+        t.add_row("early stop", escape(_early_stop_text(es)))
     if "samples" in m:
         t.add_row("validation samples", f"{m['samples']} (seed {m['seed']})")
         t.add_row("E\\[performance]", f"{m['E_performance']:.4f}")

@@ -106,6 +106,8 @@ class Callbacks(Protocol):
 
     def track(self, run: Run, it: Iterate) -> dict: ...  # validate, feed keep-best
 
+    def extension(self, run: Run) -> int: ...  # at the budget's end: iterations to add
+
 
 @dataclass
 class Run:

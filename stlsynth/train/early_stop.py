@@ -12,12 +12,24 @@ The rule (``early_stop`` = P validations, ``early_stop_tol`` = tol; docs/trainin
   performance, nor a later candidate a higher score), so the returned controller, its
   margin and its certificate are those of the full run.
 
-P = 0 turns it off. The state (the best performance at each recent validation) is saved
-with a checkpoint, so a resumed run stops where the uninterrupted one does.
+The other side of the same rule, **the budget's extension** (``extend`` = e): a run whose
+work is not done but still progressing does not stop at an arbitrary budget. When the
+budget ends with no validated iterate meeting the requirement, and the best validated
+statistic so far rose over the last P validations (after the multi-start), the budget grows
+once by ``ceil(e * iters)`` iterations. During the extension the run also ends when that
+statistic stalls (no rise over P validations); once an iterate meets the requirement the
+rule above applies. A run that met the requirement, or whose statistic had stalled, ends at
+its budget as before, so the extension changes no run that finds a feasible iterate in
+time.
+
+P = 0 turns both off. The state (the best performance, or statistic, at each recent
+validation, and the extension) is saved with a checkpoint, so a resumed run stops, and
+extends, where the uninterrupted one does.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from stlsynth.train.observer import KeepBest
@@ -28,31 +40,47 @@ from stlsynth.train.options import TrainOptions
 class EarlyStop:
     """The early stop's rule and state: ``patience`` (validations; 0: off), ``tol``,
     ``constant`` (the reward is constant), ``bests`` (the best feasible performance at each
-    validation since the multi-start, the last ``patience + 1``) and ``stopped_at``."""
+    validation since the multi-start, the last ``patience + 1``), ``stopped_at`` and
+    ``reason`` (``plateau``, ``constant`` or ``stalled``); the extension's ``extend_iters``
+    (the most it adds; 0: never), ``stats`` (while none is feasible, the best validated
+    statistic at each validation since the multi-start, the last ``patience + 1``) and
+    ``extended_by`` / ``extended_at`` (what it added, at which iteration; 0 / None: not
+    yet)."""
 
     patience: int
     tol: float
     constant: bool = False
     bests: list = field(default_factory=list)
     stopped_at: int | None = None
+    reason: str | None = None
+    extend_iters: int = 0
+    stats: list = field(default_factory=list)
+    extended_by: int = 0
+    extended_at: int | None = None
 
     @classmethod
     def of(cls, o: TrainOptions, constant: bool) -> EarlyStop:
-        return cls(o.early_stop if o.keep_best else 0, o.early_stop_tol, constant)
+        patience = o.early_stop if o.keep_best else 0
+        extend = math.ceil(o.extend * o.iters) if patience else 0
+        return cls(patience, o.early_stop_tol, constant, extend_iters=extend)
 
     @property
     def active(self) -> bool:
         return self.patience > 0
 
-    def update(self, keep: KeepBest, iteration: int, refining: bool) -> bool:
-        """After a validation at ``iteration`` (``refining``: past the multi-start) and
-        keep-best's update: whether training stops here."""
+    def update(self, keep: KeepBest, iteration: int, refining: bool, stat: float) -> bool:
+        """After a validation at ``iteration`` (``refining``: past the multi-start; ``stat``:
+        its validated statistic) and keep-best's update: whether training stops here."""
         if keep.best is None:
             self.bests.clear()
+            if refining and self.extend_iters:
+                best = max(stat, self.stats[-1]) if self.stats else stat
+                self.stats = [*self.stats, best][-(self.patience + 1):]
+                if self.extended_by and not self._rising():
+                    return self._stop(iteration, "stalled")
             return False
         if self.constant:
-            self.stopped_at = iteration
-            return True
+            return self._stop(iteration, "constant")
         if not refining:
             return False
         self.bests = [*self.bests, keep.best.score][-(self.patience + 1):]
@@ -60,9 +88,24 @@ class EarlyStop:
             return False
         rise, now = self.bests[-1] - self.bests[0], self.bests[-1]
         if rise <= self.tol * abs(now):
-            self.stopped_at = iteration
-            return True
+            return self._stop(iteration, "plateau")
         return False
+
+    def _stop(self, iteration: int, reason: str) -> bool:
+        self.stopped_at, self.reason = iteration, reason
+        return True
+
+    def _rising(self) -> bool:
+        """The best validated statistic rose over the last ``patience`` validations."""
+        return len(self.stats) > self.patience and self.stats[-1] > self.stats[0]
+
+    def extension(self, keep: KeepBest, iteration: int) -> int:
+        """At the budget's end (``iteration``): the iterations to add, once (0: none)."""
+        if (self.extend_iters and not self.extended_by and keep.best is None
+                and self._rising()):
+            self.extended_by, self.extended_at = self.extend_iters, iteration
+            return self.extend_iters
+        return 0
 
     def record(self, stopped: bool) -> dict:
         """Plain data for the metrics and the model file: the rule and what it did."""
@@ -72,13 +115,26 @@ class EarlyStop:
                 f"stop once the requirement holds on validation and the best feasible "
                 f"performance rose by at most {self.tol:g} x |best| over {self.patience} "
                 "validations (after the multi-start)")
+        if self.extend_iters:
+            rule += (f"; with no validated iterate meeting the requirement at the budget's end "
+                     f"and the best validated statistic still rising over {self.patience} "
+                     f"validations, up to {self.extend_iters} more iterations (ending if it "
+                     f"stalls for {self.patience})")
         return {"patience": self.patience, "tol": self.tol, "constant_reward": self.constant,
-                "rule": rule, "stopped": bool(stopped), "stopped_at": self.stopped_at}
+                "rule": rule, "stopped": bool(stopped), "stopped_at": self.stopped_at,
+                "reason": self.reason if stopped else None,
+                "extend_iters": self.extend_iters, "extended_by": self.extended_by,
+                "extended_at": self.extended_at}
 
     def to_dict(self) -> dict:
-        return {"bests": list(self.bests), "stopped_at": self.stopped_at}
+        return {"bests": list(self.bests), "stopped_at": self.stopped_at,
+                "reason": self.reason, "stats": list(self.stats),
+                "extended_by": self.extended_by, "extended_at": self.extended_at}
 
     def restore(self, s: dict | None) -> None:
         if s:
             self.bests = [float(b) for b in s.get("bests", [])]
-            self.stopped_at = s.get("stopped_at")
+            self.stopped_at, self.reason = s.get("stopped_at"), s.get("reason")
+            self.stats = [float(b) for b in s.get("stats", [])]
+            self.extended_by = int(s.get("extended_by", 0))
+            self.extended_at = s.get("extended_at")

@@ -74,6 +74,9 @@ OPTION_HELP: dict[str, str] = {
                   "validations after the multi-start; a constant reward (or none): at the "
                   "first validation meeting it. Needs --keep-best; 0: off.",
     "early_stop_tol": "The early stop's relative tolerance on the performance's rise.",
+    "extend": "If no validation has met the requirement when the budget ends and the best "
+              "validated statistic still rose over the last --early-stop validations, go on "
+              "for up to this fraction of --iters more (stopping if it stalls). 0: never.",
     "val_samples": "Validation samples during training.",
     "normalize_cap": "A state's input scale is at most this times the width of the spec's "
                      "thresholds and initial set along it (0: no cap).",
@@ -139,7 +142,7 @@ BOOL_FLAGS: dict[str, str] = {
 GROUPS: dict[str, tuple[str, ...]] = {
     "Requirement": ("rho", "beta", "confidence", "method", "seed"),
     "Budget": ("iters", "batch", "restarts", "restart_iters", "multistart", "early_stop",
-               "early_stop_tol", "keep_best", "val_every", "val_samples"),
+               "early_stop_tol", "extend", "keep_best", "val_every", "val_samples"),
     "Optimiser": ("lr", "lr_stl", "betas", "betas_stl", "eps", "bias_correction",
                   "reset_every", "lr_schedule", "lr_final", "fresh_batch", "tau",
                   "grad_perf", "grad_stl", "decide", "decide_samples", "quantile",

@@ -162,6 +162,7 @@ def _pipeline(prob: Problem, state: dict | None, *, out: Path | None, log: Path 
         it, clock, search, keep = restore(prob, state, clock)
         stop.restore(state.get("early_stop"))
     clock.set_budget(o, search.round_begin, search.ended_at)
+    clock.total += stop.extended_by  # a checkpoint written after the budget's extension
     val = sample_scenarios(prob.spec, prob.dynamics, 0, o.val_samples,
                            seed=o.seed + _VAL_SEED_OFFSET, dtype=prob.dtype, device=dev)
 

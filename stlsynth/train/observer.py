@@ -165,7 +165,8 @@ class Observer:
         if due_val or due_log or due_prog:
             v = self.track(run, it, scheduled=due_val)
             if self.early_stop is not None and due_val:
-                self.stopped = self.early_stop.update(self.keep, i, i > clock.refine_start)
+                self.stopped = self.early_stop.update(self.keep, i, i > clock.refine_start,
+                                                      v["val_stat"])
         if due_log or due_prog:
             rec = {"iteration": i, "time_s": round(self.runtime(), 4),
                    "batch_performance": so.perf_mean.item(), "batch_J": so.J_mean.item(),
@@ -184,6 +185,12 @@ class Observer:
                 i % self.checkpoint_every == 0:
             self.runtime_before, self.t_start = self.runtime(), time.perf_counter()
             self.save(self.checkpoint, it)
+
+    def extension(self, run: Run) -> int:
+        """At the budget's end: the iterations the early stop's rule adds (0: none)."""
+        if self.early_stop is None or self.stopped:
+            return 0
+        return self.early_stop.extension(self.keep, run.clock.iteration)
 
     def close(self) -> None:
         self.signals.restore()

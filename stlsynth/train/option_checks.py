@@ -85,6 +85,14 @@ def check_options(o) -> None:
          and math.isfinite(o.normalize_cap) and o.normalize_cap >= 0,
          f"{arg('normalize_cap')} must be a number >= 0 (0: no cap), got "
          f"{o.normalize_cap!r}.")
+    need(isinstance(o.early_stop, int) and not isinstance(o.early_stop, bool)
+         and o.early_stop >= 0, f"{arg('early_stop')} must be a whole number of validations "
+         f">= 0 (0: off), got {o.early_stop!r}.")
+    for name, what in (("early_stop_tol", "a relative tolerance"),
+                       ("extend", "a fraction of the budget; 0: never")):
+        v = getattr(o, name)
+        need(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+             and v >= 0, f"{arg(name)} must be a number >= 0 ({what}), got {v!r}.")
     for name in ("plan_population", "plan_iters"):
         v = getattr(o, name)
         need((v is None and name == "plan_population")

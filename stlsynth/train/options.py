@@ -120,6 +120,15 @@ class TrainOptions:
             spec at ``beta`` without the margin (validated statistic >= 0), else the
             one with the highest statistic; False: the last iterate.
         val_every, val_samples: validation period (iterations) and size during training.
+        early_stop, early_stop_tol: the early stop (:mod:`~stlsynth.train.early_stop`):
+            stop once the requirement holds on validation and the best feasible
+            performance rose by at most ``early_stop_tol * |best|`` over ``early_stop``
+            validations (a constant reward: at the first validation meeting it); 0: off.
+        extend: where no validation has met the requirement by the budget's end and the
+            best validated statistic still rose over the last ``early_stop`` validations,
+            the budget grows once by ``extend * iters`` iterations (ending early if the
+            statistic stalls for ``early_stop`` validations); 0: never. With the early
+            stop only (it needs ``keep_best`` and ``early_stop > 0``).
         normalize: train the controller on normalised states (:meth:`~stlsynth.train.
             problem.Problem.controller_views`; default on for ``tail``).
         normalize_cap: a state's input scale is at most this times the width of the
@@ -214,6 +223,7 @@ class TrainOptions:
     val_every: int = 100
     early_stop: int = 5
     early_stop_tol: float = 1e-3
+    extend: float = 0.5
     val_samples: int = 2000
     normalize: bool = True
     normalize_cap: float = 2.0
