@@ -124,11 +124,9 @@ class TrainOptions:
             stop once the requirement holds on validation and the best feasible
             performance rose by at most ``early_stop_tol * |best|`` over ``early_stop``
             validations (a constant reward: at the first validation meeting it); 0: off.
-        extend: where no validation has met the requirement by the budget's end and the
-            best validated statistic still rose over the last ``early_stop`` validations,
-            the budget grows once by ``extend * iters`` iterations (ending early if the
-            statistic stalls for ``early_stop`` validations); 0: never. With the early
-            stop only (it needs ``keep_best`` and ``early_stop > 0``).
+        extend: with the early stop, where no validation met the requirement by the
+            budget's end and the best validated statistic still rises, the budget grows
+            once by ``extend * iters`` (ending if the statistic stalls); 0: never.
         normalize: train the controller on normalised states (:meth:`~stlsynth.train.
             problem.Problem.controller_views`; default on for ``tail``).
         normalize_cap: a state's input scale is at most this times the width of the
