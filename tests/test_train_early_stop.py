@@ -175,3 +175,18 @@ def test_the_summary_reports_the_first_feasible_time_and_the_stop(tmp_path):
 
     m = load_model(tmp_path / "m.pt")
     assert m.options["early_stop"] == 5 and m.metrics["early_stop"] == s["early_stop"]
+
+
+def test_the_summary_names_the_extension(tmp_path):
+    from typer.testing import CliRunner
+
+    from stlsynth.cli import app
+
+    res = CliRunner().invoke(app, [
+        "train", str(SPEC), "--rho", "1.0", "--beta", "0.95", "--batch", "200",
+        "--restarts", "1", "--val-every", "20", "--iters", "100", "--early-stop", "2",
+        "--val-samples", "200", "--validation-samples", "300", "--certify-samples", "500",
+        "--threads", "1", "--out", str(tmp_path / "m.pt")], env={"COLUMNS": "400"})
+    assert res.exit_code == 0, res.output
+    assert "the budget grew by 50 iterations at iteration 100" in res.output
+    assert "150 iterations" in res.output  # the certificate's "Tried:"
