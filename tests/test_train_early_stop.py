@@ -190,3 +190,25 @@ def test_the_summary_names_the_extension(tmp_path):
     assert res.exit_code == 0, res.output
     assert "the budget grew by 50 iterations at iteration 100" in res.output
     assert "150 iterations" in res.output  # the certificate's "Tried:"
+    assert "never ended: the batch's smooth tail J stayed below rho" in res.output
+
+
+def test_the_robustness_first_phase_is_recorded(spec, tmp_path):
+    """When the batch's tail of J first met rho (the phase ends at that step), or that it
+    never did (rho 1, above what J reaches): metrics, checkpoint and summary."""
+    ends = train(spec, iters=100, **FAST)
+    rf = ends.metrics["robustness_first"]
+    assert rf["on"] and rf["ended"] and 1 <= rf["ended_at"] <= 100
+    assert rf["first_weight"] == 0.1
+    # the log's multiplier is held until the phase ends, and moves after it
+    log = tmp_path / "l.jsonl"
+    again = train(spec, iters=100, log=log, log_every=1, **FAST)
+    assert again.metrics["robustness_first"] == rf
+    recs = [r for r in again.history if r["iteration"] < rf["ended_at"]]
+    assert {r["multiplier"] for r in recs} == {1.0}
+    assert again.history[rf["ended_at"]]["multiplier"] != 1.0
+    never = train(spec, iters=40, extend=0, **{**FAST, "rho": 1.0})
+    assert never.metrics["robustness_first"] == {"on": True, "ended": False,
+                                                "ended_at": None, "first_weight": 0.1}
+    off = train(spec, iters=20, robustness_first=False, **FAST)
+    assert off.metrics["robustness_first"]["on"] is False

@@ -255,6 +255,24 @@ def _early_stop_text(es: dict) -> str:
     return f"{grew}{done} ({es['rule']})"
 
 
+def _first_phase_text(s: dict, rf: dict) -> str:
+    """The summary's robustness-first row: when the phase ended, or why it matters that it
+    did not (the reward weighed little throughout)."""
+    if rf["ended"]:
+        return (f"ended at iteration {rf['ended_at']}: the batch's smooth tail J met rho; "
+                "from then the multiplier balances the reward against it")
+    if (s.get("early_stop") or {}).get("constant_reward"):
+        return "never ended (the batch's smooth tail J stayed below rho; the reward is constant)"
+    text = (f"never ended: the batch's smooth tail J stayed below rho, so the reward weighed "
+            f"only {rf['first_weight']:g} against J throughout")
+    first = (s.get("first_feasible") or {}).get("iteration")
+    if first is not None:
+        text += (f"; the exact requirement held on validation from iteration {first}, so J "
+                 "is looser than the margin here: a larger --lam-init tightens it "
+                 "(docs/training.md)")
+    return text
+
+
 def _print_summary(s: dict) -> None:
     from rich.markup import escape
     from rich.table import Table
@@ -276,6 +294,9 @@ def _print_summary(s: dict) -> None:
     es = s.get("early_stop")
     if es:
         t.add_row("early stop", escape(_early_stop_text(es)))
+    rf = m.get("robustness_first")
+    if rf and rf.get("on"):
+        t.add_row("robustness-first", escape(_first_phase_text(s, rf)))
     if "samples" in m:
         t.add_row("validation samples", f"{m['samples']} (seed {m['seed']})")
         t.add_row("E\\[performance]", f"{m['E_performance']:.4f}")

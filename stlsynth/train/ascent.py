@@ -26,7 +26,9 @@ class Iterate:
     """One point of the ascent with its optimiser state: flat parameters ``theta [P]``,
     ``phi [Q]``, Adam moments ``m1, v1 [P]``, ``m2, v2 [P+Q]``, the multiplier ``w []``,
     the moment step count ``t``; ``perf_on`` (False during the robustness-first phase),
-    ``lr_base`` (the candidate's step-size factor) and ``planned`` (began from a plan)."""
+    ``lr_base`` (the candidate's step-size factor), ``planned`` (began from a plan) and
+    ``first_ended`` (the iteration whose step ended the robustness-first phase; None: it
+    has not ended, or there was none)."""
 
     theta: Tensor
     phi: Tensor
@@ -39,6 +41,7 @@ class Iterate:
     perf_on: bool = True
     lr_base: float = 1.0
     planned: bool = False
+    first_ended: int | None = None
 
     @classmethod
     def start(cls, o: TrainOptions, theta: Tensor, phi: Tensor, *, lr_base: float = 1.0,
@@ -52,19 +55,20 @@ class Iterate:
 
     def clone(self) -> Iterate:
         return Iterate(*(getattr(self, k).clone() for k in _TENSORS), t=self.t,
-                       perf_on=self.perf_on, lr_base=self.lr_base, planned=self.planned)
+                       perf_on=self.perf_on, lr_base=self.lr_base, planned=self.planned,
+                       first_ended=self.first_ended)
 
     def to_dict(self, dev: str | None = "cpu") -> dict[str, Any]:
         """Plain data (tensors moved to ``dev``; checkpoint keys of earlier versions)."""
         d: dict[str, Any] = {k: getattr(self, k).to(dev) for k in _TENSORS}
         return {**d, "t": self.t, "perf_on": self.perf_on, "lr_base": self.lr_base,
-                "planned": self.planned}
+                "planned": self.planned, "first_ended": self.first_ended}
 
     @classmethod
     def from_dict(cls, s: Mapping[str, Any], dev) -> Iterate:
         return cls(*(s[k].to(dev) for k in _TENSORS), t=int(s["t"]),
                    perf_on=bool(s["perf_on"]), lr_base=float(s.get("lr_base", 1.0)),
-                   planned=bool(s.get("planned", False)))
+                   planned=bool(s.get("planned", False)), first_ended=s.get("first_ended"))
 
 
 @dataclass
@@ -177,13 +181,25 @@ def ascend(run: Run, it: Iterate, until: int) -> Iterate:
             raise NonFinite(clock.iteration)
         it.theta, it.phi = so.theta, so.phi
         it.m1, it.v1, it.m2, it.v2, it.w = so.m1, so.v1, so.m2, so.v2, so.w
-        if not it.perf_on and float(so.stat) >= o.rho:
-            it.perf_on = True  # the robustness-first phase ends
         clock.iteration += 1
+        if not it.perf_on and float(so.stat) >= o.rho:
+            it.perf_on, it.first_ended = True, clock.iteration  # the robustness-first phase ends
         b = BRANCHES[int(so.branch)] if o.method == "paper" else o.method
         clock.branches[b] = clock.branches.get(b, 0) + 1
         obs.after_step(run, it, so, b)
     return it
+
+
+def first_phase_record(o: TrainOptions, it: Iterate) -> dict:
+    """The robustness-first phase of the refined iterate, as plain data: whether the run
+    had one (``tail`` with ``robustness_first``), whether and at which iteration it ended
+    (the batch's tail of J first met rho); while it lasts the reward weighs only
+    ``first_weight`` against J."""
+    on = o.method == "tail" and o.robustness_first
+    return {"on": on, "ended": bool(on and it.perf_on),
+            "ended_at": it.first_ended if on else None,
+            "first_weight": (o.plan_first_perf_weight if it.planned
+                             else o.first_perf_weight) if on else None}
 
 
 def _first(p: Mapping[str, Tensor]) -> dict[str, Tensor]:

@@ -184,14 +184,15 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
 
 def certify_result(prob: Problem, theta: Tensor, phi: Tensor, *, search, keep, clock,
                    returned: int, multiplier: float, runtime_s: float, interrupted: bool,
-                   early_stop: dict, compile: str) -> dict:
+                   early_stop: dict, compile: str, first_phase: dict | None = None) -> dict:
     """The certify stage: the returned iterate (flat ``theta [P]`` as trained, ``phi
     [Q]``) loaded into the modules, its final validation, its certificate (unless
     ``certify_samples=0``) and the run's record: the multi-start
     (:func:`~stlsynth.train.select.multistart_record`), the final multiplier, runtime,
     iterations, the returned and the first feasible iteration (``first_feasible``: its
     iteration and the run's time then, the time to the first certified-quality iterate),
-    the early stop."""
+    the early stop and the robustness-first phase (``first_phase``,
+    :func:`~stlsynth.train.ascent.first_phase_record`)."""
     from stlsynth.train.select import multistart_record
 
     o = prob.opts
@@ -211,4 +212,6 @@ def certify_result(prob: Problem, theta: Tensor, phi: Tensor, *, search, keep, c
                     "first_feasible": {"iteration": keep.first_feasible,
                                        "time_s": keep.first_feasible_s},
                     "early_stop": early_stop})
+    if first_phase is not None:
+        metrics["robustness_first"] = first_phase
     return metrics

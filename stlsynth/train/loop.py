@@ -28,7 +28,14 @@ from stlsynth.outputs import check_outputs
 from stlsynth.sampling import sample_scenarios
 from stlsynth.semantics.smooth import SmoothCBF
 from stlsynth.spec.model import Spec
-from stlsynth.train.ascent import Clock, Iterate, NonFinite, Run, initial_iterate
+from stlsynth.train.ascent import (
+    Clock,
+    Iterate,
+    NonFinite,
+    Run,
+    first_phase_record,
+    initial_iterate,
+)
 from stlsynth.train.certify import certify_result
 from stlsynth.train.checkpoint import clock_dict, load_checkpoint, restore
 from stlsynth.train.early_stop import EarlyStop
@@ -218,7 +225,8 @@ def _pipeline(prob: Problem, state: dict | None, *, out: Path | None, log: Path 
     metrics = certify_result(prob, theta, phi, search=search, keep=keep, clock=clock,
                              returned=best_it, multiplier=it.w.item(), runtime_s=runtime,
                              interrupted=interrupted, early_stop=stop.record(obs.stopped),
-                             compile=getattr(run.step, "status", lambda: "eager")())
+                             compile=getattr(run.step, "status", lambda: "eager")(),
+                             first_phase=first_phase_record(o, it))
     if out is not None:
         save(out, metrics, interrupted, it)
     return TrainResult(controller=prob.controller, cbf=prob.cbf, metrics=metrics,
