@@ -267,9 +267,9 @@ def _first_phase_text(s: dict, rf: dict) -> str:
             f"only {rf['first_weight']:g} against J throughout")
     first = (s.get("first_feasible") or {}).get("iteration")
     if first is not None:
-        text += (f"; the exact requirement held on validation from iteration {first}, so J "
-                 "is looser than the margin here: a larger --lam-init tightens it "
-                 "(docs/training.md)")
+        text += (f"; the exact requirement held on validation from iteration {first}: J, "
+                 "the smooth lower bound that training constrains, is looser than the "
+                 "margin here (docs/training.md, \"Robustness first\")")
     return text
 
 
