@@ -212,3 +212,17 @@ def test_the_robustness_first_phase_is_recorded(spec, tmp_path):
                                                 "ended_at": None, "first_weight": 0.1}
     off = train(spec, iters=20, robustness_first=False, **FAST)
     assert off.metrics["robustness_first"]["on"] is False
+
+
+def test_the_summary_words_the_robustness_first_phase():
+    from stlsynth.cli.cmd_train import _first_phase_text
+
+    rf = {"on": True, "ended": False, "ended_at": None, "first_weight": 0.0}
+    feasible = {"first_feasible": {"iteration": 0}, "early_stop": {"constant_reward": False}}
+    text = _first_phase_text(feasible, rf)
+    assert "the reward did not count" in text and "held on validation from iteration 0" in text
+    assert "weighed only 0.1" in _first_phase_text(feasible, {**rf, "first_weight": 0.1})
+    assert "the reward is constant" in _first_phase_text(
+        {"early_stop": {"constant_reward": True}}, rf)
+    assert _first_phase_text({}, {**rf, "ended": True, "ended_at": 40}).startswith(
+        "ended at iteration 40")

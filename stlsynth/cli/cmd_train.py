@@ -263,8 +263,11 @@ def _first_phase_text(s: dict, rf: dict) -> str:
                 "from then the multiplier balances the reward against it")
     if (s.get("early_stop") or {}).get("constant_reward"):
         return "never ended (the batch's smooth tail J stayed below rho; the reward is constant)"
-    text = (f"never ended: the batch's smooth tail J stayed below rho, so the reward weighed "
-            f"only {rf['first_weight']:g} against J throughout")
+    w = rf["first_weight"]
+    text = ("never ended: the batch's smooth tail J stayed below rho, so " + (
+        "the reward did not count (the continued candidate began from a plan: "
+        "--plan-first-perf-weight 0)" if w == 0 else
+        f"the reward weighed only {w:g} against J throughout"))
     first = (s.get("first_feasible") or {}).get("iteration")
     if first is not None:
         text += (f"; the exact requirement held on validation from iteration {first}: J, "
