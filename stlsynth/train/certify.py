@@ -184,7 +184,7 @@ def certify(prob: Problem, theta: Tensor, phi: Tensor, feasible_found: bool = Tr
 
 def certify_result(prob: Problem, theta: Tensor, phi: Tensor, *, search, keep, clock,
                    returned: int, multiplier: float, runtime_s: float, interrupted: bool,
-                   early_stop: dict, compile: str, first_phase: dict | None = None) -> dict:
+                   early_stop: dict, compile: str, first_phase: dict) -> dict:
     """The certify stage: the returned iterate (flat ``theta [P]`` as trained, ``phi
     [Q]``) loaded into the modules, its final validation, its certificate (unless
     ``certify_samples=0``) and the run's record: the multi-start
@@ -212,6 +212,5 @@ def certify_result(prob: Problem, theta: Tensor, phi: Tensor, *, search, keep, c
                     "first_feasible": {"iteration": keep.first_feasible,
                                        "time_s": keep.first_feasible_s},
                     "early_stop": early_stop})
-    if first_phase is not None:
-        metrics["robustness_first"] = first_phase
+    metrics["robustness_first"] = first_phase
     return metrics

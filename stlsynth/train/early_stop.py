@@ -44,8 +44,7 @@ class EarlyStop:
     ``reason`` (``plateau``, ``constant`` or ``stalled``); the extension's ``extend_iters``
     (the most it adds; 0: never), ``stats`` (while none is feasible, the best validated
     statistic at each validation since the multi-start, the last ``patience + 1``) and
-    ``extended_by`` / ``extended_at`` (what it added, at which iteration; 0 / None: not
-    yet)."""
+    ``extended_at`` (the iteration it added ``extend_iters`` at; None: not yet)."""
 
     patience: int
     tol: float
@@ -55,7 +54,6 @@ class EarlyStop:
     reason: str | None = None
     extend_iters: int = 0
     stats: list = field(default_factory=list)
-    extended_by: int = 0
     extended_at: int | None = None
 
     @classmethod
@@ -67,6 +65,11 @@ class EarlyStop:
     @property
     def active(self) -> bool:
         return self.patience > 0
+
+    @property
+    def extended_by(self) -> int:
+        """The iterations the extension added (0: none)."""
+        return 0 if self.extended_at is None else self.extend_iters
 
     def update(self, keep: KeepBest, iteration: int, refining: bool, stat: float) -> bool:
         """After a validation at ``iteration`` (``refining``: past the multi-start; ``stat``:
@@ -101,9 +104,9 @@ class EarlyStop:
 
     def extension(self, keep: KeepBest, iteration: int) -> int:
         """At the budget's end (``iteration``): the iterations to add, once (0: none)."""
-        if (self.extend_iters and not self.extended_by and keep.best is None
+        if (self.extend_iters and self.extended_at is None and keep.best is None
                 and self._rising()):
-            self.extended_by, self.extended_at = self.extend_iters, iteration
+            self.extended_at = iteration
             return self.extend_iters
         return 0
 
@@ -129,12 +132,11 @@ class EarlyStop:
     def to_dict(self) -> dict:
         return {"bests": list(self.bests), "stopped_at": self.stopped_at,
                 "reason": self.reason, "stats": list(self.stats),
-                "extended_by": self.extended_by, "extended_at": self.extended_at}
+                "extended_at": self.extended_at}
 
     def restore(self, s: dict | None) -> None:
         if s:
             self.bests = [float(b) for b in s.get("bests", [])]
             self.stopped_at, self.reason = s.get("stopped_at"), s.get("reason")
             self.stats = [float(b) for b in s.get("stats", [])]
-            self.extended_by = int(s.get("extended_by", 0))
             self.extended_at = s.get("extended_at")
